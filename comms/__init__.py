@@ -1,0 +1,1 @@
+"""Zenoh beacons, reference and telemetry: messages, key expressions, sessions and topology."""

@@ -1,0 +1,1 @@
+"""Control core (pure, in ``firmware_py.core`` and friends) and the firmware process (the shell)."""

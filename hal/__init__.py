@@ -1,0 +1,1 @@
+"""Hardware abstraction: the DBC protocol, pure codecs and the python-can bus adapter."""

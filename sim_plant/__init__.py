@@ -1,0 +1,1 @@
+"""Nonlinear balancing-car physics, sensor models and emulated CAN nodes."""

@@ -1,0 +1,1 @@
+"""Command-line tools: CLI, launcher, recorder, replay and report."""
