@@ -1,0 +1,81 @@
+"""Private network namespaces, so multicast never reaches the real network.
+
+python-can's ``udp_multicast`` sends to a multicast group on whatever
+interface the routing table picks. On the host that is the real network, so
+this project only runs it inside a network namespace it made itself, with
+loopback up and ``224.0.0.0/4`` routed to ``lo``.
+
+:func:`enter_private_netns` moves the *calling process* (its main thread and
+every thread and child it starts afterwards) into a fresh namespace. Call it
+before any thread is started.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import shutil
+import subprocess
+
+from tools.errors import EnvironmentUnavailable
+
+CLONE_NEWNET = 0x40000000
+MULTICAST_ROUTE = "224.0.0.0/4"
+
+
+def _ns_inode(pid: str) -> int | None:
+    try:
+        return os.stat(f"/proc/{pid}/ns/net").st_ino
+    except OSError:
+        return None
+
+
+def in_private_netns() -> bool:
+    """True when this process is not in the host's (pid 1's) network namespace.
+
+    Returns
+    -------
+    bool
+        False on the host network, or when it cannot be told (then assume the host).
+    """
+    own, init = _ns_inode("self"), _ns_inode("1")
+    return own is not None and init is not None and own != init
+
+
+def netns_unavailable_reason() -> str | None:
+    """Why a private namespace cannot be made here, or None when it can."""
+    if os.geteuid() != 0:
+        return "making a network namespace needs root (unshare(CLONE_NEWNET))"
+    if shutil.which("ip") is None:
+        return "the 'ip' command (iproute2) is missing"
+    return None
+
+
+def enter_private_netns() -> None:
+    """Move this process into a new network namespace with loopback multicast.
+
+    Raises
+    ------
+    EnvironmentUnavailable
+        When not root, ``ip`` is missing, or the kernel refuses.
+    """
+    if in_private_netns():
+        setup_loopback_multicast()
+        return
+    reason = netns_unavailable_reason()
+    if reason:
+        raise EnvironmentUnavailable(f"cannot make a private network namespace: {reason}")
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.unshare(CLONE_NEWNET) != 0:
+        err = ctypes.get_errno()
+        raise EnvironmentUnavailable(f"unshare(CLONE_NEWNET) failed: {os.strerror(err)}")
+    setup_loopback_multicast()
+
+
+def setup_loopback_multicast() -> None:
+    """Bring ``lo`` up and route multicast to it (idempotent)."""
+    subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
+    routes = subprocess.run(["ip", "route", "show", MULTICAST_ROUTE], capture_output=True, text=True).stdout
+    if not routes.strip():
+        subprocess.run(["ip", "route", "add", MULTICAST_ROUTE, "dev", "lo"], check=True)
+    # Loopback must deliver multicast: lo has the MULTICAST flag by default on Linux.
+    subprocess.run(["ip", "link", "set", "lo", "multicast", "on"], check=True)
