@@ -1,0 +1,173 @@
+"""tools.mcaplog writes real MCAP files that the real mcap reader reads back; signals close them cleanly."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+
+import jsonschema
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+
+from tools import schemas
+from tools.errors import LogError
+from tools.mcaplog import AsyncMcapLog, McapLog, encode_json
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+
+def _read(path):
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        msgs = [(ch.topic, m.log_time, m.publish_time, json.loads(m.data), sc.name)
+                for sc, ch, m in reader.iter_messages(log_time_order=False)]
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        atts = {a.name: a.data for a in reader.iter_attachments()}
+    return summary, msgs, meta, atts
+
+
+def _state(i):
+    return {"timestamp_s": i * 0.005, "x_m": 0.01 * i, "v_m_s": 0.5, "pitch_rad": 0.01, "pitch_rate_rad_s": 0.0,
+            "yaw_rad": 0.0, "yaw_rate_rad_s": 0.0, "torque_left_nm": 0.1, "torque_right_nm": -0.1, "fallen": False}
+
+
+@pytest.mark.parametrize("cls", [McapLog, AsyncMcapLog])
+def test_round_trip(tmp_path, cls):
+    path = tmp_path / "rt.mcap"
+    n = 5000
+    with cls(path, chunk_size=64 * 1024) as log:
+        cid = log.add_channel("/plant/A/state", *schemas.plant_state())
+        assert log.add_channel("/plant/A/state", *schemas.plant_state()) == cid  # idempotent
+        log.add_channel("/plant/B/state", *schemas.plant_state())  # same schema name: registered once
+        for i in range(n):
+            log.write("/plant/A/state", 1_000 + i * 5_000_000, _state(i))
+            log.write("/plant/B/state", 1_000 + i * 5_000_000, _state(i), publish_time_ns=7)
+        log.write("/robot/A/telemetry", 42, {"timestamp_s": 0.0, "mode": "balance", "extra_field": 3})  # auto channel
+        log.metadata("run", {"scenario": "x.yaml", "cars": 3})
+        log.attachment("scenario.yaml", b"cars: 3\n", "text/yaml")
+    summary, msgs, meta, atts = _read(path)
+    assert summary.statistics.message_count == 2 * n + 1
+    assert summary.statistics.chunk_count > 3  # small chunks really are small
+    assert sorted(c.topic for c in summary.channels.values()) == ["/plant/A/state", "/plant/B/state",
+                                                                 "/robot/A/telemetry"]
+    assert sorted(s.name for s in summary.schemas.values()) == ["dualbeacon.PlantState", "dualbeacon.Telemetry"]
+    for s in summary.schemas.values():
+        assert s.encoding == "jsonschema"
+        jsonschema.Draft202012Validator.check_schema(json.loads(s.data))
+    for c in summary.channels.values():
+        assert c.message_encoding == "json" and c.schema_id in summary.schemas
+    a = [m for m in msgs if m[0] == "/plant/A/state"]
+    assert [m[3] for m in a] == [_state(i) for i in range(n)]
+    assert a[10][1] == 1_000 + 10 * 5_000_000 and a[10][2] == a[10][1]
+    assert all(m[2] == 7 for m in msgs if m[0] == "/plant/B/state")
+    validator = jsonschema.Draft202012Validator(schemas.plant_state()[1])
+    for m in a[:50]:
+        validator.validate(m[3])
+    assert meta["run"] == {"scenario": "x.yaml", "cars": "3"}
+    assert atts == {"scenario.yaml": b"cars: 3\n"}
+    if cls is AsyncMcapLog:
+        assert meta["mcaplog"]["messages_dropped"] == "0"
+
+
+def test_nan_becomes_null_and_numpy_encodes():
+    out = json.loads(encode_json({"a": float("nan"), "b": float("-inf"), "c": np.float64(1.5), "d": np.int64(3),
+                                  "e": np.array([1.0, np.nan]), "f": [float("inf")]}))
+    assert out == {"a": None, "b": None, "c": 1.5, "d": 3, "e": [1.0, None], "f": [None]}
+
+
+def test_close_twice_and_write_after_close(tmp_path):
+    for cls in (McapLog, AsyncMcapLog):
+        log = cls(tmp_path / f"c_{cls.__name__}.mcap")
+        log.write("/events", 1, {"timestamp": {"sec": 0, "nsec": 1}, "level": 2, "message": "m", "name": "n",
+                                 "file": "", "line": 0})
+        log.close()
+        log.close()
+        with pytest.raises(LogError):
+            log.write("/events", 2, {})
+
+
+def test_unknown_topic_and_bad_path(tmp_path):
+    with McapLog(tmp_path / "u.mcap") as log:
+        with pytest.raises(LogError, match="no schema"):
+            log.write("/nonsense/topic/x", 1, {})
+    with pytest.raises(LogError, match="cannot create"):
+        McapLog(tmp_path / "no_such_dir" / "x.mcap")
+
+
+def test_schema_name_conflict(tmp_path):
+    with McapLog(tmp_path / "s.mcap") as log:
+        log.add_channel("/a", "my.Schema", {"type": "object"})
+        with pytest.raises(LogError, match="different content"):
+            log.add_channel("/b", "my.Schema", {"type": "array"})
+
+
+def test_async_write_does_not_block(tmp_path):
+    with AsyncMcapLog(tmp_path / "fast.mcap") as log:
+        log.add_channel("/plant/A/state", *schemas.plant_state())
+        msg = _state(1)
+        t0 = time.perf_counter()
+        for i in range(20000):
+            log.write("/plant/A/state", i, msg)
+        per_write_us = (time.perf_counter() - t0) / 20000 * 1e6
+    assert log.dropped == 0
+    assert per_write_us < 50  # generous: ~2 us here, the point is no disk wait
+    summary, msgs, _, _ = _read(tmp_path / "fast.mcap")
+    assert summary.statistics.message_count == 20000
+
+
+def test_async_counts_drops(tmp_path):
+    log = AsyncMcapLog(tmp_path / "drop.mcap", max_queue=1)
+    log.add_channel("/plant/A/state", *schemas.plant_state())
+    sent = sum(log.write("/plant/A/state", i, _state(i)) for i in range(20000))
+    log.close()
+    assert sent + log.dropped == 20000
+    summary, msgs, meta, _ = _read(tmp_path / "drop.mcap")
+    assert summary.statistics.message_count == sent
+    assert int(meta["mcaplog"]["messages_dropped"]) == log.dropped
+
+
+WRITER = textwrap.dedent("""
+    import sys, time
+    sys.path.insert(0, {root!r})
+    from tools.mcaplog import McapLog, AsyncMcapLog, install_signal_close
+    from tools import schemas
+    cls = {{"sync": McapLog, "async": AsyncMcapLog}}[sys.argv[2]]
+    log = cls(sys.argv[1], chunk_size=32 * 1024)
+    install_signal_close(log)
+    log.add_channel("/plant/A/state", *schemas.plant_state())
+    i = 0
+    try:
+        while True:
+            log.write("/plant/A/state", i, {{"timestamp_s": i * 1e-3, "x_m": float(i), "v_m_s": 0.0,
+                       "pitch_rad": 0.0, "pitch_rate_rad_s": 0.0, "yaw_rad": 0.0, "yaw_rate_rad_s": 0.0,
+                       "torque_left_nm": 0.0, "torque_right_nm": 0.0, "fallen": False}})
+            i += 1
+            if i == 2000:
+                print("ready", flush=True)
+            if i % 50 == 0:
+                time.sleep(0.001)
+    except KeyboardInterrupt:
+        sys.exit(130)
+""")
+
+
+@pytest.mark.parametrize("mode", ["sync", "async"])
+@pytest.mark.parametrize("sig,code", [(signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_signal_closes_file(tmp_path, mode, sig, code):
+    path = tmp_path / "sig.mcap"
+    proc = subprocess.Popen([sys.executable, "-c", WRITER.format(root=ROOT), str(path), mode],
+                            stdout=subprocess.PIPE, text=True)
+    assert proc.stdout.readline().strip() == "ready"
+    time.sleep(0.2)
+    proc.send_signal(sig)
+    assert proc.wait(20) == code
+    summary, msgs, _, _ = _read(path)  # make_reader needs the summary: the file was finished
+    assert summary is not None and summary.statistics.message_count == len(msgs) >= 2000
+    xs = [m[3]["x_m"] for m in msgs]
+    assert xs == [float(i) for i in range(len(xs))]  # nothing torn, nothing missing
