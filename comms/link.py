@@ -1,0 +1,361 @@
+"""One car's Zenoh I/O: beacons out and in, the reference in, telemetry out, presence.
+
+Nothing here runs on the control thread except cheap, lock-protected
+copies:
+
+- :meth:`BeaconLink.publish_beacon` / :meth:`BeaconLink.publish_telemetry`
+  append to bounded queues (drop-oldest, counted) and return at once; a
+  publisher thread encodes and sends.
+- Received samples are handled by Zenoh's callback threads: validate
+  (:class:`comms.neighbours.BeaconValidator`), store
+  (:class:`comms.neighbours.NeighbourTable`), notify :meth:`wait_for`.
+- :meth:`BeaconLink.snapshot` copies the fresh neighbours, the reference and
+  the missing ids under the lock.
+
+Subscriptions follow the scenario graph exactly: one subscriber per heard
+neighbour key (``dualbeacon/<fleet>/beacon/<id>``) rather than one wildcard
+filtered in Python. Zenoh matches subscriptions at the publisher's side, so
+beacons of cars this car does not hear are never sent to this process at
+all: no decode cost for them (with a wildcard, every car of a 100-car fleet
+would decode all 100 beacons) and no way for them to reach the consensus by
+mistake. The reference is subscribed to only when the car is in
+``reference_to``.
+"""
+from __future__ import annotations
+
+import threading
+import time
+from collections import deque
+from collections.abc import Callable, Iterable
+from typing import Any, NamedTuple
+
+import zenoh
+
+from comms import messages as msg
+from comms.messages import Beacon, Reference, Telemetry
+from comms.neighbours import BeaconValidator, NeighbourTable
+from comms.session import ZenohConfig, open_session
+from tools.errors import BeaconRejected, CommsError
+
+#: Beacons kept per neighbour for :meth:`BeaconLink.beacons_at` (lockstep).
+HISTORY = 16
+
+
+class Snapshot(NamedTuple):
+    """What the control step reads: fresh neighbours, the reference, missing ids."""
+
+    neighbours: dict[str, Beacon]
+    reference: Reference | None
+    missing: list[str]
+
+
+class BeaconLink:
+    """A car's beacon exchange over Zenoh.
+
+    Parameters
+    ----------
+    session_cfg : ZenohConfig
+        How to open the session (the link owns it and closes it).
+    fleet : str
+        Fleet name (key prefix).
+    robot_id : str
+        This car.
+    hears : iterable of str
+        Neighbours this car hears (:func:`comms.topology.hears`).
+    hears_reference : bool
+        Whether to subscribe to the remote-control reference.
+    beacon_period_s : float, optional
+        Nominal beacon period [s]; staleness is ``stale_periods`` of these.
+    stale_periods : float, optional
+        Default 3.
+    reference_timeout_s : float, optional
+        A reference older than this [s] (receive time) is dropped from the
+        snapshot. Default 1.5 s (3x the remote's longest keep-alive).
+    queue_len : int, optional
+        Bound of each outgoing queue (drop-oldest beyond it).
+    clock : callable, optional
+        Receiver clock [s] for receive times; ``now_s`` given to
+        :meth:`snapshot` must come from the same clock (:meth:`now`).
+        Default ``time.monotonic``.
+    """
+
+    def __init__(self, session_cfg: ZenohConfig, fleet: str, robot_id: str, hears: Iterable[str],
+                 hears_reference: bool, *, beacon_period_s: float = 0.02, stale_periods: float = 3,
+                 reference_timeout_s: float = 1.5, queue_len: int = 64,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.fleet, self.robot_id = fleet, robot_id
+        self.hears = tuple(hears)
+        if robot_id in self.hears:
+            raise ValueError(f"{robot_id} cannot hear itself")
+        self.hears_reference = bool(hears_reference)
+        self._clock = clock
+        self._lock = threading.Lock()
+        self._arrived = threading.Condition(self._lock)
+        self.table = NeighbourTable(self.hears, beacon_period_s, stale_periods)
+        self.validator = BeaconValidator(self.hears, restart_after_s=self.table.timeout_s)
+        self.reference_timeout_s = float(reference_timeout_s)
+        self._history: dict[str, deque[Beacon]] = {r: deque(maxlen=HISTORY) for r in self.hears}
+        self._ref: tuple[Reference, float] | None = None
+        self.reference_rejected: dict[str, int] = {r: 0 for r in msg.REJECT_REASONS}
+        self._alive: set[str] = set()
+        self.received = 0
+        self.published = 0
+        self.telemetry_published = 0
+        self.queue_drops = 0
+        self.publish_errors = 0
+        self._out_beacons: deque[Beacon] = deque(maxlen=queue_len)
+        self._out_telemetry: deque[Telemetry] = deque(maxlen=queue_len)
+        self._out_cv = threading.Condition()
+        self._stop = False
+        self._closed = False
+
+        # Keys are checked (ProtocolError) before anything is opened.
+        self._beacon_key = msg.beacon_key(fleet, robot_id)
+        self._telemetry_key = msg.telemetry_key(fleet, robot_id)
+        keys = {msg.beacon_key(fleet, r): r for r in self.hears}
+
+        self.session = open_session(session_cfg)
+        self._subs: list[Any] = []
+        try:
+            self._pub = self.session.declare_publisher(
+                self._beacon_key, congestion_control=zenoh.CongestionControl.DROP, express=True,
+                priority=zenoh.Priority.REAL_TIME)
+            self._tpub = self.session.declare_publisher(
+                self._telemetry_key, congestion_control=zenoh.CongestionControl.DROP)
+            for key in keys:
+                self._subs.append(self.session.declare_subscriber(key, self._on_beacon))
+            if self.hears_reference:
+                self._subs.append(self.session.declare_subscriber(msg.reference_key(fleet), self._on_reference))
+            self._alive_sub = self.session.liveliness().declare_subscriber(
+                msg.alive_wildcard(fleet), self._on_alive, history=True)
+            self._token = self.session.liveliness().declare_token(msg.alive_key(fleet, robot_id))
+        except Exception as exc:
+            self.session.close()
+            raise CommsError(f"cannot declare zenoh entities for {robot_id}: {exc}") from exc
+        self._thread = threading.Thread(target=self._publisher, name=f"zenoh-pub-{robot_id}", daemon=True)
+        self._thread.start()
+
+    # ----------------------------------------------------------------- clock
+
+    def now(self) -> float:
+        """The link's receive clock [s]."""
+        return self._clock()
+
+    # ----------------------------------------------------------------- outgoing
+
+    def publish_beacon(self, beacon: Beacon) -> None:
+        """Queue a beacon for sending (non-blocking; drops the oldest when full)."""
+        with self._out_cv:
+            if len(self._out_beacons) == self._out_beacons.maxlen:
+                self.queue_drops += 1
+            self._out_beacons.append(beacon)
+            self._out_cv.notify()
+
+    def publish_telemetry(self, telemetry: Telemetry) -> None:
+        """Queue telemetry for sending (non-blocking; drops the oldest when full)."""
+        with self._out_cv:
+            if len(self._out_telemetry) == self._out_telemetry.maxlen:
+                self.queue_drops += 1
+            self._out_telemetry.append(telemetry)
+            self._out_cv.notify()
+
+    def _publisher(self) -> None:
+        while True:
+            with self._out_cv:
+                while not self._out_beacons and not self._out_telemetry and not self._stop:
+                    self._out_cv.wait()
+                if self._stop and not self._out_beacons and not self._out_telemetry:
+                    return
+                beacons = list(self._out_beacons)
+                self._out_beacons.clear()
+                tele = list(self._out_telemetry)
+                self._out_telemetry.clear()
+            for b in beacons:
+                try:
+                    self._pub.put(msg.encode_beacon(b))
+                    self.published += 1
+                except Exception:  # noqa: BLE001 - a bad beacon or a closing session must not kill the thread
+                    self.publish_errors += 1
+            for t in tele:
+                try:
+                    self._tpub.put(msg.encode_telemetry(t))
+                    self.telemetry_published += 1
+                except Exception:  # noqa: BLE001
+                    self.publish_errors += 1
+
+    def flush(self, timeout_s: float = 1.0) -> bool:
+        """Wait until the outgoing queues are empty (tests, shutdown). Returns False on timeout."""
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            with self._out_cv:
+                if not self._out_beacons and not self._out_telemetry:
+                    return True
+            time.sleep(0.001)
+        return False
+
+    # ----------------------------------------------------------------- incoming
+
+    def _on_beacon(self, sample: zenoh.Sample) -> None:
+        try:
+            key = str(sample.key_expr)
+            payload = sample.payload.to_bytes()
+        except Exception:  # noqa: BLE001
+            with self._lock:
+                self.validator.counts["internal"] += 1
+            return
+        with self._arrived:
+            now = self._clock()
+            self.received += 1
+            b = self.validator.accept(key, payload, now)
+            if b is not None:
+                self.table.update(b, now)
+                self._history[b.robot_id].append(b)
+                self._arrived.notify_all()
+
+    def _on_reference(self, sample: zenoh.Sample) -> None:
+        try:
+            key = str(sample.key_expr)
+            payload = sample.payload.to_bytes()
+            ref = msg.decode_reference(payload, key)
+        except BeaconRejected as exc:
+            with self._lock:
+                self.reference_rejected[exc.reason] = self.reference_rejected.get(exc.reason, 0) + 1
+            return
+        except Exception:  # noqa: BLE001
+            with self._lock:
+                self.reference_rejected["internal"] = self.reference_rejected.get("internal", 0) + 1
+            return
+        with self._lock:
+            now = self._clock()
+            if self._ref is not None and ref.seq <= self._ref[0].seq and now - self._ref[1] <= self.reference_timeout_s:
+                self.reference_rejected["sequence"] += 1
+                return
+            self._ref = (ref, now)
+
+    def _on_alive(self, sample: zenoh.Sample) -> None:
+        try:
+            _, kind, robot = msg.parse_key(str(sample.key_expr))
+        except Exception:  # noqa: BLE001 - not one of ours
+            return
+        if kind != "alive" or robot is None:
+            return
+        with self._lock:
+            if sample.kind == zenoh.SampleKind.DELETE:
+                self._alive.discard(robot)
+                # Its session is gone: a restart may begin again at seq 0, and
+                # its last beacon no longer counts.
+                self.validator.forget(robot)
+                self.table.forget(robot)
+            else:
+                self._alive.add(robot)
+
+    # ----------------------------------------------------------------- reads
+
+    def snapshot(self, now_s: float) -> Snapshot:
+        """Fresh neighbours, the reference (None when absent or older than the timeout), missing ids.
+
+        Parameters
+        ----------
+        now_s : float
+            Current time on the link's clock [s] (:meth:`now`).
+        """
+        with self._lock:
+            ref = None
+            if self._ref is not None and now_s - self._ref[1] <= self.reference_timeout_s:
+                ref = self._ref[0]
+            return Snapshot(self.table.fresh(now_s), ref, self.table.missing(now_s))
+
+    def reference_received(self) -> tuple[Reference, float] | None:
+        """The last accepted reference and its receive time [s], whatever its age."""
+        with self._lock:
+            return self._ref
+
+    def wait_for(self, seq_by_robot: dict[str, int], timeout_s: float) -> bool:
+        """Block until each listed neighbour's beacon with ``seq >= `` the given one has arrived.
+
+        Parameters
+        ----------
+        seq_by_robot : dict of str to int
+            Neighbour id -> minimum sequence number.
+        timeout_s : float
+            Bound on the wait [s] (wall clock).
+
+        Returns
+        -------
+        bool
+            True when all arrived, False on timeout.
+        """
+        unknown = set(seq_by_robot) - set(self.hears)
+        if unknown:
+            raise ValueError(f"{self.robot_id} does not hear {sorted(unknown)}")
+        end = time.monotonic() + max(0.0, timeout_s)
+
+        def done() -> bool:
+            for r, s in seq_by_robot.items():
+                h = self._history[r]
+                if not h or h[-1].seq < s:
+                    return False
+            return True
+
+        with self._arrived:
+            while not done():
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                self._arrived.wait(left)
+            return True
+
+    def beacons_at(self, seq_by_robot: dict[str, int]) -> dict[str, Beacon]:
+        """The exact beacons with the given sequence numbers, where still held (lockstep).
+
+        A neighbour may already be one step ahead; this returns its step k-1
+        beacon, not its newest, so lockstep stays deterministic.
+        """
+        out: dict[str, Beacon] = {}
+        with self._lock:
+            for r, s in seq_by_robot.items():
+                for b in self._history.get(r, ()):
+                    if b.seq == s:
+                        out[r] = b
+                        break
+        return out
+
+    def alive_peers(self) -> set[str]:
+        """Cars whose liveliness token is visible (this car excluded)."""
+        with self._lock:
+            return set(self._alive) - {self.robot_id}
+
+    def counters(self) -> dict[str, Any]:
+        """Received / published / dropped counts and rejections by reason."""
+        with self._lock:
+            return {"received": self.received, "accepted": self.validator.accepted,
+                    "rejected": dict(self.validator.counts), "reference_rejected": dict(self.reference_rejected),
+                    "published": self.published, "telemetry_published": self.telemetry_published,
+                    "queue_drops": self.queue_drops, "publish_errors": self.publish_errors}
+
+    # ----------------------------------------------------------------- close
+
+    def close(self) -> None:
+        """Send what is queued, stop the publisher thread, undeclare everything, close the session."""
+        if self._closed:
+            return
+        self._closed = True
+        with self._out_cv:
+            self._stop = True
+            self._out_cv.notify_all()
+        self._thread.join(timeout=2.0)
+        for ent in [self._token, self._alive_sub, *self._subs, self._pub, self._tpub]:
+            try:
+                ent.undeclare()
+            except Exception:  # noqa: BLE001 - already gone with the session
+                pass
+        try:
+            self.session.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+    def __enter__(self) -> "BeaconLink":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -1,0 +1,467 @@
+"""Zenoh payloads and key expressions: the one source of truth for the Zenoh wire format.
+
+Every payload starts with the same 4-byte header, then the timestamp:
+
+=======  ======  =====================================================
+offset   type    field
+=======  ======  =====================================================
+0        2s      magic ``b"DB"``
+2        u8      version (:data:`VERSION`, currently 1)
+3        u8      message type (:class:`MsgType`)
+4        f64     ``timestamp_s``: sender's clock [s] (``time.time()``)
+=======  ======  =====================================================
+
+All integers and floats are little-endian with no padding (``struct`` format
+strings start with ``<``). The full layouts are in ``docs/zenoh.md`` and in
+the ``*_STRUCT`` constants below.
+
+Key expressions::
+
+    dualbeacon/<fleet>/beacon/<robot>      Beacon, one key per car
+    dualbeacon/<fleet>/reference           Reference, from ``dualbeacon remote``
+    dualbeacon/<fleet>/telemetry/<robot>   Telemetry, for logging only
+    dualbeacon/<fleet>/alive/<robot>       liveliness token of a car's session
+
+Decoders are pure and raise :class:`tools.errors.BeaconRejected` with a
+``reason`` from :data:`REJECT_REASONS`; the sequence check is stateful and
+lives in :class:`comms.neighbours.BeaconValidator`.
+"""
+from __future__ import annotations
+
+import enum
+import json
+import math
+import re
+import struct
+from dataclasses import dataclass, field
+
+from tools.errors import BeaconRejected, ProtocolError
+
+#: First two bytes of every payload.
+MAGIC = b"DB"
+#: Version of every layout in this module. A payload with another version is rejected.
+VERSION = 1
+#: Key-expression root.
+ROOT = "dualbeacon"
+
+#: Reasons a received payload is rejected (``BeaconRejected.reason``).
+REJECT_REASONS = ("decode", "version", "non_finite", "sender_mismatch", "sequence")
+
+#: Robot ids and fleet names: 1-16 letters, digits or ``_`` (as in the scenario schema).
+ID_RE = re.compile(r"^[A-Za-z0-9_]{1,16}$")
+
+HEADER_STRUCT = struct.Struct("<2sBB")
+#: Beacon: header, timestamp_s f64, seq u32, robot_id 16s (UTF-8, NUL padded),
+#: x_m, v_m_s, obs_x_m, obs_v_m_s f64, mode u8. 65 bytes.
+BEACON_STRUCT = struct.Struct("<2sBBdI16sddddB")
+#: Reference: header, timestamp_s f64, seq u32, x_m, v_m_s, a_m_s2 f64. 40 bytes.
+REFERENCE_STRUCT = struct.Struct("<2sBBdIddd")
+#: Telemetry head: header, timestamp_s f64, seq u32, robot_id 16s, mode u8,
+#: body_len u32; then ``body_len`` bytes of UTF-8 JSON
+#: ``{"fields": {name: float}, "missing_ids": [id, ...]}``. 37 bytes + body.
+TELEMETRY_HEAD_STRUCT = struct.Struct("<2sBBdI16sBI")
+
+SEQ_MAX = 2**32 - 1
+
+
+class MsgType(enum.IntEnum):
+    """Message type byte (offset 3)."""
+
+    BEACON = 1
+    REFERENCE = 2
+    TELEMETRY = 3
+
+
+class SafetyMode(enum.IntEnum):
+    """A car's safety mode, as carried in beacons and telemetry.
+
+    STANDBY: not balancing, torque off. BALANCING: normal operation.
+    DEGRADED: balancing, but one or more neighbours (or the reference) are
+    stale. FAULT: a safety limit was crossed, torque cut. STOPPING: bringing
+    itself to a controlled stop (e.g. hears no one and no reference).
+    """
+
+    STANDBY = 0
+    BALANCING = 1
+    DEGRADED = 2
+    FAULT = 3
+    STOPPING = 4
+
+
+# --------------------------------------------------------------------------- keys
+
+def _check_id(value: str, what: str) -> str:
+    if not isinstance(value, str) or not ID_RE.match(value):
+        raise ProtocolError(f"{what} {value!r} is not 1-16 letters, digits or _")
+    return value
+
+
+def fleet_wildcard(fleet: str) -> str:
+    """``dualbeacon/<fleet>/**``: everything a fleet publishes (for recorders)."""
+    return f"{ROOT}/{_check_id(fleet, 'fleet')}/**"
+
+
+def beacon_key(fleet: str, robot: str) -> str:
+    """``dualbeacon/<fleet>/beacon/<robot>``."""
+    return f"{ROOT}/{_check_id(fleet, 'fleet')}/beacon/{_check_id(robot, 'robot id')}"
+
+
+def beacon_wildcard(fleet: str) -> str:
+    """``dualbeacon/<fleet>/beacon/*``: every car's beacon."""
+    return f"{ROOT}/{_check_id(fleet, 'fleet')}/beacon/*"
+
+
+def reference_key(fleet: str) -> str:
+    """``dualbeacon/<fleet>/reference``."""
+    return f"{ROOT}/{_check_id(fleet, 'fleet')}/reference"
+
+
+def telemetry_key(fleet: str, robot: str) -> str:
+    """``dualbeacon/<fleet>/telemetry/<robot>``."""
+    return f"{ROOT}/{_check_id(fleet, 'fleet')}/telemetry/{_check_id(robot, 'robot id')}"
+
+
+def alive_key(fleet: str, robot: str) -> str:
+    """``dualbeacon/<fleet>/alive/<robot>``: the car's liveliness token."""
+    return f"{ROOT}/{_check_id(fleet, 'fleet')}/alive/{_check_id(robot, 'robot id')}"
+
+
+def alive_wildcard(fleet: str) -> str:
+    """``dualbeacon/<fleet>/alive/*``: every car's liveliness token."""
+    return f"{ROOT}/{_check_id(fleet, 'fleet')}/alive/*"
+
+
+def parse_key(key: str) -> tuple[str, str, str | None]:
+    """Split a key into ``(fleet, kind, robot)``.
+
+    Parameters
+    ----------
+    key : str
+        e.g. ``dualbeacon/fleet0/beacon/A``.
+
+    Returns
+    -------
+    tuple of (str, str, str or None)
+        fleet, kind (``beacon``, ``reference``, ``telemetry``, ``alive``) and
+        robot id (None for ``reference``).
+
+    Raises
+    ------
+    ProtocolError
+        When the key is not one of this module's keys.
+    """
+    parts = str(key).split("/")
+    if len(parts) == 3 and parts[0] == ROOT and parts[2] == "reference" and ID_RE.match(parts[1]):
+        return parts[1], "reference", None
+    if (len(parts) == 4 and parts[0] == ROOT and parts[2] in ("beacon", "telemetry", "alive")
+            and ID_RE.match(parts[1]) and ID_RE.match(parts[3])):
+        return parts[1], parts[2], parts[3]
+    raise ProtocolError(f"not a dualbeacon key: {key!r}")
+
+
+# --------------------------------------------------------------------------- messages
+
+@dataclass(frozen=True)
+class Beacon:
+    """A car's beacon: what its neighbours' observers consume.
+
+    Parameters
+    ----------
+    timestamp_s : float
+        Sender's clock when the beacon was made [s].
+    robot_id : str
+        Sender; must match the last chunk of the key it is published on.
+    seq : int
+        Sequence number, strictly increasing per sender (u32).
+    x_m : float
+        Measured wheel-axle position along the track [m].
+    v_m_s : float
+        Measured speed [m/s].
+    obs_x_m : float
+        Distributed-observer state: desired position x_hat [m].
+    obs_v_m_s : float
+        Distributed-observer state: desired speed v_hat [m/s].
+    mode : SafetyMode
+        Sender's safety mode.
+    """
+
+    timestamp_s: float
+    robot_id: str
+    seq: int
+    x_m: float
+    v_m_s: float
+    obs_x_m: float
+    obs_v_m_s: float
+    mode: SafetyMode = SafetyMode.BALANCING
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Remote-control reference, sent aperiodically.
+
+    Receivers integrate it forward between updates
+    (:class:`comms.remote.ReferenceIntegrator`), so it carries the position
+    and speed at its timestamp.
+
+    Parameters
+    ----------
+    timestamp_s : float
+        Sender's clock [s].
+    seq : int
+        Sequence number, strictly increasing (u32).
+    x_m : float
+        Reference position x_r at ``timestamp_s`` [m].
+    v_m_s : float
+        Reference speed v_r at ``timestamp_s`` [m/s].
+    a_m_s2 : float, optional
+        Reference acceleration [m/s^2] (0 for the piecewise-constant speed profiles).
+    """
+
+    timestamp_s: float
+    seq: int
+    x_m: float
+    v_m_s: float
+    a_m_s2: float = 0.0
+
+
+@dataclass(frozen=True)
+class Telemetry:
+    """A car's internal state, for logging (never used for control).
+
+    Parameters
+    ----------
+    timestamp_s : float
+        Sender's clock [s].
+    robot_id : str
+        Sender.
+    seq : int
+        Sequence number (u32).
+    mode : SafetyMode
+        Safety mode.
+    missing_ids : tuple of str
+        Neighbours currently stale (non-empty when DEGRADED).
+    fields : dict of str to float
+        Flat named values; names carry units (``pitch_rad``, ``u_n_m``).
+        Non-finite values are allowed (they are logged as they are).
+    """
+
+    timestamp_s: float
+    robot_id: str
+    seq: int
+    mode: SafetyMode = SafetyMode.BALANCING
+    missing_ids: tuple[str, ...] = ()
+    fields: dict[str, float] = field(default_factory=dict)
+
+
+# --------------------------------------------------------------------------- encode
+
+def _id_bytes(robot_id: str) -> bytes:
+    return _check_id(robot_id, "robot id").encode("ascii")
+
+
+def _check_seq(seq: int) -> int:
+    if not isinstance(seq, int) or not 0 <= seq <= SEQ_MAX:
+        raise ProtocolError(f"seq {seq!r} is not a u32")
+    return seq
+
+
+def encode_beacon(b: Beacon) -> bytes:
+    """Encode a :class:`Beacon` (65 bytes).
+
+    Raises
+    ------
+    ProtocolError
+        Bad robot id, sequence out of u32 range, or unknown mode.
+    """
+    try:
+        return BEACON_STRUCT.pack(MAGIC, VERSION, MsgType.BEACON, float(b.timestamp_s), _check_seq(b.seq),
+                                  _id_bytes(b.robot_id), float(b.x_m), float(b.v_m_s), float(b.obs_x_m),
+                                  float(b.obs_v_m_s), int(SafetyMode(b.mode)))
+    except (struct.error, ValueError, TypeError) as exc:
+        raise ProtocolError(f"cannot encode beacon: {exc}") from exc
+
+
+def encode_reference(r: Reference) -> bytes:
+    """Encode a :class:`Reference` (40 bytes).
+
+    Raises
+    ------
+    ProtocolError
+        Sequence out of u32 range or a non-number field.
+    """
+    try:
+        return REFERENCE_STRUCT.pack(MAGIC, VERSION, MsgType.REFERENCE, float(r.timestamp_s), _check_seq(r.seq),
+                                     float(r.x_m), float(r.v_m_s), float(r.a_m_s2))
+    except (struct.error, ValueError, TypeError) as exc:
+        raise ProtocolError(f"cannot encode reference: {exc}") from exc
+
+
+def encode_telemetry(t: Telemetry) -> bytes:
+    """Encode a :class:`Telemetry` (37-byte head + compact JSON body).
+
+    Raises
+    ------
+    ProtocolError
+        Bad robot id, sequence, mode, or a field value that is not a number.
+    """
+    try:
+        body = json.dumps({"fields": {str(k): float(v) for k, v in t.fields.items()},
+                           "missing_ids": [_check_id(m, "missing id") for m in t.missing_ids]},
+                          separators=(",", ":"), sort_keys=True, allow_nan=True).encode("utf-8")
+        head = TELEMETRY_HEAD_STRUCT.pack(MAGIC, VERSION, MsgType.TELEMETRY, float(t.timestamp_s),
+                                          _check_seq(t.seq), _id_bytes(t.robot_id), int(SafetyMode(t.mode)),
+                                          len(body))
+    except (struct.error, ValueError, TypeError) as exc:
+        raise ProtocolError(f"cannot encode telemetry: {exc}") from exc
+    return head + body
+
+
+# --------------------------------------------------------------------------- decode
+
+def _header(payload: bytes, expected: MsgType, size: int, exact: bool = True) -> None:
+    if not isinstance(payload, (bytes, bytearray, memoryview)):
+        raise BeaconRejected("decode", f"payload is {type(payload).__name__}, not bytes")
+    if len(payload) < HEADER_STRUCT.size:
+        raise BeaconRejected("decode", f"{len(payload)} bytes is shorter than the header")
+    magic, version, mtype = HEADER_STRUCT.unpack_from(payload)
+    if magic != MAGIC:
+        raise BeaconRejected("decode", f"bad magic {bytes(magic)!r}")
+    if version != VERSION:
+        raise BeaconRejected("version", f"version {version}, this build reads {VERSION}")
+    if mtype != expected:
+        raise BeaconRejected("decode", f"message type {mtype}, expected {int(expected)} ({expected.name})")
+    if (len(payload) != size) if exact else (len(payload) < size):
+        raise BeaconRejected("decode", f"{len(payload)} bytes, expected {size}")
+
+
+def _robot_id(raw: bytes) -> str:
+    rid = raw.rstrip(b"\0")
+    try:
+        s = rid.decode("ascii")
+    except UnicodeDecodeError as exc:
+        raise BeaconRejected("decode", "robot id is not ASCII") from exc
+    if b"\0" in rid or not ID_RE.match(s):
+        raise BeaconRejected("decode", f"robot id {s!r} is not 1-16 letters, digits or _")
+    return s
+
+
+def _mode(raw: int) -> SafetyMode:
+    try:
+        return SafetyMode(raw)
+    except ValueError as exc:
+        raise BeaconRejected("decode", f"unknown safety mode {raw}") from exc
+
+
+def _finite(**values: float) -> None:
+    for name, v in values.items():
+        if not math.isfinite(v):
+            raise BeaconRejected("non_finite", f"{name} = {v}")
+
+
+def _key_robot(key: str, kind: str) -> str | None:
+    try:
+        _, k, robot = parse_key(key)
+    except ProtocolError as exc:
+        raise BeaconRejected("sender_mismatch", f"key {key!r} is not a {kind} key") from exc
+    if k != kind:
+        raise BeaconRejected("sender_mismatch", f"key {key!r} is not a {kind} key")
+    return robot
+
+
+def decode_beacon(payload: bytes, key: str | None = None) -> Beacon:
+    """Decode and check a beacon (pure; no sequence check).
+
+    Parameters
+    ----------
+    payload : bytes
+        Received bytes.
+    key : str or None
+        Key it arrived on. When given, its last chunk must equal the beacon's
+        ``robot_id``.
+
+    Returns
+    -------
+    Beacon
+
+    Raises
+    ------
+    BeaconRejected
+        ``reason`` is ``decode`` (length, magic, type, id, mode), ``version``,
+        ``non_finite`` or ``sender_mismatch``.
+    """
+    _header(payload, MsgType.BEACON, BEACON_STRUCT.size)
+    _, _, _, ts, seq, rid, x, v, ox, ov, mode = BEACON_STRUCT.unpack(payload)
+    robot = _robot_id(rid)
+    m = _mode(mode)
+    _finite(timestamp_s=ts, x_m=x, v_m_s=v, obs_x_m=ox, obs_v_m_s=ov)
+    if key is not None:
+        key_robot = _key_robot(key, "beacon")
+        if key_robot != robot:
+            raise BeaconRejected("sender_mismatch", f"beacon from {robot!r} on key {key!r}")
+    return Beacon(ts, robot, seq, x, v, ox, ov, m)
+
+
+def decode_reference(payload: bytes, key: str | None = None) -> Reference:
+    """Decode and check a reference (pure; no sequence check).
+
+    Parameters
+    ----------
+    payload : bytes
+        Received bytes.
+    key : str or None
+        Key it arrived on; when given it must be a reference key.
+
+    Returns
+    -------
+    Reference
+
+    Raises
+    ------
+    BeaconRejected
+        ``decode``, ``version``, ``non_finite`` or ``sender_mismatch``.
+    """
+    _header(payload, MsgType.REFERENCE, REFERENCE_STRUCT.size)
+    _, _, _, ts, seq, x, v, a = REFERENCE_STRUCT.unpack(payload)
+    _finite(timestamp_s=ts, x_m=x, v_m_s=v, a_m_s2=a)
+    if key is not None:
+        _key_robot(key, "reference")
+    return Reference(ts, seq, x, v, a)
+
+
+def decode_telemetry(payload: bytes, key: str | None = None) -> Telemetry:
+    """Decode a telemetry message (non-finite field values are allowed).
+
+    Parameters
+    ----------
+    payload : bytes
+        Received bytes.
+    key : str or None
+        Key it arrived on; when given its last chunk must equal ``robot_id``.
+
+    Returns
+    -------
+    Telemetry
+
+    Raises
+    ------
+    BeaconRejected
+        ``decode``, ``version``, ``non_finite`` (timestamp only) or ``sender_mismatch``.
+    """
+    _header(payload, MsgType.TELEMETRY, TELEMETRY_HEAD_STRUCT.size, exact=False)
+    _, _, _, ts, seq, rid, mode, n = TELEMETRY_HEAD_STRUCT.unpack_from(payload)
+    robot = _robot_id(rid)
+    m = _mode(mode)
+    _finite(timestamp_s=ts)
+    if len(payload) != TELEMETRY_HEAD_STRUCT.size + n:
+        raise BeaconRejected("decode", f"{len(payload)} bytes, head says {TELEMETRY_HEAD_STRUCT.size + n}")
+    try:
+        body = json.loads(bytes(payload[TELEMETRY_HEAD_STRUCT.size:]).decode("utf-8"))
+        fields = {str(k): float(v) for k, v in body["fields"].items()}
+        missing = tuple(body["missing_ids"])
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise BeaconRejected("decode", f"telemetry body: {exc}") from exc
+    if not all(isinstance(i, str) and ID_RE.match(i) for i in missing):
+        raise BeaconRejected("decode", "telemetry missing_ids are not robot ids")
+    if key is not None and _key_robot(key, "telemetry") != robot:
+        raise BeaconRejected("sender_mismatch", f"telemetry from {robot!r} on key {key!r}")
+    return Telemetry(ts, robot, seq, m, missing, fields)

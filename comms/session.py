@@ -1,0 +1,175 @@
+"""Zenoh sessions from config, with network-safe defaults.
+
+Every session opened here has multicast scouting **off** unless explicitly
+asked for, and explicit ``listen`` / ``connect`` endpoints. An empty listen
+list really means "listen nowhere" (never Zenoh's default of all
+interfaces). Gossip scouting stays at Zenoh's default (on): it only spreads
+the locators peers already listen on, over links they already have, and it
+turns a star of peers (all connecting to one) into the full mesh that peer
+mode needs (Zenoh peers do not forward for each other).
+"""
+from __future__ import annotations
+
+import json
+import socket
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from tools.errors import CommsError
+
+MODES = ("peer", "client", "router")
+
+
+@dataclass(frozen=True)
+class ZenohConfig:
+    """How to open one Zenoh session.
+
+    Parameters
+    ----------
+    mode : str
+        ``peer`` (default, cars talk directly), ``client`` (through a
+        ``zenohd`` router) or ``router``.
+    listen : list of str
+        Endpoints to listen on, e.g. ``["tcp/127.0.0.1:7501"]``. Empty: none.
+    connect : list of str
+        Endpoints to connect to (retried in the background when absent).
+    multicast_scouting : bool
+        Enable UDP multicast scouting (224.0.0.224:7446). Off by default:
+        it leaves loopback.
+    lease_ms : int or None
+        Transport lease [ms]: how long a silent link (e.g. a cut cable) takes
+        to be declared dead, which also drops its liveliness tokens. None:
+        Zenoh's default (10 s).
+    extra : dict
+        Further raw settings, ``{"path/in/config": value}``, applied last
+        with ``insert_json5`` (values JSON-encoded).
+    """
+
+    mode: str = "peer"
+    listen: list[str] = field(default_factory=list)
+    connect: list[str] = field(default_factory=list)
+    multicast_scouting: bool = False
+    lease_ms: int | None = None
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any] | None, **override: Any) -> "ZenohConfig":
+        """Build from a scenario's ``zenoh:`` block (keys mode, listen, connect, multicast_scouting).
+
+        Parameters
+        ----------
+        d : dict or None
+            The block; missing keys take the defaults.
+        **override
+            Values that win over the block when not None (e.g. from the command line).
+        """
+        d = dict(d or {})
+        for k, v in override.items():
+            if v is not None:
+                d[k] = v
+        return cls(mode=str(d.get("mode", "peer")), listen=list(d.get("listen", [])),
+                   connect=list(d.get("connect", [])), multicast_scouting=bool(d.get("multicast_scouting", False)),
+                   lease_ms=d.get("lease_ms"), extra=dict(d.get("extra", {})))
+
+    def to_zenoh(self) -> zenoh.Config:
+        """The ``zenoh.Config`` this describes.
+
+        Raises
+        ------
+        CommsError
+            Unknown mode, or a setting Zenoh refuses (named in the message).
+        """
+        if self.mode not in MODES:
+            raise CommsError(f"zenoh mode {self.mode!r}: expected one of {MODES}")
+        for ep in [*self.listen, *self.connect]:
+            if not isinstance(ep, str) or "/" not in ep:
+                raise CommsError(f"zenoh endpoint {ep!r}: expected '<proto>/<address>', e.g. tcp/127.0.0.1:7447")
+        conf = zenoh.Config()
+        settings: list[tuple[str, Any]] = [
+            ("mode", self.mode),
+            ("scouting/multicast/enabled", bool(self.multicast_scouting)),
+            ("listen/endpoints", list(self.listen)),
+            ("connect/endpoints", list(self.connect)),
+        ]
+        if self.lease_ms is not None:
+            settings.append(("transport/link/tx/lease", int(self.lease_ms)))
+            settings.append(("transport/link/tx/keep_alive", 4))
+        settings.extend(self.extra.items())
+        for path, value in settings:
+            try:
+                conf.insert_json5(path, json.dumps(value))
+            except Exception as exc:  # zenoh.ZError
+                raise CommsError(f"zenoh config {path} = {value!r}: {exc}") from exc
+        return conf
+
+
+def open_session(cfg: ZenohConfig) -> zenoh.Session:
+    """Open a Zenoh session.
+
+    Parameters
+    ----------
+    cfg : ZenohConfig
+        Mode and endpoints. Multicast scouting stays off unless ``cfg`` asks.
+
+    Returns
+    -------
+    zenoh.Session
+
+    Raises
+    ------
+    CommsError
+        Naming the endpoint when a listen endpoint cannot be bound or parsed
+        (connect endpoints that are merely absent are retried, not errors).
+    """
+    conf = cfg.to_zenoh()
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:  # zenoh.ZError
+        msg = str(exc).split(" at /", 1)[0]
+        bad = [ep for ep in [*cfg.listen, *cfg.connect] if ep.split("/", 1)[-1] in msg or ep in msg]
+        where = f" (endpoint {bad[0]})" if bad else f" (listen {cfg.listen}, connect {cfg.connect})"
+        raise CommsError(f"cannot open zenoh {cfg.mode} session{where}: {msg}") from exc
+
+
+def free_port(host: str = "127.0.0.1") -> int:
+    """A TCP port that was free on ``host`` a moment ago (for tests)."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind((host, 0))
+        return int(s.getsockname()[1])
+
+
+def loopback_mesh(n: int, base_port: int | None = None, host: str = "127.0.0.1", **kw: Any) -> list[ZenohConfig]:
+    """Configs for ``n`` peers on loopback that form a full mesh.
+
+    Peer i listens on ``tcp/<host>:<port_i>`` and connects to every peer
+    j < i. The mesh is explicit, so it does not depend on gossip, and a
+    restarted peer is reconnected by both sides (the connector dials again;
+    the others' background retries find its listener).
+
+    Parameters
+    ----------
+    n : int
+        Number of peers.
+    base_port : int or None
+        Peer i uses ``base_port + i``; None picks free ports.
+    host : str
+        Address to listen on (loopback by default).
+    **kw
+        Further :class:`ZenohConfig` fields (e.g. ``lease_ms``).
+
+    Returns
+    -------
+    list of ZenohConfig
+    """
+    if base_port is not None:
+        ports = [base_port + i for i in range(n)]
+    else:
+        ports = []
+        while len(ports) < n:
+            p = free_port(host)
+            if p not in ports:
+                ports.append(p)
+    eps = [f"tcp/{host}:{p}" for p in ports]
+    return [ZenohConfig(mode="peer", listen=[eps[i]], connect=eps[:i], **kw) for i in range(n)]
