@@ -1,0 +1,786 @@
+"""Pure codecs for the dualbeacon CAN protocol (``hal/protocol.dbc``).
+
+Everything about the wire layout (frame lengths, bit positions, scales,
+ranges, command numbers, enum values) comes from the DBC, loaded once with
+cantools at import. For speed the per-signal data is compiled into small
+tuples and frames are packed with integer shifts; ``tests/test_codec.py``
+proves bit-for-bit equality with ``cantools`` ``encode_message`` /
+``decode_message``.
+
+Identifiers
+    ``arbitration_id = node_id << 5 | command``, 11-bit, ``node_id`` 1..63.
+    The DBC lists every message at node 0 (frame id == command number).
+
+Encoding rules
+    * Out-of-range physical values are **clipped** to the DBC signal's
+      ``[minimum, maximum]`` before scaling, then rounded half-to-even as
+      cantools does (``round((value - offset) / scale)``).
+    * Wrapping signals (DBC signal attribute ``Wrapping = 1``: the encoder
+      counts) are wrapped modulo ``2**length`` into the signed range instead.
+    * NaN is rejected with :class:`tools.errors.ProtocolError`.
+
+End-to-end protection (safety frames: the messages with ``crc`` and ``counter`` signals)
+    AUTOSAR E2E profile 1 layout: CRC in byte 0, 4-bit rolling counter in the
+    low nibble of byte 1. The CRC is CRC-8 SAE J1850 (poly 0x1D, init 0xFF,
+    xor-out 0xFF; check value 0x4B for ``b"123456789"``) over the data id,
+    then bytes 1..7. The data id is the 11-bit arbitration id as two bytes,
+    low byte first, then high byte (as profile 1's ``DATAID_BOTH`` mode).
+    Because the id is in the CRC, a frame whose id bits are corrupted into
+    another valid id fails the CRC.
+"""
+from __future__ import annotations
+
+import math
+import pathlib
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import cantools
+
+from hal.frames import (
+    STATE_ENUM_BY_ROLE,
+    DriverState,
+    EncoderSample,
+    FaultFlags,
+    FirmwareState,
+    Frame,
+    Heartbeat,
+    ImuSample,
+    Message,
+    MotorCommand,
+    MotorStatus,
+    NodeRole,
+    SensorNodeState,
+)
+from tools.errors import FrameRejected, ProtocolError
+
+DBC_PATH = pathlib.Path(__file__).resolve().with_name("protocol.dbc")
+NODE_SHIFT = 5
+COMMAND_MASK = (1 << NODE_SHIFT) - 1
+MAX_STANDARD_ID = 0x7FF
+MIN_NODE_ID = 1
+MAX_NODE_ID = MAX_STANDARD_ID >> NODE_SHIFT  # 63
+
+DB = cantools.database.load_file(str(DBC_PATH), frame_id_mask=COMMAND_MASK)
+"""The cantools database (``frame_id_mask=0x1F``: any node's frame finds its message)."""
+
+PROTOCOL_VERSION = int(DB.version)
+"""The DBC ``VERSION``, sent in every heartbeat."""
+
+# Message names in the DBC (the only names the code refers to).
+MOTOR_COMMAND = "MotorCommand"
+IMU = "Imu"
+ENCODERS = "Encoders"
+MOTOR_STATUS = "MotorStatus"
+HEARTBEAT_BY_ROLE: dict[NodeRole, str] = {
+    NodeRole.FIRMWARE: "HeartbeatFirmware",
+    NodeRole.MOTOR_DRIVER: "HeartbeatDriver",
+    NodeRole.IMU: "HeartbeatImu",
+    NodeRole.ENCODERS: "HeartbeatEncoders",
+}
+
+REJECT_REASONS: tuple[str, ...] = (
+    "unknown_id",
+    "extended_id",
+    "remote_frame",
+    "error_frame",
+    "wrong_length",
+    "bad_crc",
+    "repeated_counter",
+    "skipped_counter",
+    "bad_value",
+)
+"""Every reason :func:`decode` or :class:`E2EReceiver` can reject a frame for."""
+
+
+# --------------------------------------------------------------------------- CRC
+def _make_crc_table(poly: int) -> tuple[int, ...]:
+    table = []
+    for byte in range(256):
+        crc = byte
+        for _ in range(8):
+            crc = ((crc << 1) ^ poly) & 0xFF if crc & 0x80 else (crc << 1) & 0xFF
+        table.append(crc)
+    return tuple(table)
+
+
+CRC8_POLY = 0x1D
+CRC8_INIT = 0xFF
+CRC8_XOR_OUT = 0xFF
+_CRC_TABLE = _make_crc_table(CRC8_POLY)
+
+
+def crc8_j1850(data: bytes, init: int = CRC8_INIT, xor_out: int = CRC8_XOR_OUT) -> int:
+    """CRC-8 SAE J1850 (poly 0x1D, no reflection).
+
+    Parameters
+    ----------
+    data : bytes
+        The bytes to protect.
+    init, xor_out : int
+        Start value and final xor (0xFF, 0xFF for SAE J1850).
+
+    Returns
+    -------
+    int
+        The CRC, 0..255 (0x4B for ``b"123456789"``).
+    """
+    crc = init
+    table = _CRC_TABLE
+    for b in data:
+        crc = table[crc ^ b]
+    return crc ^ xor_out
+
+
+def data_id_bytes(arbitration_id: int) -> bytes:
+    """The data id the E2E CRC covers first: the arbitration id, low byte then high byte."""
+    return bytes((arbitration_id & 0xFF, (arbitration_id >> 8) & 0xFF))
+
+
+_CRC_PREFIX: dict[int, int] = {}
+
+
+def _crc_prefix(arbitration_id: int) -> int:
+    state = _CRC_PREFIX.get(arbitration_id)
+    if state is None:
+        state = CRC8_INIT
+        for b in data_id_bytes(arbitration_id):
+            state = _CRC_TABLE[state ^ b]
+        _CRC_PREFIX[arbitration_id] = state
+    return state
+
+
+def e2e_crc(arbitration_id: int, data: bytes) -> int:
+    """The E2E CRC of a safety frame: CRC-8 J1850 over the data id, then ``data[1:]``.
+
+    Parameters
+    ----------
+    arbitration_id : int
+        The frame's 11-bit id (the data id).
+    data : bytes
+        The full payload; byte 0 (the CRC itself) is skipped.
+
+    Returns
+    -------
+    int
+        The CRC that belongs in byte 0.
+    """
+    crc = _crc_prefix(arbitration_id)
+    table = _CRC_TABLE
+    for b in data[1:]:
+        crc = table[crc ^ b]
+    return crc ^ CRC8_XOR_OUT
+
+
+# ----------------------------------------------------------- compiled DBC layout
+@dataclass(frozen=True, slots=True)
+class SignalInfo:
+    """One DBC signal, compiled for fast packing (little-endian only).
+
+    Attributes
+    ----------
+    name : str
+    start, length : int
+        Bit position (Intel numbering) and width, bits.
+    signed : bool
+    scale, offset : float
+        ``physical = raw * scale + offset``.
+    minimum, maximum : float
+        The DBC physical range; encode clips to it.
+    identity : bool
+        scale 1 and offset 0: decoded values are ints (cantools' IdentityConversion).
+    wrap : bool
+        DBC attribute ``Wrapping``: encode wraps modulo ``2**length`` instead of clipping.
+    """
+
+    name: str
+    start: int
+    length: int
+    signed: bool
+    scale: float
+    offset: float
+    minimum: float
+    maximum: float
+    identity: bool
+    wrap: bool
+
+    @property
+    def mask(self) -> int:
+        return (1 << self.length) - 1
+
+    @property
+    def raw_min(self) -> int:
+        return -(1 << (self.length - 1)) if self.signed else 0
+
+    @property
+    def raw_max(self) -> int:
+        return (1 << (self.length - 1)) - 1 if self.signed else (1 << self.length) - 1
+
+
+@dataclass(frozen=True, slots=True)
+class MessageInfo:
+    """One DBC message, compiled.
+
+    Attributes
+    ----------
+    name : str
+    command : int
+        Low 5 bits of the arbitration id (the DBC frame id).
+    length : int
+        Payload length, bytes (the only accepted length).
+    safety : bool
+        Carries ``crc`` (byte 0) and ``counter`` (byte 1 low nibble).
+    signals : dict[str, SignalInfo]
+        Every signal by name.
+    cycle_time_s : float or None
+        DBC ``GenMsgCycleTime``, s.
+    """
+
+    name: str
+    command: int
+    length: int
+    safety: bool
+    signals: dict[str, SignalInfo]
+    cycle_time_s: float | None
+
+    def arbitration_id(self, node_id: int) -> int:
+        """``node_id << 5 | command``; raises ProtocolError for a node id outside 1..63."""
+        if not (isinstance(node_id, int) and MIN_NODE_ID <= node_id <= MAX_NODE_ID):
+            raise ProtocolError(f"{self.name}: node_id must be an int in {MIN_NODE_ID}..{MAX_NODE_ID}, got {node_id!r}")
+        return node_id << NODE_SHIFT | self.command
+
+
+def _compile_signal(sig: Any) -> SignalInfo:
+    if sig.byte_order != "little_endian":
+        raise ProtocolError(f"signal {sig.name}: only little-endian signals are supported")
+    if sig.is_float or sig.is_multiplexer or sig.multiplexer_ids:
+        raise ProtocolError(f"signal {sig.name}: float and multiplexed signals are not supported")
+    attrs = sig.dbc.attributes if sig.dbc is not None else {}
+    wrap = bool(attrs["Wrapping"].value) if "Wrapping" in attrs else False
+    conv = sig.conversion
+    info = SignalInfo(
+        name=sig.name, start=sig.start, length=sig.length, signed=sig.is_signed,
+        scale=conv.scale, offset=conv.offset,
+        minimum=sig.minimum if sig.minimum is not None else None,  # type: ignore[arg-type]
+        maximum=sig.maximum if sig.maximum is not None else None,  # type: ignore[arg-type]
+        identity=(conv.scale == 1 and conv.offset == 0), wrap=wrap,
+    )
+    if info.minimum is None or info.maximum is None:
+        raise ProtocolError(f"signal {sig.name}: the DBC must give a [min|max] range")
+    # The clip range must map inside the raw range, so a clipped value always fits.
+    lo = round((info.minimum - info.offset) / info.scale)
+    hi = round((info.maximum - info.offset) / info.scale)
+    if lo < info.raw_min or hi > info.raw_max:
+        raise ProtocolError(f"signal {sig.name}: [min|max] does not fit in {info.length} bits")
+    return info
+
+
+def _compile() -> tuple[dict[str, MessageInfo], dict[int, MessageInfo]]:
+    by_name: dict[str, MessageInfo] = {}
+    by_command: dict[int, MessageInfo] = {}
+    for m in DB.messages:
+        if m.is_extended_frame or m.frame_id > COMMAND_MASK:
+            raise ProtocolError(f"{m.name}: DBC frame id must be the 5-bit command number (node 0)")
+        sigs = {s.name: _compile_signal(s) for s in m.signals}
+        safety = "crc" in sigs and "counter" in sigs
+        if safety:
+            crc, ctr = sigs["crc"], sigs["counter"]
+            if (crc.start, crc.length, ctr.start, ctr.length, m.length) != (0, 8, 8, 4, 8):
+                raise ProtocolError(f"{m.name}: E2E profile 1 needs crc at bit 0 (8), counter at bit 8 (4), 8 bytes")
+        cycle = m.cycle_time / 1000.0 if m.cycle_time else None
+        info = MessageInfo(m.name, m.frame_id, m.length, safety, sigs, cycle)
+        by_name[m.name] = info
+        by_command[m.frame_id] = info
+    return by_name, by_command
+
+
+MESSAGES, MESSAGES_BY_COMMAND = _compile()
+"""Compiled messages by DBC name and by command number."""
+
+
+def _check_enums() -> None:
+    def choices(msg: str) -> dict[int, str]:
+        sig = DB.get_message_by_name(msg).get_signal_by_name("state")
+        return {int(k): str(v) for k, v in (sig.choices or {}).items()}
+
+    pairs: list[tuple[str, type]] = [(MOTOR_STATUS, DriverState)]
+    for role, name in HEARTBEAT_BY_ROLE.items():
+        pairs.append((name, STATE_ENUM_BY_ROLE[role]))
+    for msg, enum_cls in pairs:
+        want = {int(e): e.name for e in enum_cls}
+        if choices(msg) != want:
+            raise ProtocolError(f"{msg}.state VAL_ table {choices(msg)} != {enum_cls.__name__} {want}")
+    status = MESSAGES[MOTOR_STATUS].signals
+    base = min(s.start for n, s in status.items() if n.startswith("fault_"))
+    for flag in FaultFlags:
+        if flag is FaultFlags.NONE:
+            continue
+        sig = status.get(f"fault_{flag.name.lower()}")
+        if sig is None or sig.length != 1 or 1 << (sig.start - base) != int(flag):
+            raise ProtocolError(f"FaultFlags.{flag.name} does not match DBC signal fault_{flag.name.lower()}")
+
+
+_check_enums()
+_FAULT_SIGNALS: tuple[tuple[str, FaultFlags], ...] = tuple(
+    (f"fault_{f.name.lower()}", f) for f in FaultFlags if f is not FaultFlags.NONE
+)
+
+
+def message_info(name: str) -> MessageInfo:
+    """The compiled DBC message called ``name`` (e.g. ``"Imu"``)."""
+    return MESSAGES[name]
+
+
+def signal_info(message: str, signal: str) -> SignalInfo:
+    """The compiled DBC signal ``signal`` of ``message``."""
+    return MESSAGES[message].signals[signal]
+
+
+def arbitration_id(message: str, node_id: int) -> int:
+    """The arbitration id of ``message`` sent by/for car ``node_id``."""
+    return MESSAGES[message].arbitration_id(node_id)
+
+
+def split_id(arbitration_id: int) -> tuple[int, int]:
+    """``(node_id, command)`` of an arbitration id."""
+    return arbitration_id >> NODE_SHIFT, arbitration_id & COMMAND_MASK
+
+
+# ------------------------------------------------------------------- packing
+# A packer is a tuple of (start, mask, lo, hi, scale, offset, identity, wrap, half, modulus, name).
+_Packer = tuple
+
+
+def _packer(msg: str, names: tuple[str, ...]) -> tuple[_Packer, ...]:
+    out = []
+    for n in names:
+        s = MESSAGES[msg].signals[n]
+        out.append((s.start, s.mask, s.minimum, s.maximum, s.scale, s.offset, s.identity, s.wrap,
+                    1 << (s.length - 1), 1 << s.length, n))
+    return tuple(out)
+
+
+def _pack(packers: tuple[_Packer, ...], values: tuple, msg: str) -> int:
+    word = 0
+    for (start, mask, lo, hi, scale, offset, identity, wrap, half, modulus, name), v in zip(packers, values):
+        if v != v:
+            raise ProtocolError(f"{msg}.{name}: NaN cannot be encoded")
+        if wrap:
+            if v in (math.inf, -math.inf):
+                raise ProtocolError(f"{msg}.{name}: infinity cannot be wrapped")
+            raw = (round(v) + half) % modulus - half
+        else:
+            if v < lo:
+                v = lo
+            elif v > hi:
+                v = hi
+            raw = round(v) if identity else round((v - offset) / scale)
+        word |= (raw & mask) << start
+    return word
+
+
+def _unpacker(msg: str, names: tuple[str, ...]) -> tuple[tuple, ...]:
+    out = []
+    for n in names:
+        s = MESSAGES[msg].signals[n]
+        out.append((s.start, s.mask, s.signed, 1 << (s.length - 1), 1 << s.length, s.scale, s.offset, s.identity))
+    return tuple(out)
+
+
+def _unpack(unpackers: tuple[tuple, ...], word: int) -> list:
+    out = []
+    for start, mask, signed, half, modulus, scale, offset, identity in unpackers:
+        raw = (word >> start) & mask
+        if signed and raw >= half:
+            raw -= modulus
+        out.append(raw if identity else raw * scale + offset)
+    return out
+
+
+_CMD_SIGS = ("torque_left_nm", "torque_right_nm", "enable")
+_IMU_SIGS = ("gyro_pitch_rad_s", "gyro_yaw_rad_s", "accel_x_m_s2", "accel_z_m_s2")
+_ENC_SIGS = ("left_counts", "right_counts")
+_STATUS_SIGS = ("state", *(n for n, _ in _FAULT_SIGNALS), "torque_left_measured_nm",
+                "torque_right_measured_nm", "bus_voltage_v")
+_HB_SIGS = ("state", "protocol_version", "uptime_ms")
+
+_PACK = {
+    MOTOR_COMMAND: _packer(MOTOR_COMMAND, _CMD_SIGS),
+    IMU: _packer(IMU, _IMU_SIGS),
+    ENCODERS: _packer(ENCODERS, _ENC_SIGS),
+    MOTOR_STATUS: _packer(MOTOR_STATUS, _STATUS_SIGS),
+    **{name: _packer(name, _HB_SIGS) for name in HEARTBEAT_BY_ROLE.values()},
+}
+_UNPACK = {name: _unpacker(name, sigs) for name, sigs in (
+    (MOTOR_COMMAND, _CMD_SIGS), (IMU, _IMU_SIGS), (ENCODERS, _ENC_SIGS), (MOTOR_STATUS, _STATUS_SIGS),
+    *((n, _HB_SIGS) for n in HEARTBEAT_BY_ROLE.values()))}
+_COUNTER_SHIFT = MESSAGES[MOTOR_COMMAND].signals["counter"].start
+_COUNTER_MASK = MESSAGES[MOTOR_COMMAND].signals["counter"].mask
+
+
+def _finish(info: MessageInfo, node_id: int, word: int, counter: int | None) -> Frame:
+    arb = info.arbitration_id(node_id)
+    if info.safety:
+        word |= (int(counter or 0) & _COUNTER_MASK) << _COUNTER_SHIFT
+        data = word.to_bytes(info.length, "little")
+        data = bytes((e2e_crc(arb, data),)) + data[1:]
+    else:
+        data = word.to_bytes(info.length, "little")
+    return Frame(arb, data)
+
+
+# ------------------------------------------------------------------ encoders
+_MC = MESSAGES[MOTOR_COMMAND]
+_IM = MESSAGES[IMU]
+_EN = MESSAGES[ENCODERS]
+_ST = MESSAGES[MOTOR_STATUS]
+
+
+def encode_motor_command(cmd: MotorCommand, counter: int) -> Frame:
+    """Encode a :class:`MotorCommand` (torques clipped to ±16 N·m).
+
+    Parameters
+    ----------
+    cmd : MotorCommand
+        The command; ``node_id`` 1..63.
+    counter : int
+        Rolling counter; only its low 4 bits are sent.
+
+    Returns
+    -------
+    Frame
+        8 bytes, CRC in byte 0.
+
+    Raises
+    ------
+    ProtocolError
+        NaN torque or a node id outside 1..63.
+    """
+    word = _pack(_PACK[MOTOR_COMMAND], (cmd.torque_left_nm, cmd.torque_right_nm, bool(cmd.enable)), MOTOR_COMMAND)
+    return _finish(_MC, cmd.node_id, word, counter)
+
+
+def encode_imu(sample: ImuSample, counter: int) -> Frame:
+    """Encode an :class:`ImuSample` (rates clipped to the DBC range ±8.19 rad/s, accels ±20.48 m/s²).
+
+    Raises
+    ------
+    ProtocolError
+        NaN value or bad node id.
+    """
+    word = _pack(_PACK[IMU], (sample.gyro_pitch_rad_s, sample.gyro_yaw_rad_s,
+                              sample.accel_x_m_s2, sample.accel_z_m_s2), IMU)
+    return _finish(_IM, sample.node_id, word, counter)
+
+
+def encode_encoders(sample: EncoderSample, counter: int) -> Frame:
+    """Encode an :class:`EncoderSample`; counts are wrapped modulo 2**24 into the signed range.
+
+    Raises
+    ------
+    ProtocolError
+        NaN or infinite counts, or bad node id.
+    """
+    word = _pack(_PACK[ENCODERS], (sample.left_counts, sample.right_counts), ENCODERS)
+    return _finish(_EN, sample.node_id, word, counter)
+
+
+def encode_motor_status(status: MotorStatus) -> Frame:
+    """Encode a :class:`MotorStatus` (no CRC/counter: not a safety frame).
+
+    Raises
+    ------
+    ProtocolError
+        NaN value or bad node id.
+    """
+    flags = int(status.fault_flags)
+    values = (int(status.state), *(1 if flags & int(f) else 0 for _, f in _FAULT_SIGNALS),
+              status.torque_left_measured_nm, status.torque_right_measured_nm, status.bus_voltage_v)
+    return _finish(_ST, status.node_id, _pack(_PACK[MOTOR_STATUS], values, MOTOR_STATUS), None)
+
+
+def encode_heartbeat(hb: Heartbeat) -> Frame:
+    """Encode a :class:`Heartbeat`; the command follows ``hb.role``, ``protocol_version`` is the DBC's.
+
+    ``uptime_ms`` is sent modulo 2**32 (it wraps after 49.7 days).
+
+    Raises
+    ------
+    ProtocolError
+        Bad node id or role.
+    """
+    try:
+        name = HEARTBEAT_BY_ROLE[NodeRole(hb.role)]
+    except ValueError:
+        raise ProtocolError(f"Heartbeat: unknown role {hb.role!r}") from None
+    word = _pack(_PACK[name], (int(hb.state), PROTOCOL_VERSION, int(hb.uptime_ms) & 0xFFFFFFFF), name)
+    return _finish(MESSAGES[name], hb.node_id, word, None)
+
+
+def encode(msg: Message, counter: int = 0) -> Frame:
+    """Encode any protocol message (``counter`` is used by safety frames only)."""
+    if isinstance(msg, MotorCommand):
+        return encode_motor_command(msg, counter)
+    if isinstance(msg, ImuSample):
+        return encode_imu(msg, counter)
+    if isinstance(msg, EncoderSample):
+        return encode_encoders(msg, counter)
+    if isinstance(msg, MotorStatus):
+        return encode_motor_status(msg)
+    if isinstance(msg, Heartbeat):
+        return encode_heartbeat(msg)
+    raise ProtocolError(f"not a protocol message: {type(msg).__name__}")
+
+
+# ------------------------------------------------------------------ decoders
+def _build_cmd(node: int, v: list) -> MotorCommand:
+    return MotorCommand(node, v[0], v[1], bool(v[2]))
+
+
+def _build_imu(node: int, v: list) -> ImuSample:
+    return ImuSample(node, v[0], v[1], v[2], v[3])
+
+
+def _build_enc(node: int, v: list) -> EncoderSample:
+    return EncoderSample(node, v[0], v[1])
+
+
+def _build_status(node: int, v: list) -> MotorStatus:
+    try:
+        state = DriverState(v[0])
+    except ValueError:
+        raise FrameRejected("bad_value", f"MotorStatus.state {v[0]}") from None
+    flags = FaultFlags.NONE
+    nf = len(_FAULT_SIGNALS)
+    for (_, f), bit in zip(_FAULT_SIGNALS, v[1:1 + nf]):
+        if bit:
+            flags |= f
+    return MotorStatus(node, state, flags, v[1 + nf], v[2 + nf], v[3 + nf])
+
+
+def _heartbeat_builder(role: NodeRole) -> Callable[[int, list], Heartbeat]:
+    enum_cls = STATE_ENUM_BY_ROLE[role]
+
+    def build(node: int, v: list) -> Heartbeat:
+        try:
+            state = enum_cls(v[0])
+        except ValueError:
+            raise FrameRejected("bad_value", f"{HEARTBEAT_BY_ROLE[role]}.state {v[0]}") from None
+        return Heartbeat(node, role, state, v[2], v[1])
+
+    return build
+
+
+# command -> (MessageInfo, unpackers, builder)
+_DECODERS: dict[int, tuple[MessageInfo, tuple, Callable[[int, list], Message]]] = {
+    _MC.command: (_MC, _UNPACK[MOTOR_COMMAND], _build_cmd),
+    _IM.command: (_IM, _UNPACK[IMU], _build_imu),
+    _EN.command: (_EN, _UNPACK[ENCODERS], _build_enc),
+    _ST.command: (_ST, _UNPACK[MOTOR_STATUS], _build_status),
+    **{MESSAGES[name].command: (MESSAGES[name], _UNPACK[name], _heartbeat_builder(role))
+       for role, name in HEARTBEAT_BY_ROLE.items()},
+}
+
+
+def _decode(frame: Frame) -> tuple[Message, MessageInfo, int]:
+    if frame.is_error_frame:
+        raise FrameRejected("error_frame", f"class 0x{frame.arbitration_id:x}")
+    if frame.is_remote_frame:
+        raise FrameRejected("remote_frame", f"id 0x{frame.arbitration_id:x}")
+    arb = frame.arbitration_id
+    if frame.is_extended_id:
+        raise FrameRejected("extended_id", f"id 0x{arb:x}")
+    entry = _DECODERS.get(arb & COMMAND_MASK)
+    node = arb >> NODE_SHIFT
+    if entry is None or node < MIN_NODE_ID or node > MAX_NODE_ID:
+        raise FrameRejected("unknown_id", f"id 0x{arb:x}")
+    info, unpackers, build = entry
+    data = frame.data
+    n = len(data)
+    if n != info.length or (frame.dlc is not None and frame.dlc != n):
+        raise FrameRejected("wrong_length", f"{info.name} needs {info.length} bytes, got {n} (dlc {frame.dlc})")
+    counter = -1
+    if info.safety:
+        if data[0] != e2e_crc(arb, data):
+            raise FrameRejected("bad_crc", f"{info.name} id 0x{arb:x}")
+        counter = data[1] & _COUNTER_MASK
+    word = int.from_bytes(data, "little")
+    return build(node, _unpack(unpackers, word)), info, counter
+
+
+def decode(frame: Frame) -> Message:
+    """Decode one frame into its typed message, checking id, flags, length and CRC.
+
+    The rolling counter is not checked here (that needs state: :class:`E2EReceiver`).
+
+    Parameters
+    ----------
+    frame : Frame
+        A received frame.
+
+    Returns
+    -------
+    Message
+        :class:`MotorCommand`, :class:`ImuSample`, :class:`EncoderSample`,
+        :class:`MotorStatus` or :class:`Heartbeat`.
+
+    Raises
+    ------
+    FrameRejected
+        With ``reason`` one of :data:`REJECT_REASONS` (never ``*_counter``).
+    """
+    return _decode(frame)[0]
+
+
+def frame_counter(frame: Frame) -> int:
+    """The 4-bit rolling counter of a safety frame (low nibble of byte 1)."""
+    return frame.data[1] & _COUNTER_MASK
+
+
+def message_name(frame: Frame) -> str | None:
+    """The DBC message name for a frame's id, or None when it is not in the protocol."""
+    entry = _DECODERS.get(frame.arbitration_id & COMMAND_MASK)
+    return entry[0].name if entry else None
+
+
+class E2EReceiver:
+    """Stateful end-to-end check of received frames, per arbitration id.
+
+    A frame is accepted when it decodes (id, flags, length, CRC) and, for a
+    safety frame, its counter is exactly one more (mod 16) than the last
+    accepted or resynchronised counter of that arbitration id (the first frame
+    from an id is accepted). Rejected frames are dropped and counted:
+
+    * ``repeated_counter``: same counter as the last one (a stuck sender or a
+      replayed frame); the state is not changed.
+    * ``skipped_counter``: the counter jumped by more than ``max_delta`` (frames
+      were lost); the frame is dropped and the receiver **resynchronises** on
+      its counter, so the next in-sequence frame is accepted.
+
+    :meth:`accept` never raises, for any frame contents.
+
+    Parameters
+    ----------
+    max_delta : int
+        Largest accepted counter step (AUTOSAR ``MaxDeltaCounter``); 1 means
+        no frame may be lost.
+
+    Attributes
+    ----------
+    counts : dict[str, int]
+        Rejections by reason (every reason of :data:`REJECT_REASONS`, from 0).
+    accepted : int
+        Frames accepted.
+    """
+
+    def __init__(self, max_delta: int = 1) -> None:
+        if not 1 <= max_delta <= 14:
+            raise ProtocolError(f"max_delta must be 1..14, got {max_delta}")
+        self.max_delta = max_delta
+        self.counts: dict[str, int] = dict.fromkeys(REJECT_REASONS, 0)
+        self.accepted = 0
+        self._last: dict[int, int] = {}
+
+    @property
+    def rejected(self) -> int:
+        """Total rejected frames."""
+        return sum(self.counts.values())
+
+    def reset(self, arbitration_id: int | None = None) -> None:
+        """Forget the counter state of one id (or all): the next frame is accepted as a first one."""
+        if arbitration_id is None:
+            self._last.clear()
+        else:
+            self._last.pop(arbitration_id, None)
+
+    def accept(self, frame: Frame) -> Message | None:
+        """Check one frame.
+
+        Parameters
+        ----------
+        frame : Frame
+            A received frame.
+
+        Returns
+        -------
+        Message or None
+            The decoded message, or None when the frame was rejected (and counted).
+        """
+        try:
+            msg, info, counter = _decode(frame)
+        except FrameRejected as exc:
+            self.counts[exc.reason] = self.counts.get(exc.reason, 0) + 1
+            return None
+        if counter >= 0:
+            arb = frame.arbitration_id
+            last = self._last.get(arb)
+            if last is not None:
+                delta = (counter - last) & _COUNTER_MASK
+                if delta == 0:
+                    self.counts["repeated_counter"] += 1
+                    return None
+                if delta > self.max_delta:
+                    self._last[arb] = counter
+                    self.counts["skipped_counter"] += 1
+                    return None
+            self._last[arb] = counter
+        self.accepted += 1
+        return msg
+
+
+# ------------------------------------------------------------------ encoders' counts
+_ENC_HALF = 1 << (MESSAGES[ENCODERS].signals["left_counts"].length - 1)
+_ENC_MOD = 2 * _ENC_HALF
+
+
+def wrap_counts(counts: int) -> int:
+    """Wrap an unbounded count into the 24-bit signed wire range."""
+    return (int(counts) + _ENC_HALF) % _ENC_MOD - _ENC_HALF
+
+
+def unwrap_counts(previous_unwrapped: int, wrapped: int) -> int:
+    """Unwrap a wire count with a modular delta from the previous unwrapped count.
+
+    Exact as long as the wheel moves less than 2**23 counts between two frames.
+
+    Parameters
+    ----------
+    previous_unwrapped : int
+        The last unwrapped count, counts.
+    wrapped : int
+        The newly received (wrapped) count, counts.
+
+    Returns
+    -------
+    int
+        The new unwrapped count, counts.
+    """
+    delta = (wrapped - previous_unwrapped + _ENC_HALF) % _ENC_MOD - _ENC_HALF
+    return previous_unwrapped + delta
+
+
+class EncoderUnwrapper:
+    """Turns wrapped :class:`EncoderSample` counts into continuous counts (first sample taken as is)."""
+
+    def __init__(self) -> None:
+        self._left: int | None = None
+        self._right: int | None = None
+
+    def __call__(self, sample: EncoderSample) -> EncoderSample:
+        if self._left is None or self._right is None:
+            self._left, self._right = sample.left_counts, sample.right_counts
+        else:
+            self._left = unwrap_counts(self._left, sample.left_counts)
+            self._right = unwrap_counts(self._right, sample.right_counts)
+        return EncoderSample(sample.node_id, self._left, self._right)
+
+
+__all__ = [
+    "DB", "DBC_PATH", "PROTOCOL_VERSION", "NODE_SHIFT", "COMMAND_MASK", "MIN_NODE_ID", "MAX_NODE_ID",
+    "REJECT_REASONS", "MESSAGES", "MESSAGES_BY_COMMAND", "HEARTBEAT_BY_ROLE",
+    "MOTOR_COMMAND", "IMU", "ENCODERS", "MOTOR_STATUS",
+    "crc8_j1850", "e2e_crc", "data_id_bytes", "SignalInfo", "MessageInfo", "message_info", "signal_info",
+    "arbitration_id", "split_id", "encode", "encode_motor_command", "encode_imu", "encode_encoders",
+    "encode_motor_status", "encode_heartbeat", "decode", "frame_counter", "message_name", "E2EReceiver",
+    "wrap_counts", "unwrap_counts", "EncoderUnwrapper", "FirmwareState", "SensorNodeState",
+]
