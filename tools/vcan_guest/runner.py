@@ -1,0 +1,413 @@
+"""Runner of the real-vcan0 suite: the steps ``bus``, ``sitl`` and ``safety``.
+
+Runs inside the QEMU guest (started by ``stage2.sh``) or directly on a host
+whose own kernel has ``vcan0``. It needs only the standard library to start;
+each step imports the project's dependencies itself. Every step's outcome is
+written to ``RESULTS/results.json`` as soon as the step ends (so a guest killed
+at its timeout still leaves the steps it finished), and printed to stdout as a
+``VCAN-STEP {json}`` line for the serial log.
+
+Steps
+-----
+setup
+    imports of the project's dependencies and a python-can ``socketcan``
+    round trip on ``vcan0`` (always run).
+bus
+    ``pytest tests/test_bus_suite.py -m socketcan``.
+sitl
+    lockstep ``dualbeacon sitl ... --bus socketcan:vcan0`` with
+    ``candump -L vcan0`` recording it; ``cantools decode`` of the capture with
+    ``hal/protocol.dbc``; the trajectories compared with ``dualbeacon sim``.
+safety
+    ``pytest tests/test_vcan_safety.py -m socketcan`` (bad CRC injected with
+    ``cansend``, bus errors reaching the HAL).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+import traceback
+import xml.etree.ElementTree as ET
+from typing import Any, Callable
+
+CHANNEL = "vcan0"
+STEP_NAMES = ("bus", "sitl", "safety")
+#: default budget of each step, seconds (the whole guest run must fit in 5 min of CI)
+STEP_BUDGET_S = {"setup": 60.0, "bus": 120.0, "sitl": 180.0, "safety": 60.0}
+DEFAULT_SCENARIO = "scenarios/paper/first_order_undirected.yaml"
+X_TOLERANCE_M = 1e-6
+STATE_TOPIC = re.compile(r"/plant/([^/]+)/state")
+
+
+class Runner:
+    """Runs the steps and records their results.
+
+    Parameters
+    ----------
+    checkout : pathlib.Path
+        The project's checkout (read-only in the guest).
+    python : str
+        The Python of the checkout's virtual environment.
+    results : pathlib.Path
+        Writable directory for ``results.json``, logs and the capture.
+    config : dict
+        ``only`` (list of step names), ``deadline_s`` (budget of the whole run
+        from now, seconds), ``scenario``, ``duration_s``, ``sim_ref`` (a
+        directory holding the reference ``dualbeacon sim`` run, or None).
+    """
+
+    def __init__(self, checkout: pathlib.Path, python: str, results: pathlib.Path, config: dict) -> None:
+        self.checkout = checkout
+        self.python = python
+        self.results = results
+        self.config = config
+        self.t0 = time.monotonic()
+        self.deadline = self.t0 + float(config.get("deadline_s", 270.0))
+        self.scratch = pathlib.Path(tempfile.mkdtemp(prefix="dualbeacon-vcan-"))
+        self.steps: list[dict[str, Any]] = []
+        #: what the setup step imports (the smoke boot skips the slow numba import)
+        self.imports: tuple[str, ...] = tuple(config.get("imports") or
+                                              ("numpy", "can", "cantools", "zenoh", "mcap", "yaml", "numba"))
+        self.env = dict(os.environ)
+        for key, value in {
+            "PYTHONDONTWRITEBYTECODE": "1",
+            "PYTHONUNBUFFERED": "1",
+            "NUMBA_CACHE_DIR": str(self.scratch / "numba-cache"),
+            "MPLCONFIGDIR": str(self.scratch / "mpl"),
+            "MPLBACKEND": "Agg",
+            "HYPOTHESIS_STORAGE_DIRECTORY": str(self.scratch / "hypothesis"),
+            # vcan0 lives in this network namespace: the test session must stay in it.
+            "DUALBEACON_TEST_NO_NETNS": "1",
+        }.items():
+            self.env.setdefault(key, value)
+        self.env["PYTHONPATH"] = os.pathsep.join(
+            p for p in (str(checkout), self.env.get("PYTHONPATH", "")) if p
+        )
+
+    # -- bookkeeping -------------------------------------------------------
+    def remaining(self, step: str) -> float:
+        """Seconds this step may use: its own budget, cut to the run's deadline."""
+        return max(5.0, min(STEP_BUDGET_S.get(step, 60.0), self.deadline - time.monotonic()))
+
+    def record(self, name: str, ok: bool, detail: str, seconds: float, **extra: Any) -> None:
+        entry = {"name": name, "ok": bool(ok), "detail": detail, "seconds": round(seconds, 2), **extra}
+        self.steps.append(entry)
+        print("VCAN-STEP " + json.dumps(entry), flush=True)
+        self.write(finished=False)
+
+    def write(self, finished: bool) -> None:
+        doc = {
+            "version": 1,
+            "finished": finished,
+            "kernel": os.uname().release,
+            "in_guest": os.environ.get("DUALBEACON_VCAN_GUEST") == "1",
+            "uptime_s": _uptime_s(),
+            "runner_s": round(time.monotonic() - self.t0, 2),
+            "steps": self.steps,
+        }
+        tmp = self.results / "results.json.tmp"
+        tmp.write_text(json.dumps(doc, indent=2))
+        os.replace(tmp, self.results / "results.json")
+
+    def run_step(self, name: str, fn: Callable[[], tuple[bool, str, dict]]) -> None:
+        print(f"VCAN-STEP-START {name} at {_uptime_s()} s", flush=True)
+        t = time.monotonic()
+        try:
+            ok, detail, extra = fn()
+        except Exception as exc:  # a broken step is a failed step, never a crash of the runner
+            ok, detail, extra = False, f"{type(exc).__name__}: {exc}", {}
+            (self.results / f"{name}.traceback.txt").write_text(traceback.format_exc())
+        self.record(name, ok, detail, time.monotonic() - t, **extra)
+
+    def cmd(self, *args: str) -> list[str]:
+        """A ``dualbeacon`` command line run with the checkout's Python."""
+        return [self.python, "-m", "tools.cli", *args]
+
+    def run(self, argv: list[str], log: str, timeout: float, stdin: Any = None) -> tuple[int | None, str]:
+        """Run a command with output to ``RESULTS/<log>``; returns (rc or None on timeout, output)."""
+        path = self.results / log
+        with open(path, "w") as out:
+            out.write("$ " + " ".join(argv) + "\n")
+            out.flush()
+            proc = subprocess.Popen(argv, cwd=self.checkout, env=self.env, stdout=out,
+                                    stderr=subprocess.STDOUT, stdin=stdin, start_new_session=True)
+            try:
+                rc: int | None = proc.wait(timeout=timeout)
+            except subprocess.TimeoutExpired:
+                _kill_group(proc)
+                rc = None
+        return rc, path.read_text(errors="replace")
+
+    # -- steps -------------------------------------------------------------
+    def step_setup(self) -> tuple[bool, str, dict]:
+        t = time.monotonic()
+        code = (
+            "import importlib, time, json\n"
+            "out = {}\n"
+            f"for m in {self.imports!r}:\n"
+            "    t = time.monotonic()\n"
+            "    try:\n"
+            "        importlib.import_module(m); out[m] = round(time.monotonic() - t, 2)\n"
+            "    except ImportError as e:\n"
+            "        out[m] = 'missing: %s' % e\n"
+            "import can\n"
+            "t = time.monotonic()\n"
+            "a = can.Bus(interface='socketcan', channel='vcan0', receive_own_messages=False)\n"
+            "b = can.Bus(interface='socketcan', channel='vcan0')\n"
+            "n = 200\n"
+            "for i in range(n):\n"
+            "    a.send(can.Message(arbitration_id=0x7FF, data=bytes([i % 256]), is_extended_id=False))\n"
+            "    m = b.recv(timeout=2.0)\n"
+            "    assert m is not None and m.data[0] == i % 256, ('lost frame', i, m)\n"
+            "a.shutdown(); b.shutdown()\n"
+            "out['roundtrips_per_s'] = round(n / (time.monotonic() - t))\n"
+            "print('VCAN-SETUP ' + json.dumps(out))\n"
+        )
+        rc, text = self.run([self.python, "-c", code], "setup.log", self.remaining("setup"))
+        lines = [ln for ln in text.splitlines() if ln.startswith("VCAN-SETUP ")]
+        info = json.loads(lines[-1].split(" ", 1)[1]) if lines else {}
+        missing = [m for m, v in info.items() if isinstance(v, str) and m != "numba"]
+        if rc != 0 or not lines or missing:
+            why = "timed out" if rc is None else f"exit {rc}"
+            return False, f"imports / socketcan round trip failed ({why}): {_tail(text, 3)}", {"info": info}
+        detail = (f"imports ok ({', '.join(f'{m} {v}s' for m, v in info.items() if m != 'roundtrips_per_s')}); "
+                  f"{info['roundtrips_per_s']} socketcan round trips/s on {CHANNEL}")
+        return True, detail, {"info": info, "wall_s": round(time.monotonic() - t, 2)}
+
+    def _pytest(self, name: str, test_file: str) -> tuple[bool, str, dict]:
+        path = self.checkout / test_file
+        if not path.exists():
+            return False, f"{test_file} missing", {}
+        junit = self.results / f"{name}-junit.xml"
+        budget = self.remaining(name)
+        argv = [self.python, "-m", "pytest", "-p", "no:cacheprovider", str(path), "-m", "socketcan",
+                "-q", "-rA", f"--junitxml={junit}", f"--timeout={int(budget)}"]
+        rc, text = self.run(argv, f"{name}.log", budget + 10)
+        counts = _junit_counts(junit)
+        summary = _tail([ln for ln in text.splitlines() if ln.strip()], 1)
+        if rc is None:
+            return False, f"pytest killed after {budget:.0f} s: {summary}", {"counts": counts}
+        passed = counts.get("passed", 0)
+        if rc == 5 or counts.get("tests", 0) == 0:
+            return False, f"no socketcan tests collected in {test_file}", {"counts": counts}
+        if rc != 0 or counts.get("failures", 0) or counts.get("errors", 0):
+            return False, f"pytest exit {rc}: {summary}", {"counts": counts}
+        if counts.get("skipped", 0):
+            reasons = "; ".join(counts.get("skip_reasons", [])[:3])
+            return False, f"{counts['skipped']} socketcan tests skipped on a real {CHANNEL}: {reasons}", {"counts": counts}
+        return True, f"{passed} passed on {CHANNEL}", {"counts": counts}
+
+    def step_bus(self) -> tuple[bool, str, dict]:
+        return self._pytest("bus", "tests/test_bus_suite.py")
+
+    def step_safety(self) -> tuple[bool, str, dict]:
+        return self._pytest("safety", "tests/test_vcan_safety.py")
+
+    def step_sitl(self) -> tuple[bool, str, dict]:
+        rc, text = self.run(self.cmd("sitl", "--help"), "sitl-help.log", 60)
+        if rc != 0:
+            return False, f"sitl command not available yet (dualbeacon sitl --help: {_tail(text, 1)})", {}
+        scenario = self.checkout / self.config.get("scenario", DEFAULT_SCENARIO)
+        duration = float(self.config.get("duration_s", 10.0))
+        if not scenario.exists():
+            return False, f"scenario {scenario} missing", {}
+        dbc = self.checkout / "hal" / "protocol.dbc"
+        if not dbc.exists():
+            return False, "hal/protocol.dbc missing", {}
+        out = self.scratch / "sitl"
+        capture = self.results / "capture.log"
+        extra: dict[str, Any] = {"scenario": str(scenario.relative_to(self.checkout)), "duration_s": duration}
+
+        # candump -L records every frame of the run, from before the first one.
+        with open(capture, "w") as cap:
+            dump = subprocess.Popen(["candump", "-L", CHANNEL], stdout=cap, stderr=subprocess.PIPE,
+                                    start_new_session=True)
+        time.sleep(0.5)
+        if dump.poll() is not None:
+            return False, f"candump -L {CHANNEL} exited {dump.returncode}: {dump.stderr.read().decode()[-200:]}", extra
+        t = time.monotonic()
+        rc, text = self.run(self.cmd("sitl", str(scenario), "--out", str(out), "--lockstep",
+                                     "--bus", f"socketcan:{CHANNEL}", "--duration", f"{duration:g}"),
+                            "sitl.log", self.remaining("sitl"))
+        extra["sitl_s"] = round(time.monotonic() - t, 2)
+        time.sleep(0.3)
+        dump.send_signal(signal.SIGINT)
+        try:
+            dump.wait(timeout=5)
+        except subprocess.TimeoutExpired:
+            _kill_group(dump)
+        if rc != 0:
+            why = "killed at its time budget" if rc is None else f"exit {rc}"
+            return False, f"dualbeacon sitl --lockstep --bus socketcan:{CHANNEL} failed ({why}): {_tail(text, 2)}", extra
+
+        ok_dec, detail_dec, dec = self.decode_capture(capture, dbc)
+        extra.update(dec)
+
+        ref = self.config.get("sim_ref")
+        if ref and (pathlib.Path(ref) / "run.mcap").exists():
+            sim_mcap = pathlib.Path(ref) / "run.mcap"
+            extra["sim_ran_on"] = "host"
+        else:
+            t = time.monotonic()
+            sim_out = self.scratch / "sim"
+            rc, text = self.run(self.cmd("sim", str(scenario), "--out", str(sim_out), "--duration", f"{duration:g}"),
+                                "sim.log", max(5.0, self.deadline - time.monotonic()))
+            extra["sim_s"] = round(time.monotonic() - t, 2)
+            extra["sim_ran_on"] = "here"
+            if rc != 0:
+                return False, f"{detail_dec}; dualbeacon sim failed (exit {rc}): {_tail(text, 2)}", extra
+            sim_mcap = sim_out / "run.mcap"
+        ok_cmp, detail_cmp, cmp_ = compare_trajectories(out / "run.mcap", sim_mcap)
+        extra.update(cmp_)
+        return ok_dec and ok_cmp, f"{detail_dec}; {detail_cmp}", extra
+
+    def decode_capture(self, capture: pathlib.Path, dbc: pathlib.Path) -> tuple[bool, str, dict]:
+        """``cantools decode`` the candump capture; count what did not decode."""
+        import cantools  # the project's venv
+
+        db = cantools.database.load_file(str(dbc))
+        names = {m.name for m in db.messages}
+        ids = {m.frame_id for m in db.messages}
+        with open(capture) as cap:
+            rc, text = self.run([self.python, "-m", "cantools", "decode", "-s", str(dbc)], "decoded.log",
+                                max(10.0, self.deadline - time.monotonic()), stdin=cap)
+        lines = [ln for ln in text.splitlines()[1:] if ln.strip()]
+        frame_re = re.compile(r"^\(\d+\.\d+\)\s+\S+\s+([0-9A-Fa-f]+)#")
+        decoded_re = re.compile(r" :: (\w+)\(")
+        bad, seen_ids, examples = 0, set(), []
+        for ln in lines:
+            m = frame_re.match(ln)
+            d = decoded_re.search(ln)
+            if m:
+                seen_ids.add(int(m.group(1), 16))
+            if not (m and d and d.group(1) in names and int(m.group(1), 16) in ids):
+                bad += 1
+                if len(examples) < 3:
+                    examples.append(ln[:120])
+        foreign = sorted(i for i in seen_ids if i not in ids)
+        nodes = sorted({i >> 5 for i in seen_ids})
+        info = {"frames": len(lines), "undecodable": bad, "frame_ids": len(seen_ids),
+                "foreign_ids": [hex(i) for i in foreign], "node_ids": nodes}
+        if rc != 0:
+            return False, f"cantools decode exit {rc}: {_tail(text, 1)}", info
+        if not lines:
+            return False, f"candump captured 0 frames on {CHANNEL}", info
+        if bad or foreign:
+            return False, (f"{bad} of {len(lines)} frames undecodable, foreign ids {info['foreign_ids']}: "
+                           f"{examples}"), info
+        if len(nodes) < 2:
+            return False, f"all {len(lines)} frames from one node id {nodes}: cars do not share the bus", info
+        return True, (f"candump {len(lines)} frames, {len(seen_ids)} ids, node ids {nodes}, "
+                      f"0 undecodable (cantools decode)"), info
+
+
+def read_x(path: pathlib.Path) -> dict[str, dict[int, float]]:
+    """``x_m`` of every ``/plant/<id>/state`` message of an MCAP file, by car id and log time (ns)."""
+    from mcap.reader import make_reader
+
+    out: dict[str, dict[int, float]] = {}
+    with open(path, "rb") as f:
+        for _schema, channel, message in make_reader(f).iter_messages():
+            m = STATE_TOPIC.fullmatch(channel.topic)
+            if m:
+                out.setdefault(m.group(1), {})[message.log_time] = float(json.loads(message.data)["x_m"])
+    return out
+
+
+def compare_trajectories(sitl: pathlib.Path, sim: pathlib.Path) -> tuple[bool, str, dict]:
+    """Compare ``x_m`` of the two runs at equal log times (tolerance :data:`X_TOLERANCE_M`)."""
+    for p in (sitl, sim):
+        if not p.exists():
+            return False, f"{p} missing", {}
+    a, b = read_x(sitl), read_x(sim)
+    info: dict[str, Any] = {"cars": sorted(a), "sim_cars": sorted(b)}
+    if not a or not b:
+        return False, f"no /plant/<id>/state messages (sitl {len(a)} cars, sim {len(b)} cars)", info
+    if set(a) != set(b):
+        return False, f"different cars: sitl {sorted(a)} vs sim {sorted(b)}", info
+    worst, common_min, shortest = 0.0, None, None
+    x_first_last = {}
+    for car in sorted(a):
+        common = sorted(set(a[car]) & set(b[car]))
+        n_short = min(len(a[car]), len(b[car]))
+        common_min = len(common) if common_min is None else min(common_min, len(common))
+        shortest = n_short if shortest is None else min(shortest, n_short)
+        if len(common) < max(1, int(0.95 * n_short)):
+            return False, (f"car {car}: only {len(common)} equal log times of {len(a[car])} (sitl) and "
+                           f"{len(b[car])} (sim)"), info
+        worst = max(worst, max(abs(a[car][t] - b[car][t]) for t in common))
+        x_first_last[car] = [round(a[car][common[0]], 4), round(a[car][common[-1]], 4)]
+    info.update({"max_abs_dx_m": worst, "samples_compared": common_min, "x_first_last_m": x_first_last})
+    if worst > X_TOLERANCE_M:
+        return False, f"trajectories differ: max |x_sitl - x_sim| = {worst:.3g} m > {X_TOLERANCE_M:g} m", info
+    return True, (f"SITL = sim: {len(a)} cars, {common_min} samples each, max |dx| = {worst:.2g} m; "
+                  f"x first->last {x_first_last}"), info
+
+
+def _junit_counts(path: pathlib.Path) -> dict[str, Any]:
+    try:
+        root = ET.parse(path).getroot()
+    except (OSError, ET.ParseError):
+        return {}
+    suites = [root] if root.tag == "testsuite" else list(root.iter("testsuite"))
+    c = {k: sum(int(s.get(k, 0)) for s in suites) for k in ("tests", "failures", "errors", "skipped")}
+    c["passed"] = c["tests"] - c["failures"] - c["errors"] - c["skipped"]
+    c["skip_reasons"] = [s.get("message", "") for s in root.iter("skipped")]
+    return c
+
+
+def _tail(text: str | list[str], n: int) -> str:
+    lines = text.splitlines() if isinstance(text, str) else text
+    lines = [ln.strip() for ln in lines if ln.strip()]
+    return " | ".join(lines[-n:])[-400:]
+
+
+def _uptime_s() -> float | None:
+    try:
+        return float(open("/proc/uptime").read().split()[0])
+    except OSError:
+        return None
+
+
+def _kill_group(proc: subprocess.Popen) -> None:
+    try:
+        os.killpg(proc.pid, signal.SIGKILL)
+    except OSError:
+        pass
+    proc.wait()
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--mode", choices=("smoke", "test"), default="test")
+    p.add_argument("--results", type=pathlib.Path, required=True)
+    p.add_argument("--checkout", type=pathlib.Path, default=pathlib.Path(__file__).resolve().parents[2])
+    p.add_argument("--python", default=sys.executable)
+    args = p.parse_args(argv)
+    cfg_path = args.results / "config.json"
+    config = json.loads(cfg_path.read_text()) if cfg_path.exists() else {}
+    runner = Runner(args.checkout, args.python, args.results, config)
+    try:
+        runner.run_step("setup", runner.step_setup)
+        if args.mode == "test":
+            for name in config.get("only") or STEP_NAMES:
+                runner.run_step(name, getattr(runner, f"step_{name}"))
+    finally:
+        runner.write(finished=True)
+        shutil.rmtree(runner.scratch, ignore_errors=True)
+    ok = all(s["ok"] for s in runner.steps)
+    print(f"VCAN-DONE {'ok' if ok else 'FAILED'} at {_uptime_s()} s", flush=True)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
