@@ -1,0 +1,178 @@
+"""comms.messages: golden byte vectors, round trips, every rejection reason; keys."""
+from __future__ import annotations
+
+import math
+import struct
+
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from comms import messages as m
+from comms.messages import Beacon, Reference, SafetyMode, Telemetry
+from tools.errors import BeaconRejected, ProtocolError
+
+BEACON = Beacon(1.5, "A", 7, 1.25, -0.5, 2.0, 0.25, SafetyMode.DEGRADED)
+BEACON_HEX = ("44420101" "000000000000f83f" "07000000" "41000000000000000000000000000000"
+              "000000000000f43f" "000000000000e0bf" "0000000000000040" "000000000000d03f" "02")
+REFERENCE = Reference(2.0, 3, 4.5, 0.5, 0.0)
+REFERENCE_HEX = ("44420102" "0000000000000040" "03000000" "0000000000001240" "000000000000e03f" "0000000000000000")
+TELEMETRY = Telemetry(3.0, "B", 9, SafetyMode.DEGRADED, ("A",), {"pitch_rad": 0.125})
+TELEMETRY_BODY = b'{"fields":{"pitch_rad":0.125},"missing_ids":["A"]}'
+TELEMETRY_HEX = ("44420103" "0000000000000840" "09000000" "42000000000000000000000000000000" "02" "32000000"
+                 + TELEMETRY_BODY.hex())
+
+KEY_A = "dualbeacon/fleet0/beacon/A"
+
+
+def test_golden_beacon() -> None:
+    raw = m.encode_beacon(BEACON)
+    assert raw.hex() == BEACON_HEX
+    assert len(raw) == 65 == m.BEACON_STRUCT.size
+    assert m.decode_beacon(bytes.fromhex(BEACON_HEX), KEY_A) == BEACON
+
+
+def test_golden_reference() -> None:
+    raw = m.encode_reference(REFERENCE)
+    assert raw.hex() == REFERENCE_HEX
+    assert len(raw) == 40
+    assert m.decode_reference(bytes.fromhex(REFERENCE_HEX), "dualbeacon/fleet0/reference") == REFERENCE
+
+
+def test_golden_telemetry() -> None:
+    raw = m.encode_telemetry(TELEMETRY)
+    assert raw.hex() == TELEMETRY_HEX
+    assert len(raw) == 37 + len(TELEMETRY_BODY)
+    assert m.decode_telemetry(raw, "dualbeacon/fleet0/telemetry/B") == TELEMETRY
+
+
+def test_telemetry_allows_non_finite_fields() -> None:
+    t = Telemetry(1.0, "C", 1, SafetyMode.FAULT, (), {"u_n_m": math.nan, "x_m": math.inf})
+    back = m.decode_telemetry(m.encode_telemetry(t))
+    assert math.isnan(back.fields["u_n_m"]) and back.fields["x_m"] == math.inf
+
+
+def test_keys() -> None:
+    assert m.beacon_key("fleet0", "A") == KEY_A
+    assert m.reference_key("f1") == "dualbeacon/f1/reference"
+    assert m.telemetry_key("f1", "car_2") == "dualbeacon/f1/telemetry/car_2"
+    assert m.alive_key("f1", "B") == "dualbeacon/f1/alive/B"
+    assert m.fleet_wildcard("f1") == "dualbeacon/f1/**"
+    assert m.parse_key(KEY_A) == ("fleet0", "beacon", "A")
+    assert m.parse_key("dualbeacon/f1/reference") == ("f1", "reference", None)
+    for bad in ("A/B", "*", "", "x" * 17, "a b"):
+        with pytest.raises(ProtocolError):
+            m.beacon_key("fleet0", bad)
+    with pytest.raises(ProtocolError):
+        m.parse_key("dualbeacon/f1/other/A")
+
+
+def _reason(payload: bytes, key: str | None = KEY_A) -> str:
+    with pytest.raises(BeaconRejected) as ei:
+        m.decode_beacon(payload, key)
+    return ei.value.reason
+
+
+def test_reject_decode() -> None:
+    good = m.encode_beacon(BEACON)
+    assert _reason(b"") == "decode"
+    assert _reason(good[:-1]) == "decode"
+    assert _reason(good + b"\0") == "decode"
+    assert _reason(b"XX" + good[2:]) == "decode"
+    assert _reason(m.encode_reference(REFERENCE)) == "decode"          # wrong message type
+    bad_mode = bytearray(good)
+    bad_mode[-1] = 99
+    assert _reason(bytes(bad_mode)) == "decode"
+    bad_id = bytearray(good)
+    bad_id[16:18] = b"/*"
+    assert _reason(bytes(bad_id)) == "decode"
+    assert _reason(good[:16] + b"\xff" * 16 + good[32:]) == "decode"
+
+
+def test_reject_version() -> None:
+    good = bytearray(m.encode_beacon(BEACON))
+    good[2] = 2
+    assert _reason(bytes(good)) == "version"
+    assert _reason(b"DB\x09\x01" + b"\0" * 10) == "version"  # unknown version wins over the length
+
+
+@pytest.mark.parametrize("fieldname", ["timestamp_s", "x_m", "v_m_s", "obs_x_m", "obs_v_m_s"])
+@pytest.mark.parametrize("value", [math.nan, math.inf, -math.inf])
+def test_reject_non_finite(fieldname: str, value: float) -> None:
+    vals = dict(BEACON.__dict__)
+    vals[fieldname] = value
+    raw = m.BEACON_STRUCT.pack(m.MAGIC, m.VERSION, 1, vals["timestamp_s"], 7, b"A", vals["x_m"], vals["v_m_s"],
+                               vals["obs_x_m"], vals["obs_v_m_s"], 2)
+    assert _reason(raw) == "non_finite"
+
+
+def test_reject_sender_mismatch() -> None:
+    raw = m.encode_beacon(BEACON)
+    assert _reason(raw, "dualbeacon/fleet0/beacon/B") == "sender_mismatch"
+    assert _reason(raw, "dualbeacon/fleet0/telemetry/A") == "sender_mismatch"
+    assert _reason(raw, "some/other/key") == "sender_mismatch"
+    assert m.decode_beacon(raw, None) == BEACON  # no key: no sender check
+
+
+def test_reference_rejections() -> None:
+    raw = m.encode_reference(REFERENCE)
+    for payload, reason in [(raw[:-1], "decode"), (raw[:2] + b"\x05" + raw[3:], "version"),
+                            (m.REFERENCE_STRUCT.pack(m.MAGIC, 1, 2, 0.0, 1, math.nan, 0.0, 0.0), "non_finite")]:
+        with pytest.raises(BeaconRejected) as ei:
+            m.decode_reference(payload)
+        assert ei.value.reason == reason
+    with pytest.raises(BeaconRejected) as ei:
+        m.decode_reference(raw, KEY_A)
+    assert ei.value.reason == "sender_mismatch"
+
+
+def test_telemetry_rejections() -> None:
+    raw = m.encode_telemetry(TELEMETRY)
+    for payload in (raw[:-1], raw + b"x", raw[:37] + b"{" * len(TELEMETRY_BODY)):
+        with pytest.raises(BeaconRejected) as ei:
+            m.decode_telemetry(payload)
+        assert ei.value.reason == "decode"
+    with pytest.raises(BeaconRejected) as ei:
+        m.decode_telemetry(raw, "dualbeacon/fleet0/telemetry/A")
+    assert ei.value.reason == "sender_mismatch"
+
+
+def test_encode_errors() -> None:
+    with pytest.raises(ProtocolError):
+        m.encode_beacon(Beacon(0.0, "bad/id", 0, 0, 0, 0, 0))
+    with pytest.raises(ProtocolError):
+        m.encode_beacon(Beacon(0.0, "A", -1, 0, 0, 0, 0))
+    with pytest.raises(ProtocolError):
+        m.encode_beacon(Beacon(0.0, "A", 2**32, 0, 0, 0, 0))
+    with pytest.raises(ProtocolError):
+        m.encode_beacon(Beacon(0.0, "A", 0, 0, 0, 0, 0, mode=17))  # type: ignore[arg-type]
+
+
+ids = st.from_regex(r"\A[A-Za-z0-9_]{1,16}\Z")
+finite = st.floats(allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=200, deadline=None)
+@given(ts=finite, rid=ids, seq=st.integers(0, 2**32 - 1), x=finite, v=finite, ox=finite, ov=finite,
+       mode=st.sampled_from(list(SafetyMode)))
+def test_beacon_round_trip(ts: float, rid: str, seq: int, x: float, v: float, ox: float, ov: float,
+                           mode: SafetyMode) -> None:
+    b = Beacon(ts, rid, seq, x, v, ox, ov, mode)
+    assert m.decode_beacon(m.encode_beacon(b), m.beacon_key("f", rid)) == b
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.binary(max_size=120))
+def test_random_bytes_only_raise_beacon_rejected(data: bytes) -> None:
+    for dec in (m.decode_beacon, m.decode_reference, m.decode_telemetry):
+        try:
+            dec(data, None)
+        except BeaconRejected as exc:
+            assert exc.reason in m.REJECT_REASONS
+
+
+def test_struct_layouts_have_no_padding() -> None:
+    assert m.BEACON_STRUCT.format.startswith("<") and m.BEACON_STRUCT.size == 4 + 8 + 4 + 16 + 4 * 8 + 1
+    assert m.REFERENCE_STRUCT.size == 4 + 8 + 4 + 3 * 8
+    assert m.TELEMETRY_HEAD_STRUCT.size == 4 + 8 + 4 + 16 + 1 + 4
+    assert struct.calcsize("<d") == 8
