@@ -29,8 +29,30 @@ def _ns_inode(pid: str) -> int | None:
         return None
 
 
+ENV_MARKER = "DUALBEACON_PRIVATE_NETNS"
+"""Environment variable holding the inode of the namespace :func:`enter_private_netns` made
+(children inherit it together with the namespace)."""
+
+
+def _only_loopback() -> bool:
+    """True when every network interface this process can see is a loopback one."""
+    import socket
+
+    try:
+        names = [name for _, name in socket.if_nameindex()]
+    except OSError:
+        return False
+    return bool(names) and all(name == "lo" for name in names)
+
+
 def in_private_netns() -> bool:
     """True when this process is not in the host's (pid 1's) network namespace.
+
+    Decided, in order, by: comparing this process's namespace with pid 1's
+    (when ``/proc/1/ns/net`` is readable); else the marker
+    :data:`ENV_MARKER` left by :func:`enter_private_netns` matching this
+    process's namespace; else the namespace having no interface but ``lo``
+    (so nothing sent in it can reach a network).
 
     Returns
     -------
@@ -38,7 +60,13 @@ def in_private_netns() -> bool:
         False on the host network, or when it cannot be told (then assume the host).
     """
     own, init = _ns_inode("self"), _ns_inode("1")
-    return own is not None and init is not None and own != init
+    if own is None:
+        return False
+    if init is not None:
+        return own != init
+    if os.environ.get(ENV_MARKER) == str(own):
+        return True
+    return _only_loopback()
 
 
 def netns_unavailable_reason() -> str | None:
@@ -68,6 +96,9 @@ def enter_private_netns() -> None:
     if libc.unshare(CLONE_NEWNET) != 0:
         err = ctypes.get_errno()
         raise EnvironmentUnavailable(f"unshare(CLONE_NEWNET) failed: {os.strerror(err)}")
+    own = _ns_inode("self")
+    if own is not None:
+        os.environ[ENV_MARKER] = str(own)
     setup_loopback_multicast()
 
 

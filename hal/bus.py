@@ -1,0 +1,545 @@
+"""The python-can adapter: the only module that imports ``can``.
+
+:func:`open_bus` turns a :class:`CanConfig` (the ``can:`` block of a
+scenario or of the command line) into a :class:`CanBus`, which sends and
+receives :class:`hal.frames.Frame` and reports bus health. The shared logic
+(Frame <-> ``can.Message``, counters, error-frame and bus-off tracking) lives
+in :class:`CanBus`; each backend in :data:`BACKENDS` overrides one hook,
+:meth:`CanBus._open`, in the spirit of python-can's ``BusABC``
+(``_recv_internal``). python-can itself imports an interface's module only
+when it is opened.
+
+Semantics common to every backend
+    * A bus never receives the frames it sent itself (``receive_own_messages=False``;
+      for ``udp_multicast``, whose sockets do see their own datagrams, the
+      adapter tags and drops them).
+    * :meth:`CanBus.recv` returns error frames (``is_error_frame=True``) after
+      counting them in :meth:`CanBus.health`; a bus-off error frame raises
+      :class:`tools.errors.BusOffError` instead. A send or receive failure of
+      the interface raises :class:`tools.errors.BusError` (``BusOffError`` when
+      the interface is down). Nothing is swallowed.
+    * Timestamps are the interface's receive timestamps, epoch seconds.
+
+Backends
+    ``socketcan``
+        Linux SocketCAN, channel ``vcan0`` (SITL) or ``can0`` (a car). The
+        bitrate of a real controller is set with ``ip link`` (python-can's
+        socketcan interface cannot set it); when ``bitrate`` is configured the
+        adapter checks it against the interface and refuses a mismatch.
+    ``udp_multicast``
+        python-can's UDP multicast bus, between processes on one machine.
+        Opens **only** inside a private network namespace
+        (:func:`hal.netns.in_private_netns`), so nothing leaves the machine.
+        Default group ``239.74.163.2``.
+    ``virtual``
+        python-can's in-process virtual bus (all nodes in one process).
+    any other python-can interface name
+        Passed through to ``can.Bus(interface=..., channel=..., bitrate=..., **options)``.
+"""
+from __future__ import annotations
+
+import errno
+import itertools
+import json
+import logging
+import os
+import pathlib
+import shutil
+import subprocess
+import time
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Mapping
+
+import can
+
+from hal import netns
+from hal.frames import Frame
+from tools.errors import BusError, BusOffError, ConfigError
+
+log = logging.getLogger(__name__)
+
+DEFAULT_CHANNELS: dict[str, str] = {
+    "socketcan": "vcan0",
+    "udp_multicast": "239.74.163.2",
+    "virtual": "dualbeacon",
+}
+"""Channel used when the config gives none."""
+
+SYS_CLASS_NET = pathlib.Path("/sys/class/net")
+
+
+class UnsafeNetworkError(BusError):
+    """``udp_multicast`` was asked for outside a private network namespace (it would reach the real network)."""
+
+
+# --------------------------------------------------------------------- config
+@dataclass
+class CanConfig:
+    """The ``can:`` config block.
+
+    Parameters
+    ----------
+    interface : str
+        ``auto``, ``socketcan``, ``udp_multicast``, ``virtual`` or any python-can interface name.
+    channel : str or None
+        Interface channel (``vcan0``, ``can0``, a multicast group, a virtual
+        channel name); None takes :data:`DEFAULT_CHANNELS`.
+    bitrate : int or None
+        Bit rate, bit/s. For ``socketcan`` it is checked, not set (use ``ip link``).
+    options : dict
+        Extra keyword arguments for ``can.Bus``.
+    """
+
+    interface: str = "auto"
+    channel: str | None = None
+    bitrate: int | None = None
+    options: dict[str, Any] = field(default_factory=dict)
+
+    @classmethod
+    def from_mapping(cls, data: Mapping[str, Any] | None, path: str = "<config>") -> "CanConfig":
+        """Build from a parsed ``can:`` block, raising ConfigError with the offending field."""
+        if data is None:
+            return cls()
+        if not isinstance(data, Mapping):
+            raise ConfigError(path, "can", "a mapping", data)
+        unknown = set(data) - {"interface", "channel", "bitrate", "options"}
+        if unknown:
+            raise ConfigError(path, f"can.{sorted(unknown)[0]}", "one of interface, channel, bitrate, options")
+        iface = data.get("interface", "auto")
+        if not isinstance(iface, str) or not iface:
+            raise ConfigError(path, "can.interface", "a python-can interface name or 'auto'", iface)
+        channel = data.get("channel")
+        if channel is not None and not isinstance(channel, (str, int)):
+            raise ConfigError(path, "can.channel", "a string", channel)
+        bitrate = data.get("bitrate")
+        if bitrate is not None and (isinstance(bitrate, bool) or not isinstance(bitrate, int) or bitrate <= 0):
+            raise ConfigError(path, "can.bitrate", "a positive integer (bit/s)", bitrate)
+        options = data.get("options", {}) or {}
+        if not isinstance(options, Mapping):
+            raise ConfigError(path, "can.options", "a mapping", options)
+        return cls(iface, None if channel is None else str(channel), bitrate, dict(options))
+
+
+@dataclass(frozen=True)
+class BusHealth:
+    """A snapshot of a bus's health.
+
+    Attributes
+    ----------
+    state : str
+        ``active``, ``warning``, ``passive``, ``bus_off`` or ``closed``.
+    error_frames : int
+        Error frames received.
+    tx_errors : int
+        Sends that failed (the interface raised).
+    rx_errors : int
+        Receives that failed (the interface raised).
+    bus_off : bool
+        The controller reported bus-off and has not reported a restart.
+    last_error : str or None
+        Description of the last error seen.
+    tx_frames, rx_frames : int
+        Frames sent and received (error frames included in ``rx_frames``).
+    tx_error_counter, rx_error_counter : int or None
+        The controller's TEC/REC from the last error frame that carried them.
+    """
+
+    state: str
+    error_frames: int
+    tx_errors: int
+    rx_errors: int
+    bus_off: bool
+    last_error: str | None
+    tx_frames: int = 0
+    rx_frames: int = 0
+    tx_error_counter: int | None = None
+    rx_error_counter: int | None = None
+
+
+# Linux <linux/can/error.h> error classes (in the error frame's id) and controller details (data[1]).
+CAN_ERR_TX_TIMEOUT = 0x001
+CAN_ERR_LOSTARB = 0x002
+CAN_ERR_CRTL = 0x004
+CAN_ERR_PROT = 0x008
+CAN_ERR_TRX = 0x010
+CAN_ERR_ACK = 0x020
+CAN_ERR_BUSOFF = 0x040
+CAN_ERR_BUSERROR = 0x080
+CAN_ERR_RESTARTED = 0x100
+CAN_ERR_CNT = 0x200
+_ERR_NAMES = ((CAN_ERR_TX_TIMEOUT, "tx-timeout"), (CAN_ERR_LOSTARB, "lost-arbitration"),
+              (CAN_ERR_CRTL, "controller"), (CAN_ERR_PROT, "protocol-violation"),
+              (CAN_ERR_TRX, "transceiver"), (CAN_ERR_ACK, "no-ack"), (CAN_ERR_BUSOFF, "bus-off"),
+              (CAN_ERR_BUSERROR, "bus-error"), (CAN_ERR_RESTARTED, "restarted"),
+              (CAN_ERR_CNT, "error-counters"))
+CAN_ERR_CRTL_RX_WARNING = 0x04
+CAN_ERR_CRTL_TX_WARNING = 0x08
+CAN_ERR_CRTL_RX_PASSIVE = 0x10
+CAN_ERR_CRTL_TX_PASSIVE = 0x20
+CAN_ERR_CRTL_ACTIVE = 0x40
+
+
+def describe_error_frame(error_class: int, data: bytes) -> str:
+    """Human-readable summary of a SocketCAN error frame (class bits and controller details)."""
+    names = [n for bit, n in _ERR_NAMES if error_class & bit] or [f"class 0x{error_class:x}"]
+    text = ",".join(names)
+    if error_class & CAN_ERR_CRTL and len(data) > 1 and data[1]:
+        text += f" (controller 0x{data[1]:02x})"
+    return text
+
+
+def error_frame(error_class: int, data: bytes = bytes(8)) -> Frame:
+    """Build an error frame (e.g. to inject a bus-off on a virtual bus in a test)."""
+    return Frame(error_class, bytes(data), is_error_frame=True, is_extended_id=True)
+
+
+# ----------------------------------------------------------------------- bus
+_TAGS = itertools.count(1)
+
+
+class CanBus:
+    """A CAN bus carrying :class:`Frame` objects; base of every backend.
+
+    Open with :func:`open_bus`. Subclasses override :meth:`_open` only.
+
+    Attributes
+    ----------
+    interface : str
+        The python-can interface name.
+    channel : str
+        The channel it is open on.
+    reason : str
+        Why this interface was chosen (``configured`` or the auto-pick reason).
+    """
+
+    interface: ClassVar[str] = ""
+
+    def __init__(self, cfg: CanConfig, channel: str, reason: str = "configured") -> None:
+        self.config = cfg
+        self.channel = channel
+        self.reason = reason
+        self._closed = False
+        self._tx_frames = 0
+        self._rx_frames = 0
+        self._tx_errors = 0
+        self._rx_errors = 0
+        self._error_frames = 0
+        self._bus_off = False
+        self._state = "active"
+        self._last_error: str | None = None
+        self._tec: int | None = None
+        self._rec: int | None = None
+        self._tx_channel: str | None = None
+        try:
+            self._bus: can.BusABC = self._open(cfg, channel)
+        except BusError:
+            raise
+        except (can.CanError, OSError, ValueError, ImportError, NotImplementedError, TypeError) as exc:
+            raise BusError(f"cannot open CAN interface {self.name!r} on channel {channel!r}: {exc}") from exc
+
+    @property
+    def name(self) -> str:
+        return self.interface or self.config.interface
+
+    # -- the hook -----------------------------------------------------------
+    def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
+        """Open and return the python-can bus. Override in a backend."""
+        raise NotImplementedError
+
+    def _is_own(self, msg: can.Message) -> bool:
+        """True for a received frame this bus sent itself (only udp_multicast needs it)."""
+        return False
+
+    # -- I/O ------------------------------------------------------------------
+    def send(self, frame: Frame) -> None:
+        """Send one frame.
+
+        Parameters
+        ----------
+        frame : Frame
+            The frame (its ``timestamp_s`` and ``channel`` are ignored).
+
+        Raises
+        ------
+        BusOffError
+            The interface is down (bus-off without restart, or link down).
+        BusError
+            The bus is closed, or the interface refused the frame.
+        """
+        if self._closed:
+            raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
+        msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
+                          is_extended_id=frame.is_extended_id, is_error_frame=frame.is_error_frame,
+                          is_remote_frame=frame.is_remote_frame, dlc=frame.dlc, channel=self._tx_channel)
+        try:
+            self._bus.send(msg)
+        except (can.CanError, OSError, ValueError) as exc:
+            self._tx_errors += 1
+            self._last_error = f"send: {exc}"
+            err = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+            if err == errno.ENETDOWN:
+                self._bus_off = True
+                self._state = "bus_off"
+                raise BusOffError(f"CAN {self.name}:{self.channel} is down: {exc}") from exc
+            raise BusError(f"CAN {self.name}:{self.channel} send failed: {exc}") from exc
+        self._tx_frames += 1
+
+    def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
+        """Receive one frame.
+
+        Parameters
+        ----------
+        timeout_s : float or None
+            Longest wait, s; 0 polls, None waits forever.
+
+        Returns
+        -------
+        Frame or None
+            The next frame (possibly an error frame), or None at the timeout.
+
+        Raises
+        ------
+        BusOffError
+            A bus-off error frame arrived (health then shows ``bus_off``).
+        BusError
+            The bus is closed, or the interface failed.
+        """
+        if self._closed:
+            raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
+        deadline: float | None = None
+        while True:
+            try:
+                msg = self._bus.recv(timeout_s)
+            except (can.CanError, OSError, ValueError) as exc:
+                self._rx_errors += 1
+                self._last_error = f"recv: {exc}"
+                raise BusError(f"CAN {self.name}:{self.channel} receive failed: {exc}") from exc
+            if msg is None:
+                return None
+            if self._is_own(msg):
+                if timeout_s is not None and timeout_s > 0:
+                    now = time.monotonic()
+                    if deadline is None:
+                        deadline = now + timeout_s
+                    timeout_s = max(0.0, deadline - now)
+                continue
+            self._rx_frames += 1
+            frame = Frame(msg.arbitration_id, bytes(msg.data), msg.timestamp, msg.is_extended_id,
+                          msg.is_error_frame, msg.is_remote_frame, msg.dlc, self.channel)
+            if msg.is_error_frame:
+                self._on_error_frame(frame)
+            return frame
+
+    def _on_error_frame(self, frame: Frame) -> None:
+        cls, data = frame.arbitration_id, frame.data
+        self._error_frames += 1
+        self._last_error = describe_error_frame(cls, data)
+        if cls & CAN_ERR_CNT and len(data) >= 8:
+            self._tec, self._rec = data[6], data[7]
+        if cls & CAN_ERR_CRTL and len(data) > 1:
+            d = data[1]
+            if d & (CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE):
+                self._state = "passive"
+            elif d & (CAN_ERR_CRTL_RX_WARNING | CAN_ERR_CRTL_TX_WARNING):
+                self._state = "warning"
+            elif d & CAN_ERR_CRTL_ACTIVE:
+                self._state = "active"
+        if cls & CAN_ERR_RESTARTED:
+            self._bus_off = False
+            self._state = "active"
+        if cls & CAN_ERR_BUSOFF:
+            self._bus_off = True
+            self._state = "bus_off"
+            raise BusOffError(f"CAN {self.name}:{self.channel} went bus-off ({self._last_error})")
+
+    def health(self) -> BusHealth:
+        """A snapshot of the counters and the controller state."""
+        return BusHealth("closed" if self._closed else self._state, self._error_frames, self._tx_errors,
+                         self._rx_errors, self._bus_off, self._last_error, self._tx_frames, self._rx_frames,
+                         self._tec, self._rec)
+
+    def close(self) -> None:
+        """Shut the interface down (idempotent)."""
+        if not self._closed:
+            self._closed = True
+            try:
+                self._bus.shutdown()
+            except (can.CanError, OSError) as exc:  # report, but closing must finish
+                self._last_error = f"shutdown: {exc}"
+                log.warning("CAN %s:%s shutdown: %s", self.name, self.channel, exc)
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    def __enter__(self) -> "CanBus":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    def __repr__(self) -> str:
+        return f"<{type(self).__name__} {self.name}:{self.channel} ({self.reason})>"
+
+
+class VirtualBus(CanBus):
+    """python-can ``virtual``: in-process; buses with the same channel see each other's frames."""
+
+    interface = "virtual"
+
+    def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
+        return can.Bus(interface="virtual", channel=channel, receive_own_messages=False, **cfg.options)
+
+
+class SocketcanBus(CanBus):
+    """Linux SocketCAN (``vcan0``, ``can0``); the bitrate is set with ``ip link``, only checked here."""
+
+    interface = "socketcan"
+
+    def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
+        if cfg.bitrate is not None:
+            check_socketcan_bitrate(channel, cfg.bitrate)
+        return can.Bus(interface="socketcan", channel=channel, receive_own_messages=False, **cfg.options)
+
+
+class UdpMulticastBus(CanBus):
+    """python-can ``udp_multicast``, refused outside a private network namespace."""
+
+    interface = "udp_multicast"
+
+    def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
+        if not netns.in_private_netns():
+            raise UnsafeNetworkError(
+                f"refusing udp_multicast on {channel}: this process is in the host network namespace, "
+                "so multicast would reach the real network; enter a private one first "
+                "(hal.netns.enter_private_netns(), as root) or use the virtual interface")
+        # Every datagram carries this bus's tag in its channel field, so own frames can be dropped.
+        self._tx_channel = f"{channel}#{os.getpid()}.{next(_TAGS)}"
+        return can.Bus(interface="udp_multicast", channel=channel, receive_own_messages=False, **cfg.options)
+
+    def _is_own(self, msg: can.Message) -> bool:
+        return msg.channel == self._tx_channel
+
+
+class PassThroughBus(CanBus):
+    """Any other python-can interface: ``can.Bus(interface, channel, bitrate, **options)``."""
+
+    def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
+        if cfg.interface not in can.interfaces.BACKENDS:
+            known = ", ".join(sorted(set(can.interfaces.BACKENDS) | {"auto"}))
+            raise BusError(f"unknown CAN interface {cfg.interface!r}; known: {known}")
+        kwargs = dict(cfg.options)
+        if cfg.bitrate is not None:
+            kwargs["bitrate"] = cfg.bitrate
+        return can.Bus(interface=cfg.interface, channel=channel, **kwargs)
+
+
+BACKENDS: dict[str, type[CanBus]] = {
+    "socketcan": SocketcanBus,
+    "udp_multicast": UdpMulticastBus,
+    "virtual": VirtualBus,
+}
+"""The backend table; any other interface name goes to :class:`PassThroughBus`."""
+
+
+def check_socketcan_bitrate(channel: str, bitrate: int) -> None:
+    """Refuse a real CAN interface whose bitrate differs from the configured one.
+
+    A ``vcan`` interface has no bitrate and passes. When ``ip`` is missing or
+    says nothing about bit timing the check is skipped.
+
+    Raises
+    ------
+    BusError
+        The interface runs at another bitrate (the message says the ``ip`` commands to fix it).
+    """
+    if shutil.which("ip") is None:
+        return
+    out = subprocess.run(["ip", "-details", "-json", "link", "show", "dev", channel],
+                         capture_output=True, text=True)
+    if out.returncode != 0:
+        raise BusError(f"no CAN interface {channel}: {out.stderr.strip()}")
+    try:
+        info = json.loads(out.stdout)[0].get("linkinfo", {})
+    except (ValueError, IndexError, AttributeError):
+        return
+    if info.get("info_kind") != "can":
+        return
+    got = info.get("info_data", {}).get("bittiming", {}).get("bitrate")
+    if got is not None and int(got) != bitrate:
+        raise BusError(f"{channel} runs at {got} bit/s but the config says {bitrate}: run "
+                       f"'ip link set {channel} down; ip link set {channel} type can bitrate {bitrate} "
+                       f"restart-ms 100; ip link set {channel} up'")
+
+
+def resolve_auto(cfg: CanConfig | None = None) -> tuple[str, str, str]:
+    """Pick an interface for ``interface: auto``.
+
+    1. ``socketcan`` on ``vcan0`` when ``/sys/class/net/vcan0`` exists;
+    2. else ``udp_multicast`` when this process is in a private network
+       namespace, or one can be made (the caller must then enter it with
+       :func:`hal.netns.enter_private_netns` before opening, and before
+       starting the processes that share the bus);
+    3. else ``virtual`` (all nodes in one process).
+
+    Parameters
+    ----------
+    cfg : CanConfig, optional
+        Its ``channel``, when set, is used for the picked interface.
+
+    Returns
+    -------
+    tuple of str
+        ``(interface, channel, reason)``.
+    """
+    chan = cfg.channel if cfg is not None else None
+    if (SYS_CLASS_NET / "vcan0").exists():
+        return "socketcan", chan or "vcan0", "socketcan: /sys/class/net/vcan0 exists"
+    if netns.in_private_netns():
+        return ("udp_multicast", chan or DEFAULT_CHANNELS["udp_multicast"],
+                "udp_multicast: no vcan0; this process is in a private network namespace")
+    why_not = netns.netns_unavailable_reason()
+    if why_not is None:
+        return ("udp_multicast", chan or DEFAULT_CHANNELS["udp_multicast"],
+                "udp_multicast: no vcan0; a private network namespace can be made "
+                "(enter it with hal.netns.enter_private_netns() before opening)")
+    return ("virtual", chan or DEFAULT_CHANNELS["virtual"],
+            f"virtual: no vcan0 and no private network namespace ({why_not}); all nodes must share one process")
+
+
+def open_bus(cfg: CanConfig | Mapping[str, Any] | None = None) -> CanBus:
+    """Open the configured bus (``auto`` picks one; see :func:`resolve_auto`).
+
+    Parameters
+    ----------
+    cfg : CanConfig or mapping or None
+        The ``can:`` block; None means ``interface: auto``.
+
+    Returns
+    -------
+    CanBus
+        The open bus; ``.interface``, ``.channel`` and ``.reason`` say what was picked and why
+        (also logged at INFO on ``hal.bus``).
+
+    Raises
+    ------
+    UnsafeNetworkError
+        ``udp_multicast`` outside a private network namespace.
+    BusError
+        The interface could not be opened.
+    """
+    if not isinstance(cfg, CanConfig):
+        cfg = CanConfig.from_mapping(cfg)
+    if cfg.interface == "auto":
+        iface, channel, reason = resolve_auto(cfg)
+    else:
+        iface = cfg.interface
+        channel = cfg.channel if cfg.channel is not None else DEFAULT_CHANNELS.get(iface, "")
+        reason = "configured"
+    if not channel and iface not in DEFAULT_CHANNELS:
+        channel = cfg.channel or ""
+    backend = BACKENDS.get(iface, PassThroughBus)
+    bus_cfg = CanConfig(iface, channel, cfg.bitrate, dict(cfg.options))
+    bus = backend(bus_cfg, channel, reason)
+    log.info("CAN bus: %s on %s (%s)", iface, channel, reason)
+    return bus
