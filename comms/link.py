@@ -83,6 +83,7 @@ class BeaconLink:
                  hears_reference: bool, *, beacon_period_s: float = 0.02, stale_periods: float = 3,
                  reference_timeout_s: float = 1.5, queue_len: int = 64,
                  clock: Callable[[], float] = time.monotonic) -> None:
+        self.config = session_cfg
         self.fleet, self.robot_id = fleet, robot_id
         self.hears = tuple(hears)
         if robot_id in self.hears:

@@ -1,0 +1,438 @@
+"""comms.session + comms.link with REAL Zenoh sessions on 127.0.0.1 (no mocks).
+
+Every session: peer mode, multicast scouting off, explicit loopback endpoints.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import random
+import subprocess
+import sys
+import textwrap
+import time
+from collections.abc import Callable, Iterator
+
+import pytest
+import zenoh
+
+from comms import messages as m
+from comms.link import BeaconLink
+from comms.messages import Beacon, SafetyMode, Telemetry
+from comms.session import ZenohConfig, free_port, loopback_mesh, open_session
+from comms.topology import hears, hears_reference
+from tools.errors import CommsError
+
+pytestmark = pytest.mark.timeout(30)
+
+FLEET = "tfleet"
+T = 0.02  # beacon period [s]
+
+
+def until(pred: Callable[[], bool], timeout_s: float = 3.0, step_s: float = 0.002) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(step_s)
+    return pred()
+
+
+class Car:
+    """A link plus a sequence counter, for tests."""
+
+    def __init__(self, link: BeaconLink) -> None:
+        self.link, self.seq = link, 0
+
+    def beacon(self, x_m: float = 0.0) -> int:
+        s = self.seq
+        self.link.publish_beacon(Beacon(time.time(), self.link.robot_id, s, x_m, 0.5, x_m, 0.5, SafetyMode.BALANCING))
+        self.seq += 1
+        return s
+
+
+@pytest.fixture
+def fleet() -> Iterator[Callable[..., dict[str, Car]]]:
+    made: list[BeaconLink] = []
+
+    def make(ids: list[str], edges: list[tuple[str, str]], directed: bool, reference_to: list[str] = (),
+             **kw: object) -> dict[str, Car]:
+        cfgs = loopback_mesh(len(ids))
+        h = hears(ids, edges, directed)
+        cars = {}
+        for cfg, rid in zip(cfgs, ids):
+            link = BeaconLink(cfg, FLEET, rid, h[rid], hears_reference(rid, reference_to), beacon_period_s=T, **kw)
+            made.append(link)
+            cars[rid] = Car(link)
+        return cars
+
+    yield make
+    for link in made:
+        link.close()
+
+
+def connect(cars: dict[str, Car], timeout_s: float = 3.0) -> None:
+    """Publish from every car until every link has a fresh beacon from all it hears."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        for c in cars.values():
+            c.beacon()
+        time.sleep(T)
+        if all(not c.link.snapshot(c.link.now()).missing for c in cars.values()):
+            return
+    raise AssertionError({r: c.link.snapshot(c.link.now()).missing for r, c in cars.items()})
+
+
+def raw_peer_of(listen_ep: str) -> zenoh.Session:
+    """A bare session (no listener) connected to one endpoint, for injecting payloads."""
+    return open_session(ZenohConfig(listen=[], connect=[listen_ep]))
+
+
+def loopback_endpoint(car: Car) -> str:
+    """The car's listen endpoint."""
+    return car.link.config.listen[0]
+
+
+# ---------------------------------------------------------------------------- session
+
+def test_session_defaults_are_network_safe() -> None:
+    conf = ZenohConfig(listen=["tcp/127.0.0.1:1"], connect=[]).to_zenoh()
+    assert json.loads(conf.get_json("scouting/multicast/enabled")) is False
+    assert json.loads(conf.get_json("listen/endpoints")) == ["tcp/127.0.0.1:1"]
+    assert json.loads(conf.get_json("connect/endpoints")) == []
+    # An empty listen list means listen nowhere (Zenoh's own default is every interface).
+    assert json.loads(ZenohConfig().to_zenoh().get_json("listen/endpoints")) == []
+    assert json.loads(ZenohConfig(multicast_scouting=True).to_zenoh().get_json("scouting/multicast/enabled")) is True
+
+
+def test_session_errors_name_the_endpoint() -> None:
+    port = free_port()
+    first = open_session(ZenohConfig(listen=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        with pytest.raises(CommsError, match=f"tcp/127.0.0.1:{port}"):
+            open_session(ZenohConfig(listen=[f"tcp/127.0.0.1:{port}"]))
+    finally:
+        first.close()
+    with pytest.raises(CommsError, match="nonsense"):
+        open_session(ZenohConfig(listen=["nonsense"]))
+    with pytest.raises(CommsError, match="mode"):
+        open_session(ZenohConfig(mode="sideways"))
+
+
+def test_loopback_mesh_shape() -> None:
+    cfgs = loopback_mesh(3, base_port=17000)
+    assert [c.listen for c in cfgs] == [["tcp/127.0.0.1:17000"], ["tcp/127.0.0.1:17001"], ["tcp/127.0.0.1:17002"]]
+    assert cfgs[2].connect == ["tcp/127.0.0.1:17000", "tcp/127.0.0.1:17001"]
+    assert all(not c.multicast_scouting for c in cfgs)
+
+
+# ---------------------------------------------------------------------------- beacons
+
+def test_round_trip_two_sessions(fleet: Callable[..., dict[str, Car]]) -> None:
+    cars = fleet(["A", "B"], [("A", "B")], directed=False)
+    connect(cars)
+    a, b = cars["A"], cars["B"]
+    s = a.beacon(x_m=1.25)
+    assert b.link.wait_for({"A": s}, 2.0)
+    got = b.link.snapshot(b.link.now()).neighbours["A"]
+    assert (got.robot_id, got.seq, got.x_m, got.v_m_s, got.obs_x_m, got.mode) == ("A", s, 1.25, 0.5, 1.25,
+                                                                                  SafetyMode.BALANCING)
+    c = b.link.counters()
+    assert c["accepted"] == c["received"] and c["published"] >= 1 and sum(
+        v for k, v in c["rejected"].items() if k != "restart") == 0
+
+
+def test_topology_driven_subscriptions(fleet: Callable[..., dict[str, Car]]) -> None:
+    # Directed cycle of the paper's figure 2: A hears C, B hears A, C hears B.
+    cars = fleet(["A", "B", "C"], [("C", "A"), ("A", "B"), ("B", "C")], directed=True)
+    connect(cars)
+    for _ in range(20):
+        for c in cars.values():
+            c.beacon()
+        time.sleep(0.002)
+    for c in cars.values():
+        assert c.link.flush()
+    assert cars["A"].link.wait_for({"C": cars["C"].seq - 1}, 2.0)
+    time.sleep(0.05)
+    for rid, heard in (("A", "C"), ("B", "A"), ("C", "B")):
+        link = cars[rid].link
+        snap = link.snapshot(link.now())
+        assert list(snap.neighbours) == [heard]
+        # Everything that arrived was from the heard car: nothing else was even delivered.
+        cnt = link.counters()
+        assert cnt["received"] == cnt["accepted"] <= cars[heard].seq
+        assert cnt["accepted"] >= 20
+        assert link.validator.counts["unexpected"] == 0
+
+
+def test_reference_only_to_reference_to(fleet: Callable[..., dict[str, Car]]) -> None:
+    cars = fleet(["A", "B"], [("A", "B")], directed=True, reference_to=["A"])
+    connect(cars)
+    sess = raw_peer_of(loopback_endpoint(cars["A"]))
+    sess2 = raw_peer_of(loopback_endpoint(cars["B"]))
+    try:
+        time.sleep(0.2)
+        for k in range(5):
+            sess.put(m.reference_key(FLEET), m.encode_reference(m.Reference(time.time(), k, 0.1 * k, 0.5)))
+            sess2.put(m.reference_key(FLEET), m.encode_reference(m.Reference(time.time(), 100 + k, 0.1 * k, 0.5)))
+            time.sleep(0.01)
+        a = cars["A"].link
+        assert until(lambda: (a.snapshot(a.now()).reference or m.Reference(0, -1, 0, 0)).seq >= 104)
+        time.sleep(0.1)
+        b = cars["B"].link
+        assert b.snapshot(b.now()).reference is None and b.reference_received() is None
+        # backwards reference is rejected and counted
+        sess.put(m.reference_key(FLEET), m.encode_reference(m.Reference(time.time(), 1, 0.0, 0.0)))
+        assert until(lambda: a.counters()["reference_rejected"]["sequence"] >= 1)
+        assert a.snapshot(a.now()).reference.seq == 104
+    finally:
+        sess.close()
+        sess2.close()
+
+
+def test_staleness_degrades_within_three_periods_and_recovers(fleet: Callable[..., dict[str, Car]]) -> None:
+    cars = fleet(["A", "B", "C"], [("A", "B"), ("C", "B")], directed=True)
+    connect(cars)
+    b = cars["B"].link
+    # Beacons at 50 Hz from both, then A stops while C goes on.
+    t_next = time.monotonic()
+    for _ in range(10):
+        cars["A"].beacon()
+        cars["C"].beacon()
+        t_next += T
+        time.sleep(max(0.0, t_next - time.monotonic()))
+    assert b.wait_for({"A": cars["A"].seq - 1}, 1.0)
+    now = b.now()  # the link's clock is time.monotonic
+    t_last_a = now - b.table.age_s("A", now)  # when A's last beacon arrived
+    degraded_at = None
+    while time.monotonic() - t_last_a < 10 * T:
+        cars["C"].beacon()
+        t_next += T
+        while time.monotonic() < t_next:
+            if degraded_at is None and b.snapshot(b.now()).missing == ["A"]:
+                degraded_at = time.monotonic()
+            time.sleep(0.001)
+    assert degraded_at is not None
+    assert degraded_at - t_last_a <= 3 * T + 0.02, degraded_at - t_last_a
+    assert degraded_at - t_last_a >= 3 * T - 0.005
+    snap = b.snapshot(b.now())
+    assert list(snap.neighbours) == ["C"] and snap.missing == ["A"]
+    # A comes back.
+    s = cars["A"].beacon()
+    assert b.wait_for({"A": s}, 1.0)
+    assert b.snapshot(b.now()).missing == []
+
+
+def test_restarted_sender_rejoins(fleet: Callable[..., dict[str, Car]]) -> None:
+    cars = fleet(["A", "B"], [("A", "B")], directed=True)
+    connect(cars)
+    b = cars["B"].link
+    ep = loopback_endpoint(cars["B"])
+    for _ in range(30):
+        cars["A"].beacon()
+    assert b.wait_for({"A": cars["A"].seq - 1}, 1.0)
+    cars["A"].link.close()
+    assert until(lambda: "A" not in b.alive_peers(), 3.0)
+    # A new process for A starts again at seq 0, on a fresh port.
+    a2 = BeaconLink(ZenohConfig(listen=[f"tcp/127.0.0.1:{free_port()}"], connect=[ep]), FLEET, "A", [], False,
+                    beacon_period_s=T)
+    try:
+        car = Car(a2)
+        assert until(lambda: (car.beacon(), b.snapshot(b.now()).missing == [])[1], 3.0, 0.02)
+        assert b.validator.counts["sequence"] == 0
+    finally:
+        a2.close()
+
+
+def test_every_bad_input_is_counted_and_dropped(fleet: Callable[..., dict[str, Car]]) -> None:
+    cars = fleet(["A", "B"], [("A", "B")], directed=True)
+    connect(cars)
+    b = cars["B"].link
+    base = b.counters()
+    sess = raw_peer_of(loopback_endpoint(cars["B"]))
+    try:
+        time.sleep(0.3)
+        key_a = m.beacon_key(FLEET, "A")
+        good = m.encode_beacon(Beacon(0.0, "A", 10_000, 0, 0, 0, 0))
+        bad = {
+            "decode": good[:-3],
+            "version": good[:2] + b"\x02" + good[3:],
+            "non_finite": m.BEACON_STRUCT.pack(b"DB", 1, 1, 0.0, 10_001, b"A", 0.0, math.inf, 0, 0, 1),
+            "sender_mismatch": m.encode_beacon(Beacon(0.0, "B", 10_002, 0, 0, 0, 0)),
+        }
+        for payload in bad.values():
+            sess.put(key_a, payload)
+        sess.put(key_a, good)
+        sess.put(key_a, good)  # repeated
+        sess.put(key_a, m.encode_beacon(Beacon(0.0, "A", 9_999, 0, 0, 0, 0)))  # backwards
+        expect = {r: 1 for r in bad}
+        expect["sequence"] = 2
+        assert until(lambda: all(b.counters()["rejected"][r] - base["rejected"][r] >= n for r, n in expect.items()))
+        time.sleep(0.05)
+        c = b.counters()
+        for r, n in expect.items():
+            assert c["rejected"][r] - base["rejected"][r] == n, r
+        assert c["accepted"] - base["accepted"] == 1
+        assert b.snapshot(b.now()).neighbours["A"].seq == 10_000
+    finally:
+        sess.close()
+
+
+def test_garbage_on_every_key_never_crashes(fleet: Callable[..., dict[str, Car]]) -> None:
+    ids = ["A", "B", "C"]
+    cars = fleet(ids, [("A", "B"), ("B", "C"), ("A", "C")], directed=False, reference_to=ids)
+    connect(cars)
+    sess = raw_peer_of(loopback_endpoint(cars["A"]))
+    rng = random.Random(7)
+    keys = [m.reference_key(FLEET), f"dualbeacon/{FLEET}/unknown", f"dualbeacon/{FLEET}/beacon/Z"]
+    for r in ids:
+        keys += [m.beacon_key(FLEET, r), m.telemetry_key(FLEET, r), m.alive_key(FLEET, r)]
+    try:
+        time.sleep(0.3)
+        for _ in range(30):
+            for k in keys:
+                n = rng.choice([0, 1, 4, 40, 65, 66, 200, 5000])
+                payload = bytes(rng.getrandbits(8) for _ in range(n))
+                if rng.random() < 0.3 and n >= 4:
+                    payload = b"DB\x01" + payload[3:]  # get past the magic sometimes
+                sess.put(k, payload)
+        sess.put(m.beacon_key(FLEET, "A"), m.encode_beacon(Beacon(0.0, "A", 2**31, 0, 0, 0, 0)))
+        assert until(lambda: "A" in cars["B"].link.snapshot(cars["B"].link.now()).neighbours
+                     and cars["B"].link.snapshot(cars["B"].link.now()).neighbours["A"].seq == 2**31)
+        # All links alive and still exchanging beacons; garbage counted.
+        for c in cars.values():
+            c.seq = 2**31 + 1
+        connect(cars)
+        for c in cars.values():
+            cnt = c.link.counters()
+            assert cnt["rejected"]["decode"] + cnt["rejected"]["version"] > 0
+            assert cnt["rejected"]["internal"] == 0
+            assert sum(cnt["reference_rejected"].values()) > 0
+    finally:
+        sess.close()
+
+
+# ---------------------------------------------------------------------------- presence
+
+def test_liveliness_on_close(fleet: Callable[..., dict[str, Car]]) -> None:
+    cars = fleet(["A", "B", "C"], [("A", "B")], directed=False)
+    a = cars["A"].link
+    assert until(lambda: a.alive_peers() == {"B", "C"})
+    cars["C"].link.close()
+    assert until(lambda: a.alive_peers() == {"B"})
+
+
+CHILD = textwrap.dedent("""
+    import sys, time
+    from comms.link import BeaconLink
+    from comms.session import ZenohConfig
+    link = BeaconLink(ZenohConfig(listen=[], connect=[sys.argv[1]]), sys.argv[2], "K", [], False)
+    print("ready", flush=True)
+    time.sleep(60)
+""")
+
+
+def test_liveliness_token_disappears_when_process_is_killed(fleet: Callable[..., dict[str, Car]],
+                                                             repo_root: object) -> None:
+    cars = fleet(["A", "K"], [("K", "A")], directed=True)
+    a = cars["A"].link
+    cars["K"].link.close()  # the in-process K goes; a child process plays K
+    assert until(lambda: "K" not in a.alive_peers())
+    env = dict(os.environ, PYTHONPATH=str(repo_root))
+    child = subprocess.Popen([sys.executable, "-c", CHILD, loopback_endpoint(cars["A"]), FLEET],
+                             stdout=subprocess.PIPE, text=True, env=env)
+    try:
+        assert child.stdout is not None and child.stdout.readline().strip() == "ready"
+        assert until(lambda: "K" in a.alive_peers(), 5.0)
+        child.kill()
+        child.wait(5)
+        t0 = time.monotonic()
+        assert until(lambda: "K" not in a.alive_peers(), 5.0)
+        assert time.monotonic() - t0 < 2.0  # the TCP link closes at once; no lease wait
+    finally:
+        if child.poll() is None:
+            child.kill()
+            child.wait(5)
+
+
+# ---------------------------------------------------------------------------- lockstep + queues
+
+def test_wait_for_is_bounded_and_exact(fleet: Callable[..., dict[str, Car]]) -> None:
+    cars = fleet(["A", "B"], [("A", "B")], directed=True)
+    connect(cars)
+    b = cars["B"].link
+    t0 = time.monotonic()
+    assert not b.wait_for({"A": 10_000}, 0.1)
+    assert 0.09 <= time.monotonic() - t0 < 0.5
+    s1 = cars["A"].beacon(x_m=1.0)
+    s2 = cars["A"].beacon(x_m=2.0)  # A runs one step ahead
+    assert b.wait_for({"A": s1}, 2.0) and b.wait_for({"A": s2}, 2.0)
+    assert b.beacons_at({"A": s1})["A"].x_m == 1.0  # the step k-1 beacon, not the newest
+    assert b.wait_for({}, 0.0)
+    with pytest.raises(ValueError):
+        b.wait_for({"Z": 1}, 0.1)
+
+
+def test_queue_drop_oldest_is_counted(fleet: Callable[..., dict[str, Car]]) -> None:
+    cars = fleet(["A", "B"], [("A", "B")], directed=True, queue_len=4)
+    connect(cars)
+    a = cars["A"].link
+    base = a.counters()
+    n = 5000
+    t0 = time.perf_counter()
+    for _ in range(n):
+        cars["A"].beacon()
+    per_call_s = (time.perf_counter() - t0) / n
+    assert a.flush(3.0)
+    c = a.counters()
+    assert (c["published"] - base["published"]) + (c["queue_drops"] - base["queue_drops"]) == n
+    assert per_call_s < 200e-6  # publish_beacon never blocks on Zenoh
+    # the newest beacon always survives drop-oldest
+    assert cars["B"].link.wait_for({"A": cars["A"].seq - 1}, 2.0)
+
+
+def test_telemetry_published(fleet: Callable[..., dict[str, Car]]) -> None:
+    cars = fleet(["A", "B"], [("A", "B")], directed=True)
+    got: list[m.Telemetry] = []
+    sess = raw_peer_of(loopback_endpoint(cars["A"]))
+    sub = sess.declare_subscriber(m.telemetry_key(FLEET, "A"),
+                                  lambda s: got.append(m.decode_telemetry(s.payload.to_bytes(), str(s.key_expr))))
+    try:
+        time.sleep(0.3)
+        t = Telemetry(time.time(), "A", 0, SafetyMode.DEGRADED, ("B",), {"pitch_rad": 0.01})
+        assert until(lambda: (cars["A"].link.publish_telemetry(t), bool(got))[1], 3.0, 0.05)
+        assert got[0].missing_ids == ("B",) and got[0].mode == SafetyMode.DEGRADED
+    finally:
+        sub.undeclare()
+        sess.close()
+
+
+# ---------------------------------------------------------------------------- remote
+
+def test_remote_scripted_publishes_aperiodic_reference(fleet: Callable[..., dict[str, Car]],
+                                                       repo_root: object) -> None:
+    from comms import remote
+
+    cars = fleet(["A", "B"], [("A", "B")], directed=True, reference_to=["A"])
+    a = cars["A"].link
+    seen: list[tuple[int, float]] = []
+    sub = a.session.declare_subscriber(m.reference_key(FLEET), lambda s: seen.append(
+        (m.decode_reference(s.payload.to_bytes()).seq, time.monotonic())))
+    parser = argparse.ArgumentParser()
+    remote.add_arguments(parser)
+    scen = os.path.join(str(repo_root), "scenarios", "paper", "first_order_directed.yaml")
+    args = parser.parse_args(["--scenario", scen, "--fleet", FLEET, "--duration", "1.5",
+                              "--zenoh-connect", loopback_endpoint(cars["A"]), "--start-delay", "0.3"])
+    try:
+        assert remote.main(args) == 0
+        assert until(lambda: len(seen) >= 4)
+        seqs = [s for s, _ in seen]
+        assert seqs == sorted(seqs) and seqs[0] == 0
+        gaps = [t1 - t0 for (_, t0), (_, t1) in zip(seen, seen[1:])]
+        assert max(gaps) < 0.6 and len({round(g, 2) for g in gaps}) > 1
+        ref = a.reference_received()
+        assert ref is not None and ref[0].v_m_s == 0.5 and 0.0 < ref[0].x_m <= 0.5 * 1.5 + 1e-9
+    finally:
+        sub.undeclare()
