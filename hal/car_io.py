@@ -1,0 +1,373 @@
+"""The small interfaces the firmware (and the emulated plant nodes) see.
+
+In the spirit of ArduPilot's AP_HAL, each device has one small interface
+with a stated timing contract (:class:`SensorSource`, :class:`MotorSink`,
+:class:`HeartbeatSink`, :class:`BusMonitor`). :class:`CarIO` implements all
+of them over a :class:`hal.bus.CanBus` for one car; :class:`PlantBusIO` is
+the other end: it emulates the IMU, encoder and motor-driver nodes of many
+cars on one bus.
+
+Every received frame goes through a :class:`hal.codec.E2EReceiver`, so bad
+CRCs, repeated/skipped counters, wrong lengths and unknown ids of *this*
+car's node are dropped and counted (``rejected``). Frames of other nodes are
+ignored before decoding (cheap: one shift) and counted in ``foreign_frames``.
+Error frames are counted by the bus (:meth:`CarIO.health`); a bus-off raises
+:class:`tools.errors.BusOffError` out of the read call.
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from typing import Callable, Iterable, Protocol
+
+from hal import codec
+from hal.bus import BusHealth, CanBus
+from hal.frames import (
+    EncoderSample,
+    FirmwareState,
+    Heartbeat,
+    ImuSample,
+    MotorCommand,
+    MotorStatus,
+    NodeRole,
+)
+from tools.errors import ProtocolError
+
+_SHIFT = codec.NODE_SHIFT
+
+
+@dataclass(slots=True)
+class SensorSet:
+    """One fresh IMU and encoder sample of a car.
+
+    Attributes
+    ----------
+    imu : ImuSample
+        The newest IMU sample.
+    encoders : EncoderSample
+        The newest encoder sample; counts **unwrapped** (continuous since the
+        first frame) by :class:`CarIO`.
+    timestamp_s : float
+        Receive timestamp of the later of the two frames, s (interface clock, epoch based).
+    """
+
+    imu: ImuSample
+    encoders: EncoderSample
+    timestamp_s: float
+
+
+# ------------------------------------------------------------------ interfaces
+class SensorSource(Protocol):
+    """Sensors of one car.
+
+    Timing contract: :meth:`read_sensors` returns as soon as both an IMU and
+    an encoder frame newer than the previous set have arrived, or returns
+    None once ``timeout_s`` has passed (it never waits longer than
+    ``timeout_s`` plus the time to drain frames already queued).
+    """
+
+    def read_sensors(self, timeout_s: float | None) -> SensorSet | None: ...
+
+
+class MotorSink(Protocol):
+    """The motor driver of one car.
+
+    Timing contract: :meth:`write_motor` does not block (it queues one frame);
+    the driver's watchdog zeroes torque when no valid command came for 50 ms,
+    so the caller must write at least every 50 ms.
+    """
+
+    def write_motor(self, cmd: MotorCommand) -> None: ...
+
+
+class HeartbeatSink(Protocol):
+    """Heartbeat of one node. Timing contract: call at 10 Hz (the DBC cycle time); never blocks."""
+
+    def send_heartbeat(self, state: FirmwareState) -> None: ...
+
+
+class BusMonitor(Protocol):
+    """Bus health. Timing contract: a cheap snapshot, callable every cycle."""
+
+    def health(self) -> BusHealth: ...
+
+
+# ------------------------------------------------------------------ firmware side
+class CarIO:
+    """The firmware's view of its car on a CAN bus.
+
+    Parameters
+    ----------
+    bus : CanBus
+        An open bus (shared with nothing else in this process that reads it).
+    node_id : int
+        This car's node id, 1..63.
+    clock : callable, optional
+        Monotonic clock, s (for deadlines and heartbeat uptime).
+
+    Attributes
+    ----------
+    last_status : MotorStatus or None
+        The newest motor-driver status.
+    last_status_rx_s : float or None
+        ``clock()`` when it arrived, s.
+    heartbeats : dict[NodeRole, Heartbeat]
+        The newest heartbeat of each of this car's nodes.
+    foreign_frames : int
+        Frames of other nodes, ignored.
+    """
+
+    def __init__(self, bus: CanBus, node_id: int, clock: Callable[[], float] = time.monotonic) -> None:
+        if not (isinstance(node_id, int) and codec.MIN_NODE_ID <= node_id <= codec.MAX_NODE_ID):
+            raise ProtocolError(f"node_id must be an int in 1..63, got {node_id!r}")
+        self.bus = bus
+        self.node_id = node_id
+        self._clock = clock
+        self._t0 = clock()
+        self.receiver = codec.E2EReceiver()
+        self._unwrap = codec.EncoderUnwrapper()
+        self._imu: ImuSample | None = None
+        self._enc: EncoderSample | None = None
+        self._imu_ts = 0.0
+        self._enc_ts = 0.0
+        self._cmd_counter = 0
+        self.last_status: MotorStatus | None = None
+        self.last_status_rx_s: float | None = None
+        self.heartbeats: dict[NodeRole, Heartbeat] = {}
+        self.foreign_frames = 0
+
+    @property
+    def rejected(self) -> dict[str, int]:
+        """Rejected frames of this car's node by reason (see :data:`hal.codec.REJECT_REASONS`)."""
+        return self.receiver.counts
+
+    def _handle(self, frame) -> None:
+        if frame.is_error_frame:
+            return  # counted by the bus (health)
+        if frame.arbitration_id >> _SHIFT != self.node_id or frame.is_extended_id:
+            self.foreign_frames += 1
+            return
+        msg = self.receiver.accept(frame)
+        if msg is None:
+            return
+        if isinstance(msg, ImuSample):
+            self._imu, self._imu_ts = msg, frame.timestamp_s
+        elif isinstance(msg, EncoderSample):
+            self._enc, self._enc_ts = self._unwrap(msg), frame.timestamp_s
+        elif isinstance(msg, MotorStatus):
+            self.last_status, self.last_status_rx_s = msg, self._clock()
+        elif isinstance(msg, Heartbeat):
+            self.heartbeats[msg.role] = msg
+
+    def read_sensors(self, timeout_s: float | None) -> SensorSet | None:
+        """Wait for a fresh IMU and encoder sample of this car.
+
+        Parameters
+        ----------
+        timeout_s : float or None
+            Longest wait, s (0: only what is queued; None: forever).
+
+        Returns
+        -------
+        SensorSet or None
+            None when the deadline passed first (a partial set is kept for the next call).
+
+        Raises
+        ------
+        BusOffError, BusError
+            From the bus.
+        """
+        bus_recv = self.bus.recv
+        clock = self._clock
+        deadline = None if timeout_s is None else clock() + timeout_s
+        while self._imu is None or self._enc is None:
+            if deadline is None:
+                remaining = None
+            else:
+                remaining = deadline - clock()
+                if remaining < 0.0:
+                    remaining = 0.0
+            frame = bus_recv(remaining)
+            if frame is None:
+                return None
+            self._handle(frame)
+        out = SensorSet(self._imu, self._enc, max(self._imu_ts, self._enc_ts))
+        self._imu = self._enc = None
+        return out
+
+    def write_motor(self, cmd: MotorCommand) -> None:
+        """Send a motor command for this car (rolling counter kept here).
+
+        Raises
+        ------
+        ProtocolError
+            ``cmd.node_id`` is another car's, or a value is NaN.
+        BusError
+            From the bus.
+        """
+        if cmd.node_id != self.node_id:
+            raise ProtocolError(f"CarIO {self.node_id} cannot command node {cmd.node_id}")
+        frame = codec.encode_motor_command(cmd, self._cmd_counter)
+        self.bus.send(frame)
+        self._cmd_counter = (self._cmd_counter + 1) & 0xF
+
+    def send_heartbeat(self, state: FirmwareState) -> None:
+        """Send this firmware's heartbeat (uptime from this object's creation)."""
+        uptime_ms = int((self._clock() - self._t0) * 1000.0)
+        self.bus.send(codec.encode_heartbeat(Heartbeat(self.node_id, NodeRole.FIRMWARE, int(state), uptime_ms)))
+
+    def poll(self) -> None:
+        """Handle every frame already queued without waiting (status and heartbeats too)."""
+        while True:
+            frame = self.bus.recv(0.0)
+            if frame is None:
+                return
+            self._handle(frame)
+
+    def health(self) -> BusHealth:
+        """The bus's health snapshot."""
+        return self.bus.health()
+
+
+# ------------------------------------------------------------------ plant side
+class PlantBusIO:
+    """The emulated IMU, encoder and motor-driver nodes of many cars on one bus.
+
+    Parameters
+    ----------
+    bus : CanBus
+        An open bus.
+    node_ids : iterable of int
+        The cars' node ids, 1..63.
+    clock : callable, optional
+        Monotonic clock, s.
+
+    Attributes
+    ----------
+    receivers : dict[int, E2EReceiver]
+        One E2E receiver per node (``receivers[n].counts`` are node n's rejections).
+    last_command : dict[int, MotorCommand]
+        The newest valid command of each node.
+    last_command_rx_s : dict[int, float]
+        ``clock()`` when it arrived, s (for the driver watchdog).
+    firmware_heartbeats : dict[int, Heartbeat]
+        The newest firmware heartbeat of each node.
+    foreign_frames : int
+        Frames of nodes not in ``node_ids`` (ignored).
+    """
+
+    def __init__(self, bus: CanBus, node_ids: Iterable[int], clock: Callable[[], float] = time.monotonic) -> None:
+        self.bus = bus
+        self.node_ids = tuple(node_ids)
+        for n in self.node_ids:
+            if not (isinstance(n, int) and codec.MIN_NODE_ID <= n <= codec.MAX_NODE_ID):
+                raise ProtocolError(f"node ids must be ints in 1..63, got {n!r}")
+        if len(set(self.node_ids)) != len(self.node_ids):
+            raise ProtocolError(f"duplicate node ids: {self.node_ids}")
+        self._clock = clock
+        self.receivers = {n: codec.E2EReceiver() for n in self.node_ids}
+        self._imu_counter = dict.fromkeys(self.node_ids, 0)
+        self._enc_counter = dict.fromkeys(self.node_ids, 0)
+        self.last_command: dict[int, MotorCommand] = {}
+        self.last_command_rx_s: dict[int, float] = {}
+        self.firmware_heartbeats: dict[int, Heartbeat] = {}
+        self.foreign_frames = 0
+
+    @property
+    def rejected(self) -> dict[str, int]:
+        """Rejections summed over all nodes, by reason."""
+        out = dict.fromkeys(codec.REJECT_REASONS, 0)
+        for r in self.receivers.values():
+            for k, v in r.counts.items():
+                out[k] = out.get(k, 0) + v
+        return out
+
+    def send_sensors(self, node_id: int, imu: ImuSample, enc: EncoderSample) -> None:
+        """Send one IMU and one encoder frame of a car (rolling counters kept per node).
+
+        Raises
+        ------
+        ProtocolError
+            Unknown node, or sample of another node, or NaN.
+        """
+        if node_id not in self._imu_counter or imu.node_id != node_id or enc.node_id != node_id:
+            raise ProtocolError(f"send_sensors: node {node_id} (samples of {imu.node_id}, {enc.node_id})")
+        send = self.bus.send
+        c = self._imu_counter[node_id]
+        send(codec.encode_imu(imu, c))
+        self._imu_counter[node_id] = (c + 1) & 0xF
+        c = self._enc_counter[node_id]
+        send(codec.encode_encoders(enc, c))
+        self._enc_counter[node_id] = (c + 1) & 0xF
+
+    def send_status(self, status: MotorStatus) -> None:
+        """Send one motor-driver status frame."""
+        self.bus.send(codec.encode_motor_status(status))
+
+    def send_heartbeat(self, node_id: int, role: NodeRole, state: int, uptime_ms: int) -> None:
+        """Send a heartbeat of an emulated node (``role`` MOTOR_DRIVER, IMU or ENCODERS)."""
+        self.bus.send(codec.encode_heartbeat(Heartbeat(node_id, role, int(state), int(uptime_ms))))
+
+    def _handle(self, frame, got: list[MotorCommand]) -> None:
+        if frame.is_error_frame:
+            return
+        node = frame.arbitration_id >> _SHIFT
+        rx = self.receivers.get(node)
+        if rx is None or frame.is_extended_id:
+            self.foreign_frames += 1
+            return
+        msg = rx.accept(frame)
+        if isinstance(msg, MotorCommand):
+            self.last_command[node] = msg
+            self.last_command_rx_s[node] = self._clock()
+            got.append(msg)
+        elif isinstance(msg, Heartbeat) and msg.role == NodeRole.FIRMWARE:
+            self.firmware_heartbeats[node] = msg
+
+    def recv_commands(self, timeout_s: float | None, until_all: bool = True) -> list[MotorCommand]:
+        """Receive motor commands.
+
+        Parameters
+        ----------
+        timeout_s : float or None
+            Deadline from now, s (0: only what is queued).
+        until_all : bool
+            Return as soon as every node has sent at least one valid command in
+            this call (lockstep). When False, receive until the deadline
+            (with ``timeout_s=0``: drain the queue).
+
+        Returns
+        -------
+        list of MotorCommand
+            Valid commands in arrival order (possibly several per node, or none).
+
+        Raises
+        ------
+        BusOffError, BusError
+            From the bus.
+        """
+        got: list[MotorCommand] = []
+        missing = set(self.node_ids) if until_all else None
+        bus_recv = self.bus.recv
+        clock = self._clock
+        deadline = None if timeout_s is None else clock() + timeout_s
+        while True:
+            if deadline is None:
+                remaining = None
+            else:
+                remaining = deadline - clock()
+                if remaining < 0.0:
+                    remaining = 0.0
+            frame = bus_recv(remaining)
+            if frame is None:
+                return got
+            n = len(got)
+            self._handle(frame, got)
+            if missing is not None and len(got) > n:
+                missing.discard(got[-1].node_id)
+                if not missing:
+                    return got
+
+    def health(self) -> BusHealth:
+        """The bus's health snapshot."""
+        return self.bus.health()
