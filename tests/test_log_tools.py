@@ -210,3 +210,66 @@ def test_info_table(tmp_path, capsys):
     assert "/can/vcan0" in out and "dualbeacon.CanFrame" in out and "duration:" in out
     assert cli_main(["log", "info", str(tmp_path / "nope.mcap")]) == 1
     assert "no such file" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------- replay
+def test_replay_reproduces_frame_sequence(tmp_path):
+    import threading
+
+    from hal.bus import CanConfig, open_bus
+
+    src = tmp_path / "replay.mcap"
+    frames = []
+    t0 = 1_765_000_000.0
+    with McapLog(src) as log:
+        for i in range(200):
+            d = bytes((i * 3 + k) % 256 for k in range(8))
+            ts = t0 + i * 0.005 + (0.004 if i % 10 == 9 else 0.0)  # uneven spacing
+            f = {"timestamp_s": ts, "channel": "vcan0", "arbitration_id": ((i % 3 + 1) << 5) | (i % 4 + 1),
+                 "is_extended_id": False, "is_error_frame": False, "is_remote_frame": False, "dlc": 8,
+                 "data_hex": d.hex(), "data": list(d)}
+            frames.append(f)
+            log.write("/can/vcan0", int(ts * 1e9), f)
+        log.write("/can/vcan0", int((t0 + 2) * 1e9), {**frames[0], "timestamp_s": t0 + 0.999, "is_error_frame": True,
+                                                       "arbitration_id": 0x40})
+    rx = open_bus(CanConfig(interface="virtual", channel="replay_test"))
+    got = []
+
+    def receive():
+        deadline = time.monotonic() + 20
+        while len(got) < len(frames) and time.monotonic() < deadline:
+            f = rx.recv(0.1)
+            if f is not None:
+                got.append((time.perf_counter(), f))
+
+    th = threading.Thread(target=receive)
+    th.start()
+    try:
+        assert cli_main(["replay", str(src), "--bus", "virtual:replay_test", "--speed", "10"]) == 0
+        th.join(20)
+    finally:
+        rx.close()
+    assert [(f.arbitration_id, bytes(f.data)) for _t, f in got] == [(f["arbitration_id"], bytes(f["data"]))
+                                                                   for f in frames]
+    # timing: every frame within 3 ms of its scheduled (log time / 10) offset from the first
+    # (the virtual bus stamps each frame when it is sent)
+    start = got[0][1].timestamp_s
+    for (_t, g), f in zip(got, frames):
+        assert (g.timestamp_s - start) == pytest.approx((f["timestamp_s"] - t0) / 10, abs=3e-3)
+
+
+def test_replay_resim_hook_and_errors(tmp_path, capsys):
+    from tools import replay
+
+    with pytest.raises(NotImplementedError, match="resim"):
+        replay.resim("x.mcap")
+    src = tmp_path / "r.mcap"
+    _can_log(src, 3)
+    assert cli_main(["replay", str(src), "--resim"]) == 2
+    assert "not implemented" in capsys.readouterr().err
+    assert cli_main(["replay", str(tmp_path / "missing.mcap"), "--bus", "virtual:x"]) == 1
+    assert "no such file" in capsys.readouterr().err
+    with McapLog(tmp_path / "nocan.mcap") as log:
+        log.write("/plant/A/state", 1, _state(1))
+    assert cli_main(["replay", str(tmp_path / "nocan.mcap"), "--bus", "virtual:x"]) == 1
+    assert "no raw CAN frames" in capsys.readouterr().err

@@ -1,0 +1,184 @@
+"""``dualbeacon replay``: play a log's CAN frames back onto a bus, like ``canplayer``.
+
+``dualbeacon replay LOG.mcap --bus INTERFACE[:CHANNEL] [--speed F]`` sends
+every raw frame of the log's ``dualbeacon.CanFrame`` channels (``/can/*``) in
+log order, keeping the original spacing of their receive timestamps divided by
+``--speed`` (``--speed 0``: as fast as possible). Error frames are counted and
+skipped (a controller cannot transmit them).
+
+``--resim`` (re-run each car's firmware on the logged sensor frames) is not
+implemented here yet: see :func:`resim`.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Iterable, Iterator
+
+from hal.frames import Frame
+from tools.cmd_log import frame_bytes, iter_can_frames
+from tools.errors import ConfigError, LogError
+
+
+@dataclass
+class ReplayStats:
+    """What :func:`play` did."""
+
+    sent: int = 0
+    skipped_error_frames: int = 0
+    log_span_s: float = 0.0     #: first to last frame in the log, s
+    wall_s: float = 0.0         #: how long the replay took, s
+    max_late_s: float = 0.0     #: worst lateness of a send against its schedule, s
+
+
+def parse_bus(spec: str) -> tuple[str, str | None]:
+    """Split ``INTERFACE[:CHANNEL]`` (e.g. ``virtual:replay``, ``socketcan:vcan0``, ``auto``).
+
+    Raises
+    ------
+    ConfigError
+        For an empty interface.
+    """
+    iface, _, chan = spec.partition(":")
+    if not iface:
+        raise ConfigError("--bus", "bus", "INTERFACE[:CHANNEL], e.g. socketcan:vcan0 or virtual:replay", spec)
+    return iface, chan or None
+
+
+def open_sender(spec: str) -> tuple[Callable[[Frame], None], Callable[[], None], str]:
+    """Open the target bus through the HAL: the one place replay touches a bus.
+
+    Returns
+    -------
+    (send, close, description)
+    """
+    from hal.bus import CanConfig, open_bus
+
+    iface, chan = parse_bus(spec)
+    bus = open_bus(CanConfig(interface=iface, channel=chan))
+    return bus.send, bus.close, f"{bus.interface}:{bus.channel}"
+
+
+def logged_frames(path: str) -> Iterator[tuple[float, Frame]]:
+    """Yield ``(timestamp_s, Frame)`` for every raw CAN frame of the log, in log order.
+
+    ``timestamp_s`` is the frame's receive time (the log time when absent), s.
+    """
+    for _topic, log_time_ns, d in iter_can_frames(path):
+        ts = d.get("timestamp_s")
+        ts = float(ts) if ts is not None else log_time_ns / 1e9
+        data = frame_bytes(d)
+        yield ts, Frame(arbitration_id=int(d["arbitration_id"]), data=data, timestamp_s=ts,
+                        is_extended_id=bool(d.get("is_extended_id")), is_error_frame=bool(d.get("is_error_frame")),
+                        is_remote_frame=bool(d.get("is_remote_frame")), dlc=int(d.get("dlc", len(data))),
+                        channel=d.get("channel"))
+
+
+def _sleep_until(deadline: float, clock: Callable[[], float]) -> None:
+    while True:
+        left = deadline - clock()
+        if left <= 0:
+            return
+        # sleep to 1 ms before, then spin with sleep(0), which releases the GIL to other threads
+        time.sleep(left - 0.001 if left > 0.0015 else 0)
+
+
+def play(frames: Iterable[tuple[float, Frame]], send: Callable[[Frame], None], speed: float = 1.0,
+         clock: Callable[[], float] = time.perf_counter) -> ReplayStats:
+    """Send frames at their logged relative times divided by ``speed``.
+
+    Parameters
+    ----------
+    frames : iterable of (float, Frame)
+        ``(timestamp_s, frame)`` in send order.
+    send : callable
+        Sends one frame.
+    speed : float, optional
+        Time scale (2 = twice as fast); <= 0 sends as fast as possible.
+    clock : callable, optional
+        Monotonic clock, s.
+
+    Returns
+    -------
+    ReplayStats
+    """
+    st = ReplayStats()
+    t0_log: float | None = None
+    t0_wall = clock()
+    last_ts = 0.0
+    for ts, frame in frames:
+        if t0_log is None:
+            t0_log, t0_wall = ts, clock()
+        last_ts = ts
+        if frame.is_error_frame:
+            st.skipped_error_frames += 1
+            continue
+        if speed > 0:
+            due = t0_wall + (ts - t0_log) / speed
+            _sleep_until(due, clock)
+            late = clock() - due
+            if late > st.max_late_s:
+                st.max_late_s = late
+        send(frame)
+        st.sent += 1
+    st.wall_s = clock() - t0_wall
+    st.log_span_s = (last_ts - t0_log) if t0_log is not None else 0.0
+    return st
+
+
+def resim(log_path: str, **options: Any) -> int:
+    """Re-run each car's firmware on the logged sensor frames and compare its motor commands (not yet).
+
+    This is the hook for ``dualbeacon replay LOG.mcap --resim``; it is written
+    separately (it needs the firmware core's lockstep entry point).
+
+    Raises
+    ------
+    NotImplementedError
+        Always, for now.
+    """
+    raise NotImplementedError(
+        "dualbeacon replay --resim is not implemented yet (tools.replay.resim is the hook; "
+        "it needs the firmware's lockstep step function)")
+
+
+# --------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("log", metavar="LOG.mcap")
+    parser.add_argument("--bus", metavar="INTERFACE[:CHANNEL]",
+                        help="target bus, e.g. socketcan:vcan0, virtual:replay, udp_multicast (only in a private netns)")
+    parser.add_argument("--speed", type=float, default=1.0,
+                        help="time scale: 1 = original timing, 10 = ten times faster, 0 = as fast as possible")
+    parser.add_argument("--resim", action="store_true",
+                        help="re-run the firmware on the logged sensor frames instead (not implemented yet)")
+
+
+def main(args: argparse.Namespace) -> int:
+    if args.resim:
+        try:
+            return resim(args.log)
+        except NotImplementedError as exc:
+            print(f"dualbeacon replay: {exc}", file=sys.stderr)
+            return 2
+    if not args.bus:
+        raise ConfigError("--bus", "bus", "INTERFACE[:CHANNEL] (or --resim)")
+    frames = logged_frames(args.log)
+    first = next(frames, None)  # fail on a bad log before opening the bus
+    if first is None:
+        raise LogError(f"{args.log}: no raw CAN frames (no dualbeacon.CanFrame channel)")
+    send, close, where = open_sender(args.bus)
+
+    def all_frames() -> Iterator[tuple[float, Frame]]:
+        yield first
+        yield from frames
+
+    try:
+        st = play(all_frames(), send, args.speed)
+    finally:
+        close()
+    print(f"replayed {st.sent} frames onto {where} in {st.wall_s:.3f} s (log span {st.log_span_s:.3f} s, "
+          f"speed {args.speed:g}, worst lateness {st.max_late_s * 1e3:.2f} ms"
+          + (f", {st.skipped_error_frames} error frames skipped" if st.skipped_error_frames else "") + ")")
+    return 0
