@@ -1,0 +1,81 @@
+"""Tracking law u = u_d + K (X_d - X) (paper eq. 10), heading hold and torque saturation."""
+from __future__ import annotations
+
+import numpy as np
+import scipy.linalg
+import scipy.signal
+
+
+def lqr_gain(A: np.ndarray, B: np.ndarray, q: tuple[float, ...], r: float) -> np.ndarray:
+    """Continuous-time LQR gain.
+
+    Parameters
+    ----------
+    A, B : ndarray
+        (4, 4), (4, 1).
+    q : tuple of float
+        Diagonal of Q, weights of (x [1/m^2], x_dot [s^2/m^2], psi [1/rad^2], psi_dot [s^2/rad^2]).
+    r : float
+        Weight of u [1/(N m)^2].
+
+    Returns
+    -------
+    ndarray
+        K, shape (4,), so that u = K (X_d - X) minimises the quadratic cost.
+    """
+    Q = np.diag(q)
+    R = np.array([[r]])
+    P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+    return (np.linalg.solve(R, B.T @ P)).ravel()
+
+
+def placement_gain(A: np.ndarray, B: np.ndarray, poles: tuple[float, ...]) -> np.ndarray:
+    """Pole-placement gain K (4,) with eig(A - B K) = poles [1/s]."""
+    return scipy.signal.place_poles(A, B, np.asarray(poles, dtype=float)).gain_matrix.ravel()
+
+
+def closed_loop_eigenvalues(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Eigenvalues of A - B K [1/s]."""
+    return np.linalg.eigvals(A - B @ K.reshape(1, -1))
+
+
+def tracking_torque(K: np.ndarray, X_d: np.ndarray, X: np.ndarray, u_d: np.ndarray) -> np.ndarray:
+    """u = u_d + K (X_d - X) for N cars.
+
+    Parameters
+    ----------
+    K : ndarray
+        (4,) gain.
+    X_d, X : ndarray
+        (N, 4) desired and estimated states.
+    u_d : ndarray
+        (N,) feed-forward torque [N m].
+
+    Returns
+    -------
+    ndarray
+        (N,) total wheel torque [N m]. The sum is written out term by term so that one car and
+        N cars give bit-identical results.
+    """
+    e = X_d - X
+    return u_d + K[0] * e[:, 0] + K[1] * e[:, 1] + K[2] * e[:, 2] + K[3] * e[:, 3]
+
+
+def heading_hold(yaw_rad: np.ndarray, yaw_rate_rad_s: np.ndarray, kp_nm_rad: float, kd_nm_s_rad: float) -> np.ndarray:
+    """Differential torque tau_R - tau_L [N m] that holds the heading (yaw rate to zero)."""
+    return -(kp_nm_rad * yaw_rad + kd_nm_s_rad * yaw_rate_rad_s)
+
+
+def split_and_saturate(u: np.ndarray, diff: np.ndarray, torque_max_nm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Wheel torques from total and differential torque, each clipped to +/- torque_max_nm.
+
+    Returns
+    -------
+    (ndarray, ndarray, ndarray)
+        Left torque, right torque [N m] and a bool mask of cars whose command was clipped.
+    """
+    left = 0.5 * (u - diff)
+    right = 0.5 * (u + diff)
+    lc = np.minimum(np.maximum(left, -torque_max_nm), torque_max_nm)
+    rc = np.minimum(np.maximum(right, -torque_max_nm), torque_max_nm)
+    return lc, rc, (lc != left) | (rc != right)

@@ -1,0 +1,18 @@
+# Paper section 3.3 / 4.3, figure 2: first-order formation on the directed cycle
+# A hears C, B hears A, C hears B; only A hears the reference.
+name: first_order_directed
+duration: 40.0
+seed: 1
+rates: {control_hz: 200, plant_hz: 1000, beacon_hz: 50}
+observer: first_order
+gains: {k: 1.0, k_bx: 1.0, k_bv: 1.0}
+topology:
+  directed: true
+  edges: [[C, A], [A, B], [B, C]]
+  reference_to: [A]
+robots:
+  - {id: A, offset: 0.0, x0: 0.0}
+  - {id: B, offset: 4.0, x0: 0.5}
+  - {id: C, offset: 2.0, x0: 1.0}
+reference:
+  velocity: [[0.0, 0.5], [20.0, -0.5]]

@@ -1,0 +1,17 @@
+# Paper section 3.4 / 4.4: second-order formation on the directed cycle of figure 2; only A hears the reference.
+name: second_order_directed
+duration: 40.0
+seed: 1
+rates: {control_hz: 200, plant_hz: 1000, beacon_hz: 50}
+observer: second_order
+gains: {k: 1.0, k_b: 1.0, gamma: 1.0}
+topology:
+  directed: true
+  edges: [[C, A], [A, B], [B, C]]
+  reference_to: [A]
+robots:
+  - {id: A, offset: 0.0, x0: 0.0}
+  - {id: B, offset: 4.0, x0: 0.5}
+  - {id: C, offset: 2.0, x0: 1.0}
+reference:
+  velocity: [[0.0, 0.5], [20.0, -0.5]]

@@ -1,0 +1,110 @@
+"""The simulated fleet: physics state, seeded sensor noise, encoders quantised to counts.
+
+One :class:`Plant` is used by both the in-process simulator and the plant process,
+so the two produce the same trajectories for the same scenario and seed.
+Per control period: :meth:`Plant.sample` reads the sensors at the current time,
+then :meth:`Plant.advance` integrates one control period with the command held.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim_plant.params import CarParams
+from sim_plant.physics import NSTATE, pack_params, rk4_advance, specific_force
+
+
+@dataclass(frozen=True)
+class RawSensors:
+    """Sensor readings of N cars before the CAN quantisation.
+
+    Attributes
+    ----------
+    gyro_pitch_rad_s, gyro_yaw_rad_s : ndarray
+        (N,) gyro rates with bias and noise.
+    accel_x_m_s2, accel_z_m_s2 : ndarray
+        (N,) body-frame specific force with noise.
+    enc_counts : ndarray
+        (N, 2) int64 encoder counts (left, right), not yet wrapped to the wire width.
+    """
+
+    gyro_pitch_rad_s: np.ndarray
+    gyro_yaw_rad_s: np.ndarray
+    accel_x_m_s2: np.ndarray
+    accel_z_m_s2: np.ndarray
+    enc_counts: np.ndarray
+
+
+class Plant:
+    """N cars on one straight track.
+
+    Parameters
+    ----------
+    car : CarParams
+    x0_m : ndarray
+        Start positions (N,) [m]; cars start upright and at rest.
+    seed : int
+        Seeds every noise source (and the per-car gyro biases).
+    noise : bool
+        False gives ideal sensors (still quantised).
+    plant_hz, control_hz : float
+        RK4 rate and the rate at which :meth:`advance` is called.
+    """
+
+    def __init__(self, car: CarParams, x0_m: np.ndarray, seed: int, noise: bool, plant_hz: float,
+                 control_hz: float) -> None:
+        self.car = car
+        self.n = len(x0_m)
+        self.pp = pack_params(car)
+        self.x0_m = np.asarray(x0_m, dtype=float).copy()
+        self.state = np.zeros((self.n, NSTATE))
+        self.state[:, 0] = self.x0_m
+        self.fallen = np.zeros(self.n, dtype=np.bool_)
+        self.nsub = int(round(plant_hz / control_hz))
+        self.dt_plant = 1.0 / plant_hz
+        self.noise = noise
+        self.rng = np.random.Generator(np.random.PCG64(seed))
+        bias = car.gyro_bias_rad_s
+        self.gyro_bias = self.rng.uniform(-bias, bias, size=(self.n, 2)) if noise else np.zeros((self.n, 2))
+        self._f = np.empty((self.n, 2))
+        self.steps = 0
+
+    @property
+    def t_s(self) -> float:
+        """Simulated time [s]."""
+        return self.steps * self.nsub * self.dt_plant
+
+    def sample(self) -> RawSensors:
+        """Read every car's IMU and encoders now (one draw of noise per call)."""
+        c = self.car
+        s = self.state
+        specific_force(s, self.fallen, self.pp, self._f)
+        if self.noise:
+            w = self.rng.standard_normal((self.n, 4))
+            ng = w[:, 0:2] * c.gyro_noise_rad_s
+            na = w[:, 2:4] * c.accel_noise_m_s2
+        else:
+            ng = na = np.zeros((self.n, 2))
+        half_w = 0.5 * c.track_width_m
+        # encoders measure the wheel's rotation relative to the body
+        phi_l = (s[:, 0] - self.x0_m - half_w * s[:, 4]) / c.wheel_radius_m - s[:, 2]
+        phi_r = (s[:, 0] - self.x0_m + half_w * s[:, 4]) / c.wheel_radius_m - s[:, 2]
+        k = c.counts_per_rev / (2.0 * math.pi)
+        enc = np.stack([np.floor(phi_l * k), np.floor(phi_r * k)], axis=1).astype(np.int64)
+        return RawSensors(s[:, 3] + self.gyro_bias[:, 0] + ng[:, 0], s[:, 5] + self.gyro_bias[:, 1] + ng[:, 1],
+                          self._f[:, 0] + na[:, 0], self._f[:, 1] + na[:, 1], enc)
+
+    def advance(self, torque_left_nm: np.ndarray, torque_right_nm: np.ndarray) -> None:
+        """Integrate one control period with the wheel torque commands held (zero-order hold)."""
+        rk4_advance(self.state, self.fallen, np.ascontiguousarray(torque_left_nm, dtype=np.float64),
+                    np.ascontiguousarray(torque_right_nm, dtype=np.float64), self.pp, self.dt_plant, self.nsub)
+        self.steps += 1
+
+    def truth(self) -> dict[str, np.ndarray]:
+        """Ground truth of every car (copies), SI units."""
+        s = self.state
+        return {"x_m": s[:, 0].copy(), "v_m_s": s[:, 1].copy(), "pitch_rad": s[:, 2].copy(),
+                "pitch_rate_rad_s": s[:, 3].copy(), "yaw_rad": s[:, 4].copy(), "yaw_rate_rad_s": s[:, 5].copy(),
+                "torque_left_nm": s[:, 6].copy(), "torque_right_nm": s[:, 7].copy(), "fallen": self.fallen.copy()}

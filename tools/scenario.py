@@ -1,0 +1,391 @@
+"""Scenario files: the documented YAML schema and its validating loader.
+
+A scenario names the fleet, its communication graph, the remote-control
+reference and the rates. Every field is checked on load; a wrong one raises
+:class:`tools.errors.ConfigError` naming the file, the field and what was
+expected. The full schema is in ``docs/scenarios.md``.
+"""
+from __future__ import annotations
+
+import math
+import pathlib
+import re
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+import yaml
+
+from tools.errors import ConfigError
+
+OBSERVERS = ("position_sync", "speed_sync", "first_order", "second_order")
+ID_RE = re.compile(r"^[A-Za-z0-9_]{1,16}$")
+MAX_ROBOTS = 1000
+
+
+@dataclass(frozen=True)
+class Rates:
+    """Loop rates [Hz]. ``plant_hz`` is a multiple of ``control_hz``, which is a multiple of ``beacon_hz``."""
+
+    control_hz: float = 200.0
+    plant_hz: float = 1000.0
+    beacon_hz: float = 50.0
+    telemetry_hz: float = 50.0
+
+
+@dataclass(frozen=True)
+class Gains:
+    """Observer and CSI gains (dimensionless or 1/s, see ``docs/paper.md``)."""
+
+    k: float = 1.0            # consensus gain, eq. 13/14 [1/s]
+    k_bx: float = 1.0         # reference position gain (first order) [1/s]
+    k_bv: float = 1.0         # reference speed gain (first order) [-]
+    k_b: float = 1.0          # reference gain (second order) [1/s^2]
+    gamma: float = 1.0        # speed weight (second order) [s]
+    k_B: float = 1.0          # position sync gain, eq. 11 [1/s]
+    k_BX: float = 1.0         # speed sync position gain, eq. 12 [1/s]
+    k_BV: float = 1.0         # speed sync speed gain, eq. 12 [-]
+    csi_poles: tuple[float, float] = (-5.0, -5.0)  # roots of s^2 + C1 s + C0 [1/s]
+
+
+@dataclass(frozen=True)
+class Controller:
+    """Tracking law u = u_d + K (X_d - X) and heading hold."""
+
+    method: str = "lqr"                                  # lqr | place
+    q: tuple[float, float, float, float] = (10.0, 1.0, 10.0, 1.0)
+    r: float = 10.0
+    poles: tuple[float, float, float, float] = (-2.0, -3.0, -12.0, -14.0)
+    feedforward: bool = False                            # the paper sets u_d = 0
+    heading_kp_nm_rad: float = 0.05
+    heading_kd_nm_s_rad: float = 0.02
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Desired-signal shaping and safety limits."""
+
+    v_max_m_s: float = 0.8
+    a_max_m_s2: float = 0.6
+    shaper_wn_rad_s: float = 2.0
+    fault_pitch_rad: float = 0.6
+    sensor_timeout_periods: int = 3
+
+
+@dataclass(frozen=True)
+class Robot:
+    """One car: id, formation offset Delta_i [m] and start position [m]."""
+
+    id: str
+    offset_m: float
+    x0_m: float
+    node_id: int
+
+
+@dataclass(frozen=True)
+class Topology:
+    """Communication graph. Directed ``[from, to]`` means ``to`` hears ``from``."""
+
+    directed: bool
+    edges: tuple[tuple[str, str], ...]
+    reference_to: tuple[str, ...]
+
+    def hears(self, robot_ids: list[str]) -> dict[str, list[str]]:
+        """Whom each car hears, in robot order."""
+        heard: dict[str, set[str]] = {r: set() for r in robot_ids}
+        for a, b in self.edges:
+            heard[b].add(a)
+            if not self.directed:
+                heard[a].add(b)
+        order = {r: i for i, r in enumerate(robot_ids)}
+        return {r: sorted(h, key=order.__getitem__) for r, h in heard.items()}
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Remote-control reference: piecewise-constant speed [(t_start_s, v_m_s), ...], x_r(0) = x0_m."""
+
+    velocity: tuple[tuple[float, float], ...]
+    x0_m: float = 0.0
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated scenario. Build with :func:`load_scenario` or :func:`parse_scenario`."""
+
+    name: str
+    duration_s: float
+    seed: int
+    rates: Rates
+    observer: str
+    gains: Gains
+    controller: Controller
+    limits: Limits
+    topology: Topology
+    robots: tuple[Robot, ...]
+    reference: Reference
+    noise: bool = True
+    car: dict[str, Any] = field(default_factory=dict)
+    fleet: str = "fleet0"
+    can: dict[str, Any] = field(default_factory=dict)
+    zenoh: dict[str, Any] = field(default_factory=dict)
+    source: str = "<memory>"
+
+    @property
+    def robot_ids(self) -> list[str]:
+        return [r.id for r in self.robots]
+
+    def with_overrides(self, duration_s: float | None = None, seed: int | None = None) -> "Scenario":
+        """A copy with the command line's ``--duration`` / ``--seed`` applied."""
+        return replace(self, duration_s=self.duration_s if duration_s is None else float(duration_s),
+                       seed=self.seed if seed is None else int(seed))
+
+
+# ---------------------------------------------------------------- validation helpers
+class _V:
+    """Small validator that knows the file it is reading, for error messages."""
+
+    def __init__(self, path: str) -> None:
+        self.path = path
+
+    def err(self, fieldname: str, expected: str, got: object = None) -> ConfigError:
+        return ConfigError(self.path, fieldname, expected, got)
+
+    def mapping(self, obj: object, name: str, allowed: tuple[str, ...]) -> dict[str, Any]:
+        if obj is None:
+            return {}
+        if not isinstance(obj, dict):
+            raise self.err(name, "a mapping", obj)
+        for k in obj:
+            if k not in allowed:
+                raise self.err(f"{name}.{k}" if name else str(k), f"one of the known fields {sorted(allowed)}", k)
+        return obj
+
+    def number(self, obj: dict[str, Any], key: str, name: str, default: float | None = None, *,
+               lo: float | None = None, hi: float | None = None, lo_open: bool = False) -> float:
+        if key not in obj or obj[key] is None:
+            if default is None:
+                raise self.err(name, "a number (required)")
+            return float(default)
+        v = obj[key]
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(float(v)):
+            raise self.err(name, "a finite number", v)
+        v = float(v)
+        if lo is not None and (v <= lo if lo_open else v < lo):
+            raise self.err(name, f"a number {'>' if lo_open else '>='} {lo:g}", v)
+        if hi is not None and v > hi:
+            raise self.err(name, f"a number <= {hi:g}", v)
+        return v
+
+    def integer(self, obj: dict[str, Any], key: str, name: str, default: int, lo: int = 0) -> int:
+        v = obj.get(key, default)
+        if isinstance(v, bool) or not isinstance(v, int) or v < lo:
+            raise self.err(name, f"an integer >= {lo}", v)
+        return v
+
+    def boolean(self, obj: dict[str, Any], key: str, name: str, default: bool) -> bool:
+        v = obj.get(key, default)
+        if not isinstance(v, bool):
+            raise self.err(name, "true or false", v)
+        return v
+
+    def numbers(self, obj: dict[str, Any], key: str, name: str, n: int, default: tuple[float, ...]) -> tuple[float, ...]:
+        if key not in obj:
+            return default
+        v = obj[key]
+        if not isinstance(v, (list, tuple)) or len(v) != n or not all(
+                isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
+            raise self.err(name, f"a list of {n} finite numbers", v)
+        return tuple(float(x) for x in v)
+
+    def robot_id(self, v: object, name: str, known: set[str] | None = None) -> str:
+        if not isinstance(v, str) or not ID_RE.match(v):
+            raise self.err(name, "a robot id: 1-16 letters, digits or _", v)
+        if known is not None and v not in known:
+            raise self.err(name, f"the id of a robot in 'robots' ({', '.join(sorted(known)[:8])}...)", v)
+        return v
+
+
+TOP_KEYS = ("name", "duration", "seed", "rates", "observer", "gains", "controller", "limits", "topology",
+            "robots", "reference", "noise", "car", "fleet", "can", "zenoh", "description")
+
+
+def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
+    """Validate a parsed YAML document into a :class:`Scenario`.
+
+    Parameters
+    ----------
+    doc : object
+        The document, as ``yaml.safe_load`` returns it.
+    path : str
+        The file it came from, for error messages.
+
+    Raises
+    ------
+    ConfigError
+        On the first wrong field, naming the file, the field and what was expected.
+    """
+    v = _V(path)
+    if not isinstance(doc, dict):
+        raise v.err("(top level)", "a mapping of scenario fields", type(doc).__name__)
+    d = v.mapping(doc, "", TOP_KEYS)
+    name = d.get("name")
+    if not isinstance(name, str) or not name.strip():
+        raise v.err("name", "a non-empty string", name)
+    duration = v.number(d, "duration", "duration", lo=0.0, lo_open=True, hi=1e6)
+    seed = v.integer(d, "seed", "seed", 0)
+
+    r = v.mapping(d.get("rates"), "rates", ("control_hz", "plant_hz", "beacon_hz", "telemetry_hz"))
+    rates = Rates(
+        control_hz=v.number(r, "control_hz", "rates.control_hz", 200.0, lo=1.0, hi=10000.0),
+        plant_hz=v.number(r, "plant_hz", "rates.plant_hz", 1000.0, lo=1.0, hi=100000.0),
+        beacon_hz=v.number(r, "beacon_hz", "rates.beacon_hz", 50.0, lo=0.1, hi=10000.0),
+        telemetry_hz=v.number(r, "telemetry_hz", "rates.telemetry_hz", 50.0, lo=0.1, hi=10000.0),
+    )
+    for fast, slow in (("plant_hz", "control_hz"), ("control_hz", "beacon_hz"), ("control_hz", "telemetry_hz")):
+        ratio = getattr(rates, fast) / getattr(rates, slow)
+        if abs(ratio - round(ratio)) > 1e-9 or round(ratio) < 1:
+            raise v.err(f"rates.{fast}", f"a whole multiple of rates.{slow} ({getattr(rates, slow):g} Hz)",
+                        getattr(rates, fast))
+
+    observer = d.get("observer", "first_order")
+    if observer not in OBSERVERS:
+        raise v.err("observer", f"one of {', '.join(OBSERVERS)}", observer)
+
+    g = v.mapping(d.get("gains"), "gains", tuple(Gains.__dataclass_fields__))
+    gd = Gains()
+    gains = Gains(**{k: v.number(g, k, f"gains.{k}", getattr(gd, k), lo=0.0)
+                     for k in Gains.__dataclass_fields__ if k != "csi_poles"},
+                  csi_poles=v.numbers(g, "csi_poles", "gains.csi_poles", 2, gd.csi_poles))
+    if any(p >= 0 for p in gains.csi_poles):
+        raise v.err("gains.csi_poles", "two negative real numbers (a stable CSI filter)", list(gains.csi_poles))
+
+    c = v.mapping(d.get("controller"), "controller",
+                  ("method", "q", "r", "poles", "feedforward", "heading_kp_nm_rad", "heading_kd_nm_s_rad"))
+    cd = Controller()
+    method = c.get("method", cd.method)
+    if method not in ("lqr", "place"):
+        raise v.err("controller.method", "lqr or place", method)
+    controller = Controller(
+        method=method,
+        q=v.numbers(c, "q", "controller.q", 4, cd.q),
+        r=v.number(c, "r", "controller.r", cd.r, lo=0.0, lo_open=True),
+        poles=v.numbers(c, "poles", "controller.poles", 4, cd.poles),
+        feedforward=v.boolean(c, "feedforward", "controller.feedforward", cd.feedforward),
+        heading_kp_nm_rad=v.number(c, "heading_kp_nm_rad", "controller.heading_kp_nm_rad", cd.heading_kp_nm_rad, lo=0),
+        heading_kd_nm_s_rad=v.number(c, "heading_kd_nm_s_rad", "controller.heading_kd_nm_s_rad",
+                                     cd.heading_kd_nm_s_rad, lo=0),
+    )
+    if any(q < 0 for q in controller.q):
+        raise v.err("controller.q", "four non-negative weights", list(controller.q))
+    if method == "place" and (any(p >= 0 for p in controller.poles) or len(set(controller.poles)) < 4):
+        raise v.err("controller.poles", "four distinct negative real poles", list(controller.poles))
+
+    lm = v.mapping(d.get("limits"), "limits", tuple(Limits.__dataclass_fields__))
+    ld = Limits()
+    limits = Limits(
+        v_max_m_s=v.number(lm, "v_max_m_s", "limits.v_max_m_s", ld.v_max_m_s, lo=0.0, lo_open=True),
+        a_max_m_s2=v.number(lm, "a_max_m_s2", "limits.a_max_m_s2", ld.a_max_m_s2, lo=0.0, lo_open=True),
+        shaper_wn_rad_s=v.number(lm, "shaper_wn_rad_s", "limits.shaper_wn_rad_s", ld.shaper_wn_rad_s, lo=0.0,
+                                 lo_open=True),
+        fault_pitch_rad=v.number(lm, "fault_pitch_rad", "limits.fault_pitch_rad", ld.fault_pitch_rad, lo=0.0,
+                                 lo_open=True, hi=1.5),
+        sensor_timeout_periods=v.integer(lm, "sensor_timeout_periods", "limits.sensor_timeout_periods",
+                                         ld.sensor_timeout_periods, lo=1),
+    )
+
+    robots_doc = d.get("robots")
+    if not isinstance(robots_doc, list) or not (1 <= len(robots_doc) <= MAX_ROBOTS):
+        raise v.err("robots", f"a list of 1 to {MAX_ROBOTS} robots", type(robots_doc).__name__
+                    if not isinstance(robots_doc, list) else f"{len(robots_doc)} robots")
+    robots: list[Robot] = []
+    seen: set[str] = set()
+    for i, rd in enumerate(robots_doc):
+        nm = f"robots[{i}]"
+        rd = v.mapping(rd, nm, ("id", "offset", "x0", "node_id"))
+        rid = v.robot_id(rd.get("id"), f"{nm}.id")
+        if rid in seen:
+            raise v.err(f"{nm}.id", "a unique robot id", rid)
+        seen.add(rid)
+        node_id = v.integer(rd, "node_id", f"{nm}.node_id", i + 1 if len(robots_doc) <= 63 else 0, lo=0)
+        if len(robots_doc) <= 63 and not 1 <= node_id <= 63:
+            raise v.err(f"{nm}.node_id", "a CAN node id from 1 to 63", node_id)
+        robots.append(Robot(rid, v.number(rd, "offset", f"{nm}.offset", 0.0),
+                            v.number(rd, "x0", f"{nm}.x0", 0.0), node_id))
+    if len(robots) <= 63 and len({r.node_id for r in robots}) != len(robots):
+        raise v.err("robots", "distinct node_id values (they share one CAN bus)")
+
+    t = v.mapping(d.get("topology"), "topology", ("directed", "edges", "reference_to"))
+    directed = v.boolean(t, "directed", "topology.directed", False)
+    edges_doc = t.get("edges", [])
+    if not isinstance(edges_doc, list):
+        raise v.err("topology.edges", "a list of [from, to] pairs", edges_doc)
+    edges: list[tuple[str, str]] = []
+    for i, e in enumerate(edges_doc):
+        if not isinstance(e, (list, tuple)) or len(e) != 2:
+            raise v.err(f"topology.edges[{i}]", "a pair [from, to] of robot ids", e)
+        a = v.robot_id(e[0], f"topology.edges[{i}][0]", seen)
+        b = v.robot_id(e[1], f"topology.edges[{i}][1]", seen)
+        if a == b:
+            raise v.err(f"topology.edges[{i}]", "two different robots (no self-loops)", list(e))
+        edges.append((a, b))
+    ref_doc = t.get("reference_to", [robots[0].id])
+    if not isinstance(ref_doc, list):
+        raise v.err("topology.reference_to", "a list of robot ids", ref_doc)
+    reference_to = tuple(v.robot_id(x, f"topology.reference_to[{i}]", seen) for i, x in enumerate(ref_doc))
+    topology = Topology(directed, tuple(edges), reference_to)
+    if observer in ("position_sync", "speed_sync"):
+        if len(robots) < 2:
+            raise v.err("robots", f"at least 2 robots for observer {observer} (a leader and followers)")
+
+    ref = v.mapping(d.get("reference"), "reference", ("velocity", "x0"))
+    vel = ref.get("velocity", [[0.0, 0.0]])
+    if not isinstance(vel, list) or not vel:
+        raise v.err("reference.velocity", "a non-empty list of [t_start_s, v_m_s] pairs", vel)
+    profile: list[tuple[float, float]] = []
+    for i, p in enumerate(vel):
+        ok = isinstance(p, (list, tuple)) and len(p) == 2 and all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in p)
+        if not ok:
+            raise v.err(f"reference.velocity[{i}]", "a pair [t_start_s, v_m_s] of finite numbers", p)
+        if profile and p[0] <= profile[-1][0]:
+            raise v.err(f"reference.velocity[{i}][0]", f"a start time after {profile[-1][0]:g} s", p[0])
+        if abs(p[1]) > limits.v_max_m_s:
+            raise v.err(f"reference.velocity[{i}][1]", f"a speed within limits.v_max_m_s = {limits.v_max_m_s:g} m/s", p[1])
+        profile.append((float(p[0]), float(p[1])))
+    reference = Reference(tuple(profile), v.number(ref, "x0", "reference.x0", 0.0))
+
+    noise = v.boolean(d, "noise", "noise", True)
+    car = d.get("car", {})
+    if not isinstance(car, dict):
+        raise v.err("car", "a mapping of car parameter overrides (see sim_plant/car_default.yaml)", car)
+    fleet = d.get("fleet", "fleet0")
+    if not isinstance(fleet, str) or not ID_RE.match(fleet):
+        raise v.err("fleet", "a fleet name: 1-16 letters, digits or _", fleet)
+    can = v.mapping(d.get("can"), "can", ("interface", "channel", "bitrate", "options"))
+    zenoh = v.mapping(d.get("zenoh"), "zenoh", ("mode", "listen", "connect", "multicast_scouting"))
+    return Scenario(name=name, duration_s=duration, seed=seed, rates=rates, observer=observer, gains=gains,
+                    controller=controller, limits=limits, topology=topology, robots=tuple(robots),
+                    reference=reference, noise=noise, car=dict(car), fleet=fleet, can=dict(can),
+                    zenoh=dict(zenoh), source=path)
+
+
+def load_scenario(path: str | pathlib.Path) -> Scenario:
+    """Read and validate a scenario file.
+
+    Raises
+    ------
+    ConfigError
+        When the file is missing, is not YAML, or any field is wrong.
+    """
+    p = pathlib.Path(path)
+    try:
+        text = p.read_text()
+    except OSError as exc:
+        raise ConfigError(str(p), "(file)", "a readable scenario file", exc.strerror) from None
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}, column {mark.column + 1}" if mark else "(file)"
+        raise ConfigError(str(p), where, "valid YAML", getattr(exc, "problem", str(exc))) from None
+    return parse_scenario(doc, str(p))

@@ -1,0 +1,137 @@
+"""The in-process runner: the plant and every car's control core on one simulated clock.
+
+Per control step k, at t_k = k / control_hz:
+
+1. the plant's sensors are sampled and passed through the DBC's scaled integers;
+2. each car's core steps on them, on its neighbours' last beacons (published at step
+   k-1 or earlier) and on the reference;
+3. the motor commands pass through the DBC too, and the plant integrates to t_{k+1};
+4. every ``control_hz / beacon_hz`` steps each car publishes a beacon (its observer state).
+
+This is the same order the lockstep SITL follows, so the two agree.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from comms.remote import ReferenceScript
+from firmware_py import core
+from firmware_py.observers import Neighbours, RefInput
+from hal import quantise
+from sim_plant.params import load_car_params
+from sim_plant.plant import Plant
+from tools.scenario import Scenario
+
+
+@dataclass
+class History:
+    """Per-step records at control rate: ``t_s`` (T,), every other field (T, N)."""
+
+    t_s: list[float] = field(default_factory=list)
+    cols: dict[str, list[np.ndarray]] = field(default_factory=dict)
+
+    def add(self, t_s: float, **arrays: np.ndarray) -> None:
+        self.t_s.append(t_s)
+        for k, v in arrays.items():
+            self.cols.setdefault(k, []).append(np.asarray(v).copy())
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        out = {k: np.array(v) for k, v in self.cols.items()}
+        out["t_s"] = np.array(self.t_s)
+        return out
+
+
+def neighbour_index(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
+    """Padded neighbour lists: index (N, M) into the robot list and a mask (N, M) of real entries."""
+    ids = scenario.robot_ids
+    pos = {r: i for i, r in enumerate(ids)}
+    hears = scenario.topology.hears(ids)
+    m = max((len(h) for h in hears.values()), default=0)
+    idx = np.zeros((len(ids), m), dtype=np.int64)
+    mask = np.zeros((len(ids), m))
+    for i, r in enumerate(ids):
+        for j, nbr in enumerate(hears[r]):
+            idx[i, j], mask[i, j] = pos[nbr], 1.0
+    return idx, mask
+
+
+StepHook = Callable[[int, float, Plant, core.CoreOutputs], None]
+
+
+def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, record: bool = True,
+                   progress: Callable[[float], None] | None = None) -> dict[str, np.ndarray]:
+    """Run a scenario in-process.
+
+    Parameters
+    ----------
+    scenario : Scenario
+    on_step : callable, optional
+        ``on_step(k, t_s, plant, outputs)`` after each control step (logging).
+    record : bool
+        Keep a per-step history (turn off for very large fleets).
+    progress : callable, optional
+        Called with the fraction done, about 100 times per run.
+
+    Returns
+    -------
+    dict of ndarray
+        The history (empty apart from ``t_s`` when ``record`` is False), plus ``fallen`` and
+        ``saturated_fraction`` per car.
+    """
+    sc = scenario
+    car = load_car_params(sc.car, sc.source)
+    n = len(sc.robots)
+    x0 = np.array([r.x0_m for r in sc.robots])
+    dt = 1.0 / sc.rates.control_hz
+    steps = int(round(sc.duration_s * sc.rates.control_hz))
+    beacon_div = int(round(sc.rates.control_hz / sc.rates.beacon_hz))
+    cfg = core.make_config(sc, car)
+    state = core.init_state(x0)
+    plant = Plant(car, x0, sc.seed, sc.noise, sc.rates.plant_hz, sc.rates.control_hz)
+    idx, mask = neighbour_index(sc)
+    offsets = cfg.offsets_m
+    nb_offsets = offsets[idx]
+    hears_ref = np.array([r.id in sc.topology.reference_to for r in sc.robots], dtype=float)
+    ref_x, ref_v = ReferenceScript(sc.reference.velocity, sc.reference.x0_m)(np.arange(steps) * dt)
+    pub_x = state.obs_x_m.copy()
+    pub_v = state.obs_v_m_s.copy()
+    false = np.zeros(n, dtype=bool)
+    arm = np.ones(n, dtype=bool)
+    valid = np.ones(n, dtype=bool)
+    sat_count = np.zeros(n)
+    hist = History()
+    every = max(1, steps // 100)
+    for k in range(steps):
+        t = k * dt
+        raw = plant.sample()
+        gp, gy, ax, az = quantise.quantise_imu(raw.gyro_pitch_rad_s, raw.gyro_yaw_rad_s, raw.accel_x_m_s2,
+                                               raw.accel_z_m_s2)
+        enc = quantise.wrap_encoder_counts(raw.enc_counts)
+        inp = core.CoreInputs(gp, gy, ax, az, enc, valid,
+                              Neighbours(pub_x[idx], pub_v[idx], nb_offsets, mask),
+                              RefInput(np.full(n, ref_x[k]), np.full(n, ref_v[k]), hears_ref),
+                              false, false, arm if k == 0 else false, false)
+        state, out = core.step(cfg, state, inp, dt)
+        tl, tr = quantise.quantise_motor_command(out.torque_left_nm, out.torque_right_nm)
+        sat_count += out.saturated
+        if record:
+            truth = plant.truth()
+            hist.add(t, x_m=truth["x_m"], v_m_s=truth["v_m_s"], pitch_rad=truth["pitch_rad"],
+                     yaw_rad=truth["yaw_rad"], obs_x_m=out.obs_x_m, obs_v_m_s=out.obs_v_m_s,
+                     desired_x_m=out.desired[:, 0], desired_v_m_s=out.desired[:, 1],
+                     desired_pitch_rad=out.desired[:, 2], torque_left_nm=tl, torque_right_nm=tr,
+                     est_pitch_rad=out.est_pitch_rad, mode=out.mode)
+        if on_step is not None:
+            on_step(k, t, plant, out)
+        plant.advance(np.where(out.enable, tl, 0.0), np.where(out.enable, tr, 0.0))
+        if (k + 1) % beacon_div == 0:
+            pub_x, pub_v = out.obs_x_m.copy(), out.obs_v_m_s.copy()
+        if progress is not None and (k % every == 0 or k == steps - 1):
+            progress((k + 1) / steps)
+    res = hist.arrays() if record else {"t_s": np.array([])}
+    res["fallen"] = plant.fallen.copy()
+    res["saturated_fraction"] = sat_count / max(steps, 1)
+    return res
