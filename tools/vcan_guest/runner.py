@@ -271,32 +271,42 @@ class Runner:
         return ok_dec and ok_cmp, f"{detail_dec}; {detail_cmp}", extra
 
     def decode_capture(self, capture: pathlib.Path, dbc: pathlib.Path) -> tuple[bool, str, dict]:
-        """``cantools decode`` the candump capture; count what did not decode."""
+        """``cantools decode -m 0x1f`` the candump capture; count what did not decode.
+
+        The DBC lists each message at node 0 (``arbitration_id = node_id << 5 |
+        command``), so ids are matched on their command bits, as the DBC's own
+        comment says; the node id must be 1..63 and the id 11-bit.
+        """
         import cantools  # the project's venv
 
-        db = cantools.database.load_file(str(dbc))
+        mask, shift = _id_layout()
+        db = cantools.database.load_file(str(dbc), frame_id_mask=mask)
         names = {m.name for m in db.messages}
-        ids = {m.frame_id for m in db.messages}
+        commands = {m.frame_id & mask for m in db.messages}
         with open(capture) as cap:
-            rc, text = self.run([self.python, "-m", "cantools", "decode", "-s", str(dbc)], "decoded.log",
-                                max(10.0, self.deadline - time.monotonic()), stdin=cap)
+            rc, text = self.run([self.python, "-m", "cantools", "decode", "-s", "-m", hex(mask), str(dbc)],
+                                "decoded.log", max(10.0, self.deadline - time.monotonic()), stdin=cap)
         lines = [ln for ln in text.splitlines()[1:] if ln.strip()]
         frame_re = re.compile(r"^\(\d+\.\d+\)\s+\S+\s+([0-9A-Fa-f]+)#")
         decoded_re = re.compile(r" :: (\w+)\(")
-        bad, seen_ids, examples = 0, set(), []
+        bad, seen_ids, foreign, examples = 0, set(), set(), []
         for ln in lines:
             m = frame_re.match(ln)
             d = decoded_re.search(ln)
-            if m:
-                seen_ids.add(int(m.group(1), 16))
-            if not (m and d and d.group(1) in names and int(m.group(1), 16) in ids):
+            arb = int(m.group(1), 16) if m else None
+            in_protocol = (arb is not None and len(m.group(1)) <= 3 and arb <= 0x7FF
+                           and (arb & mask) in commands and 1 <= arb >> shift <= 63)
+            if arb is not None:
+                seen_ids.add(arb)
+                if not in_protocol:
+                    foreign.add(arb)
+            if not (in_protocol and d and d.group(1) in names):
                 bad += 1
                 if len(examples) < 3:
                     examples.append(ln[:120])
-        foreign = sorted(i for i in seen_ids if i not in ids)
-        nodes = sorted({i >> 5 for i in seen_ids})
+        nodes = sorted({i >> shift for i in seen_ids})
         info = {"frames": len(lines), "undecodable": bad, "frame_ids": len(seen_ids),
-                "foreign_ids": [hex(i) for i in foreign], "node_ids": nodes}
+                "foreign_ids": [hex(i) for i in sorted(foreign)], "node_ids": nodes}
         if rc != 0:
             return False, f"cantools decode exit {rc}: {_tail(text, 1)}", info
         if not lines:
@@ -307,7 +317,17 @@ class Runner:
         if len(nodes) < 2:
             return False, f"all {len(lines)} frames from one node id {nodes}: cars do not share the bus", info
         return True, (f"candump {len(lines)} frames, {len(seen_ids)} ids, node ids {nodes}, "
-                      f"0 undecodable (cantools decode)"), info
+                      f"0 undecodable (cantools decode -m {hex(mask)})"), info
+
+
+def _id_layout() -> tuple[int, int]:
+    """(command mask, node shift) of the protocol's ids, from ``hal.codec`` (0x1F, 5 by the DBC's comment)."""
+    try:
+        from hal import codec
+
+        return codec.COMMAND_MASK, codec.NODE_SHIFT
+    except Exception:
+        return 0x1F, 5
 
 
 def read_x(path: pathlib.Path) -> dict[str, dict[int, float]]:
@@ -399,7 +419,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         runner.run_step("setup", runner.step_setup)
         if args.mode == "test":
-            for name in config.get("only") or STEP_NAMES:
+            only = config.get("only") or STEP_NAMES
+            for name in [n for n in STEP_NAMES if n in only]:
                 runner.run_step(name, getattr(runner, f"step_{name}"))
     finally:
         runner.write(finished=True)
