@@ -45,6 +45,7 @@ import logging
 import os
 import pathlib
 import shutil
+import socket
 import subprocess
 import time
 from dataclasses import dataclass, field
@@ -472,10 +473,22 @@ def check_socketcan_bitrate(channel: str, bitrate: int) -> None:
                        f"restart-ms 100; ip link set {channel} up'")
 
 
+def vcan0_available(name: str = "vcan0") -> bool:
+    """True when ``/sys/class/net/<name>`` exists and the interface is in this process's network namespace."""
+    if not (SYS_CLASS_NET / name).exists():
+        return False
+    try:
+        socket.if_nametoindex(name)
+    except OSError:
+        return False
+    return True
+
+
 def resolve_auto(cfg: CanConfig | None = None) -> tuple[str, str, str]:
     """Pick an interface for ``interface: auto``.
 
-    1. ``socketcan`` on ``vcan0`` when ``/sys/class/net/vcan0`` exists;
+    1. ``socketcan`` on ``vcan0`` when ``/sys/class/net/vcan0`` exists (and is in this
+       process's network namespace);
     2. else ``udp_multicast`` when this process is in a private network
        namespace, or one can be made (the caller must then enter it with
        :func:`hal.netns.enter_private_netns` before opening, and before
@@ -493,7 +506,7 @@ def resolve_auto(cfg: CanConfig | None = None) -> tuple[str, str, str]:
         ``(interface, channel, reason)``.
     """
     chan = cfg.channel if cfg is not None else None
-    if (SYS_CLASS_NET / "vcan0").exists():
+    if vcan0_available():
         return "socketcan", chan or "vcan0", "socketcan: /sys/class/net/vcan0 exists"
     if netns.in_private_netns():
         return ("udp_multicast", chan or DEFAULT_CHANNELS["udp_multicast"],
