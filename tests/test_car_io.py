@@ -1,0 +1,187 @@
+"""hal.car_io: the firmware's CarIO and the plant's PlantBusIO over real python-can buses."""
+from __future__ import annotations
+
+import itertools
+import os
+import time
+
+import pytest
+
+from hal import codec, quantise
+from hal.bus import CAN_ERR_BUSOFF, CanConfig, error_frame, open_bus
+from hal.car_io import CarIO, PlantBusIO, SensorSet
+from hal.frames import (
+    DriverState,
+    EncoderSample,
+    FaultFlags,
+    FirmwareState,
+    Frame,
+    ImuSample,
+    MotorCommand,
+    MotorStatus,
+    NodeRole,
+    SensorNodeState,
+)
+from tools.errors import BusOffError, ProtocolError
+
+_UNIQUE = itertools.count()
+
+
+@pytest.fixture(params=["virtual", pytest.param("udp_multicast", marks=pytest.mark.netns)])
+def cfg(request: pytest.FixtureRequest) -> CanConfig:
+    n = next(_UNIQUE)
+    if request.param == "udp_multicast":
+        request.getfixturevalue("private_netns")
+        return CanConfig("udp_multicast", "239.74.163.2", options={"port": 45200 + (os.getpid() + n) % 2000})
+    return CanConfig("virtual", f"cario-{os.getpid()}-{n}")
+
+
+@pytest.fixture
+def buses(cfg: CanConfig):
+    """(plant bus, bus of car 1, bus of car 2, bus of car 3): one bus per process-to-be."""
+    opened = [open_bus(cfg) for _ in range(4)]
+    yield opened
+    for b in opened:
+        b.close()
+
+
+def imu(node: int, k: int) -> ImuSample:
+    return ImuSample(node, 0.01 * k, -0.003 * k, 0.1 + 0.001 * k, 9.81)
+
+
+def test_lockstep_three_cars(buses) -> None:
+    plant_bus, *car_buses = buses
+    nodes = (1, 2, 3)
+    plant = PlantBusIO(plant_bus, nodes)
+    cars = [CarIO(b, n) for b, n in zip(car_buses, nodes)]
+    for k in range(60):  # > 16 steps: counters wrap
+        for n in nodes:
+            plant.send_sensors(n, imu(n, k), EncoderSample(n, 1000 * n + k, -k))
+        for car in cars:
+            s = car.read_sensors(2.0)
+            assert isinstance(s, SensorSet)
+            assert s.imu.node_id == s.encoders.node_id == car.node_id
+            q = quantise.quantise_imu(*(v for v in (imu(car.node_id, k).gyro_pitch_rad_s,
+                                                     imu(car.node_id, k).gyro_yaw_rad_s,
+                                                     imu(car.node_id, k).accel_x_m_s2,
+                                                     imu(car.node_id, k).accel_z_m_s2)))
+            assert (s.imu.gyro_pitch_rad_s, s.imu.gyro_yaw_rad_s, s.imu.accel_x_m_s2, s.imu.accel_z_m_s2) == \
+                tuple(float(x) for x in q)
+            assert (s.encoders.left_counts, s.encoders.right_counts) == (1000 * car.node_id + k, -k)
+            car.write_motor(MotorCommand(car.node_id, 0.01 * k, -0.01 * k, True))
+        got = plant.recv_commands(2.0)
+        assert sorted(c.node_id for c in got) == list(nodes)
+        for c in got:
+            assert c.torque_left_nm == float(quantise.quantise_motor_command(0.01 * k, 0.0)[0])
+    for car in cars:
+        assert sum(car.rejected.values()) == 0
+        # the other two cars' IMU + encoder frames, and (some still queued) their motor commands
+        assert 2 * 2 * 60 <= car.foreign_frames <= 2 * 3 * 60
+    assert sum(plant.rejected.values()) == 0
+    assert set(plant.last_command) == set(nodes)
+
+
+def test_read_sensors_timeout_keeps_partial_set(buses) -> None:
+    plant_bus, car_bus, *_ = buses
+    plant = PlantBusIO(plant_bus, [4])
+    car = CarIO(car_bus, 4)
+    t0 = time.monotonic()
+    assert car.read_sensors(0.05) is None
+    assert 0.04 <= time.monotonic() - t0 < 0.5
+    # only the IMU frame arrives: no set yet
+    plant.bus.send(codec.encode_imu(imu(4, 1), 0))
+    assert car.read_sensors(0.1) is None
+    plant.bus.send(codec.encode_encoders(EncoderSample(4, 5, 6), 0))
+    s = car.read_sensors(2.0)
+    assert s is not None and s.encoders.left_counts == 5 and s.imu.gyro_pitch_rad_s == pytest.approx(0.01)
+    assert car.read_sensors(0.0) is None  # consumed: the next set needs fresh frames
+
+
+def test_encoder_counts_unwrap_across_24_bit_wrap(buses) -> None:
+    plant_bus, car_bus, *_ = buses
+    plant = PlantBusIO(plant_bus, [5])
+    car = CarIO(car_bus, 5)
+    start = 2**23 - 3
+    seen = []
+    for k in range(8):
+        plant.send_sensors(5, imu(5, k), EncoderSample(5, start + 1000 * k, -start - 1000 * k))
+        s = car.read_sensors(2.0)
+        assert s is not None
+        seen.append((s.encoders.left_counts, s.encoders.right_counts))
+    assert seen[0] == (start, -start)  # first frame taken as is
+    assert seen == [(start + 1000 * k, -start - 1000 * k) for k in range(8)]
+
+
+def test_status_heartbeats_and_rejections(buses) -> None:
+    plant_bus, car_bus, *_ = buses
+    plant = PlantBusIO(plant_bus, [6])
+    car = CarIO(car_bus, 6)
+    plant.send_status(MotorStatus(6, DriverState.WATCHDOG_TRIPPED, FaultFlags.WATCHDOG, 0.0, 0.0, 24.0))
+    plant.send_heartbeat(6, NodeRole.MOTOR_DRIVER, DriverState.ARMED, 1234)
+    good = codec.encode_imu(imu(6, 1), 0)
+    plant.bus.send(Frame(good.arbitration_id, bytes([good.data[0] ^ 0x55]) + good.data[1:]))  # bad CRC
+    plant.bus.send(Frame(6 << 5 | 9, bytes(8)))                                             # unknown id
+    plant.send_sensors(6, imu(6, 2), EncoderSample(6, 1, 1))
+    s = car.read_sensors(2.0)
+    assert s is not None and s.imu.gyro_pitch_rad_s == pytest.approx(0.02)
+    assert car.last_status is not None and car.last_status.state is DriverState.WATCHDOG_TRIPPED
+    assert car.last_status.fault_flags == FaultFlags.WATCHDOG
+    assert car.heartbeats[NodeRole.MOTOR_DRIVER].uptime_ms == 1234
+    assert car.rejected["bad_crc"] == 1 and car.rejected["unknown_id"] == 1
+    car.send_heartbeat(FirmwareState.BALANCING)
+    assert plant.recv_commands(0.2, until_all=False) == []
+    hb = plant.firmware_heartbeats[6]
+    assert hb.state is FirmwareState.BALANCING and hb.protocol_version == codec.PROTOCOL_VERSION
+
+
+def test_recv_commands_deadline_with_a_dead_firmware(buses) -> None:
+    plant_bus, car_bus, *_ = buses
+    plant = PlantBusIO(plant_bus, [1, 2])
+    car = CarIO(car_bus, 1)
+    car.write_motor(MotorCommand(1, 0.5, 0.5, True))
+    t0 = time.monotonic()
+    got = plant.recv_commands(0.1)  # car 2 never answers
+    dt = time.monotonic() - t0
+    assert [c.node_id for c in got] == [1]
+    assert 0.09 <= dt < 0.6
+
+
+def test_write_motor_checks_node_and_counter_sequence(buses) -> None:
+    plant_bus, car_bus, *_ = buses
+    car = CarIO(car_bus, 7)
+    with pytest.raises(ProtocolError):
+        car.write_motor(MotorCommand(8, 0.0, 0.0, True))
+    with pytest.raises(ProtocolError):
+        car.write_motor(MotorCommand(7, float("nan"), 0.0, True))
+    for _ in range(20):
+        car.write_motor(MotorCommand(7, 0.0, 0.0, False))
+    frames = []
+    while len(frames) < 20:
+        f = plant_bus.recv(2.0)
+        assert f is not None
+        frames.append(f)
+    assert [codec.frame_counter(f) for f in frames] == [i % 16 for i in range(20)]
+
+
+def test_bus_off_reaches_the_firmware(buses) -> None:
+    plant_bus, car_bus, *_ = buses
+    car = CarIO(car_bus, 3)
+    plant_bus.send(error_frame(CAN_ERR_BUSOFF))
+    with pytest.raises(BusOffError):
+        car.read_sensors(2.0)
+    assert car.health().bus_off
+
+
+def test_bad_node_ids() -> None:
+    with open_bus(CanConfig("virtual", f"bad-{os.getpid()}")) as bus:
+        for bad in (0, 64):
+            with pytest.raises(ProtocolError):
+                CarIO(bus, bad)
+            with pytest.raises(ProtocolError):
+                PlantBusIO(bus, [1, bad])
+        with pytest.raises(ProtocolError):
+            PlantBusIO(bus, [1, 1])
+        plant = PlantBusIO(bus, [1])
+        with pytest.raises(ProtocolError):
+            plant.send_sensors(2, imu(2, 0), EncoderSample(2, 0, 0))
+    assert SensorNodeState.OK == 1
