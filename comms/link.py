@@ -23,6 +23,7 @@ mistake. The reference is subscribed to only when the car is in
 """
 from __future__ import annotations
 
+import queue
 import threading
 import time
 from collections import deque
@@ -77,12 +78,26 @@ class BeaconLink:
         Receiver clock [s] for receive times; ``now_s`` given to
         :meth:`snapshot` must come from the same clock (:meth:`now`).
         Default ``time.monotonic``.
+    on_beacon : callable or None, optional
+        Called as ``on_beacon(beacon, rx_s)`` on Zenoh's callback thread after
+        each accepted beacon (outside the link's lock; exceptions are
+        counted as ``internal`` and swallowed). Keep it short.
+    direct_callbacks : bool, optional
+        Run the beacon and reference handlers directly on Zenoh's network
+        thread (``zenoh.handlers.Callback(..., indirect=False)``) instead of
+        zenoh-python's default extra Python thread per subscriber. Saves a
+        thread hop (the handlers are short and never block); the price is
+        that Zenoh's thread waits for the GIL while another thread holds it.
+        Default False: no latency gain was measurable on the loaded 2-core
+        development machine, so Zenoh's safer default stays.
     """
 
     def __init__(self, session_cfg: ZenohConfig, fleet: str, robot_id: str, hears: Iterable[str],
                  hears_reference: bool, *, beacon_period_s: float = 0.02, stale_periods: float = 3,
                  reference_timeout_s: float = 1.5, queue_len: int = 64,
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 on_beacon: Callable[[Beacon, float], None] | None = None,
+                 direct_callbacks: bool = False) -> None:
         self.config = session_cfg
         self.fleet, self.robot_id = fleet, robot_id
         self.hears = tuple(hears)
@@ -90,6 +105,8 @@ class BeaconLink:
             raise ValueError(f"{robot_id} cannot hear itself")
         self.hears_reference = bool(hears_reference)
         self._clock = clock
+        self._on_beacon_cb = on_beacon
+        self.direct_callbacks = bool(direct_callbacks)
         self._lock = threading.Lock()
         self._arrived = threading.Condition(self._lock)
         self.table = NeighbourTable(self.hears, beacon_period_s, stale_periods)
@@ -104,9 +121,13 @@ class BeaconLink:
         self.telemetry_published = 0
         self.queue_drops = 0
         self.publish_errors = 0
+        # Outgoing: bounded deques (drop-oldest) + a C-level SimpleQueue of wake-up
+        # tokens (waking the publisher through it is faster than a Condition).
         self._out_beacons: deque[Beacon] = deque(maxlen=queue_len)
         self._out_telemetry: deque[Telemetry] = deque(maxlen=queue_len)
-        self._out_cv = threading.Condition()
+        self._out_lock = threading.Lock()
+        self._wake: queue.SimpleQueue[bool] = queue.SimpleQueue()
+        self._sending = False
         self._stop = False
         self._closed = False
 
@@ -124,9 +145,10 @@ class BeaconLink:
             self._tpub = self.session.declare_publisher(
                 self._telemetry_key, congestion_control=zenoh.CongestionControl.DROP)
             for key in keys:
-                self._subs.append(self.session.declare_subscriber(key, self._on_beacon))
+                self._subs.append(self.session.declare_subscriber(key, self._handler(self._on_beacon)))
             if self.hears_reference:
-                self._subs.append(self.session.declare_subscriber(msg.reference_key(fleet), self._on_reference))
+                self._subs.append(self.session.declare_subscriber(msg.reference_key(fleet),
+                                                                  self._handler(self._on_reference)))
             self._alive_sub = self.session.liveliness().declare_subscriber(
                 msg.alive_wildcard(fleet), self._on_alive, history=True)
             self._token = self.session.liveliness().declare_token(msg.alive_key(fleet, robot_id))
@@ -135,6 +157,11 @@ class BeaconLink:
             raise CommsError(f"cannot declare zenoh entities for {robot_id}: {exc}") from exc
         self._thread = threading.Thread(target=self._publisher, name=f"zenoh-pub-{robot_id}", daemon=True)
         self._thread.start()
+
+    def _handler(self, fn: Callable[[zenoh.Sample], None]) -> Any:
+        if self.direct_callbacks:
+            return zenoh.handlers.Callback(fn, indirect=False)
+        return fn
 
     # ----------------------------------------------------------------- clock
 
@@ -146,31 +173,30 @@ class BeaconLink:
 
     def publish_beacon(self, beacon: Beacon) -> None:
         """Queue a beacon for sending (non-blocking; drops the oldest when full)."""
-        with self._out_cv:
+        with self._out_lock:
             if len(self._out_beacons) == self._out_beacons.maxlen:
                 self.queue_drops += 1
             self._out_beacons.append(beacon)
-            self._out_cv.notify()
+        self._wake.put(True)
 
     def publish_telemetry(self, telemetry: Telemetry) -> None:
         """Queue telemetry for sending (non-blocking; drops the oldest when full)."""
-        with self._out_cv:
+        with self._out_lock:
             if len(self._out_telemetry) == self._out_telemetry.maxlen:
                 self.queue_drops += 1
             self._out_telemetry.append(telemetry)
-            self._out_cv.notify()
+        self._wake.put(True)
 
     def _publisher(self) -> None:
         while True:
-            with self._out_cv:
-                while not self._out_beacons and not self._out_telemetry and not self._stop:
-                    self._out_cv.wait()
-                if self._stop and not self._out_beacons and not self._out_telemetry:
-                    return
+            self._wake.get()
+            with self._out_lock:
                 beacons = list(self._out_beacons)
                 self._out_beacons.clear()
                 tele = list(self._out_telemetry)
                 self._out_telemetry.clear()
+                stop = self._stop
+                self._sending = bool(beacons or tele)
             for b in beacons:
                 try:
                     self._pub.put(msg.encode_beacon(b))
@@ -183,13 +209,16 @@ class BeaconLink:
                     self.telemetry_published += 1
                 except Exception:  # noqa: BLE001
                     self.publish_errors += 1
+            self._sending = False
+            if stop:
+                return
 
     def flush(self, timeout_s: float = 1.0) -> bool:
         """Wait until the outgoing queues are empty (tests, shutdown). Returns False on timeout."""
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            with self._out_cv:
-                if not self._out_beacons and not self._out_telemetry:
+            with self._out_lock:
+                if not (self._out_beacons or self._out_telemetry or self._sending):
                     return True
             time.sleep(0.001)
         return False
@@ -208,10 +237,17 @@ class BeaconLink:
             now = self._clock()
             self.received += 1
             b = self.validator.accept(key, payload, now)
-            if b is not None:
-                self.table.update(b, now)
-                self._history[b.robot_id].append(b)
-                self._arrived.notify_all()
+            if b is None:
+                return
+            self.table.update(b, now)
+            self._history[b.robot_id].append(b)
+            self._arrived.notify_all()
+        if self._on_beacon_cb is not None:
+            try:
+                self._on_beacon_cb(b, now)
+            except Exception:  # noqa: BLE001 - the user's callback must not kill Zenoh's thread
+                with self._lock:
+                    self.validator.counts["internal"] += 1
 
     def _on_reference(self, sample: zenoh.Sample) -> None:
         try:
@@ -341,9 +377,9 @@ class BeaconLink:
         if self._closed:
             return
         self._closed = True
-        with self._out_cv:
+        with self._out_lock:
             self._stop = True
-            self._out_cv.notify_all()
+        self._wake.put(True)
         self._thread.join(timeout=2.0)
         for ent in [self._token, self._alive_sub, *self._subs, self._pub, self._tpub]:
             try:

@@ -1,0 +1,240 @@
+"""Beacon latency and throughput over Zenoh on loopback (scouting off, explicit endpoints).
+
+Figures
+-------
+- one-way latency p50 / p99 through :class:`comms.link.BeaconLink`
+  (encode + queue + publisher thread + Zenoh + decode + validate + table),
+  against bare Zenoh ``put`` / subscriber callback of the same 65-byte
+  payload, measured in interleaved blocks of the same run;
+- the beacon rate one process can publish and decode for 100 cars
+  (100 publishers on one session, 100 validated subscriptions on another).
+
+Latency: the sender is a child process (as each car's firmware is its own
+process), the receiver is this one; both read CLOCK_MONOTONIC, which all
+processes of a host share, so no clock sync is involved. Messages are spaced
+(``GAP_S``) so the figure is latency, not queueing. Bare and BeaconLink blocks
+alternate, so machine load hits both alike.
+"""
+from __future__ import annotations
+
+import pathlib
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import zenoh
+
+from comms import messages as m
+from comms.link import BeaconLink
+from comms.messages import Beacon, SafetyMode
+from comms.neighbours import BeaconValidator
+from comms.session import loopback_mesh, open_session
+from tools.bench import Figure
+
+FLEET = "bench"
+N_BLOCKS = 4          # interleaved blocks per method
+PER_BLOCK = 500       # messages per block
+GAP_S = 0.0008        # spacing between messages [s]
+N_CARS = 100
+ROUNDS = 60           # beacons per car in the throughput run
+TIME_LIMIT_S = 30.0
+
+
+def _spin_until(t: float) -> None:
+    """Sleep, then spin with ``sleep(0)`` (which releases the GIL: a spin that
+    holds it would stall Zenoh's callback and publisher threads by up to the
+    5 ms switch interval, and the bench would measure that instead)."""
+    while True:
+        d = t - time.perf_counter()
+        if d <= 0:
+            return
+        time.sleep(d - 0.0002 if d > 0.0003 else 0)
+
+
+def _wait_connected(check: callable, poke: callable, timeout_s: float = 5.0) -> None:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end and not check():
+        poke()
+        time.sleep(0.01)
+    if not check():
+        raise RuntimeError("bench sessions did not connect on loopback")
+
+
+SENDER = r"""
+import sys, time, zenoh
+sys.path.insert(0, sys.argv[5])
+from comms import messages as m
+from comms.messages import Beacon
+from comms.link import BeaconLink
+from comms.session import ZenohConfig, open_session
+mode, ep, n, gap = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
+cfg = ZenohConfig(listen=[], connect=[ep])
+
+def matched(pub):
+    st = pub.matching_status
+    return bool(getattr(st, "matching", st))
+
+def pace(t):
+    while True:
+        d = t - time.perf_counter()
+        if d <= 0:
+            return
+        time.sleep(d - 0.0002 if d > 0.0003 else 0)
+
+if mode == "bare":
+    s = open_session(cfg)
+    pub = s.declare_publisher("dualbeacon/bench/beacon/A", congestion_control=zenoh.CongestionControl.DROP,
+                              express=True, priority=zenoh.Priority.REAL_TIME)
+    send = lambda k: pub.put(m.BEACON_STRUCT.pack(m.MAGIC, 1, 1, time.perf_counter(), k, b"A", 0., 0., 0., 0., 1))
+else:
+    link = BeaconLink(cfg, "bench", "A", [], False)
+    pub = link._pub
+    send = lambda k: link.publish_beacon(Beacon(time.perf_counter(), "A", k, 0., 0., 0., 0.))
+end = time.monotonic() + 5
+while not matched(pub) and time.monotonic() < end:
+    time.sleep(0.005)
+time.sleep(0.05)
+t = time.perf_counter()
+for k in range(n):
+    t += gap
+    pace(t)
+    send(k)
+time.sleep(0.1)
+if mode != "bare":
+    link.flush(); link.close()
+"""
+
+
+def _block(mode: str, ep: str, rx: list[float], n: int) -> list[float]:
+    """Run one sender process of ``mode`` for ``n`` messages; return the latencies received [s]."""
+    rx.clear()
+    root = str(pathlib.Path(__file__).resolve().parent.parent)
+    subprocess.run([sys.executable, "-c", SENDER, mode, ep, str(n), str(GAP_S), root], check=True, timeout=20)
+    end = time.monotonic() + 0.5
+    while len(rx) < n and time.monotonic() < end:
+        time.sleep(0.005)
+    return list(rx)
+
+
+def latency() -> tuple[np.ndarray, np.ndarray, int]:
+    """Interleaved blocks, sender in a child process (as a car's firmware is), receiver here.
+
+    Both ends read CLOCK_MONOTONIC (``time.perf_counter`` on Linux), which is
+    shared by all processes of one host, so one-way latency needs no sync.
+
+    Returns
+    -------
+    (bare_s, link_s, lost)
+    """
+    cfg_bare, cfg_link = loopback_mesh(2)
+    s_sub = open_session(cfg_bare)
+    bare_rx: list[float] = []
+    link_rx: list[float] = []
+
+    def on_bare(sample: zenoh.Sample) -> None:
+        now = time.perf_counter()
+        raw = sample.payload.to_bytes()
+        bare_rx.append(now - struct.unpack_from("<d", raw, 4)[0])
+
+    sub = s_sub.declare_subscriber("dualbeacon/bench/beacon/A", on_bare)
+    b = BeaconLink(cfg_link, FLEET, "B", ["A"], False,
+                   on_beacon=lambda bc, _rx: link_rx.append(time.perf_counter() - bc.timestamp_s))
+    bare: list[float] = []
+    link: list[float] = []
+    lost = 0
+    try:
+        t_end = time.monotonic() + TIME_LIMIT_S / 2
+        for _ in range(N_BLOCKS):
+            if time.monotonic() > t_end:
+                break
+            got = _block("bare", cfg_bare.listen[0], bare_rx, PER_BLOCK)
+            bare.extend(got)
+            lost += PER_BLOCK - len(got)
+            b.validator.forget("A")  # each link block is a new sender process starting at seq 0
+            got = _block("link", cfg_link.listen[0], link_rx, PER_BLOCK)
+            link.extend(got)
+            lost += PER_BLOCK - len(got)
+        return np.array(bare), np.array(link), lost
+    finally:
+        sub.undeclare()
+        s_sub.close()
+        b.close()
+
+
+def throughput_100_cars() -> tuple[float, float]:
+    """Publish ROUNDS beacons for each of N_CARS cars and decode+validate them all.
+
+    Returns
+    -------
+    (msgs_per_s, delivered_fraction)
+    """
+    cfgs = loopback_mesh(2)
+    s_pub, s_sub = open_session(cfgs[0]), open_session(cfgs[1])
+    ids = [f"car{i:03d}" for i in range(N_CARS)]
+    validator = BeaconValidator(ids)
+    lock = threading.Lock()
+    done = threading.Event()
+    total = N_CARS * ROUNDS
+    state = {"accepted": 0, "t_last": 0.0}
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        with lock:
+            b = validator.accept(str(sample.key_expr), sample.payload.to_bytes(), 0.0)
+            if b is not None and b.seq >= 1:
+                state["accepted"] += 1
+                state["t_last"] = time.perf_counter()
+                if state["accepted"] >= total:
+                    done.set()
+
+    subs = [s_sub.declare_subscriber(m.beacon_key(FLEET, r), on_sample) for r in ids]
+    pubs = [s_pub.declare_publisher(m.beacon_key(FLEET, r), congestion_control=zenoh.CongestionControl.BLOCK)
+            for r in ids]
+    try:
+        # warm-up / connect: seq 0 of each car
+        _wait_connected(lambda: validator.accepted >= N_CARS,
+                        lambda: [p.put(m.encode_beacon(Beacon(0.0, r, 0, 0, 0, 0, 0))) for p, r in zip(pubs, ids)
+                                 if r not in validator._last])
+        t0 = time.perf_counter()
+        for k in range(1, ROUNDS + 1):
+            for p, r in zip(pubs, ids):
+                p.put(m.encode_beacon(Beacon(time.time(), r, k, 0.1 * k, 0.5, 0.1 * k, 0.5, SafetyMode.BALANCING)))
+        done.wait(10.0)
+        with lock:
+            n, t_last = state["accepted"], state["t_last"]
+        return n / max(t_last - t0, 1e-9), n / total
+    finally:
+        for e in [*subs, *pubs]:
+            e.undeclare()
+        s_pub.close()
+        s_sub.close()
+
+
+def run() -> list[Figure]:
+    """The bench's figures (see module docstring)."""
+    bare, link, lost = latency()
+    us = 1e6
+    bp50, bp99 = np.percentile(bare, [50, 99]) * us
+    lp50, lp99 = np.percentile(link, [50, 99]) * us
+    rate, frac = throughput_100_cars()
+    return [
+        Figure("beacon one-way latency p50 (BeaconLink, loopback)", lp50, "us", "bare zenoh put/sub, 65 B", bp50),
+        Figure("beacon one-way latency p99 (BeaconLink, loopback)", lp99, "us", "bare zenoh put/sub, 65 B", bp99,
+               "<= 1000 us", bool(lp99 <= 1000.0)),
+        Figure("beacon latency p99 overhead over bare zenoh", 100.0 * (lp99 / bp99 - 1.0), "%", "", None,
+               "<= 30 %", bool(lp99 <= 1.3 * bp99)),
+        Figure("beacon latency p50 overhead over bare zenoh", 100.0 * (lp50 / bp50 - 1.0), "%", "", None,
+               "<= 30 %", bool(lp50 <= 1.3 * bp50)),
+        Figure(f"beacons lost in latency run (of {len(bare) + len(link) + lost})", float(lost), "msgs"),
+        Figure(f"publish+decode+validate rate, {N_CARS} cars, one process", rate, "msg/s", "", None,
+               f">= {N_CARS * 50} (100 cars x 50 Hz)", bool(rate >= N_CARS * 50 and frac == 1.0)),
+        Figure(f"delivered fraction, {N_CARS} cars", frac, "", "", None, "1.0", bool(frac == 1.0)),
+    ]
+
+
+if __name__ == "__main__":
+    from tools.bench import print_table
+
+    print_table(run())
