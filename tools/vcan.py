@@ -426,9 +426,12 @@ def host_reference_sim(work: pathlib.Path, config: dict) -> dict:
         return {"ran": False, "why": "dualbeacon sitl not available; the guest reports it"}
     out = work / "results" / "sim"
     t = time.monotonic()
-    r = subprocess.run([py, "-m", "tools.cli", "sim", str(CHECKOUT / config["scenario"]), "--out", str(out),
-                        "--duration", f"{config['duration_s']:g}"], cwd=CHECKOUT, capture_output=True, text=True,
-                       timeout=120)
+    try:
+        r = subprocess.run([py, "-m", "tools.cli", "sim", str(CHECKOUT / config["scenario"]), "--out", str(out),
+                            "--duration", f"{config['duration_s']:g}", "--no-figures", "--quiet"],
+                           cwd=CHECKOUT, capture_output=True, text=True, timeout=120)
+    except subprocess.TimeoutExpired:
+        return {"ran": False, "why": "dualbeacon sim took over 120 s on the host; the guest runs it itself"}
     (work / "results" / "sim-host.log").write_text(r.stdout + r.stderr)
     if r.returncode == 0 and (out / "run.mcap").exists():
         config["sim_ref"] = "/vcan_results/sim"  # as the guest sees it
@@ -482,6 +485,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--scenario", default="scenarios/paper/first_order_undirected.yaml",
                    help="scenario of the sitl step, relative to the checkout")
     t.add_argument("--duration", type=float, default=10.0, help="simulated seconds of the sitl step")
+    t.add_argument("--converge-ratio", type=float, default=0.5,
+                   help="the sitl step's formation spread must shrink to this fraction (default %(default)s)")
     t.add_argument("--vm", action="store_true", help="use the QEMU guest even if this host has vcan0")
     s = sub.add_parser("smoke", help="boot the guest, make vcan0, import the dependencies, power off")
     s.add_argument("--timeout", type=float, default=60.0)
@@ -508,7 +513,8 @@ def main(args: argparse.Namespace) -> int:
     only = tuple(dict.fromkeys(args.only)) if getattr(args, "only", None) else (STEPS if mode == "test" else ())
     config = {"only": list(only), "deadline_s": max(20.0, args.timeout - 25.0)}
     if mode == "test":
-        config.update({"scenario": args.scenario, "duration_s": args.duration})
+        config.update({"scenario": args.scenario, "duration_s": args.duration,
+                       "converge_ratio": args.converge_ratio})
     else:
         config["imports"] = ["numpy", "can", "cantools", "zenoh"]
     expected = ("setup", *only)

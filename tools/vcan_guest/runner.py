@@ -259,7 +259,8 @@ class Runner:
         else:
             t = time.monotonic()
             sim_out = self.scratch / "sim"
-            rc, text = self.run(self.cmd("sim", str(scenario), "--out", str(sim_out), "--duration", f"{duration:g}"),
+            rc, text = self.run(self.cmd("sim", str(scenario), "--out", str(sim_out), "--duration", f"{duration:g}",
+                                         "--no-figures", "--quiet"),
                                 "sim.log", max(5.0, self.deadline - time.monotonic()))
             extra["sim_s"] = round(time.monotonic() - t, 2)
             extra["sim_ran_on"] = "here"
@@ -268,7 +269,10 @@ class Runner:
             sim_mcap = sim_out / "run.mcap"
         ok_cmp, detail_cmp, cmp_ = compare_trajectories(out / "run.mcap", sim_mcap)
         extra.update(cmp_)
-        return ok_dec and ok_cmp, f"{detail_dec}; {detail_cmp}", extra
+        ok_conv, detail_conv, conv = formation_convergence(out / "run.mcap", scenario,
+                                                           float(self.config.get("converge_ratio", 0.5)))
+        extra.update(conv)
+        return ok_dec and ok_cmp and ok_conv, f"{detail_dec}; {detail_cmp}; {detail_conv}", extra
 
     def decode_capture(self, capture: pathlib.Path, dbc: pathlib.Path) -> tuple[bool, str, dict]:
         """``cantools decode -m 0x1f`` the candump capture; count what did not decode.
@@ -371,6 +375,40 @@ def compare_trajectories(sitl: pathlib.Path, sim: pathlib.Path) -> tuple[bool, s
         return False, f"trajectories differ: max |x_sitl - x_sim| = {worst:.3g} m > {X_TOLERANCE_M:g} m", info
     return True, (f"SITL = sim: {len(a)} cars, {common_min} samples each, max |dx| = {worst:.2g} m; "
                   f"x first->last {x_first_last}"), info
+
+
+def formation_convergence(run: pathlib.Path, scenario: pathlib.Path, ratio: float) -> tuple[bool, str, dict]:
+    """Does the formation converge? Spread of ``x_m - offset`` over the cars, first vs last sample.
+
+    Passes when the final spread is at most ``ratio`` times the initial one
+    (the SITL run is short under TCG: it must show the formation converging,
+    not finish converging).
+    """
+    import yaml
+
+    if not run.exists():
+        return False, f"{run} missing", {}
+    robots = yaml.safe_load(scenario.read_text()).get("robots", [])
+    offsets = {str(r["id"]): float(r.get("offset", 0.0)) for r in robots}
+    x = read_x(run)
+    cars = [c for c in offsets if c in x]
+    if len(cars) < 2:
+        return False, f"need 2+ cars with both an offset and a trajectory, got {cars}", {}
+    times = sorted(set.intersection(*(set(x[c]) for c in cars)))
+    if not times:
+        return False, "the cars' state messages share no log time", {}
+
+    def spread(t: int) -> float:
+        e = [x[c][t] - offsets[c] for c in cars]
+        return max(e) - min(e)
+
+    first, last = spread(times[0]), spread(times[-1])
+    info = {"formation_spread_m": [round(first, 4), round(last, 4)], "converge_ratio": ratio}
+    what = (f"formation spread {first:.3f} m -> {last:.3f} m over {(times[-1] - times[0]) / 1e9:.1f} s "
+            f"(must shrink to <= {ratio:g}x)")
+    if first > 1e-9 and last > ratio * first:
+        return False, "formation did not converge: " + what, info
+    return True, "formation converges: " + what, info
 
 
 def _junit_counts(path: pathlib.Path) -> dict[str, Any]:
