@@ -273,3 +273,142 @@ def test_replay_resim_hook_and_errors(tmp_path, capsys):
         log.write("/plant/A/state", 1, _state(1))
     assert cli_main(["replay", str(tmp_path / "nocan.mcap"), "--bus", "virtual:x"]) == 1
     assert "no raw CAN frames" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------- recorder
+def _read_all(path):
+    with open(path, "rb") as f:
+        r = make_reader(f)
+        summary = r.get_summary()
+        msgs = [(ch.topic, sc, json.loads(m.data)) for sc, ch, m in r.iter_messages()]
+        meta = {m.name: dict(m.metadata) for m in r.iter_metadata()}
+    return summary, msgs, meta
+
+
+def test_recorder_logs_decodes_and_counts_losses(tmp_path):
+    import jsonschema
+
+    from comms import messages as zm
+    from hal import codec
+    from hal.bus import CanConfig, open_bus
+    from hal.frames import (EncoderSample, FaultFlags, DriverState, Heartbeat, ImuSample, MotorCommand,
+                            MotorStatus, NodeRole)
+    from tools.mcaplog import AsyncMcapLog
+    from tools.record import CanTap, Recorder
+
+    path = tmp_path / "rec.mcap"
+    log = AsyncMcapLog(path)
+    rec = Recorder(log, robots={1: "A", 2: "B"}, offsets_m={"A": 0.0, "B": -1.0}, order=["A", "B"])
+    tx = open_bus(CanConfig(interface="virtual", channel="rec_test"))
+    tap = CanTap(open_bus(CanConfig(interface="virtual", channel="rec_test")), rec)
+    tap.start()
+    sent = []
+    for k in range(40):
+        for node in (1, 2):
+            counter = k % 16
+            if node == 2 and k == 20:
+                continue  # B loses one Imu, MotorCommand and Encoders frame: 3 counters jump by 2
+            sent.append(codec.encode(ImuSample(node, 0.01 * k, 0.0, 0.1, 9.8), counter))
+            sent.append(codec.encode(MotorCommand(node, 0.5, -0.5, True), counter))
+            sent.append(codec.encode(EncoderSample(node, 100 * k, -100 * k), counter))
+    sent.append(codec.encode(MotorStatus(1, DriverState.ARMED)))
+    sent.append(codec.encode(MotorStatus(1, DriverState.FAULT, FaultFlags.OVERCURRENT)))
+    sent.append(codec.encode(Heartbeat(2, NodeRole.IMU, 1, 1234)))
+    bad = codec.encode(ImuSample(1, 0.0, 0.0, 0.0, 9.8), 0)
+    sent.append(type(bad)(bad.arbitration_id, bytes([bad.data[0] ^ 0xFF]) + bad.data[1:]))  # bad CRC
+    sent.append(type(bad)(0x7E0 | 0x1B, b"\x00"))  # unknown command
+    for f in sent:
+        tx.send(f)
+    deadline = time.monotonic() + 10
+    while tap.frames < len(sent) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    tap.stop()
+    tx.close()
+    # Zenoh side, fed directly with real payloads
+    now = time.time()
+    for seq in [0, 1, 2, 4, 5]:  # A's beacon 3 is lost
+        key = zm.beacon_key("fleet0", "A")
+        rec.on_zenoh(key, zm.encode_beacon(zm.Beacon(now + seq * 0.02, "A", seq, 0.1 * seq, 0.5, 0.1 * seq, 0.5)))
+    rec.on_zenoh(zm.beacon_key("fleet0", "B"), zm.encode_beacon(zm.Beacon(now, "B", 7, -1.0, 0.5, 0.0, 0.5)))
+    rec.on_zenoh(zm.telemetry_key("fleet0", "B"), zm.encode_telemetry(zm.Telemetry(
+        now, "B", 0, zm.SafetyMode.BALANCING, (), {"est_pitch_rad": 0.02, "desired_x_m": -1.0})))
+    rec.on_zenoh(zm.telemetry_key("fleet0", "B"), zm.encode_telemetry(zm.Telemetry(
+        now, "B", 1, zm.SafetyMode.DEGRADED, ("A",), {"est_pitch_rad": 0.03, "desired_x_m": -1.0})))
+    rec.on_zenoh(zm.reference_key("fleet0"), zm.encode_reference(zm.Reference(now, 0, 0.0, 0.5)))
+    rec.on_zenoh(zm.beacon_key("fleet0", "A"), b"garbage")
+    rec.on_plant_state("A", {"timestamp_s": now, "x_m": 0.5, "v_m_s": 0.5, "pitch_rad": 0.01,
+                             "pitch_rate_rad_s": 0.0, "yaw_rad": 0.0, "yaw_rate_rad_s": 0.0, "torque_left_nm": 0.0,
+                             "torque_right_nm": 0.0, "fallen": False})
+    rec.tick()
+    s = rec.finish()
+    log.close()
+
+    assert s["can_frames_total"] == len(sent) and tap.frames == len(sent)
+    assert s["can_counter_gaps_total"] == 3 and s["can_per_node"]["B"]["counter_gaps"] == 3
+    assert s["can_per_node"]["A"]["counter_gaps"] == 0
+    assert s["can_decode_errors"] == {"bad_crc": 1, "unknown_id": 1}
+    assert s["beacon_gaps_total"] == 1 and s["zenoh_per_sender"]["beacon/A"]["gaps"] == 1
+    assert s["zenoh_rejected_total"] == 1 and s["lost_total"] == 4
+
+    summary, msgs, meta = _read_all(path)
+    topics = {c.topic for c in summary.channels.values()}
+    assert {"/can/rec_test", "/robot/A/imu", "/robot/B/imu", "/robot/A/motor_cmd", "/robot/A/encoders",
+            "/robot/A/motor_status", "/robot/B/heartbeat", "/can/decode_errors", "/robot/A/beacon",
+            "/robot/B/telemetry", "/reference", "/plant/A/state", "/viz/scene", "/tf", "/formation/gaps",
+            "/events"} <= topics
+    raw = [m for t, _s, m in msgs if t == "/can/rec_test"]
+    assert [(m["arbitration_id"], bytes(m["data"])) for m in raw] == [(f.arbitration_id, f.data) for f in sent]
+    imu_b = [m for t, _s, m in msgs if t == "/robot/B/imu"]
+    assert len(imu_b) == 39 and imu_b[1]["gyro_pitch_rad_s"] == pytest.approx(0.01, abs=0.002)
+    assert imu_b[0]["message"] == "Imu" and "counter" in imu_b[0]
+    events = [m["message"] for t, _s, m in msgs if t == "/events"]
+    assert any("1 frame(s) missing" in e for e in events)
+    assert any("beacon/A: 1 message(s) missing" in e for e in events)
+    assert any("B: degraded, stale neighbours A" in e for e in events)
+    assert any("faults overcurrent" in e for e in events)
+    assert any("B: mode balancing -> degraded" in e for e in events)
+    ls = meta["loss_summary"]
+    assert ls["can_counter_gaps_total"] == "3" and ls["beacon_gaps_total"] == "1" and ls["mcap_dropped"] == "0"
+    gaps = [m for t, _s, m in msgs if t == "/formation/gaps"][0]
+    assert gaps["gap_A_B_m"] == pytest.approx(0.5 - (-1.0))
+    assert gaps["error_A_B_m"] == pytest.approx(1.5 - 1.0)
+    # every message validates against its channel's schema
+    validators = {}
+    for t, sc, m in msgs:
+        if sc.name not in validators:
+            validators[sc.name] = jsonschema.Draft202012Validator(json.loads(sc.data))
+        validators[sc.name].validate(m)
+
+
+def test_record_cli_over_zenoh_sigterm(tmp_path):
+    import zenoh  # noqa: F401
+
+    from comms import messages as zm
+    from comms.session import ZenohConfig, free_port, open_session
+
+    port = free_port()
+    out = tmp_path / "cli.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "record", "--out", str(out), "--no-can",
+                             "--zenoh-listen", f"tcp/127.0.0.1:{port}", "--fleet", "f1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    line = proc.stdout.readline()
+    assert "recording" in line, proc.stderr.read() if proc.poll() is not None else line
+    sess = open_session(ZenohConfig(connect=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        pub = sess.declare_publisher(zm.beacon_key("f1", "A"))
+        time.sleep(1.0)  # let the subscription propagate
+        for seq in range(50):
+            pub.put(zm.encode_beacon(zm.Beacon(time.time(), "A", seq, 0.01 * seq, 0.5, 0.0, 0.5)))
+            time.sleep(0.005)
+        time.sleep(0.5)
+    finally:
+        sess.close()
+    proc.send_signal(signal.SIGTERM)
+    stdout, stderr = proc.communicate(timeout=20)
+    assert proc.returncode == 0, stderr
+    assert "nothing lost" in stdout and "beacon gaps 0" in stdout
+    summary, msgs, meta = _read_all(out)
+    beacons = [m for t, _s, m in msgs if t == "/robot/A/beacon"]
+    assert [b["seq"] for b in beacons] == list(range(50))
+    assert meta["loss_summary"]["beacon_gaps_total"] == "0"
+    assert any(t == "/viz/scene" for t, _s, _m in msgs)

@@ -1,0 +1,648 @@
+"""``dualbeacon record``: tap the CAN bus and Zenoh, write one MCAP file, lose nothing.
+
+Structure
+---------
+- :class:`Recorder` turns what was received into MCAP messages and keeps the
+  "nothing lost" accounting (:class:`LossAccounting`). It writes through one
+  :class:`tools.mcaplog.AsyncMcapLog`, whose queue is the single point where
+  both taps meet; the disk work is on the log's writer thread.
+- :class:`CanTap` (a thread) receives every frame from a HAL bus
+  (:func:`hal.bus.open_bus`) and hands it to :meth:`Recorder.on_can_frame`.
+- :class:`ZenohTap` subscribes to ``dualbeacon/<fleet>/**``
+  (:func:`comms.messages.fleet_wildcard`) and hands each sample to
+  :meth:`Recorder.on_zenoh`, on Zenoh's callback thread.
+- :class:`VizTimer` (a thread) calls :meth:`Recorder.tick` at ~20 Hz: the 3D
+  scene (``/viz/scene``, ``/tf``) and ``/formation/gaps``.
+
+What is written
+---------------
+======================================  ================================================
+``/can/<channel>``                      every raw frame (``dualbeacon.CanFrame``)
+``/robot/<id>/<kind>``                  DBC-decoded frames: imu, motor_cmd, encoders,
+                                        motor_status, heartbeat (field ``node`` says which)
+``/can/decode_errors``                  frames that failed decoding, with running totals
+``/robot/<id>/beacon``                  Zenoh beacons
+``/robot/<id>/telemetry``               firmware telemetry
+``/reference``                          the remote's reference
+``/plant/<id>/state``                   plant ground truth (:meth:`Recorder.on_plant_state`)
+``/viz/scene``, ``/tf``                 fleet 3D view at ~20 Hz
+``/formation/gaps``                     ``gap_<A>_<B>_m`` between consecutive cars
+``/events``                             mode changes, faults, degraded neighbours, gaps
+======================================  ================================================
+
+Loss accounting: every safety frame's 4-bit rolling counter is checked per
+arbitration id (a jump of d > 1 counts d - 1 lost frames of that node), every
+beacon / telemetry / reference sequence number per sender, and the log's own
+queue drops. The totals go into the MCAP metadata record ``loss_summary`` and
+are printed at exit.
+
+Robot ids: CAN node ids map to robot ids through the scenario's robots
+(``node_id``); an unknown node is named ``node<N>``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping
+
+from hal import codec
+from hal.frames import Frame
+from tools import foxglove as fx
+from tools import schemas
+from tools.errors import DualbeaconError, FrameRejected
+from tools.mcaplog import AsyncMcapLog
+
+#: DBC message name -> topic kind (``/robot/<id>/<kind>``).
+KIND_BY_MESSAGE = {
+    "MotorCommand": "motor_cmd",
+    "Imu": "imu",
+    "Encoders": "encoders",
+    "MotorStatus": "motor_status",
+    "HeartbeatFirmware": "heartbeat",
+    "HeartbeatDriver": "heartbeat",
+    "HeartbeatImu": "heartbeat",
+    "HeartbeatEncoders": "heartbeat",
+}
+#: Heartbeat message -> the ``node`` field of ``/robot/<id>/heartbeat``.
+HEARTBEAT_NODE = {"HeartbeatFirmware": "firmware", "HeartbeatDriver": "driver", "HeartbeatImu": "imu",
+                  "HeartbeatEncoders": "encoders"}
+VIZ_HZ = 20.0
+
+
+# --------------------------------------------------------------------------- accounting
+@dataclass
+class _SeqTrack:
+    received: int = 0
+    gaps: int = 0          # missing sequence numbers
+    repeats: int = 0       # same or older number again
+    last: int | None = None
+
+    def see(self, seq: int, modulo: int | None = None) -> int:
+        """Record one sequence number; return how many were missing before it."""
+        self.received += 1
+        missing = 0
+        if self.last is not None:
+            d = (seq - self.last) % modulo if modulo else seq - self.last
+            if d == 0 or (modulo is None and d < 0):
+                self.repeats += 1
+                return 0
+            missing = d - 1
+            self.gaps += missing
+        self.last = seq
+        return missing
+
+
+@dataclass
+class LossAccounting:
+    """Counts what the recorder received against the senders' own counters.
+
+    Attributes
+    ----------
+    can_frames : dict[int, int]
+        Frames received per CAN node id (0 = not a protocol id).
+    can_counters : dict[int, _SeqTrack]
+        Rolling-counter tracking per arbitration id (safety frames only).
+    decode_errors : dict[str, int]
+        Decode failures by reason.
+    zenoh : dict[str, _SeqTrack]
+        Sequence tracking per ``<kind>/<robot>`` (beacon, telemetry, reference).
+    zenoh_rejected : dict[str, int]
+        Zenoh payloads that failed decoding, by reason.
+    """
+
+    can_frames: dict[int, int] = field(default_factory=dict)
+    can_counters: dict[int, _SeqTrack] = field(default_factory=dict)
+    decode_errors: dict[str, int] = field(default_factory=dict)
+    error_frames: int = 0
+    zenoh: dict[str, _SeqTrack] = field(default_factory=dict)
+    zenoh_rejected: dict[str, int] = field(default_factory=dict)
+    zenoh_unknown_keys: int = 0
+
+    def summary(self, log_dropped: int = 0, names: Mapping[int, str] | None = None) -> dict[str, Any]:
+        """A JSON-able summary; ``*_gaps_total`` are the "nothing lost" figures (should be 0)."""
+        names = names or {}
+        per_node: dict[str, dict[str, int]] = {}
+        for node, n in sorted(self.can_frames.items()):
+            per_node[names.get(node, f"node{node}")] = {"frames": n, "counter_gaps": 0, "counter_repeats": 0}
+        for arb, tr in self.can_counters.items():
+            node = arb >> codec.NODE_SHIFT
+            d = per_node.setdefault(names.get(node, f"node{node}"), {"frames": 0, "counter_gaps": 0,
+                                                                      "counter_repeats": 0})
+            d["counter_gaps"] += tr.gaps
+            d["counter_repeats"] += tr.repeats
+        zen = {k: {"received": t.received, "gaps": t.gaps, "repeats": t.repeats} for k, t in sorted(self.zenoh.items())}
+        return {
+            "can_frames_total": sum(self.can_frames.values()),
+            "can_counter_gaps_total": sum(t.gaps for t in self.can_counters.values()),
+            "can_counter_repeats_total": sum(t.repeats for t in self.can_counters.values()),
+            "can_decode_errors_total": sum(self.decode_errors.values()),
+            "can_error_frames": self.error_frames,
+            "beacon_gaps_total": sum(t.gaps for k, t in self.zenoh.items() if k.startswith("beacon/")),
+            "telemetry_gaps_total": sum(t.gaps for k, t in self.zenoh.items() if k.startswith("telemetry/")),
+            "reference_gaps_total": sum(t.gaps for k, t in self.zenoh.items() if k.startswith("reference")),
+            "zenoh_received_total": sum(t.received for t in self.zenoh.values()),
+            "zenoh_rejected_total": sum(self.zenoh_rejected.values()),
+            "zenoh_unknown_keys": self.zenoh_unknown_keys,
+            "mcap_dropped": int(log_dropped),
+            "can_per_node": per_node,
+            "can_decode_errors": dict(self.decode_errors),
+            "zenoh_per_sender": zen,
+            "zenoh_rejected": dict(self.zenoh_rejected),
+        }
+
+
+def lost_total(summary: Mapping[str, Any]) -> int:
+    """Everything counted as lost in a :meth:`LossAccounting.summary` (0 = nothing lost)."""
+    return int(summary["can_counter_gaps_total"] + summary["beacon_gaps_total"] + summary["telemetry_gaps_total"]
+               + summary["reference_gaps_total"] + summary["mcap_dropped"])
+
+
+# --------------------------------------------------------------------------- recorder
+class Recorder:
+    """Turns received frames and samples into MCAP messages (thread safe per source).
+
+    Parameters
+    ----------
+    log : AsyncMcapLog
+        Where to write (the recorder does not close it; :meth:`finish` writes
+        the loss summary).
+    robots : mapping of int to str, optional
+        CAN node id -> robot id.
+    offsets_m : mapping of str to float, optional
+        Robot id -> formation offset, m (for ``error_<A>_<B>_m`` in ``/formation/gaps``).
+    order : list of str, optional
+        Robot order for the gaps (default: as first seen).
+    clock_ns : callable, optional
+        Log-time source, ns (default ``time.time_ns``).
+    """
+
+    def __init__(self, log: AsyncMcapLog, robots: Mapping[int, str] | None = None,
+                 offsets_m: Mapping[str, float] | None = None, order: list[str] | None = None,
+                 clock_ns: Callable[[], int] = time.time_ns) -> None:
+        self.log = log
+        self.robots = dict(robots or {})
+        self.offsets_m = dict(offsets_m or {})
+        self.order = list(order or [])
+        self.clock_ns = clock_ns
+        self.loss = LossAccounting()
+        self._can_lock = threading.Lock()  # CAN accounting (one tap normally, but be safe)
+        self._zen_lock = threading.Lock()
+        self._plant: dict[str, dict[str, Any]] = {}
+        self._beacon: dict[str, dict[str, Any]] = {}
+        self._telemetry: dict[str, dict[str, Any]] = {}
+        self._mode: dict[str, str] = {}
+        self._missing: dict[str, tuple[str, ...]] = {}
+        self._driver_state: dict[tuple[str, str], tuple] = {}
+        self._registered: set[str] = set()
+        self._db_by_command = {m.frame_id: m for m in codec.DB.messages}
+        self._decoded_schema: dict[str, tuple[str, dict]] = {}
+        for m in codec.DB.messages:
+            if m.name in HEARTBEAT_NODE:
+                if "heartbeat" not in self._decoded_schema:
+                    name, s = schemas.decoded_frame(m)
+                    name = s["title"] = "dualbeacon.can.Heartbeat"
+                    s["description"] = "Heartbeat of one node of a car (field node: firmware, driver, imu, encoders)."
+                    s["properties"]["node"] = {"type": "string", "description": "which node sent it"}
+                    self._decoded_schema["heartbeat"] = (name, s)
+            else:
+                self._decoded_schema[KIND_BY_MESSAGE.get(m.name, m.name)] = schemas.decoded_frame(m)
+
+    def robot_name(self, node_id: int) -> str:
+        return self.robots.get(node_id) or f"node{node_id}"
+
+    def _channel(self, topic: str, name_schema: tuple[str, Any]) -> None:
+        if topic not in self._registered:
+            self.log.add_channel(topic, *name_schema)
+            self._registered.add(topic)
+
+    def event(self, t_ns: int, level: int, message: str, name: str = "recorder") -> None:
+        """Write one ``/events`` entry (foxglove.Log)."""
+        self.log.write("/events", t_ns, fx.log_event(t_ns, level, message, name))
+
+    # -- CAN ------------------------------------------------------------------------
+    def on_can_frame(self, frame: Frame, recv_ns: int | None = None) -> None:
+        """Log one received frame raw and decoded, and account for it.
+
+        Parameters
+        ----------
+        frame : Frame
+            As received (``timestamp_s`` = interface receive time, s).
+        recv_ns : int, optional
+            Log time, ns (default: the frame's timestamp, else now).
+        """
+        t_ns = recv_ns if recv_ns is not None else (int(frame.timestamp_s * 1e9) if frame.timestamp_s
+                                                    else self.clock_ns())
+        chan = frame.channel or "can"
+        data = bytes(frame.data)
+        arb = frame.arbitration_id
+        raw_topic = f"/can/{chan}"
+        if raw_topic not in self._registered:
+            self._channel(raw_topic, schemas.can_frame())
+        self.log.write(raw_topic, t_ns, {
+            "timestamp_s": frame.timestamp_s, "channel": chan, "arbitration_id": arb,
+            "is_extended_id": frame.is_extended_id, "is_error_frame": frame.is_error_frame,
+            "is_remote_frame": frame.is_remote_frame, "dlc": frame.length, "data_hex": data.hex(),
+            "data": list(data)})
+        if frame.is_error_frame:
+            with self._can_lock:
+                self.loss.error_frames += 1
+            self.event(t_ns, fx.ERROR, f"CAN error frame on {chan}: class 0x{arb:x} data {data.hex()}", "can")
+            return
+        node = arb >> codec.NODE_SHIFT if not frame.is_extended_id else 0
+        with self._can_lock:
+            self.loss.can_frames[node] = self.loss.can_frames.get(node, 0) + 1
+        try:
+            codec.decode(frame)  # id, flags, length and E2E CRC checks
+            dbm = self._db_by_command[arb & codec.COMMAND_MASK]
+            sig = dbm.decode(data, decode_choices=False)
+        except (FrameRejected, KeyError, ValueError) as exc:
+            reason = getattr(exc, "reason", type(exc).__name__)
+            with self._can_lock:
+                self.loss.decode_errors[reason] = self.loss.decode_errors.get(reason, 0) + 1
+                total = sum(self.loss.decode_errors.values())
+            self._channel("/can/decode_errors", schemas.decode_error())
+            self.log.write("/can/decode_errors", t_ns, {
+                "timestamp_s": frame.timestamp_s, "channel": chan, "arbitration_id": arb, "data_hex": data.hex(),
+                "reason": reason, "detail": str(exc), "errors_total": total})
+            return
+        robot = self.robot_name(node)
+        kind = KIND_BY_MESSAGE.get(dbm.name, dbm.name)
+        topic = f"/robot/{robot}/{kind}"
+        if topic not in self._registered:
+            self._channel(topic, self._decoded_schema[kind])
+        msg = {"timestamp_s": frame.timestamp_s, "arbitration_id": arb, "message": dbm.name, **sig}
+        if kind == "heartbeat":
+            msg["node"] = HEARTBEAT_NODE[dbm.name]
+        self.log.write(topic, t_ns, msg)
+        if "counter" in sig:
+            with self._can_lock:
+                tr = self.loss.can_counters.get(arb)
+                if tr is None:
+                    tr = self.loss.can_counters[arb] = _SeqTrack()
+                missing = tr.see(int(sig["counter"]), modulo=16)
+            if missing:
+                self.event(t_ns, fx.WARNING, f"{robot} {dbm.name}: {missing} frame(s) missing before counter "
+                           f"{sig['counter']}", "recorder")
+        if kind in ("motor_status", "heartbeat"):
+            self._state_events(t_ns, robot, dbm.name, sig)
+
+    def _state_events(self, t_ns: int, robot: str, name: str, sig: Mapping[str, Any]) -> None:
+        key = (robot, name)
+        faults = tuple(k for k, v in sig.items() if k.startswith("fault_") and v)
+        now = (sig.get("state"), faults)
+        before = self._driver_state.get(key)
+        self._driver_state[key] = now
+        if before is None or before == now:
+            return
+        level = fx.ERROR if faults else fx.INFO
+        extra = f", faults {', '.join(f[6:] for f in faults)}" if faults else ""
+        self.event(t_ns, level, f"{robot} {name}: state {before[0]} -> {now[0]}{extra}", f"robot/{robot}")
+
+    # -- Zenoh ----------------------------------------------------------------------
+    def on_zenoh(self, key: str, payload: bytes, recv_ns: int | None = None) -> None:
+        """Decode and log one Zenoh sample (beacon, reference, telemetry) and account for it."""
+        from comms import messages as m
+        from tools.errors import BeaconRejected, ProtocolError
+
+        t_ns = recv_ns if recv_ns is not None else self.clock_ns()
+        try:
+            _fleet, kind, robot = m.parse_key(key)
+        except ProtocolError:
+            with self._zen_lock:
+                self.loss.zenoh_unknown_keys += 1
+            return
+        try:
+            if kind == "beacon":
+                b = m.decode_beacon(payload, key)
+                d = {"timestamp_s": b.timestamp_s, "sender": b.robot_id, "seq": b.seq, "x_m": b.x_m,
+                     "v_m_s": b.v_m_s, "obs_x_m": b.obs_x_m, "obs_v_m_s": b.obs_v_m_s,
+                     "mode": b.mode.name.lower(), "version": m.VERSION}
+                self._seq(t_ns, f"beacon/{b.robot_id}", b.seq)
+                self._channel(f"/robot/{b.robot_id}/beacon", schemas.beacon())
+                self.log.write(f"/robot/{b.robot_id}/beacon", t_ns, d, int(b.timestamp_s * 1e9))
+                self._beacon[b.robot_id] = d
+                self._mode_events(t_ns, b.robot_id, b.mode.name.lower(), None)
+            elif kind == "reference":
+                r = m.decode_reference(payload, key)
+                self._seq(t_ns, "reference", r.seq)
+                self._channel("/reference", schemas.reference())
+                self.log.write("/reference", t_ns, {"timestamp_s": r.timestamp_s, "seq": r.seq, "x_m": r.x_m,
+                                                    "v_m_s": r.v_m_s, "a_m_s2": r.a_m_s2, "version": m.VERSION},
+                               int(r.timestamp_s * 1e9))
+            elif kind == "telemetry":
+                t = m.decode_telemetry(payload, key)
+                mode = t.mode.name.lower()
+                d = {"timestamp_s": t.timestamp_s, "mode": mode, **t.fields, "seq": t.seq,
+                     "missing_neighbours": list(t.missing_ids),
+                     "degraded": t.mode == m.SafetyMode.DEGRADED or bool(t.missing_ids), "version": m.VERSION}
+                self._seq(t_ns, f"telemetry/{t.robot_id}", t.seq)
+                self._channel(f"/robot/{t.robot_id}/telemetry", schemas.telemetry())
+                self.log.write(f"/robot/{t.robot_id}/telemetry", t_ns, d, int(t.timestamp_s * 1e9))
+                self._telemetry[t.robot_id] = d
+                self._mode_events(t_ns, t.robot_id, mode, tuple(t.missing_ids))
+            else:  # alive tokens are liveliness, not data
+                return
+        except BeaconRejected as exc:
+            with self._zen_lock:
+                self.loss.zenoh_rejected[exc.reason] = self.loss.zenoh_rejected.get(exc.reason, 0) + 1
+            self.event(t_ns, fx.WARNING, f"rejected {key}: {exc}", "recorder")
+
+    def _seq(self, t_ns: int, key: str, seq: int) -> None:
+        with self._zen_lock:
+            tr = self.loss.zenoh.get(key)
+            if tr is None:
+                tr = self.loss.zenoh[key] = _SeqTrack()
+            missing = tr.see(int(seq))
+        if missing:
+            self.event(t_ns, fx.WARNING, f"{key}: {missing} message(s) missing before seq {seq}", "recorder")
+
+    def _mode_events(self, t_ns: int, robot: str, mode: str, missing: tuple[str, ...] | None) -> None:
+        before = self._mode.get(robot)
+        if before != mode:
+            self._mode[robot] = mode
+            level = fx.ERROR if mode == "fault" else fx.WARNING if mode in ("degraded", "stopping") else fx.INFO
+            self.event(t_ns, level, f"{robot}: mode {before or '-'} -> {mode}", f"robot/{robot}")
+        if missing is not None and self._missing.get(robot, ()) != missing:
+            old = self._missing.get(robot, ())
+            self._missing[robot] = missing
+            if missing:
+                self.event(t_ns, fx.WARNING, f"{robot}: degraded, stale neighbours {', '.join(missing)}",
+                           f"robot/{robot}")
+            elif old:
+                self.event(t_ns, fx.INFO, f"{robot}: all neighbours fresh again", f"robot/{robot}")
+
+    # -- plant ----------------------------------------------------------------------
+    def on_plant_state(self, robot: str, state: Mapping[str, Any], t_ns: int | None = None) -> None:
+        """Log one car's ground truth (``dualbeacon.PlantState`` fields) on ``/plant/<robot>/state``."""
+        t = t_ns if t_ns is not None else self.clock_ns()
+        topic = f"/plant/{robot}/state"
+        self._channel(topic, schemas.plant_state())
+        self.log.write(topic, t, state)
+        self._plant[robot] = dict(state)
+
+    # -- viz --------------------------------------------------------------------------
+    def cars(self) -> list[dict[str, Any]]:
+        """The fleet as the 3D view draws it: plant truth when known, else beacons + telemetry."""
+        ids = list(self.order)
+        for src in (self._plant, self._beacon):
+            ids += [r for r in src if r not in ids]
+        out = []
+        for r in ids:
+            p, b, t = self._plant.get(r), self._beacon.get(r), self._telemetry.get(r, {})
+            if p is not None:
+                x, pitch, yaw, fallen = p.get("x_m"), p.get("pitch_rad"), p.get("yaw_rad", 0.0), p.get("fallen")
+            elif b is not None:
+                x, pitch, yaw, fallen = b.get("x_m"), t.get("est_pitch_rad", t.get("pitch_rad", 0.0)), 0.0, False
+            else:
+                continue
+            out.append({"id": r, "x_m": x, "pitch_rad": pitch, "yaw_rad": yaw, "fallen": bool(fallen),
+                        "slot_x_m": t.get("desired_x_m")})
+        return out
+
+    def tick(self, t_ns: int | None = None) -> None:
+        """Write ``/viz/scene``, ``/tf`` and ``/formation/gaps`` for the current fleet state."""
+        t = t_ns if t_ns is not None else self.clock_ns()
+        cars = self.cars()
+        if not cars:
+            return
+        self._channel("/viz/scene", schemas.scene_update())
+        self._channel("/tf", schemas.frame_transforms())
+        self.log.write("/viz/scene", t, fx.scene_update(t, cars))
+        self.log.write("/tf", t, fx.frame_transforms(t, cars))
+        if len(cars) > 1:
+            gaps: dict[str, Any] = {"timestamp_s": t / 1e9}
+            for a, b in zip(cars, cars[1:]):
+                if a["x_m"] is None or b["x_m"] is None:
+                    continue
+                g = float(a["x_m"]) - float(b["x_m"])
+                gaps[f"gap_{a['id']}_{b['id']}_m"] = g
+                if a["id"] in self.offsets_m and b["id"] in self.offsets_m:
+                    gaps[f"error_{a['id']}_{b['id']}_m"] = g - (self.offsets_m[a["id"]] - self.offsets_m[b["id"]])
+            self._channel("/formation/gaps", schemas.formation_gaps())
+            self.log.write("/formation/gaps", t, gaps)
+
+    # -- end ---------------------------------------------------------------------------
+    def finish(self) -> dict[str, Any]:
+        """Write the ``loss_summary`` metadata record and return the summary (the log stays open)."""
+        s = self.loss.summary(self.log.dropped, self.robots)
+        s["lost_total"] = lost_total(s)
+        self.log.metadata("loss_summary", {k: (v if isinstance(v, str) else json.dumps(v)) for k, v in s.items()})
+        return s
+
+
+# --------------------------------------------------------------------------- taps
+class CanTap(threading.Thread):
+    """Receive every frame of a HAL bus and feed the recorder (its own thread).
+
+    Parameters
+    ----------
+    bus : hal.bus.CanBus
+        An open bus (the tap closes it when it stops).
+    recorder : Recorder
+        Where frames go.
+    """
+
+    def __init__(self, bus: Any, recorder: Recorder) -> None:
+        super().__init__(name=f"can-tap:{getattr(bus, 'channel', '?')}", daemon=True)
+        self.bus = bus
+        self.recorder = recorder
+        self.frames = 0
+        self.error: BaseException | None = None
+        self._stopping = False
+
+    def run(self) -> None:
+        rec, recv = self.recorder, self.bus.recv
+        try:
+            while not self._stopping:
+                f = recv(0.05)
+                if f is None:
+                    continue
+                if f.channel is None:
+                    f.channel = self.bus.channel
+                rec.on_can_frame(f, time.time_ns())
+                self.frames += 1
+        except DualbeaconError as exc:  # BusOffError / BusError: note it, stop tapping
+            self.error = exc
+            rec.event(time.time_ns(), fx.ERROR, f"CAN tap stopped: {exc}", "recorder")
+        except BaseException as exc:  # pragma: no cover - a bug; keep the log going
+            self.error = exc
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stopping = True
+        if self.is_alive():
+            self.join(timeout_s)
+        try:
+            self.bus.close()
+        except Exception:
+            pass
+
+
+class ZenohTap:
+    """Subscribe to ``dualbeacon/<fleet>/**`` and feed the recorder (Zenoh's callback thread).
+
+    Parameters
+    ----------
+    session : zenoh.Session
+        An open session (from :func:`comms.session.open_session`); closed by :meth:`stop`.
+    fleet : str
+        Fleet name.
+    recorder : Recorder
+        Where samples go.
+    """
+
+    def __init__(self, session: Any, fleet: str, recorder: Recorder) -> None:
+        from comms.messages import fleet_wildcard
+
+        self.session = session
+        self.recorder = recorder
+        self.samples = 0
+        self.key = fleet_wildcard(fleet)
+        self._sub = session.declare_subscriber(self.key, self._on_sample)
+
+    def _on_sample(self, sample: Any) -> None:
+        self.samples += 1
+        try:
+            self.recorder.on_zenoh(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+        except Exception as exc:  # never kill Zenoh's thread
+            self.recorder.event(time.time_ns(), fx.ERROR, f"recorder failed on {sample.key_expr}: {exc}", "recorder")
+
+    def stop(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:
+            pass
+        try:
+            self.session.close()
+        except Exception:
+            pass
+
+
+class VizTimer(threading.Thread):
+    """Call :meth:`Recorder.tick` at ``hz`` on its own thread."""
+
+    def __init__(self, recorder: Recorder, hz: float = VIZ_HZ) -> None:
+        super().__init__(name="viz-timer", daemon=True)
+        self.recorder, self.period_s = recorder, 1.0 / hz
+        self._stopping = False
+
+    def run(self) -> None:
+        nxt = time.monotonic()
+        while not self._stopping:
+            nxt += self.period_s
+            time.sleep(max(0.0, nxt - time.monotonic()))
+            self.recorder.tick()
+
+    def stop(self) -> None:
+        self._stopping = True
+        if self.is_alive():
+            self.join(1.0)
+
+
+# --------------------------------------------------------------------------- CLI
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--scenario", metavar="S.yaml", help="scenario: robot ids/node ids, fleet, can and zenoh blocks")
+    parser.add_argument("--out", required=True, metavar="run.mcap")
+    parser.add_argument("--bus", metavar="INTERFACE[:CHANNEL]", help="CAN bus to tap (default: the scenario's can block)")
+    parser.add_argument("--no-can", action="store_true", help="do not tap CAN")
+    parser.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
+                        help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7501 (repeatable)")
+    parser.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
+    parser.add_argument("--no-zenoh", action="store_true", help="do not subscribe to Zenoh")
+    parser.add_argument("--fleet", help="fleet name (default: the scenario's, else fleet0)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+
+
+def main(args: argparse.Namespace) -> int:
+    robots: dict[int, str] = {}
+    offsets: dict[str, float] = {}
+    order: list[str] = []
+    fleet = args.fleet or "fleet0"
+    can_block: dict[str, Any] = {}
+    zenoh_block: dict[str, Any] = {}
+    scen = None
+    if args.scenario:
+        from tools.scenario import load_scenario
+
+        scen = load_scenario(args.scenario)
+        robots = {r.node_id: r.id for r in scen.robots}
+        offsets = {r.id: r.offset_m for r in scen.robots}
+        order = [r.id for r in scen.robots]
+        fleet = args.fleet or scen.fleet
+        can_block, zenoh_block = dict(scen.can), dict(scen.zenoh)
+
+    stop = {"sig": None}
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop["sig"] = signum
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    log = AsyncMcapLog(args.out)
+    rec = Recorder(log, robots, offsets, order)
+    log.metadata("recording", {"scenario": args.scenario or "", "fleet": fleet, "robots": json.dumps(robots),
+                               "started_ns": str(time.time_ns()), "tool": "dualbeacon record"})
+    if scen is not None and scen.source and scen.source != "<memory>":
+        try:
+            with open(scen.source, "rb") as f:
+                log.attachment("scenario.yaml", f.read(), "text/yaml")
+        except OSError:
+            pass
+    can_tap = zen_tap = None
+    viz = VizTimer(rec)
+    try:
+        if not args.no_can:
+            from hal.bus import CanConfig, open_bus
+
+            if args.bus:
+                iface, _, chan = args.bus.partition(":")
+                cfg = CanConfig(interface=iface, channel=chan or None)
+            else:
+                cfg = CanConfig.from_mapping(can_block or None, args.scenario or "<record>")
+            can_tap = CanTap(open_bus(cfg), rec)
+            can_tap.start()
+        if not args.no_zenoh:
+            from comms.session import ZenohConfig, open_session
+
+            zcfg = ZenohConfig.from_dict(zenoh_block, connect=args.zenoh_connect, listen=args.zenoh_listen)
+            zen_tap = ZenohTap(open_session(zcfg), fleet, rec)
+        viz.start()
+        where = []
+        if can_tap:
+            where.append(f"CAN {can_tap.bus.interface}:{can_tap.bus.channel}")
+        if zen_tap:
+            where.append(f"Zenoh {zen_tap.key}")
+        print(f"dualbeacon record: recording {' + '.join(where) or 'nothing'} to {args.out}", flush=True)
+        t_end = time.monotonic() + args.duration if args.duration else None
+        while stop["sig"] is None and (t_end is None or time.monotonic() < t_end):
+            time.sleep(0.05)
+    finally:
+        viz.stop()
+        if zen_tap:
+            zen_tap.stop()
+        if can_tap:
+            can_tap.stop()
+        summary = rec.finish()
+        log.close()
+        for s, h in old.items():
+            signal.signal(s, h)
+    print_loss_summary(summary, args.out)
+    return 0
+
+
+def print_loss_summary(s: Mapping[str, Any], path: str = "", out: Any = None) -> None:
+    """Print the loss accounting in a few lines."""
+    out = out or sys.stdout
+    p = lambda *a: print(*a, file=out)  # noqa: E731
+    verdict = "nothing lost" if s.get("lost_total", lost_total(s)) == 0 else "LOSSES"
+    p(f"dualbeacon record: {path}: {verdict}")
+    p(f"  CAN: {s['can_frames_total']} frames, counter gaps {s['can_counter_gaps_total']}, repeats "
+      f"{s['can_counter_repeats_total']}, decode errors {s['can_decode_errors_total']}, error frames {s['can_error_frames']}")
+    for node, d in s["can_per_node"].items():
+        p(f"    {node}: {d['frames']} frames, gaps {d['counter_gaps']}, repeats {d['counter_repeats']}")
+    p(f"  Zenoh: {s['zenoh_received_total']} samples, beacon gaps {s['beacon_gaps_total']}, telemetry gaps "
+      f"{s['telemetry_gaps_total']}, reference gaps {s['reference_gaps_total']}, rejected {s['zenoh_rejected_total']}")
+    p(f"  MCAP queue drops: {s['mcap_dropped']}")
