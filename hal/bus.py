@@ -269,9 +269,13 @@ class CanBus:
         """
         if self._closed:
             raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
-        msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
-                          is_extended_id=frame.is_extended_id, is_error_frame=frame.is_error_frame,
-                          is_remote_frame=frame.is_remote_frame, dlc=frame.dlc, channel=self._tx_channel)
+        if frame.dlc is None and not (frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame):
+            msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False,
+                              channel=self._tx_channel)
+        else:
+            msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
+                              is_extended_id=frame.is_extended_id, is_error_frame=frame.is_error_frame,
+                              is_remote_frame=frame.is_remote_frame, dlc=frame.dlc, channel=self._tx_channel)
         try:
             self._bus.send(msg)
         except (can.CanError, OSError, ValueError) as exc:

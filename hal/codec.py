@@ -347,54 +347,66 @@ def split_id(arbitration_id: int) -> tuple[int, int]:
 
 
 # ------------------------------------------------------------------- packing
-# A packer is a tuple of (start, mask, lo, hi, scale, offset, identity, wrap, half, modulus, name).
-_Packer = tuple
+# Each message's signals are compiled into a generated Python function (straight-line code,
+# constants bound by name) so that packing costs about as much as hand-written shifts.
+# The arithmetic is cantools' own: clip to [minimum, maximum], raw = round((v - offset) / scale)
+# (round half to even), physical = raw * scale + offset; identity signals round(v) and decode to int;
+# wrapping signals keep raw & mask, which is the two's-complement wrap modulo 2**length.
 
 
-def _packer(msg: str, names: tuple[str, ...]) -> tuple[_Packer, ...]:
-    out = []
-    for n in names:
-        s = MESSAGES[msg].signals[n]
-        out.append((s.start, s.mask, s.minimum, s.maximum, s.scale, s.offset, s.identity, s.wrap,
-                    1 << (s.length - 1), 1 << s.length, n))
-    return tuple(out)
+def _clip(v: Any, lo: float, hi: float, what: str) -> Any:
+    """Slow path of a generated packer: a value outside [lo, hi], or NaN."""
+    if v != v:
+        raise ProtocolError(f"{what}: NaN cannot be encoded")
+    return lo if v < lo else hi
 
 
-def _pack(packers: tuple[_Packer, ...], values: tuple, msg: str) -> int:
-    word = 0
-    for (start, mask, lo, hi, scale, offset, identity, wrap, half, modulus, name), v in zip(packers, values):
-        if v != v:
-            raise ProtocolError(f"{msg}.{name}: NaN cannot be encoded")
-        if wrap:
-            if v in (math.inf, -math.inf):
-                raise ProtocolError(f"{msg}.{name}: infinity cannot be wrapped")
-            raw = (round(v) + half) % modulus - half
+def _gen_pack(msg: str, names: tuple[str, ...]) -> Callable[..., int]:
+    ns: dict[str, Any] = {"ProtocolError": ProtocolError, "clip": _clip, "INF": math.inf}
+    args = ", ".join(f"v{i}" for i in range(len(names)))
+    lines = [f"def pack({args}):"]
+    terms = []
+    for i, n in enumerate(names):
+        sig = MESSAGES[msg].signals[n]
+        ns[f"LO{i}"], ns[f"HI{i}"], ns[f"SC{i}"], ns[f"OF{i}"] = sig.minimum, sig.maximum, sig.scale, sig.offset
+        if sig.wrap:
+            lines.append(f"    if v{i} != v{i} or v{i} in (INF, -INF):")
+            lines.append(f"        raise ProtocolError('{msg}.{n}: NaN or infinity cannot be wrapped')")
+            raw = f"round(v{i})"
         else:
-            if v < lo:
-                v = lo
-            elif v > hi:
-                v = hi
-            raw = round(v) if identity else round((v - offset) / scale)
-        word |= (raw & mask) << start
-    return word
+            # NaN fails the range test too, so the fast path is one chained comparison.
+            lines.append(f"    if not (LO{i} <= v{i} <= HI{i}):\n        v{i} = clip(v{i}, LO{i}, HI{i}, '{msg}.{n}')")
+            if sig.identity:
+                raw = f"round(v{i})"
+            elif sig.offset == 0:  # v - 0 == v exactly, so this is cantools' (v - offset) / scale
+                raw = f"round(v{i} / SC{i})"
+            else:
+                raw = f"round((v{i} - OF{i}) / SC{i})"
+        terms.append(f"(({raw}) & {sig.mask}) << {sig.start}")
+    lines.append("    return " + " | ".join(terms))
+    exec("\n".join(lines), ns)  # noqa: S102 - source built above from the DBC only
+    return ns["pack"]
 
 
-def _unpacker(msg: str, names: tuple[str, ...]) -> tuple[tuple, ...]:
-    out = []
-    for n in names:
-        s = MESSAGES[msg].signals[n]
-        out.append((s.start, s.mask, s.signed, 1 << (s.length - 1), 1 << s.length, s.scale, s.offset, s.identity))
-    return tuple(out)
+def _gen_unpack(msg: str, names: tuple[str, ...]) -> Callable[[int], tuple]:
+    ns: dict[str, Any] = {}
+    lines = ["def unpack(w):"]
+    outs = []
+    for i, n in enumerate(names):
+        sig = MESSAGES[msg].signals[n]
+        ns[f"SC{i}"], ns[f"OF{i}"] = sig.scale, sig.offset
+        lines.append(f"    r{i} = (w >> {sig.start}) & {sig.mask}")
+        if sig.signed:
+            lines.append(f"    if r{i} >= {1 << (sig.length - 1)}:\n        r{i} -= {1 << sig.length}")
+        outs.append(f"r{i}" if sig.identity else f"r{i} * SC{i} + OF{i}")  # + 0 kept: -0.0 + 0 -> 0.0
+    lines.append("    return (" + ", ".join(outs) + ",)")
+    exec("\n".join(lines), ns)  # noqa: S102
+    return ns["unpack"]
 
 
-def _unpack(unpackers: tuple[tuple, ...], word: int) -> list:
-    out = []
-    for start, mask, signed, half, modulus, scale, offset, identity in unpackers:
-        raw = (word >> start) & mask
-        if signed and raw >= half:
-            raw -= modulus
-        out.append(raw if identity else raw * scale + offset)
-    return out
+def _pack(packers: Callable[..., int], values: tuple, msg: str) -> int:
+    """Pack physical ``values`` (in the message's signal order) into the payload integer."""
+    return packers(*values)
 
 
 _CMD_SIGS = ("torque_left_nm", "torque_right_nm", "enable")
@@ -403,30 +415,48 @@ _ENC_SIGS = ("left_counts", "right_counts")
 _STATUS_SIGS = ("state", *(n for n, _ in _FAULT_SIGNALS), "torque_left_measured_nm",
                 "torque_right_measured_nm", "bus_voltage_v")
 _HB_SIGS = ("state", "protocol_version", "uptime_ms")
-
-_PACK = {
-    MOTOR_COMMAND: _packer(MOTOR_COMMAND, _CMD_SIGS),
-    IMU: _packer(IMU, _IMU_SIGS),
-    ENCODERS: _packer(ENCODERS, _ENC_SIGS),
-    MOTOR_STATUS: _packer(MOTOR_STATUS, _STATUS_SIGS),
-    **{name: _packer(name, _HB_SIGS) for name in HEARTBEAT_BY_ROLE.values()},
-}
-_UNPACK = {name: _unpacker(name, sigs) for name, sigs in (
-    (MOTOR_COMMAND, _CMD_SIGS), (IMU, _IMU_SIGS), (ENCODERS, _ENC_SIGS), (MOTOR_STATUS, _STATUS_SIGS),
-    *((n, _HB_SIGS) for n in HEARTBEAT_BY_ROLE.values()))}
+_SIGS = {MOTOR_COMMAND: _CMD_SIGS, IMU: _IMU_SIGS, ENCODERS: _ENC_SIGS, MOTOR_STATUS: _STATUS_SIGS,
+         **{n: _HB_SIGS for n in HEARTBEAT_BY_ROLE.values()}}
+_PACK = {name: _gen_pack(name, sigs) for name, sigs in _SIGS.items()}
+_UNPACK = {name: _gen_unpack(name, sigs) for name, sigs in _SIGS.items()}
 _COUNTER_SHIFT = MESSAGES[MOTOR_COMMAND].signals["counter"].start
 _COUNTER_MASK = MESSAGES[MOTOR_COMMAND].signals["counter"].mask
 
+# node id -> (arbitration id, CRC state after the data id), per message.
+_IDS: dict[str, dict[int, tuple[int, int]]] = {
+    name: {n: (n << NODE_SHIFT | info.command, _crc_prefix(n << NODE_SHIFT | info.command))
+           for n in range(MIN_NODE_ID, MAX_NODE_ID + 1)}
+    for name, info in MESSAGES.items()
+}
+
+
+def _crc_tail(c: int, d: bytes, t: tuple[int, ...] = _CRC_TABLE) -> int:
+    """Finish the E2E CRC from state ``c`` over ``d[1:8]`` (unrolled)."""
+    c = t[c ^ d[1]]
+    c = t[c ^ d[2]]
+    c = t[c ^ d[3]]
+    c = t[c ^ d[4]]
+    c = t[c ^ d[5]]
+    c = t[c ^ d[6]]
+    c = t[c ^ d[7]]
+    return c ^ CRC8_XOR_OUT
+
+
+def _ids(name: str, node_id: int) -> tuple[int, int]:
+    try:
+        return _IDS[name][node_id]
+    except (KeyError, TypeError):
+        raise ProtocolError(f"{name}: node_id must be an int in {MIN_NODE_ID}..{MAX_NODE_ID}, "
+                            f"got {node_id!r}") from None
+
 
 def _finish(info: MessageInfo, node_id: int, word: int, counter: int | None) -> Frame:
-    arb = info.arbitration_id(node_id)
+    arb, prefix = _ids(info.name, node_id)
     if info.safety:
         word |= (int(counter or 0) & _COUNTER_MASK) << _COUNTER_SHIFT
-        data = word.to_bytes(info.length, "little")
-        data = bytes((e2e_crc(arb, data),)) + data[1:]
-    else:
-        data = word.to_bytes(info.length, "little")
-    return Frame(arb, data)
+        data = word.to_bytes(8, "little")
+        return Frame(arb, bytes((_crc_tail(prefix, data),)) + data[1:])
+    return Frame(arb, word.to_bytes(info.length, "little"))
 
 
 # ------------------------------------------------------------------ encoders
@@ -434,6 +464,10 @@ _MC = MESSAGES[MOTOR_COMMAND]
 _IM = MESSAGES[IMU]
 _EN = MESSAGES[ENCODERS]
 _ST = MESSAGES[MOTOR_STATUS]
+_IDS_MC, _IDS_IM, _IDS_EN = _IDS[MOTOR_COMMAND], _IDS[IMU], _IDS[ENCODERS]
+_PACK_MC, _PACK_IM, _PACK_EN = _PACK[MOTOR_COMMAND], _PACK[IMU], _PACK[ENCODERS]
+if (_COUNTER_SHIFT, _COUNTER_MASK) != (8, 15) or not (_MC.safety and _IM.safety and _EN.safety):
+    raise ProtocolError("the DBC's safety frames must follow the E2E profile 1 layout")
 
 
 def encode_motor_command(cmd: MotorCommand, counter: int) -> Frame:
@@ -456,8 +490,10 @@ def encode_motor_command(cmd: MotorCommand, counter: int) -> Frame:
     ProtocolError
         NaN torque or a node id outside 1..63.
     """
-    word = _pack(_PACK[MOTOR_COMMAND], (cmd.torque_left_nm, cmd.torque_right_nm, bool(cmd.enable)), MOTOR_COMMAND)
-    return _finish(_MC, cmd.node_id, word, counter)
+    arb, prefix = _IDS_MC.get(cmd.node_id) or _ids(MOTOR_COMMAND, cmd.node_id)
+    word = _PACK_MC(cmd.torque_left_nm, cmd.torque_right_nm, 1 if cmd.enable else 0) | (counter & 15) << 8
+    data = word.to_bytes(8, "little")
+    return Frame(arb, bytes((_crc_tail(prefix, data),)) + data[1:])
 
 
 def encode_imu(sample: ImuSample, counter: int) -> Frame:
@@ -468,9 +504,11 @@ def encode_imu(sample: ImuSample, counter: int) -> Frame:
     ProtocolError
         NaN value or bad node id.
     """
-    word = _pack(_PACK[IMU], (sample.gyro_pitch_rad_s, sample.gyro_yaw_rad_s,
-                              sample.accel_x_m_s2, sample.accel_z_m_s2), IMU)
-    return _finish(_IM, sample.node_id, word, counter)
+    arb, prefix = _IDS_IM.get(sample.node_id) or _ids(IMU, sample.node_id)
+    word = _PACK_IM(sample.gyro_pitch_rad_s, sample.gyro_yaw_rad_s, sample.accel_x_m_s2,
+                    sample.accel_z_m_s2) | (counter & 15) << 8
+    data = word.to_bytes(8, "little")
+    return Frame(arb, bytes((_crc_tail(prefix, data),)) + data[1:])
 
 
 def encode_encoders(sample: EncoderSample, counter: int) -> Frame:
@@ -481,8 +519,10 @@ def encode_encoders(sample: EncoderSample, counter: int) -> Frame:
     ProtocolError
         NaN or infinite counts, or bad node id.
     """
-    word = _pack(_PACK[ENCODERS], (sample.left_counts, sample.right_counts), ENCODERS)
-    return _finish(_EN, sample.node_id, word, counter)
+    arb, prefix = _IDS_EN.get(sample.node_id) or _ids(ENCODERS, sample.node_id)
+    word = _PACK_EN(sample.left_counts, sample.right_counts) | (counter & 15) << 8
+    data = word.to_bytes(8, "little")
+    return Frame(arb, bytes((_crc_tail(prefix, data),)) + data[1:])
 
 
 def encode_motor_status(status: MotorStatus) -> Frame:
@@ -533,19 +573,24 @@ def encode(msg: Message, counter: int = 0) -> Frame:
 
 
 # ------------------------------------------------------------------ decoders
-def _build_cmd(node: int, v: list) -> MotorCommand:
-    return MotorCommand(node, v[0], v[1], bool(v[2]))
+_UNPACK_MC, _UNPACK_IM, _UNPACK_EN = _UNPACK[MOTOR_COMMAND], _UNPACK[IMU], _UNPACK[ENCODERS]
 
 
-def _build_imu(node: int, v: list) -> ImuSample:
-    return ImuSample(node, v[0], v[1], v[2], v[3])
+def _build_cmd(node: int, word: int) -> MotorCommand:
+    tl, tr, en = _UNPACK_MC(word)
+    return MotorCommand(node, tl, tr, en == 1)
 
 
-def _build_enc(node: int, v: list) -> EncoderSample:
-    return EncoderSample(node, v[0], v[1])
+def _build_imu(node: int, word: int) -> ImuSample:
+    return ImuSample(node, *_UNPACK_IM(word))
 
 
-def _build_status(node: int, v: list) -> MotorStatus:
+def _build_enc(node: int, word: int) -> EncoderSample:
+    return EncoderSample(node, *_UNPACK_EN(word))
+
+
+def _build_status(node: int, word: int) -> MotorStatus:
+    v = _UNPACK[MOTOR_STATUS](word)
     try:
         state = DriverState(v[0])
     except ValueError:
@@ -560,8 +605,10 @@ def _build_status(node: int, v: list) -> MotorStatus:
 
 def _heartbeat_builder(role: NodeRole) -> Callable[[int, list], Heartbeat]:
     enum_cls = STATE_ENUM_BY_ROLE[role]
+    unpack = _UNPACK[HEARTBEAT_BY_ROLE[role]]
 
-    def build(node: int, v: list) -> Heartbeat:
+    def build(node: int, word: int) -> Heartbeat:
+        v = unpack(word)
         try:
             state = enum_cls(v[0])
         except ValueError:
@@ -571,15 +618,13 @@ def _heartbeat_builder(role: NodeRole) -> Callable[[int, list], Heartbeat]:
     return build
 
 
-# command -> (MessageInfo, unpackers, builder)
-_DECODERS: dict[int, tuple[MessageInfo, tuple, Callable[[int, list], Message]]] = {
-    _MC.command: (_MC, _UNPACK[MOTOR_COMMAND], _build_cmd),
-    _IM.command: (_IM, _UNPACK[IMU], _build_imu),
-    _EN.command: (_EN, _UNPACK[ENCODERS], _build_enc),
-    _ST.command: (_ST, _UNPACK[MOTOR_STATUS], _build_status),
-    **{MESSAGES[name].command: (MESSAGES[name], _UNPACK[name], _heartbeat_builder(role))
-       for role, name in HEARTBEAT_BY_ROLE.items()},
+# command -> (MessageInfo, length, safety, builder(node, payload int) -> message)
+_DECODERS: dict[int, tuple[MessageInfo, int, bool, Callable[[int, int], Message]]] = {
+    info.command: (info, info.length, info.safety, build) for info, build in (
+        (_MC, _build_cmd), (_IM, _build_imu), (_EN, _build_enc), (_ST, _build_status),
+        *((MESSAGES[name], _heartbeat_builder(role)) for role, name in HEARTBEAT_BY_ROLE.items()))
 }
+_CRC_PREFIX.update({arb: p for ids in _IDS.values() for arb, p in ids.values()})
 
 
 def _decode(frame: Frame) -> tuple[Message, MessageInfo, int]:
@@ -594,18 +639,17 @@ def _decode(frame: Frame) -> tuple[Message, MessageInfo, int]:
     node = arb >> NODE_SHIFT
     if entry is None or node < MIN_NODE_ID or node > MAX_NODE_ID:
         raise FrameRejected("unknown_id", f"id 0x{arb:x}")
-    info, unpackers, build = entry
+    info, length, safety, build = entry
     data = frame.data
     n = len(data)
-    if n != info.length or (frame.dlc is not None and frame.dlc != n):
-        raise FrameRejected("wrong_length", f"{info.name} needs {info.length} bytes, got {n} (dlc {frame.dlc})")
+    if n != length or (frame.dlc is not None and frame.dlc != n):
+        raise FrameRejected("wrong_length", f"{info.name} needs {length} bytes, got {n} (dlc {frame.dlc})")
     counter = -1
-    if info.safety:
-        if data[0] != e2e_crc(arb, data):
+    if safety:
+        if data[0] != _crc_tail(_CRC_PREFIX[arb], data):
             raise FrameRejected("bad_crc", f"{info.name} id 0x{arb:x}")
-        counter = data[1] & _COUNTER_MASK
-    word = int.from_bytes(data, "little")
-    return build(node, _unpack(unpackers, word)), info, counter
+        counter = data[1] & 15
+    return build(node, int.from_bytes(data, "little")), info, counter
 
 
 def decode(frame: Frame) -> Message:
