@@ -111,3 +111,22 @@ def test_foxglove_channels_in_mcap_carry_exact_schema_text(tmp_path):
             assert channel.message_encoding == "json"
             n += 1
         assert n == 3
+
+
+def test_layout_file_is_generated_and_names_real_topics():
+    import pathlib
+    import re
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    committed = json.loads((root / "docs" / "foxglove_layout.json").read_text())
+    text = json.dumps(committed)
+    assert '"panelType": "ThreeDee"' in text and '"panelType": "Log"' in text and '"panelType": "Plot"' in text
+    for path in re.findall(r'"value": "([^"]+)"', text):
+        topic = path.split(".")[0]
+        schemas.schema_for_topic(topic)  # every plotted topic is a project channel
+        field = path.split(".", 1)[1]
+        name, schema = schemas.schema_for_topic(topic)
+        s = json.loads(schema) if isinstance(schema, bytes) else schema
+        assert field in s["properties"] or any(re.match(p, field) for p in s.get("patternProperties", {})), path
+    pytest.importorskip("foxglove.layouts", reason="foxglove-sdk (the 'live' extra) is not installed")
+    assert json.loads(fx.fleet_layout(("A", "B", "C"))) == committed

@@ -205,3 +205,75 @@ def log_event(t_ns: int, level: int | str, message: str, name: str, file: str = 
         lvl = UNKNOWN
     return {"timestamp": timestamp(t_ns), "level": lvl, "message": str(message), "name": str(name),
             "file": str(file), "line": max(0, int(line))}
+
+
+# --------------------------------------------------------------------------- layout
+def fleet_layout(cars: Iterable[str] = ("A", "B", "C")) -> str:
+    """The Foxglove layout of ``docs/foxglove_layout.json``, built with foxglove-sdk's layout API.
+
+    3D view of the fleet (``/viz/scene`` + ``/tf``, following ``world``) with
+    the ``/events`` log under it; plots of formation gaps and gap errors
+    (``/formation/gaps``), speeds, pitch and wheel torques (``/plant/<id>/state``)
+    and the firmware modes (``/robot/<id>/telemetry.mode``).
+
+    Parameters
+    ----------
+    cars : iterable of str
+        Robot ids, in formation order.
+
+    Returns
+    -------
+    str
+        The layout JSON.
+
+    Raises
+    ------
+    ImportError
+        Without ``foxglove-sdk`` (``pip install -e '.[live]'``).
+    """
+    import foxglove.layouts as fl
+
+    ids = list(cars)
+    pairs = list(zip(ids, ids[1:]))
+
+    def plot(title: str, series: list[tuple[str, str]], ylabel: str) -> Any:
+        return fl.PlotPanel(title=title, config=fl.PlotConfig(
+            paths=[fl.PlotSeries(value=v, label=lab, enabled=True, timestamp_method="receiveTime")
+                   for v, lab in series],
+            show_legend=True, legend_display="floating", show_x_axis_labels=True, show_y_axis_labels=True,
+            is_synced=True, x_axis_val="timestamp", y_axis_label=ylabel))
+
+    gaps = plot("formation gaps [m]", [(f"/formation/gaps.gap_{a}_{b}_m", f"x{a} - x{b}") for a, b in pairs]
+                + [(f"/formation/gaps.error_{a}_{b}_m", f"error {a}-{b}") for a, b in pairs], "m")
+    speeds = plot("speed [m/s]", [(f"/plant/{c}/state.v_m_s", c) for c in ids], "m/s")
+    pitch = plot("pitch [rad]", [(f"/plant/{c}/state.pitch_rad", c) for c in ids], "rad")
+    torque = plot("wheel torque [N m]", [(f"/plant/{c}/state.torque_left_nm", f"{c} left") for c in ids]
+                  + [(f"/plant/{c}/state.torque_right_nm", f"{c} right") for c in ids], "N m")
+    modes = fl.StateTransitionsPanel(title="firmware mode", config=fl.StateTransitionsConfig(
+        paths=[fl.StateTransitionsSeries(value=f"/robot/{c}/telemetry.mode", label=c, timestamp_method="receiveTime")
+               for c in ids], is_synced=True))
+    three_d = fl.ThreeDeePanel(title="fleet", config=fl.ThreeDeeConfig(
+        follow_tf="world", follow_mode="follow-none",
+        camera_state=fl.ThreeDeeCameraState(distance=6.0, perspective=True, phi=60.0, theta_offset=-90.0,
+                                            target_offset=(0.0, 0.0, 0.0), fovy=45.0, near=0.01, far=5000.0),
+        topics={"/viz/scene": fl.BaseRendererSceneUpdateTopicSettings(visible=True)}))
+    log_panel = fl.LogPanel(title="events", config=fl.LogConfig(topic_to_render="/events", min_log_level=1))
+    col = lambda *items: fl.SplitContainer(direction="column",  # noqa: E731
+                                           items=[fl.SplitItem(proportion=p, content=c) for p, c in items])
+    layout = fl.Layout(content=fl.SplitContainer(direction="row", items=[
+        fl.SplitItem(proportion=1.2, content=col((2.0, three_d), (1.0, log_panel))),
+        fl.SplitItem(proportion=1.0, content=col((1.0, gaps), (1.0, speeds), (1.0, pitch), (1.0, torque),
+                                                 (0.6, modes))),
+    ]))
+    return layout.to_json()
+
+
+if __name__ == "__main__":
+    import json as _json
+    import sys as _sys
+
+    if _sys.argv[1:2] == ["layout"]:
+        print(_json.dumps(_json.loads(fleet_layout(_sys.argv[2:] or ("A", "B", "C"))), indent=2))
+    else:
+        print("usage: python -m tools.foxglove layout [ID ...]  > docs/foxglove_layout.json", file=_sys.stderr)
+        _sys.exit(2)

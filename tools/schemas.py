@@ -15,7 +15,8 @@ topic                          schema name                 what
 ``/robot/<id>/telemetry``      ``dualbeacon.Telemetry``    firmware telemetry (extra fields allowed)
 ``/robot/<id>/beacon``         ``dualbeacon.Beacon``       the car's Zenoh beacon (extra fields allowed)
 ``/robot/<id>/<kind>``         ``dualbeacon.can.<Msg>``    a CAN frame decoded through ``hal/protocol.dbc``
-                               or ``dualbeacon.DecodedFrame``   (generic, when the DBC message is unknown)
+                               or ``dualbeacon.DecodedFrame``   (generic, when the DBC message is unknown);
+                               ``/robot/<id>/heartbeat`` is ``dualbeacon.can.Heartbeat`` (field ``node``)
 ``/can/<channel>``             ``dualbeacon.CanFrame``     every raw frame on that bus
 ``/can/decode_errors``         ``dualbeacon.DecodeError``  frames that failed DBC/E2E decoding
 ``/reference``                 ``dualbeacon.Reference``    the remote's reference (extra fields allowed)
