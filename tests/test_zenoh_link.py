@@ -436,3 +436,34 @@ def test_remote_scripted_publishes_aperiodic_reference(fleet: Callable[..., dict
         assert ref is not None and ref[0].v_m_s == 0.5 and 0.0 < ref[0].x_m <= 0.5 * 1.5 + 1e-9
     finally:
         sub.undeclare()
+
+
+def test_remote_interactive_keys_over_a_pipe(fleet: Callable[..., dict[str, Car]], repo_root: object) -> None:
+    cars = fleet(["A", "B"], [("A", "B")], directed=True, reference_to=["A"])
+    a = cars["A"].link
+    speeds: list[float] = []
+    sub = a.session.declare_subscriber(m.reference_key(FLEET), lambda s: speeds.append(
+        m.decode_reference(s.payload.to_bytes()).v_m_s))
+    scen = os.path.join(str(repo_root), "scenarios", "paper", "first_order_directed.yaml")
+    env = dict(os.environ, PYTHONPATH=str(repo_root))
+    p = subprocess.Popen([sys.executable, "-m", "tools.cli", "remote", "--scenario", scen, "--interactive",
+                          "--fleet", FLEET, "--zenoh-connect", loopback_endpoint(cars["A"])],
+                         stdin=subprocess.PIPE, env=env, cwd=str(repo_root))
+    try:
+        assert until(lambda: len(speeds) >= 1, 5.0)  # the first update (speed 0) and keep-alives
+        assert p.stdin is not None
+        for keys in ("+", "+", "-", "x", " "):
+            p.stdin.write(keys.encode())
+            p.stdin.flush()
+            time.sleep(0.1)
+        p.stdin.write(b"q")
+        p.stdin.flush()
+        assert p.wait(5) == 0
+        time.sleep(0.1)
+        changes = [round(v, 6) for i, v in enumerate(speeds) if i == 0 or v != speeds[i - 1]]
+        assert changes == [0.0, 0.1, 0.2, 0.1, 0.0], speeds
+    finally:
+        sub.undeclare()
+        if p.poll() is None:
+            p.kill()
+            p.wait(5)
