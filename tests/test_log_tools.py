@@ -412,3 +412,34 @@ def test_record_cli_over_zenoh_sigterm(tmp_path):
     assert [b["seq"] for b in beacons] == list(range(50))
     assert meta["loss_summary"]["beacon_gaps_total"] == "0"
     assert any(t == "/viz/scene" for t, _s, _m in msgs)
+
+
+def test_record_sigkill_then_recover(tmp_path):
+    from comms import messages as zm
+    from comms.session import ZenohConfig, free_port, open_session
+
+    port = free_port()
+    out, fixed = tmp_path / "killed.mcap", tmp_path / "fixed.mcap"
+    proc = subprocess.Popen([sys.executable, "-m", "tools.cli", "record", "--out", str(out), "--no-can",
+                             "--zenoh-listen", f"tcp/127.0.0.1:{port}", "--fleet", "f2"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=ROOT)
+    assert "recording" in proc.stdout.readline()
+    sess = open_session(ZenohConfig(connect=[f"tcp/127.0.0.1:{port}"]))
+    try:
+        pub = sess.declare_publisher(zm.beacon_key("f2", "A"))
+        time.sleep(1.0)
+        for seq in range(300):  # 3 s at 100 Hz: the 1 s flush interval closes chunks on the way
+            pub.put(zm.encode_beacon(zm.Beacon(time.time(), "A", seq, 0.01 * seq, 0.5, 0.0, 0.5)))
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(10)
+    finally:
+        sess.close()
+        proc.stdout.close()
+        proc.stderr.close()
+    res = cmd_log.recover(str(out), str(fixed))
+    assert not res.complete
+    with open(fixed, "rb") as f:
+        seqs = [json.loads(m.data)["seq"] for _s, c, m in make_reader(f).iter_messages() if c.topic == "/robot/A/beacon"]
+    assert seqs == list(range(len(seqs)))  # a gap-free prefix
+    assert len(seqs) >= 150  # at most ~1 s (the flush interval) plus the chunk in progress is lost

@@ -125,3 +125,31 @@ def test_node_catches_invalid_foxglove_message(tmp_path):
         log.write("/viz/scene", 0, bad)
     rc, out, err = _node_read(path)
     assert rc == 1 and "foxglove.SceneUpdate invalid" in err
+
+
+def test_node_reads_a_recorder_log(tmp_path):
+    """A file written by the real recorder path (tools.record.Recorder) with the SITL mix of bench_recorder."""
+    import importlib.util
+
+    from tools.record import Recorder
+
+    _need_node()
+    spec = importlib.util.spec_from_file_location("bench_recorder", ROOT / "bench" / "bench_recorder.py")
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    path = tmp_path / "rec.mcap"
+    log = AsyncMcapLog(path)
+    rec = Recorder(log, robots={1: "A", 2: "B", 3: "C"}, offsets_m={"A": 0.0, "B": -1.0, "C": -2.0},
+                   order=["A", "B", "C"])
+    t0 = 1_765_000_000.0
+    for k in range(400):  # 2 s of 3-car SITL traffic
+        bench._feed(rec, bench._tick(k, t0), int((t0 + k / 200) * 1e9))
+    s = rec.finish()
+    log.close()
+    assert s["lost_total"] == 0 and s["can_decode_errors_total"] == 0
+    rc, out, err = _node_read(path)
+    assert rc == 0, err
+    assert {t: c["messages"] for t, c in out["channels"].items()} == _python_counts(path)
+    assert {"/viz/scene", "/tf", "/robot/A/imu", "/robot/C/heartbeat", "/can/vcan0", "/plant/B/state",
+            "/robot/B/telemetry", "/robot/A/beacon", "/formation/gaps"} <= set(out["channels"])
+    assert {"foxglove.SceneUpdate", "foxglove.FrameTransforms", "foxglove.Log"} <= set(out["validated"])
