@@ -214,6 +214,7 @@ class CanBus:
     """
 
     interface: ClassVar[str] = ""
+    _drops_own: ClassVar[bool] = False  # True when the backend must filter its own frames (_is_own)
 
     def __init__(self, cfg: CanConfig, channel: str, reason: str = "configured") -> None:
         self.config = cfg
@@ -311,7 +312,9 @@ class CanBus:
         """
         if self._closed:
             raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
-        deadline: float | None = None
+        deadline = None
+        if self._drops_own and timeout_s is not None and timeout_s > 0:
+            deadline = time.monotonic() + timeout_s
         while True:
             try:
                 msg = self._bus.recv(timeout_s)
@@ -321,12 +324,9 @@ class CanBus:
                 raise BusError(f"CAN {self.name}:{self.channel} receive failed: {exc}") from exc
             if msg is None:
                 return None
-            if self._is_own(msg):
-                if timeout_s is not None and timeout_s > 0:
-                    now = time.monotonic()
-                    if deadline is None:
-                        deadline = now + timeout_s
-                    timeout_s = max(0.0, deadline - now)
+            if self._drops_own and self._is_own(msg):
+                if deadline is not None:
+                    timeout_s = max(0.0, deadline - time.monotonic())
                 continue
             self._rx_frames += 1
             frame = Frame(msg.arbitration_id, bytes(msg.data), msg.timestamp, msg.is_extended_id,
@@ -411,6 +411,7 @@ class UdpMulticastBus(CanBus):
     """python-can ``udp_multicast``, refused outside a private network namespace."""
 
     interface = "udp_multicast"
+    _drops_own = True
 
     def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
         if not netns.in_private_netns():

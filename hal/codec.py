@@ -751,7 +751,7 @@ class E2EReceiver:
             The decoded message, or None when the frame was rejected (and counted).
         """
         try:
-            msg, info, counter = _decode(frame)
+            msg, _, counter = _decode(frame)
         except FrameRejected as exc:
             self.counts[exc.reason] = self.counts.get(exc.reason, 0) + 1
             return None
@@ -759,7 +759,7 @@ class E2EReceiver:
             arb = frame.arbitration_id
             last = self._last.get(arb)
             if last is not None:
-                delta = (counter - last) & _COUNTER_MASK
+                delta = (counter - last) & 15
                 if delta == 0:
                     self.counts["repeated_counter"] += 1
                     return None

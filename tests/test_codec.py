@@ -324,3 +324,13 @@ def test_status_and_heartbeat_roundtrip_all_values() -> None:
             hb = codec.decode(codec.encode_heartbeat(Heartbeat(11, role, state, 2**32 + 5)))
             assert (hb.role, hb.state, hb.uptime_ms) == (role, state, 5)
             assert isinstance(hb.state, enum_cls)
+
+
+def test_docs_protocol_table_matches_dbc(repo_root) -> None:
+    """docs/can.md lists every DBC message with its command number and length."""
+    import re
+
+    text = (repo_root / "docs" / "can.md").read_text()
+    rows = {m.group(2): (int(m.group(1)), int(m.group(3)))
+            for m in re.finditer(r"^\| (\d+) \| `(\w+)` \| [^|]* \| (\d+) \|", text, re.M)}
+    assert rows == {m.name: (m.command, m.length) for m in codec.MESSAGES.values()}
