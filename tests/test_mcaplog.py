@@ -171,3 +171,32 @@ def test_signal_closes_file(tmp_path, mode, sig, code):
     assert summary is not None and summary.statistics.message_count == len(msgs) >= 2000
     xs = [m[3]["x_m"] for m in msgs]
     assert xs == [float(i) for i in range(len(xs))]  # nothing torn, nothing missing
+
+
+def test_async_many_producer_threads(tmp_path):
+    import threading
+
+    path = tmp_path / "threads.mcap"
+    log = AsyncMcapLog(path)
+    n = 5000
+
+    def producer(k):
+        for i in range(n):
+            # each thread creates topics on the fly, racing the others for the same new topics
+            log.write(f"/plant/{'ABCD'[i % 4]}/state", i, _state(i))
+            log.write(f"/robot/T{k}/telemetry", i, {"timestamp_s": 0.0, "mode": "balancing", "i": i})
+
+    threads = [threading.Thread(target=producer, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    log.close()
+    assert log.error is None and log.dropped == 0
+    summary, msgs, meta, _ = _read(path)
+    assert summary.statistics.message_count == 8 * n
+    names = {c.topic: summary.schemas[c.schema_id].name for c in summary.channels.values()}
+    assert names == {**{f"/plant/{c}/state": "dualbeacon.PlantState" for c in "ABCD"},
+                     **{f"/robot/T{k}/telemetry": "dualbeacon.Telemetry" for k in range(4)}}
+    for k in range(4):
+        assert [m[3]["i"] for m in msgs if m[0] == f"/robot/T{k}/telemetry"] == list(range(n))

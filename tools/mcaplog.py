@@ -442,10 +442,11 @@ class AsyncMcapLog:
         self._channels: dict[str, int] = {}
         self._schema_ids: dict[str, int] = {}
         self._reg_lock = threading.Lock()  # only around registration, never in write()
+        self._drop_lock = threading.Lock()  # only taken when a message is dropped
         self._stop = False
         self._closed = False
         self.dropped = 0
-        self.enqueued = 0
+        self.enqueued = 0  # approximate when several threads write
         self.max_depth = 0
         self.error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name=f"mcaplog:{os.path.basename(self.path)}", daemon=True)
@@ -467,8 +468,10 @@ class AsyncMcapLog:
             if schema_name not in self._schema_ids:
                 self._schema_ids[schema_name] = len(self._schema_ids) + 1
             cid = len(self._channels) + 1
-            self._channels[topic] = cid
+            # queue the record before publishing the id: a thread that sees the topic in
+            # self._channels then always queues its messages after the channel record
             self._q.append((_CHANNEL, topic, schema_name, data, dict(metadata or {}), cid))
+            self._channels[topic] = cid
             return cid
 
     def write(self, topic: str, log_time_ns: int, message: Mapping[str, Any], publish_time_ns: int | None = None) -> bool:
@@ -503,7 +506,8 @@ class AsyncMcapLog:
         q = self._q
         n = len(q)
         if n >= self.max_queue:
-            self.dropped += 1
+            with self._drop_lock:  # several producer threads: count every drop
+                self.dropped += 1
             return False
         if n > self.max_depth:
             self.max_depth = n
