@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import json
 import math
+import time
 
 import jsonschema
 import pytest
@@ -130,3 +131,103 @@ def test_layout_file_is_generated_and_names_real_topics():
         assert field in s["properties"] or any(re.match(p, field) for p in s.get("patternProperties", {})), path
     pytest.importorskip("foxglove.layouts", reason="foxglove-sdk (the 'live' extra) is not installed")
     assert json.loads(fx.fleet_layout(("A", "B", "C"))) == committed
+
+
+# ----------------------------------------------------------------- live view (foxglove-sdk WebSocket server)
+def _ws_connect(port):
+    import base64
+    import os as _os
+    import socket
+
+    s = socket.create_connection(("127.0.0.1", port), timeout=5)
+    key = base64.b64encode(_os.urandom(16)).decode()
+    s.sendall((f"GET / HTTP/1.1\r\nHost: 127.0.0.1:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+               f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n"
+               f"Sec-WebSocket-Protocol: foxglove.sdk.v1\r\n\r\n").encode())
+    head = b""
+    while b"\r\n\r\n" not in head:
+        head += s.recv(1)
+    assert b" 101 " in head.split(b"\r\n")[0], head
+    return s
+
+
+def _ws_recv(s):
+    def exact(n):
+        b = b""
+        while len(b) < n:
+            chunk = s.recv(n - len(b))
+            assert chunk, "connection closed"
+            b += chunk
+        return b
+
+    b0, b1 = exact(2)
+    n = b1 & 0x7F
+    if n == 126:
+        n = int.from_bytes(exact(2), "big")
+    elif n == 127:
+        n = int.from_bytes(exact(8), "big")
+    return b0 & 0x0F, exact(n)
+
+
+def _ws_send_text(s, text):
+    import os as _os
+
+    data = text.encode()
+    mask = _os.urandom(4)
+    hdr = bytes([0x81]) + (bytes([0x80 | len(data)]) if len(data) < 126 else bytes([0x80 | 126]) + len(data).to_bytes(2, "big"))
+    s.sendall(hdr + mask + bytes(b ^ mask[i % 4] for i, b in enumerate(data)))
+
+
+def test_live_view_serves_the_same_messages():
+    pytest.importorskip("foxglove", reason="foxglove-sdk (the 'live' extra) is not installed")
+    from tools.foxglove import LiveView
+    from tools.mcaplog import encode_json
+
+    live = LiveView(port=0)
+    try:
+        live.add_channel("/viz/scene", *schemas.scene_update())
+        live.add_channel("/plant/A/state", *schemas.plant_state())
+        s = _ws_connect(live.port)
+        adverts = {}
+        deadline = time.monotonic() + 5
+        while len(adverts) < 2 and time.monotonic() < deadline:
+            op, payload = _ws_recv(s)
+            if op == 1:
+                m = json.loads(payload)
+                if m.get("op") == "advertise":
+                    adverts.update({c["topic"]: c for c in m["channels"]})
+        scene = adverts["/viz/scene"]
+        assert scene["schemaName"] == "foxglove.SceneUpdate" and scene["encoding"] == "json"
+        assert scene["schemaEncoding"] == "jsonschema"
+        assert json.loads(scene["schema"]) == json.loads(schemas.foxglove_schema("foxglove.SceneUpdate"))
+        _ws_send_text(s, json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": scene["id"]}]}))
+        msg = encode_json(fx.scene_update(5, CARS))
+        got = None
+        deadline = time.monotonic() + 5
+        while got is None and time.monotonic() < deadline:
+            live.publish("/viz/scene", 5, msg)
+            s.settimeout(0.2)
+            try:
+                while True:
+                    op, payload = _ws_recv(s)
+                    if op == 2 and payload[0] == 0x01:  # binary MessageData
+                        got = payload
+                        break
+            except OSError:
+                pass
+        assert got is not None
+        assert int.from_bytes(got[1:5], "little") == 7 and int.from_bytes(got[5:13], "little") == 5
+        assert got[13:] == msg
+        s.close()
+    finally:
+        live.close()
+        live.close()
+
+
+def test_live_view_refuses_non_loopback():
+    pytest.importorskip("foxglove", reason="foxglove-sdk (the 'live' extra) is not installed")
+    from tools.errors import ConfigError
+    from tools.foxglove import LiveView
+
+    with pytest.raises(ConfigError, match="loopback"):
+        LiveView(port=0, host="0.0.0.0")

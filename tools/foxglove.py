@@ -268,6 +268,77 @@ def fleet_layout(cars: Iterable[str] = ("A", "B", "C")) -> str:
     return layout.to_json()
 
 
+# --------------------------------------------------------------------------- live view
+_LOOPBACK = ("127.", "localhost", "::1")
+
+
+class LiveView:
+    """A Foxglove WebSocket server (``foxglove-sdk``) that publishes the same messages as the log.
+
+    Open Foxglove, **Open connection**, ``ws://127.0.0.1:<port>``. Channels are
+    JSON with the same schema names and schema text as the MCAP file.
+
+    Parameters
+    ----------
+    port : int, optional
+        TCP port (0 picks a free one; see :attr:`port`).
+    host : str, optional
+        Bind address; only loopback is accepted (the project never leaves it).
+    name : str, optional
+        Server name shown in Foxglove.
+
+    Raises
+    ------
+    tools.errors.ConfigError
+        For a non-loopback host.
+    ImportError
+        Without ``foxglove-sdk`` (``pip install -e '.[live]'``).
+    """
+
+    def __init__(self, port: int = 8765, host: str = "127.0.0.1", name: str = "dualbeacon") -> None:
+        from tools.errors import ConfigError
+
+        if not host.startswith(_LOOPBACK):
+            raise ConfigError("--foxglove-ws", "host", "a loopback address (127.0.0.1, localhost, ::1)", host)
+        import foxglove
+        from foxglove import Channel, Context, Schema
+
+        self._Channel, self._Schema = Channel, Schema
+        self._ctx = Context()
+        self._server = foxglove.start_server(name=name, host=host, port=port, context=self._ctx)
+        self._channels: dict[str, Any] = {}
+        self.host = host
+
+    @property
+    def port(self) -> int:
+        """The port the server listens on."""
+        return int(self._server.port)
+
+    def add_channel(self, topic: str, schema_name: str, json_schema: Any) -> None:
+        """Advertise a JSON channel (idempotent per topic)."""
+        if topic in self._channels:
+            return
+        import json as _json
+
+        data = json_schema if isinstance(json_schema, bytes) else (
+            json_schema.encode() if isinstance(json_schema, str) else _json.dumps(json_schema).encode())
+        self._channels[topic] = self._Channel(topic, schema=self._Schema(name=schema_name, encoding="jsonschema",
+                                                                          data=data),
+                                              message_encoding="json", context=self._ctx)
+
+    def publish(self, topic: str, log_time_ns: int, data: bytes) -> None:
+        """Send one encoded JSON message on a channel added before (others are ignored)."""
+        ch = self._channels.get(topic)
+        if ch is not None:
+            ch.log(data, log_time=int(log_time_ns))
+
+    def close(self) -> None:
+        """Stop the server. Safe to call twice."""
+        if self._server is not None:
+            self._server.stop()
+            self._server = None
+
+
 if __name__ == "__main__":
     import json as _json
     import sys as _sys

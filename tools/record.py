@@ -54,7 +54,7 @@ from hal import codec
 from hal.frames import Frame
 from tools import foxglove as fx
 from tools import schemas
-from tools.errors import DualbeaconError, FrameRejected
+from tools.errors import DualbeaconError, EnvironmentUnavailable, FrameRejected
 from tools.mcaplog import AsyncMcapLog
 
 #: DBC message name -> topic kind (``/robot/<id>/<kind>``).
@@ -435,6 +435,51 @@ class Recorder:
         return s
 
 
+class TeeLog:
+    """Write to an :class:`AsyncMcapLog` and publish the same bytes on a :class:`tools.foxglove.LiveView`.
+
+    Has the parts of the log API the recorder uses (``add_channel``, ``write``,
+    ``metadata``, ``attachment``, ``dropped``, ``close``).
+    """
+
+    def __init__(self, log: AsyncMcapLog, live: Any) -> None:
+        self.log, self.live = log, live
+        self.path = log.path
+
+    @property
+    def dropped(self) -> int:
+        return self.log.dropped
+
+    @property
+    def message_count(self) -> int:
+        return self.log.message_count
+
+    def add_channel(self, topic: str, schema_name: str, json_schema: Any, metadata: Any = None) -> int:
+        self.live.add_channel(topic, schema_name, json_schema)
+        return self.log.add_channel(topic, schema_name, json_schema, metadata)
+
+    def write(self, topic: str, log_time_ns: int, message: Mapping[str, Any], publish_time_ns: int | None = None) -> bool:
+        from tools.mcaplog import encode_json
+
+        data = encode_json(message)
+        if topic not in self.live._channels:
+            self.live.add_channel(topic, *schemas.schema_for_topic(topic))
+        self.live.publish(topic, log_time_ns, data)
+        return self.log.write_encoded(topic, log_time_ns, data, publish_time_ns)
+
+    def metadata(self, name: str, data: Mapping[str, Any]) -> None:
+        self.log.metadata(name, data)
+
+    def attachment(self, *a: Any, **kw: Any) -> None:
+        self.log.attachment(*a, **kw)
+
+    def close(self) -> None:
+        try:
+            self.live.close()
+        finally:
+            self.log.close()
+
+
 # --------------------------------------------------------------------------- taps
 class CanTap(threading.Thread):
     """Receive every frame of a HAL bus and feed the recorder (its own thread).
@@ -555,6 +600,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-zenoh", action="store_true", help="do not subscribe to Zenoh")
     parser.add_argument("--fleet", help="fleet name (default: the scenario's, else fleet0)")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    parser.add_argument("--foxglove-ws", type=int, default=None, metavar="PORT",
+                        help="also serve the messages live to Foxglove on ws://127.0.0.1:PORT (needs foxglove-sdk)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -581,7 +628,17 @@ def main(args: argparse.Namespace) -> int:
         stop["sig"] = signum
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    log = AsyncMcapLog(args.out)
+    log: Any = AsyncMcapLog(args.out)
+    if args.foxglove_ws is not None:
+        from tools.foxglove import LiveView
+
+        try:
+            live = LiveView(port=args.foxglove_ws)
+        except ImportError as exc:
+            log.close()
+            raise EnvironmentUnavailable(f"--foxglove-ws needs foxglove-sdk (pip install -e '.[live]'): {exc}") from exc
+        print(f"dualbeacon record: live view on ws://127.0.0.1:{live.port}", flush=True)
+        log = TeeLog(log, live)
     rec = Recorder(log, robots, offsets, order)
     log.metadata("recording", {"scenario": args.scenario or "", "fleet": fleet, "robots": json.dumps(robots),
                                "started_ns": str(time.time_ns()), "tool": "dualbeacon record"})
