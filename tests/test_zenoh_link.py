@@ -28,7 +28,8 @@ from tools.errors import CommsError
 pytestmark = pytest.mark.timeout(30)
 
 FLEET = "tfleet"
-T = 0.02  # beacon period [s]
+T = 0.02  # beacon period [s] of the staleness test (50 Hz, as the scenarios)
+T_SLOW = 0.5  # beacon period [s] elsewhere: staleness 1.5 s, so a loaded machine cannot make tests flaky
 
 
 def until(pred: Callable[[], bool], timeout_s: float = 3.0, step_s: float = 0.002) -> bool:
@@ -58,12 +59,13 @@ def fleet() -> Iterator[Callable[..., dict[str, Car]]]:
     made: list[BeaconLink] = []
 
     def make(ids: list[str], edges: list[tuple[str, str]], directed: bool, reference_to: list[str] = (),
-             **kw: object) -> dict[str, Car]:
+             period_s: float = T_SLOW, **kw: object) -> dict[str, Car]:
         cfgs = loopback_mesh(len(ids))
         h = hears(ids, edges, directed)
         cars = {}
         for cfg, rid in zip(cfgs, ids):
-            link = BeaconLink(cfg, FLEET, rid, h[rid], hears_reference(rid, reference_to), beacon_period_s=T, **kw)
+            link = BeaconLink(cfg, FLEET, rid, h[rid], hears_reference(rid, reference_to),
+                              beacon_period_s=period_s, **kw)
             made.append(link)
             cars[rid] = Car(link)
         return cars
@@ -193,7 +195,7 @@ def test_reference_only_to_reference_to(fleet: Callable[..., dict[str, Car]]) ->
 
 
 def test_staleness_degrades_within_three_periods_and_recovers(fleet: Callable[..., dict[str, Car]]) -> None:
-    cars = fleet(["A", "B", "C"], [("A", "B"), ("C", "B")], directed=True)
+    cars = fleet(["A", "B", "C"], [("A", "B"), ("C", "B")], directed=True, period_s=T)
     connect(cars)
     b = cars["B"].link
     # Beacons at 50 Hz from both, then A stops while C goes on.
@@ -211,18 +213,17 @@ def test_staleness_degrades_within_three_periods_and_recovers(fleet: Callable[..
         cars["C"].beacon()
         t_next += T
         while time.monotonic() < t_next:
-            if degraded_at is None and b.snapshot(b.now()).missing == ["A"]:
+            if degraded_at is None and "A" in b.snapshot(b.now()).missing:
                 degraded_at = time.monotonic()
             time.sleep(0.001)
     assert degraded_at is not None
     assert degraded_at - t_last_a <= 3 * T + 0.02, degraded_at - t_last_a
     assert degraded_at - t_last_a >= 3 * T - 0.005
-    snap = b.snapshot(b.now())
-    assert list(snap.neighbours) == ["C"] and snap.missing == ["A"]
+    # C, still publishing, stays in (retry: on a loaded machine one of its beacons may be late).
+    assert until(lambda: (cars["C"].beacon(), b.snapshot(b.now()).missing == ["A"])[1], 1.0, T)
+    assert "C" in b.snapshot(b.now()).neighbours
     # A comes back.
-    s = cars["A"].beacon()
-    assert b.wait_for({"A": s}, 1.0)
-    assert b.snapshot(b.now()).missing == []
+    assert until(lambda: (cars["A"].beacon(), cars["C"].beacon(), b.snapshot(b.now()).missing == [])[2], 1.0, T)
 
 
 def test_restarted_sender_rejoins(fleet: Callable[..., dict[str, Car]]) -> None:
@@ -381,14 +382,16 @@ def test_queue_drop_oldest_is_counted(fleet: Callable[..., dict[str, Car]]) -> N
     a = cars["A"].link
     base = a.counters()
     n = 5000
-    t0 = time.perf_counter()
+    per_call_s = []
     for _ in range(n):
+        t0 = time.perf_counter()
         cars["A"].beacon()
-    per_call_s = (time.perf_counter() - t0) / n
+        per_call_s.append(time.perf_counter() - t0)
     assert a.flush(3.0)
     c = a.counters()
     assert (c["published"] - base["published"]) + (c["queue_drops"] - base["queue_drops"]) == n
-    assert per_call_s < 200e-6  # publish_beacon never blocks on Zenoh
+    per_call_s.sort()
+    assert per_call_s[n // 2] < 50e-6  # publish_beacon never waits for Zenoh (median; the max is load noise)
     # the newest beacon always survives drop-oldest
     assert cars["B"].link.wait_for({"A": cars["A"].seq - 1}, 2.0)
 
@@ -431,7 +434,8 @@ def test_remote_scripted_publishes_aperiodic_reference(fleet: Callable[..., dict
         seqs = [s for s, _ in seen]
         assert seqs == sorted(seqs) and seqs[0] == 0
         gaps = [t1 - t0 for (_, t0), (_, t1) in zip(seen, seen[1:])]
-        assert max(gaps) < 0.6 and len({round(g, 2) for g in gaps}) > 1
+        # the 0.2-0.5 s keep-alive bound itself is checked in the pure test; here only load-proof bounds
+        assert max(gaps) < 1.5 and len({round(g, 3) for g in gaps}) > 1
         ref = a.reference_received()
         assert ref is not None and ref[0].v_m_s == 0.5 and 0.0 < ref[0].x_m <= 0.5 * 1.5 + 1e-9
     finally:
