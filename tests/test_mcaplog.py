@@ -200,3 +200,44 @@ def test_async_many_producer_threads(tmp_path):
                      **{f"/robot/T{k}/telemetry": "dualbeacon.Telemetry" for k in range(4)}}
     for k in range(4):
         assert [m[3]["i"] for m in msgs if m[0] == f"/robot/T{k}/telemetry"] == list(range(n))
+
+
+TOPICS = ["/plant/A/state", "/robot/A/telemetry", "/robot/B/beacon", "/robot/A/imu", "/robot/A/motor_cmd",
+          "/robot/A/encoders", "/robot/A/motor_status", "/robot/A/heartbeat", "/robot/A/something_else",
+          "/can/vcan0", "/can/decode_errors", "/reference", "/formation/gaps", "/events", "/viz/scene", "/tf"]
+
+
+@pytest.mark.parametrize("topic", TOPICS)
+def test_every_topic_has_a_valid_json_schema(topic):
+    name, schema = schemas.schema_for_topic(topic)
+    s = json.loads(schema) if isinstance(schema, bytes) else schema
+    jsonschema.Draft202012Validator.check_schema(s)
+    assert s.get("title") == name
+    if name.startswith("dualbeacon."):
+        assert "timestamp_s" in s["required"] and "version" in s["properties"]
+
+
+def test_dbc_schemas_have_every_signal():
+    from hal import codec
+
+    for m in codec.DB.messages:
+        kind = schemas.KIND_BY_MESSAGE[m.name]
+        name, s = schemas.schema_for_topic(f"/robot/A/{kind}")
+        assert {sig.name for sig in m.signals} <= set(s["properties"]), name
+
+
+def test_uncaught_exception_still_finishes_the_file(tmp_path):
+    path = tmp_path / "exc.mcap"
+    code = textwrap.dedent(f"""
+        import sys; sys.path.insert(0, {ROOT!r})
+        from tools.mcaplog import AsyncMcapLog
+        log = AsyncMcapLog({str(path)!r})
+        for i in range(100):
+            log.write("/events", i, {{"timestamp": {{"sec": 0, "nsec": i}}, "level": 2, "message": "m",
+                                     "name": "n", "file": "", "line": 0}})
+        raise RuntimeError("boom")
+    """)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=30)
+    assert proc.returncode == 1 and "boom" in proc.stderr
+    summary, msgs, _, _ = _read(path)
+    assert summary.statistics.message_count == 100

@@ -27,10 +27,12 @@ Crash safety
   :class:`AsyncMcapLog` also closes the chunk in progress every
   ``flush_interval_s`` (default 1 s), so at most about one second is lost.
 - :func:`install_signal_close` makes SIGINT and SIGTERM close the log (summary
-  + index) before the process exits.
+  + index) before the process exits; logs still open at a normal interpreter
+  exit (e.g. after an uncaught exception) are closed by an ``atexit`` hook.
 """
 from __future__ import annotations
 
+import atexit
 import json
 import math
 import os
@@ -38,6 +40,7 @@ import signal
 import sys
 import threading
 import time
+import weakref
 from collections import deque
 from types import TracebackType
 from typing import Any, Callable, Iterable, Mapping
@@ -219,6 +222,7 @@ class McapLog:
         self._pending_logs: list[Any] | None = None
         self.message_count = 0
         self.last_chunk_time = time.monotonic()
+        _OPEN_LOGS.add(self)
 
     # -- registration -----------------------------------------------------------------
     def add_schema(self, schema_name: str, json_schema: Mapping[str, Any] | bytes | str) -> int:
@@ -451,6 +455,7 @@ class AsyncMcapLog:
         self.error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name=f"mcaplog:{os.path.basename(self.path)}", daemon=True)
         self._thread.start()
+        _OPEN_LOGS.add(self)
 
     # -- front end (any thread) --------------------------------------------------------
     def add_channel(self, topic: str, schema_name: str, json_schema: Mapping[str, Any] | bytes | str,
@@ -621,6 +626,20 @@ class AsyncMcapLog:
 
     def __exit__(self, et: type[BaseException] | None, ev: BaseException | None, tb: TracebackType | None) -> None:
         self.close()
+
+
+# --------------------------------------------------------------------------- exit
+_OPEN_LOGS: "weakref.WeakSet[Any]" = weakref.WeakSet()
+
+
+@atexit.register
+def _close_open_logs() -> None:
+    """Finish every log still open at interpreter exit (summary + index), e.g. after an uncaught exception."""
+    for one in list(_OPEN_LOGS):
+        try:
+            one.close()
+        except Exception:
+            pass
 
 
 # --------------------------------------------------------------------------- signals

@@ -57,20 +57,8 @@ from tools import schemas
 from tools.errors import DualbeaconError, EnvironmentUnavailable, FrameRejected
 from tools.mcaplog import AsyncMcapLog
 
-#: DBC message name -> topic kind (``/robot/<id>/<kind>``).
-KIND_BY_MESSAGE = {
-    "MotorCommand": "motor_cmd",
-    "Imu": "imu",
-    "Encoders": "encoders",
-    "MotorStatus": "motor_status",
-    "HeartbeatFirmware": "heartbeat",
-    "HeartbeatDriver": "heartbeat",
-    "HeartbeatImu": "heartbeat",
-    "HeartbeatEncoders": "heartbeat",
-}
-#: Heartbeat message -> the ``node`` field of ``/robot/<id>/heartbeat``.
-HEARTBEAT_NODE = {"HeartbeatFirmware": "firmware", "HeartbeatDriver": "driver", "HeartbeatImu": "imu",
-                  "HeartbeatEncoders": "encoders"}
+KIND_BY_MESSAGE = schemas.KIND_BY_MESSAGE
+HEARTBEAT_NODE = schemas.HEARTBEAT_NODE
 VIZ_HZ = 20.0
 
 
@@ -202,15 +190,10 @@ class Recorder:
         self._db_by_command = {m.frame_id: m for m in codec.DB.messages}
         self._decoded_schema: dict[str, tuple[str, dict]] = {}
         for m in codec.DB.messages:
-            if m.name in HEARTBEAT_NODE:
-                if "heartbeat" not in self._decoded_schema:
-                    name, s = schemas.decoded_frame(m)
-                    name = s["title"] = "dualbeacon.can.Heartbeat"
-                    s["description"] = "Heartbeat of one node of a car (field node: firmware, driver, imu, encoders)."
-                    s["properties"]["node"] = {"type": "string", "description": "which node sent it"}
-                    self._decoded_schema["heartbeat"] = (name, s)
-            else:
-                self._decoded_schema[KIND_BY_MESSAGE.get(m.name, m.name)] = schemas.decoded_frame(m)
+            kind = KIND_BY_MESSAGE.get(m.name, m.name)
+            if kind not in self._decoded_schema:
+                self._decoded_schema[kind] = (schemas.heartbeat(m) if kind == "heartbeat"
+                                              else schemas.decoded_frame(m))
 
     def robot_name(self, node_id: int) -> str:
         return self.robots.get(node_id) or f"node{node_id}"

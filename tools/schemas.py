@@ -229,6 +229,59 @@ def decoded_frame(db_message: Any) -> tuple[str, dict[str, Any]]:
                       props, [], additional={"type": ["number", "integer", "string", "boolean", "null"]})
 
 
+#: DBC message name -> topic kind (``/robot/<id>/<kind>``); the heartbeats share one topic.
+KIND_BY_MESSAGE = {
+    "MotorCommand": "motor_cmd",
+    "Imu": "imu",
+    "Encoders": "encoders",
+    "MotorStatus": "motor_status",
+    "HeartbeatFirmware": "heartbeat",
+    "HeartbeatDriver": "heartbeat",
+    "HeartbeatImu": "heartbeat",
+    "HeartbeatEncoders": "heartbeat",
+}
+#: Heartbeat message -> the ``node`` field of ``/robot/<id>/heartbeat``.
+HEARTBEAT_NODE = {"HeartbeatFirmware": "firmware", "HeartbeatDriver": "driver", "HeartbeatImu": "imu",
+                  "HeartbeatEncoders": "encoders"}
+
+
+def heartbeat(db_message: Any) -> tuple[str, dict[str, Any]]:
+    """``dualbeacon.can.Heartbeat``: any of the four heartbeats (same signals), with ``node``.
+
+    Parameters
+    ----------
+    db_message : cantools.database.can.Message
+        One of the ``Heartbeat*`` DBC messages (they share their signals).
+    """
+    _name, s = decoded_frame(db_message)
+    s["title"] = "dualbeacon.can.Heartbeat"
+    s["description"] = "Heartbeat of one node of a car; node is firmware, driver, imu or encoders."
+    s["properties"]["node"] = {"type": "string", "enum": sorted(HEARTBEAT_NODE.values()),
+                               "description": "which node sent it"}
+    return "dualbeacon.can.Heartbeat", s
+
+
+def decoded_kind(kind: str, dbc_path: str | None = None) -> tuple[str, dict[str, Any]]:
+    """Schema of ``/robot/<id>/<kind>`` from the DBC (falls back to the generic one).
+
+    Parameters
+    ----------
+    kind : str
+        ``imu``, ``motor_cmd``, ``encoders``, ``motor_status`` or ``heartbeat``.
+    dbc_path : str, optional
+        See :func:`load_dbc`.
+    """
+    names = [n for n, k in KIND_BY_MESSAGE.items() if k == kind]
+    if not names:
+        return decoded_frame_generic()
+    try:
+        db = load_dbc(dbc_path)
+        msg = db.get_message_by_name(names[0])
+    except (LogError, KeyError):
+        return decoded_frame_generic()
+    return heartbeat(msg) if kind == "heartbeat" else decoded_frame(msg)
+
+
 def formation_gaps() -> tuple[str, dict[str, Any]]:
     """``dualbeacon.FormationGaps``: ``gap_<A>_<B>_m`` = x_A - x_B for each neighbour pair, m."""
     s = _obj("dualbeacon.FormationGaps",
@@ -288,6 +341,13 @@ def load_dbc(path: str | None = None) -> Any:
     import cantools
 
     p = path or os.environ.get("DUALBEACON_DBC") or str(DEFAULT_DBC)
+    if p == str(DEFAULT_DBC):
+        try:  # the HAL's own loaded database (same file, same frame-id mask)
+            from hal import codec
+
+            return codec.DB
+        except Exception:
+            pass
     try:
         return cantools.database.load_file(p)
     except FileNotFoundError as exc:
@@ -301,6 +361,7 @@ _ROUTES: list[tuple[re.Pattern[str], Any]] = [
     (re.compile(r"^/plant/[^/]+/state$"), plant_state),
     (re.compile(r"^/robot/[^/]+/telemetry$"), telemetry),
     (re.compile(r"^/robot/[^/]+/beacon$"), beacon),
+    (re.compile(r"^/robot/[^/]+/(imu|motor_cmd|encoders|motor_status|heartbeat)$"), None),
     (re.compile(r"^/robot/[^/]+/[^/]+$"), decoded_frame_generic),
     (re.compile(r"^/can/decode_errors$"), decode_error),
     (re.compile(r"^/can/[^/]+$"), can_frame),
@@ -323,9 +384,9 @@ def schema_for_topic(topic: str) -> tuple[str, Schema]:
     Returns
     -------
     (str, dict or bytes)
-        Decoded CAN topics (``/robot/<id>/<kind>``) get the generic
-        ``dualbeacon.DecodedFrame``; the recorder uses :func:`decoded_frame`
-        for the DBC-specific one.
+        Decoded CAN topics (``/robot/<id>/<kind>``) get their DBC schema
+        (:func:`decoded_kind`; the generic ``dualbeacon.DecodedFrame`` for an
+        unknown kind or when the DBC cannot be loaded).
 
     Raises
     ------
@@ -333,8 +394,9 @@ def schema_for_topic(topic: str) -> tuple[str, Schema]:
         For a topic the project does not define.
     """
     for pattern, fn in _ROUTES:
-        if pattern.match(topic):
-            return fn()
+        m = pattern.match(topic)
+        if m:
+            return decoded_kind(m.group(1)) if fn is None else fn()
     raise LogError(f"no schema for MCAP topic {topic!r} (see tools/schemas.py for the channel list)")
 
 
