@@ -17,6 +17,7 @@ alternate, so machine load hits both alike.
 """
 from __future__ import annotations
 
+import os
 import pathlib
 import struct
 import subprocess
@@ -31,12 +32,13 @@ from comms import messages as m
 from comms.link import BeaconLink
 from comms.messages import Beacon, SafetyMode
 from comms.neighbours import BeaconValidator
-from comms.session import loopback_mesh, open_session
+from comms.session import ZenohConfig, free_port, loopback_mesh, open_session
 from tools.bench import Figure
 
 FLEET = "bench"
+BARE_KEY = "dualbeacon/benchbare/beacon/A"
 N_BLOCKS = 4          # interleaved blocks per method
-PER_BLOCK = 500       # messages per block
+PER_BLOCK = 400       # messages per block
 GAP_S = 0.0008        # spacing between messages [s]
 N_CARS = 100
 ROUNDS = 60           # beacons per car in the throughput run
@@ -86,11 +88,11 @@ def pace(t):
 
 if mode == "bare":
     s = open_session(cfg)
-    pub = s.declare_publisher("dualbeacon/bench/beacon/A", congestion_control=zenoh.CongestionControl.DROP,
+    pub = s.declare_publisher("dualbeacon/benchbare/beacon/A", congestion_control=zenoh.CongestionControl.DROP,
                               express=True, priority=zenoh.Priority.REAL_TIME)
     send = lambda k: pub.put(m.BEACON_STRUCT.pack(m.MAGIC, 1, 1, time.perf_counter(), k, b"A", 0., 0., 0., 0., 1))
 else:
-    link = BeaconLink(cfg, "bench", "A", [], False)
+    link = BeaconLink(cfg, "bench", "A", [], False, publisher_thread=(mode == "link"))
     pub = link._pub
     send = lambda k: link.publish_beacon(Beacon(time.perf_counter(), "A", k, 0., 0., 0., 0.))
 end = time.monotonic() + 5
@@ -119,7 +121,7 @@ def _block(mode: str, ep: str, rx: list[float], n: int) -> list[float]:
     return list(rx)
 
 
-def latency() -> tuple[np.ndarray, np.ndarray, int]:
+def latency() -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     """Interleaved blocks, sender in a child process (as a car's firmware is), receiver here.
 
     Both ends read CLOCK_MONOTONIC (``time.perf_counter`` on Linux), which is
@@ -127,9 +129,13 @@ def latency() -> tuple[np.ndarray, np.ndarray, int]:
 
     Returns
     -------
-    (bare_s, link_s, lost)
+    (bare_s, link_s, inline_s, lost)
+        Latencies [s] of bare Zenoh, BeaconLink (publisher thread) and
+        BeaconLink with ``publisher_thread=False``; messages lost.
     """
-    cfg_bare, cfg_link = loopback_mesh(2)
+    # Two separate, unconnected receivers with distinct keys: a message must reach
+    # exactly one subscriber, or the two would compete for the same delivery.
+    cfg_bare, cfg_link = (ZenohConfig(listen=[f"tcp/127.0.0.1:{free_port()}"]) for _ in range(2))
     s_sub = open_session(cfg_bare)
     bare_rx: list[float] = []
     link_rx: list[float] = []
@@ -139,11 +145,12 @@ def latency() -> tuple[np.ndarray, np.ndarray, int]:
         raw = sample.payload.to_bytes()
         bare_rx.append(now - struct.unpack_from("<d", raw, 4)[0])
 
-    sub = s_sub.declare_subscriber("dualbeacon/bench/beacon/A", on_bare)
+    sub = s_sub.declare_subscriber(BARE_KEY, on_bare)
     b = BeaconLink(cfg_link, FLEET, "B", ["A"], False,
                    on_beacon=lambda bc, _rx: link_rx.append(time.perf_counter() - bc.timestamp_s))
     bare: list[float] = []
     link: list[float] = []
+    inline: list[float] = []
     lost = 0
     try:
         t_end = time.monotonic() + TIME_LIMIT_S / 2
@@ -153,11 +160,12 @@ def latency() -> tuple[np.ndarray, np.ndarray, int]:
             got = _block("bare", cfg_bare.listen[0], bare_rx, PER_BLOCK)
             bare.extend(got)
             lost += PER_BLOCK - len(got)
-            b.validator.forget("A")  # each link block is a new sender process starting at seq 0
-            got = _block("link", cfg_link.listen[0], link_rx, PER_BLOCK)
-            link.extend(got)
-            lost += PER_BLOCK - len(got)
-        return np.array(bare), np.array(link), lost
+            for mode, out in (("link", link), ("inline", inline)):
+                b.validator.forget("A")  # each block is a new sender process starting at seq 0
+                got = _block(mode, cfg_link.listen[0], link_rx, PER_BLOCK)
+                out.extend(got)
+                lost += PER_BLOCK - len(got)
+        return np.array(bare), np.array(link), np.array(inline), lost
     finally:
         sub.undeclare()
         s_sub.close()
@@ -214,10 +222,12 @@ def throughput_100_cars() -> tuple[float, float]:
 
 def run() -> list[Figure]:
     """The bench's figures (see module docstring)."""
-    bare, link, lost = latency()
+    load_before = os.getloadavg()[0]
+    bare, link, inline, lost = latency()
     us = 1e6
     bp50, bp99 = np.percentile(bare, [50, 99]) * us
     lp50, lp99 = np.percentile(link, [50, 99]) * us
+    ip50, ip99 = np.percentile(inline, [50, 99]) * us
     rate, frac = throughput_100_cars()
     return [
         Figure("beacon one-way latency p50 (BeaconLink, loopback)", lp50, "us", "bare zenoh put/sub, 65 B", bp50),
@@ -227,10 +237,15 @@ def run() -> list[Figure]:
                "<= 30 %", bool(lp99 <= 1.3 * bp99)),
         Figure("beacon latency p50 overhead over bare zenoh", 100.0 * (lp50 / bp50 - 1.0), "%", "", None,
                "<= 30 %", bool(lp50 <= 1.3 * bp50)),
-        Figure(f"beacons lost in latency run (of {len(bare) + len(link) + lost})", float(lost), "msgs"),
+        Figure("beacon latency p50, BeaconLink publisher_thread=False", ip50, "us", "bare zenoh put/sub, 65 B", bp50),
+        Figure("beacon latency p99, BeaconLink publisher_thread=False", ip99, "us", "bare zenoh put/sub, 65 B", bp99,
+               "<= 1000 us", bool(ip99 <= 1000.0)),
+        Figure(f"beacons lost in latency run (of {len(bare) + len(link) + len(inline) + lost})", float(lost), "msgs"),
         Figure(f"publish+decode+validate rate, {N_CARS} cars, one process", rate, "msg/s", "", None,
                f">= {N_CARS * 50} (100 cars x 50 Hz)", bool(rate >= N_CARS * 50 and frac == 1.0)),
         Figure(f"delivered fraction, {N_CARS} cars", frac, "", "", None, "1.0", bool(frac == 1.0)),
+        Figure(f"machine load average (1 min) before / after, {os.cpu_count()} cores", load_before, "",
+               "after", os.getloadavg()[0]),
     ]
 
 

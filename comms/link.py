@@ -90,6 +90,13 @@ class BeaconLink:
         that Zenoh's thread waits for the GIL while another thread holds it.
         Default False: no latency gain was measurable on the loaded 2-core
         development machine, so Zenoh's safer default stays.
+    publisher_thread : bool, optional
+        True (default): beacons go through the bounded queue and this link's
+        publisher thread, so the caller never enters Zenoh. False: the
+        caller's thread encodes and ``put``s itself (Zenoh's own TX queue,
+        congestion control DROP, so still non-blocking), saving the thread
+        hand-off (about 50 us at p50, see ``bench/bench_beacons.py``).
+        Telemetry always goes through the thread.
     """
 
     def __init__(self, session_cfg: ZenohConfig, fleet: str, robot_id: str, hears: Iterable[str],
@@ -97,7 +104,7 @@ class BeaconLink:
                  reference_timeout_s: float = 1.5, queue_len: int = 64,
                  clock: Callable[[], float] = time.monotonic,
                  on_beacon: Callable[[Beacon, float], None] | None = None,
-                 direct_callbacks: bool = False) -> None:
+                 direct_callbacks: bool = False, publisher_thread: bool = True) -> None:
         self.config = session_cfg
         self.fleet, self.robot_id = fleet, robot_id
         self.hears = tuple(hears)
@@ -107,6 +114,7 @@ class BeaconLink:
         self._clock = clock
         self._on_beacon_cb = on_beacon
         self.direct_callbacks = bool(direct_callbacks)
+        self.publisher_thread = bool(publisher_thread)
         self._lock = threading.Lock()
         self._arrived = threading.Condition(self._lock)
         self.table = NeighbourTable(self.hears, beacon_period_s, stale_periods)
@@ -173,6 +181,13 @@ class BeaconLink:
 
     def publish_beacon(self, beacon: Beacon) -> None:
         """Queue a beacon for sending (non-blocking; drops the oldest when full)."""
+        if not self.publisher_thread:
+            try:
+                self._pub.put(msg.encode_beacon(beacon))
+                self.published += 1
+            except Exception:  # noqa: BLE001 - a bad beacon or a closed session must not reach the control loop
+                self.publish_errors += 1
+            return
         with self._out_lock:
             if len(self._out_beacons) == self._out_beacons.maxlen:
                 self.queue_drops += 1

@@ -334,7 +334,23 @@ def _header(payload: bytes, expected: MsgType, size: int, exact: bool = True) ->
         raise BeaconRejected("decode", f"{len(payload)} bytes, expected {size}")
 
 
+_ID_CACHE: dict[bytes, str] = {}
+_KEY_CACHE: dict[tuple[str, str], str | None] = {}
+_MODES = tuple(SafetyMode)
+_CACHE_MAX = 4096
+
+
 def _robot_id(raw: bytes) -> str:
+    hit = _ID_CACHE.get(raw)
+    if hit is not None:
+        return hit
+    s = _robot_id_slow(raw)
+    if len(_ID_CACHE) < _CACHE_MAX:
+        _ID_CACHE[raw] = s
+    return s
+
+
+def _robot_id_slow(raw: bytes) -> str:
     rid = raw.rstrip(b"\0")
     try:
         s = rid.decode("ascii")
@@ -346,6 +362,8 @@ def _robot_id(raw: bytes) -> str:
 
 
 def _mode(raw: int) -> SafetyMode:
+    if 0 <= raw < len(_MODES) and _MODES[raw] == raw:
+        return _MODES[raw]
     try:
         return SafetyMode(raw)
     except ValueError as exc:
@@ -359,6 +377,16 @@ def _finite(**values: float) -> None:
 
 
 def _key_robot(key: str, kind: str) -> str | None:
+    ck = (key, kind)
+    if ck in _KEY_CACHE:
+        return _KEY_CACHE[ck]
+    robot = _key_robot_slow(key, kind)  # raises for a wrong key: never cached
+    if len(_KEY_CACHE) < _CACHE_MAX:
+        _KEY_CACHE[ck] = robot
+    return robot
+
+
+def _key_robot_slow(key: str, kind: str) -> str | None:
     try:
         _, k, robot = parse_key(key)
     except ProtocolError as exc:
@@ -393,7 +421,9 @@ def decode_beacon(payload: bytes, key: str | None = None) -> Beacon:
     _, _, _, ts, seq, rid, x, v, ox, ov, mode = BEACON_STRUCT.unpack(payload)
     robot = _robot_id(rid)
     m = _mode(mode)
-    _finite(timestamp_s=ts, x_m=x, v_m_s=v, obs_x_m=ox, obs_v_m_s=ov)
+    isf = math.isfinite
+    if not (isf(ts) and isf(x) and isf(v) and isf(ox) and isf(ov)):
+        _finite(timestamp_s=ts, x_m=x, v_m_s=v, obs_x_m=ox, obs_v_m_s=ov)
     if key is not None:
         key_robot = _key_robot(key, "beacon")
         if key_robot != robot:
