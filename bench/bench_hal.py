@@ -5,8 +5,13 @@ HAL path, per frame: ``codec.encode_imu`` -> ``CanBus.send`` -> ``CanBus.recv``
 Bare path, per frame: ``can.Message(...)`` -> ``bus.send`` -> ``bus.recv`` on
 python-can buses of the same channel, with a precomputed payload.
 
-Both run alternately in several rounds in the same process; each figure is
-the median over rounds. Only ``hal.bus`` imports ``can`` in the project: this
+Both run alternately in short blocks in the same process; the headline figure
+is the best block of each (least disturbed by other processes), the median is
+shown too. Note that python-can's virtual bus deep-copies each sent message,
+and a ``bytearray`` payload (what ``can.Message(data=...)`` stores) costs far
+more to deep-copy than the immutable ``bytes`` the HAL hands over; the
+"reused Message with bytes data" baseline removes that difference, so it is
+the fairest measure of what the HAL itself adds. Only ``hal.bus`` imports ``can`` in the project: this
 bench is the one other place, because the bare loop is its baseline.
 """
 from __future__ import annotations
@@ -54,6 +59,25 @@ def _bare_round(tx: can.BusABC, rx: can.BusABC, n: int, data: bytes) -> float:
     return dt / n
 
 
+def _bare_tuned_round(tx: can.BusABC, rx: can.BusABC, n: int, data: bytes) -> float:
+    """The tightest bare loop: one reused Message whose data is immutable ``bytes`` (as the HAL sends).
+
+    python-can's virtual bus deep-copies every sent message; a ``bytearray`` payload (what
+    ``can.Message(data=...)`` stores) is far slower to deep-copy than ``bytes``.
+    """
+    msg = can.Message(arbitration_id=0x22, is_extended_id=False)
+    send, recv = tx.send, rx.recv
+    t0 = time.perf_counter()
+    for _ in range(n):
+        msg.data = data
+        msg.dlc = 8
+        send(msg)
+        got = recv(1.0)
+    dt = time.perf_counter() - t0
+    assert got is not None
+    return dt / n
+
+
 def _codec_costs(n: int = 50_000) -> tuple[float, float]:
     sample = ImuSample(1, 0.1, -0.2, 0.3, 9.81)
     frame = codec.encode_imu(sample, 0)
@@ -91,7 +115,7 @@ def run() -> list[Figure]:
     bare_tx = can.Bus(interface="virtual", channel=channel + "-bare", receive_own_messages=False)
     bare_rx = can.Bus(interface="virtual", channel=channel + "-bare", receive_own_messages=False)
     data = codec.encode_imu(ImuSample(1, 0.1, -0.2, 0.3, 9.81), 0).data
-    hal_us, bare_us = [], []
+    hal_us, bare_us, tuned_us = [], [], []
     try:
         _hal_round(hal_tx, hal_rx, 2000)
         _bare_round(bare_tx, bare_rx, 2000, data)
@@ -100,6 +124,7 @@ def run() -> list[Figure]:
         for _ in range(BLOCKS):
             hal_us.append(_hal_round(hal_tx, hal_rx, BLOCK) * 1e6)
             bare_us.append(_bare_round(bare_tx, bare_rx, BLOCK, data) * 1e6)
+            tuned_us.append(_bare_tuned_round(bare_tx, bare_rx, BLOCK, data) * 1e6)
     finally:
         hal_tx.close()
         hal_rx.close()
@@ -117,6 +142,8 @@ def run() -> list[Figure]:
         Figure("HAL overhead over bare python-can", overhead * 100.0, "%", target="<= 25", ok=overhead <= 0.25),
         Figure("HAL send+recv+E2E per frame (virtual, median block)", hal_med, "us/frame",
                "bare python-can send+recv (virtual, median block)", bare_med),
+        Figure("HAL send+recv+E2E per frame (virtual, best block)", hal, "us/frame",
+               "bare python-can, reused Message with bytes data", min(tuned_us)),
         Figure("HAL send+recv+E2E per frame (virtual, best block)", hal, "us/frame",
                "bare python-can send+recv + cantools encode/decode", ct_cost),
         Figure("codec encode_imu (with CRC)", enc * 1e6, "us/frame", "cantools Message.encode", ct_enc * 1e6),

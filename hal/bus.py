@@ -215,6 +215,9 @@ class CanBus:
 
     interface: ClassVar[str] = ""
     _drops_own: ClassVar[bool] = False  # True when the backend must filter its own frames (_is_own)
+    # True when the python-can backend copies (virtual) or serialises (socketcan, udp_multicast) a
+    # message inside send(), so one can.Message object can be reused for every data frame.
+    _reuse_tx_message: ClassVar[bool] = False
 
     def __init__(self, cfg: CanConfig, channel: str, reason: str = "configured") -> None:
         self.config = cfg
@@ -232,12 +235,15 @@ class CanBus:
         self._tec: int | None = None
         self._rec: int | None = None
         self._tx_channel: str | None = None
+        self._tx_msg: can.Message | None = None
         try:
             self._bus: can.BusABC = self._open(cfg, channel)
         except BusError:
             raise
         except (can.CanError, OSError, ValueError, ImportError, NotImplementedError, TypeError) as exc:
             raise BusError(f"cannot open CAN interface {self.name!r} on channel {channel!r}: {exc}") from exc
+        if self._reuse_tx_message:
+            self._tx_msg = can.Message(is_extended_id=False, channel=self._tx_channel)
 
     @property
     def name(self) -> str:
@@ -256,6 +262,9 @@ class CanBus:
     def send(self, frame: Frame) -> None:
         """Send one frame.
 
+        Not thread-safe: use one sending thread per bus (data frames share one reused
+        ``can.Message`` on the virtual, socketcan and udp_multicast backends).
+
         Parameters
         ----------
         frame : Frame
@@ -271,8 +280,15 @@ class CanBus:
         if self._closed:
             raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
         if frame.dlc is None and not (frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame):
-            msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False,
-                              channel=self._tx_channel)
+            msg = self._tx_msg
+            if msg is None:
+                msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False,
+                                  channel=self._tx_channel)
+            else:  # the backend copies or serialises the message in send(): reuse one object
+                data = frame.data
+                msg.arbitration_id = frame.arbitration_id
+                msg.data = data
+                msg.dlc = len(data)
         else:
             msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
                               is_extended_id=frame.is_extended_id, is_error_frame=frame.is_error_frame,
@@ -391,6 +407,7 @@ class VirtualBus(CanBus):
     """python-can ``virtual``: in-process; buses with the same channel see each other's frames."""
 
     interface = "virtual"
+    _reuse_tx_message = True
 
     def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
         return can.Bus(interface="virtual", channel=channel, receive_own_messages=False, **cfg.options)
@@ -400,6 +417,7 @@ class SocketcanBus(CanBus):
     """Linux SocketCAN (``vcan0``, ``can0``); the bitrate is set with ``ip link``, only checked here."""
 
     interface = "socketcan"
+    _reuse_tx_message = True
 
     def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
         if cfg.bitrate is not None:
@@ -411,6 +429,7 @@ class UdpMulticastBus(CanBus):
     """python-can ``udp_multicast``, refused outside a private network namespace."""
 
     interface = "udp_multicast"
+    _reuse_tx_message = True
     _drops_own = True
 
     def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
