@@ -23,7 +23,10 @@ from firmware_py.model import LinearModel, model_from_params
 from firmware_py.observers import Neighbours, ObserverGains, RefInput, observer_step
 from firmware_py.safety import FaultCause, Mode, safety_step
 from firmware_py.shaping import shaper_step
-from firmware_py.tracking import heading_hold, lqr_gain, placement_gain, split_and_saturate, tracking_torque
+from firmware_py.tracking import heading_hold, lqi_gain, lqr_gain, placement_gain, split_and_saturate, tracking_torque
+
+
+INTEGRATE_WITHIN_M = 0.1
 
 
 @dataclass(frozen=True)
@@ -32,6 +35,8 @@ class CoreConfig:
 
     model: LinearModel
     K: np.ndarray
+    k_i: float
+    integral_limit_m_s: float
     csi: CsiDesign
     est: EstimatorParams
     observer: str
@@ -40,6 +45,7 @@ class CoreConfig:
     torque_max_nm: float
     v_max_m_s: float
     a_max_m_s2: float
+    j_max_m_s3: float
     shaper_wn_rad_s: float
     heading_kp_nm_rad: float
     heading_kd_nm_s_rad: float
@@ -64,17 +70,24 @@ def make_config(scenario: object, car: object, robot_ids: list[str] | None = Non
     by_id = {r.id: r for r in sc.robots}  # type: ignore[attr-defined]
     m = model_from_params(car)
     ctl = sc.controller  # type: ignore[attr-defined]
-    K = lqr_gain(m.A, m.B, ctl.q, ctl.r) if ctl.method == "lqr" else placement_gain(m.A, m.B, ctl.poles)
+    dt = 1.0 / sc.rates.control_hz  # type: ignore[attr-defined]
+    k_i = 0.0
+    if ctl.method == "place":
+        K = placement_gain(m.A, m.B, ctl.poles)
+    elif ctl.integral_weight > 0:
+        K, k_i = lqi_gain(m.A, m.B, ctl.q, ctl.integral_weight, ctl.r, dt)
+    else:
+        K = lqr_gain(m.A, m.B, ctl.q, ctl.r, dt)
     g = sc.gains  # type: ignore[attr-defined]
     lim = sc.limits  # type: ignore[attr-defined]
     return CoreConfig(
-        model=m, K=K, csi=design_csi(m.D, m.G, g.csi_poles),
+        model=m, K=K, k_i=k_i, integral_limit_m_s=ctl.integral_limit_m_s, csi=design_csi(m.D, m.G, g.csi_poles),
         est=EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev, m.a1, m.b1),  # type: ignore[attr-defined]
         observer=sc.observer,  # type: ignore[attr-defined]
         gains=ObserverGains(g.k, g.k_bx, g.k_bv, g.k_b, g.gamma, g.k_B, g.k_BX, g.k_BV, 0.5 * lim.a_max_m_s2),
         offsets_m=np.array([by_id[i].offset_m for i in ids]),
         torque_max_nm=car.torque_max_nm,  # type: ignore[attr-defined]
-        v_max_m_s=lim.v_max_m_s, a_max_m_s2=lim.a_max_m_s2, shaper_wn_rad_s=lim.shaper_wn_rad_s,
+        v_max_m_s=lim.v_max_m_s, a_max_m_s2=lim.a_max_m_s2, j_max_m_s3=lim.j_max_m_s3, shaper_wn_rad_s=lim.shaper_wn_rad_s,
         heading_kp_nm_rad=ctl.heading_kp_nm_rad, heading_kd_nm_s_rad=ctl.heading_kd_nm_s_rad,
         feedforward=ctl.feedforward, fault_pitch_rad=lim.fault_pitch_rad,
         sensor_timeout_periods=lim.sensor_timeout_periods)
@@ -90,8 +103,10 @@ class CoreState:
     obs_v_m_s: np.ndarray
     shp_x_m: np.ndarray
     shp_v_m_s: np.ndarray
+    shp_a_m_s2: np.ndarray
     csi_w: np.ndarray      # (N, 4)
     csi_q: np.ndarray      # (N, 2)
+    xi_m_s: np.ndarray     # integral of the position error [m s]
     u_prev_nm: np.ndarray
     mode: np.ndarray
     cause: np.ndarray
@@ -103,8 +118,8 @@ def init_state(x0_m: np.ndarray) -> CoreState:
     x0 = np.asarray(x0_m, dtype=float).copy()
     n = len(x0)
     z = np.zeros(n)
-    return CoreState(init_estimator(n, x0), x0, x0.copy(), z.copy(), x0.copy(), z.copy(), np.zeros((n, 4)),
-                     np.zeros((n, 2)), z.copy(), np.full(n, int(Mode.STANDBY), dtype=np.int64),
+    return CoreState(init_estimator(n, x0), x0, x0.copy(), z.copy(), x0.copy(), z.copy(), z.copy(), np.zeros((n, 4)),
+                     np.zeros((n, 2)), z.copy(), z.copy(), np.full(n, int(Mode.STANDBY), dtype=np.int64),
                      np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64))
 
 
@@ -180,26 +195,29 @@ def step(cfg: CoreConfig, s: CoreState, inp: CoreInputs, dt: float) -> tuple[Cor
     """
     m = cfg.model
     est = estimator_step(cfg.est, s.est, s.x0_m, inp.gyro_pitch_rad_s, inp.gyro_yaw_rad_s, inp.accel_x_m_s2,
-                         inp.accel_z_m_s2, inp.enc_counts, s.u_prev_nm, inp.sensors_valid, dt)
+                         inp.accel_z_m_s2, inp.enc_counts, inp.sensors_valid, dt)
     mode, cause, missed = safety_step(s.mode, s.cause, s.missed, pitch_rad=est.pitch_rad,
                                       sensors_valid=inp.sensors_valid, bus_off=inp.bus_off,
                                       driver_fault=inp.driver_fault, arm=inp.arm, disarm=inp.disarm,
                                       fault_pitch_rad=cfg.fault_pitch_rad, timeout_periods=cfg.sensor_timeout_periods)
     balancing = mode == Mode.BALANCING
     armed_now = balancing & (s.mode != Mode.BALANCING)
-    obs_x, obs_v, shp_x, shp_v, csi_w, csi_q = s.obs_x_m, s.obs_v_m_s, s.shp_x_m, s.shp_v_m_s, s.csi_w, s.csi_q
+    obs_x, obs_v, shp_x, shp_v, shp_a = s.obs_x_m, s.obs_v_m_s, s.shp_x_m, s.shp_v_m_s, s.shp_a_m_s2
+    csi_w, csi_q = s.csi_w, s.csi_q
     if np.any(armed_now):
         obs_x = np.where(armed_now, est.x_m, obs_x)
         obs_v = np.where(armed_now, est.v_m_s, obs_v)
         shp_x = np.where(armed_now, est.x_m, shp_x)
         shp_v = np.where(armed_now, est.v_m_s, shp_v)
+        shp_a = np.where(armed_now, 0.0, shp_a)
         csi_w = np.where(armed_now[:, None], csi_steady_state(cfg.csi, est.v_m_s), csi_w)
         csi_q = np.where(armed_now[:, None], csi_forcing(cfg.csi, est.v_m_s, np.zeros_like(est.v_m_s)), csi_q)
     nb = inp.neighbours
     isolated = (nb.weight.sum(axis=1) == 0) & (inp.reference.weight == 0)
     obs_x, obs_v = observer_step(cfg.observer, cfg.gains, obs_x, obs_v, cfg.offsets_m, nb, inp.reference, dt)
-    shp_x, shp_v, shp_a = shaper_step(shp_x, shp_v, obs_x, obs_v, dt, v_max_m_s=cfg.v_max_m_s,
-                                      a_max_m_s2=cfg.a_max_m_s2, wn_rad_s=cfg.shaper_wn_rad_s)
+    shp_x, shp_v, shp_a = shaper_step(shp_x, shp_v, shp_a, obs_x, obs_v, dt, v_max_m_s=cfg.v_max_m_s,
+                                      a_max_m_s2=cfg.a_max_m_s2, j_max_m_s3=cfg.j_max_m_s3,
+                                      wn_rad_s=cfg.shaper_wn_rad_s)
     q = csi_forcing(cfg.csi, shp_v, shp_a)
     csi_w = csi_step(cfg.csi, csi_w, csi_q, q, dt)
     X_d = desired_state(m.b1, m.b2, shp_x, shp_v, csi_w)
@@ -209,16 +227,22 @@ def step(cfg: CoreConfig, s: CoreState, inp: CoreInputs, dt: float) -> tuple[Cor
     else:
         u_d = np.zeros_like(shp_x)
     X = np.stack([est.x_m, est.v_m_s, est.pitch_rad, inp.gyro_pitch_rad_s - est.gyro_bias_rad_s], axis=1)
-    u = tracking_torque(cfg.K, X_d, X, u_d)
+    xi = np.where(armed_now, 0.0, s.xi_m_s)
+    u = tracking_torque(cfg.K, X_d, X, u_d, cfg.k_i, xi)
     diff = heading_hold(est.yaw_rad, inp.gyro_yaw_rad_s, cfg.heading_kp_nm_rad, cfg.heading_kd_nm_s_rad)
     tl, tr, sat = split_and_saturate(u, diff, cfg.torque_max_nm)
+    # integrate only while balancing, not saturated and near the desired position (conditional
+    # integration: the integral trims friction, it must not wind up during large transients)
+    grow = balancing & ~sat & (np.abs(X_d[:, 0] - X[:, 0]) < INTEGRATE_WITHIN_M)
+    xi = np.where(grow, np.minimum(np.maximum(xi + (X_d[:, 0] - X[:, 0]) * dt, -cfg.integral_limit_m_s),
+                                   cfg.integral_limit_m_s), xi)
     tl = np.where(balancing, tl, 0.0)
     tr = np.where(balancing, tr, 0.0)
     # keep the observer where the car is while it is not balancing, so arming starts from rest
     idle = ~balancing
     obs_x = np.where(idle, est.x_m, obs_x)
     obs_v = np.where(idle, 0.0, obs_v)
-    new = CoreState(est, s.x0_m, obs_x, obs_v, shp_x, shp_v, csi_w, q, tl + tr, mode, cause, missed)
+    new = CoreState(est, s.x0_m, obs_x, obs_v, shp_x, shp_v, shp_a, csi_w, q, xi, tl + tr, mode, cause, missed)
     out = CoreOutputs(tl, tr, balancing, sat & balancing, mode, cause, X_d, u_d, est.x_m, est.v_m_s, est.pitch_rad,
                       est.yaw_rad, obs_x, obs_v, csi_w[:, 0:2].copy(), isolated)
     return new, out

@@ -2,10 +2,12 @@
 
 - Pitch: a two-state Kalman filter (angle, gyro bias) on the pitch gyro, corrected by
   the accelerometer's gravity direction. The accelerometer also feels the car's own
-  acceleration; the model's prediction ``a1 psi + b1 u`` is removed from it first.
+  acceleration; the wheels' acceleration (from the encoders, low-passed) is removed
+  from it first. (Removing the *model's* prediction a1 psi + b1 u instead feeds the
+  pitch estimate back into its own correction and settles on a wrong pitch.)
 - Position and speed: the two wheel encoders measure wheel rotation relative to the
-  body, so x = r (phi_rel + psi); an alpha-beta filter with the model's acceleration as
-  its prediction gives position and speed without the lag of a plain difference.
+  body, so x = r (phi_rel + psi); an alpha-beta filter, predicting with the filtered
+  acceleration, gives position and speed without the lag of a plain difference.
 - Heading: the yaw gyro integrated, pulled slowly to the encoders' differential odometry.
 
 Encoder counts arrive as wrapping 24-bit integers; they are unwrapped with modular deltas.
@@ -31,10 +33,14 @@ class EstimatorParams:
         Linear model coefficients, x_ddot = a1 psi + b1 u.
     q_angle, q_bias, r_angle : float
         Kalman filter process noise densities [rad^2/s, rad^2/s^3] and accelerometer angle variance [rad^2].
+        The accelerometer also feels the car's own acceleration, so it is trusted only slowly:
+        these values settle to a gain of about 0.007 per 5 ms step (a 0.7 s time constant).
     alpha, beta : float
         Alpha-beta filter gains for position and speed.
     yaw_blend : float
         Per-step pull of the gyro heading to the encoders' heading.
+    accel_blend : float
+        Per-step low-pass gain of the wheel acceleration estimate.
     """
 
     wheel_radius_m: float
@@ -43,11 +49,12 @@ class EstimatorParams:
     a1: float
     b1: float
     q_angle: float = 1e-3
-    q_bias: float = 3e-3
-    r_angle: float = 3e-2
+    q_bias: float = 1e-5
+    r_angle: float = 1e-1
     alpha: float = 0.35
     beta: float = 0.06
     yaw_blend: float = 0.01
+    accel_blend: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -61,6 +68,7 @@ class EstimatorState:
     raw_counts: np.ndarray        # (N, 2) last raw (wrapped) counts, int64
     x_m: np.ndarray
     v_m_s: np.ndarray
+    a_m_s2: np.ndarray
     yaw_rad: np.ndarray
 
 
@@ -70,12 +78,12 @@ def init_estimator(n: int, x0_m: np.ndarray, raw_counts: np.ndarray | None = Non
     P = (np.full(n, 1e-2), np.zeros(n), np.zeros(n), np.full(n, 1e-3))
     z = np.zeros(n)
     return EstimatorState(z.copy(), z.copy(), P, np.zeros((n, 2), dtype=np.int64), raw, np.asarray(x0_m, float).copy(),
-                          z.copy(), z.copy())
+                          z.copy(), z.copy(), z.copy())
 
 
 def estimator_step(p: EstimatorParams, s: EstimatorState, x0_m: np.ndarray, gyro_pitch: np.ndarray,
                    gyro_yaw: np.ndarray, accel_x: np.ndarray, accel_z: np.ndarray, enc_raw: np.ndarray,
-                   u_prev: np.ndarray, valid: np.ndarray, dt: float) -> EstimatorState:
+                   valid: np.ndarray, dt: float) -> EstimatorState:
     """One estimation step.
 
     Parameters
@@ -90,8 +98,6 @@ def estimator_step(p: EstimatorParams, s: EstimatorState, x0_m: np.ndarray, gyro
         Body-frame specific force [m/s^2], (N,).
     enc_raw : ndarray
         Raw wrapped encoder counts (N, 2): left, right.
-    u_prev : ndarray
-        Total torque applied over the last step [N m], (N,).
     valid : ndarray
         Bool (N,): sensors arrived this period. Invalid cars only predict.
     dt : float
@@ -101,7 +107,7 @@ def estimator_step(p: EstimatorParams, s: EstimatorState, x0_m: np.ndarray, gyro
     -------
     EstimatorState
     """
-    a_model = p.a1 * s.pitch_rad + p.b1 * u_prev
+    a_model = s.a_m_s2
     # --- pitch Kalman filter: predict
     rate = gyro_pitch - s.gyro_bias_rad_s
     ang = s.pitch_rad + dt * np.where(valid, rate, 0.0)
@@ -134,8 +140,9 @@ def estimator_step(p: EstimatorParams, s: EstimatorState, x0_m: np.ndarray, gyro
     resid = np.where(valid, x_meas - x_pred, 0.0)
     x_new = x_pred + p.alpha * resid
     v_new = v_pred + (p.beta / dt) * resid
+    a_new = s.a_m_s2 + p.accel_blend * ((v_new - s.v_m_s) / dt - s.a_m_s2)
     # --- heading
     yaw_enc = (x_wheels[:, 1] - x_wheels[:, 0]) / p.track_width_m
     yaw = s.yaw_rad + dt * np.where(valid, gyro_yaw, 0.0)
     yaw = yaw + np.where(valid, p.yaw_blend * (yaw_enc - yaw), 0.0)
-    return EstimatorState(ang, bias, P, counts, raw, x_new, v_new, yaw)
+    return EstimatorState(ang, bias, P, counts, raw, x_new, v_new, a_new, yaw)

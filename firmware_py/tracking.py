@@ -6,27 +6,67 @@ import scipy.linalg
 import scipy.signal
 
 
-def lqr_gain(A: np.ndarray, B: np.ndarray, q: tuple[float, ...], r: float) -> np.ndarray:
-    """Continuous-time LQR gain.
+def discretise(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Zero-order-hold discretisation (Ad, Bd) of X' = A X + B u at period dt [s]."""
+    n, m = B.shape
+    M = np.zeros((n + m, n + m))
+    M[:n, :n], M[:n, n:] = A * dt, B * dt
+    E = scipy.linalg.expm(M)
+    return E[:n, :n], E[:n, n:]
+
+
+def lqr_gain(A: np.ndarray, B: np.ndarray, q: tuple[float, ...], r: float, dt: float | None = None) -> np.ndarray:
+    """LQR gain, discrete-time at the control period when ``dt`` is given (the default in the core).
+
+    A continuous-time design for this light car puts a closed-loop pitch pole near -375 rad/s,
+    beyond what a 200 Hz loop with a 2 ms motor lag can realise; the discrete design at the
+    control period accounts for the sampling and stays realisable.
 
     Parameters
     ----------
     A, B : ndarray
-        (4, 4), (4, 1).
+        (n, n), (n, 1) continuous-time model.
     q : tuple of float
-        Diagonal of Q, weights of (x [1/m^2], x_dot [s^2/m^2], psi [1/rad^2], psi_dot [s^2/rad^2]).
+        Diagonal of Q, weights of (x [1/m^2], x_dot [s^2/m^2], psi [1/rad^2], psi_dot [s^2/rad^2], ...).
     r : float
         Weight of u [1/(N m)^2].
+    dt : float, optional
+        Control period [s]; None gives the continuous-time design.
 
     Returns
     -------
     ndarray
-        K, shape (4,), so that u = K (X_d - X) minimises the quadratic cost.
+        K, shape (n,), so that u = K (X_d - X) minimises the quadratic cost.
     """
     Q = np.diag(q)
     R = np.array([[r]])
-    P = scipy.linalg.solve_continuous_are(A, B, Q, R)
-    return (np.linalg.solve(R, B.T @ P)).ravel()
+    if dt is None:
+        P = scipy.linalg.solve_continuous_are(A, B, Q, R)
+        return (np.linalg.solve(R, B.T @ P)).ravel()
+    Ad, Bd = discretise(A, B, dt)
+    Qd, Rd = Q * dt, R * dt
+    P = scipy.linalg.solve_discrete_are(Ad, Bd, Qd, Rd)
+    return np.linalg.solve(Rd + Bd.T @ P @ Bd, Bd.T @ P @ Ad).ravel()
+
+
+def lqi_gain(A: np.ndarray, B: np.ndarray, q: tuple[float, ...], q_int: float, r: float,
+             dt: float | None = None) -> tuple[np.ndarray, float]:
+    """LQR on the model augmented with the integral of the position error (LQI).
+
+    The augmented state is (X - X_d, xi) with xi' = x_d - x [m s]. Integral action removes the
+    steady lag that wheel friction (absent from the linear model) causes at constant speed.
+
+    Returns
+    -------
+    (ndarray, float)
+        K (4,) and K_i [N m/(m s)]: u = u_d + K (X_d - X) - K_i xi.
+    """
+    Aa = np.zeros((5, 5))
+    Aa[:4, :4] = A
+    Aa[4, 0] = -1.0
+    Ba = np.vstack([B, [[0.0]]])
+    Ka = lqr_gain(Aa, Ba, (*q, q_int), r, dt)
+    return Ka[:4], float(Ka[4])
 
 
 def placement_gain(A: np.ndarray, B: np.ndarray, poles: tuple[float, ...]) -> np.ndarray:
@@ -39,7 +79,8 @@ def closed_loop_eigenvalues(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> np.n
     return np.linalg.eigvals(A - B @ K.reshape(1, -1))
 
 
-def tracking_torque(K: np.ndarray, X_d: np.ndarray, X: np.ndarray, u_d: np.ndarray) -> np.ndarray:
+def tracking_torque(K: np.ndarray, X_d: np.ndarray, X: np.ndarray, u_d: np.ndarray,
+                    k_i: float = 0.0, xi: np.ndarray | float = 0.0) -> np.ndarray:
     """u = u_d + K (X_d - X) for N cars.
 
     Parameters
@@ -50,6 +91,10 @@ def tracking_torque(K: np.ndarray, X_d: np.ndarray, X: np.ndarray, u_d: np.ndarr
         (N, 4) desired and estimated states.
     u_d : ndarray
         (N,) feed-forward torque [N m].
+    k_i : float
+        Integral gain [N m/(m s)] (0: the paper's law).
+    xi : ndarray
+        (N,) integral of the position error [m s].
 
     Returns
     -------
@@ -58,7 +103,7 @@ def tracking_torque(K: np.ndarray, X_d: np.ndarray, X: np.ndarray, u_d: np.ndarr
         N cars give bit-identical results.
     """
     e = X_d - X
-    return u_d + K[0] * e[:, 0] + K[1] * e[:, 1] + K[2] * e[:, 2] + K[3] * e[:, 3]
+    return u_d + K[0] * e[:, 0] + K[1] * e[:, 1] + K[2] * e[:, 2] + K[3] * e[:, 3] - k_i * xi
 
 
 def heading_hold(yaw_rad: np.ndarray, yaw_rate_rad_s: np.ndarray, kp_nm_rad: float, kd_nm_s_rad: float) -> np.ndarray:

@@ -103,9 +103,12 @@ def evaluate(sc: Scenario, s: Series) -> list[Claim]:
                 if vr is None:
                     vr = [v for tc, v in sc.reference.velocity if tc <= 6.0][-1]
                 ve = float(np.abs(s.v_m_s[w] - vr).max())
+                # at t = 6 s the paper claims the formation only; the speed is shown, not judged
+                at6 = label == "at t=6 s"
                 claims.append(Claim(f"speed_error_{label.replace(' ', '_')}",
-                                    f"every speed converges to the reference ({vr:+g} m/s)", ve, 0.02, "m/s",
-                                    bool(ve <= 0.02)))
+                                    f"every speed converges to the reference ({vr:+g} m/s)"
+                                    + (" (shown only: the paper claims the formation at 6 s)" if at6 else ""),
+                                    ve, None if at6 else 0.02, "m/s", None if at6 else bool(ve <= 0.02)))
         else:
             label, t0, t1, vr = windows[-1]
             w = _window(t, t0, t1)

@@ -52,8 +52,10 @@ class Controller:
     """Tracking law u = u_d + K (X_d - X) and heading hold."""
 
     method: str = "lqr"                                  # lqr | place
-    q: tuple[float, float, float, float] = (10.0, 1.0, 10.0, 1.0)
+    q: tuple[float, float, float, float] = (100.0, 100.0, 10.0, 1.0)
     r: float = 10.0
+    integral_weight: float = 50.0                        # LQI weight on the position-error integral; 0 = paper's law
+    integral_limit_m_s: float = 0.1                      # anti-windup clamp of that integral [m s]
     poles: tuple[float, float, float, float] = (-2.0, -3.0, -12.0, -14.0)
     feedforward: bool = False                            # the paper sets u_d = 0
     heading_kp_nm_rad: float = 0.05
@@ -64,8 +66,9 @@ class Controller:
 class Limits:
     """Desired-signal shaping and safety limits."""
 
-    v_max_m_s: float = 0.8
-    a_max_m_s2: float = 0.6
+    v_max_m_s: float = 1.5
+    a_max_m_s2: float = 0.8
+    j_max_m_s3: float = 4.0
     shaper_wn_rad_s: float = 2.0
     fault_pitch_rad: float = 0.6
     sensor_timeout_periods: int = 3
@@ -260,7 +263,8 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
         raise v.err("gains.csi_poles", "two negative real numbers (a stable CSI filter)", list(gains.csi_poles))
 
     c = v.mapping(d.get("controller"), "controller",
-                  ("method", "q", "r", "poles", "feedforward", "heading_kp_nm_rad", "heading_kd_nm_s_rad"))
+                  ("method", "q", "r", "poles", "feedforward", "heading_kp_nm_rad", "heading_kd_nm_s_rad",
+                   "integral_weight", "integral_limit_m_s"))
     cd = Controller()
     method = c.get("method", cd.method)
     if method not in ("lqr", "place"):
@@ -269,6 +273,9 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
         method=method,
         q=v.numbers(c, "q", "controller.q", 4, cd.q),
         r=v.number(c, "r", "controller.r", cd.r, lo=0.0, lo_open=True),
+        integral_weight=v.number(c, "integral_weight", "controller.integral_weight", cd.integral_weight, lo=0.0),
+        integral_limit_m_s=v.number(c, "integral_limit_m_s", "controller.integral_limit_m_s", cd.integral_limit_m_s,
+                                    lo=0.0),
         poles=v.numbers(c, "poles", "controller.poles", 4, cd.poles),
         feedforward=v.boolean(c, "feedforward", "controller.feedforward", cd.feedforward),
         heading_kp_nm_rad=v.number(c, "heading_kp_nm_rad", "controller.heading_kp_nm_rad", cd.heading_kp_nm_rad, lo=0),
@@ -285,6 +292,7 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
     limits = Limits(
         v_max_m_s=v.number(lm, "v_max_m_s", "limits.v_max_m_s", ld.v_max_m_s, lo=0.0, lo_open=True),
         a_max_m_s2=v.number(lm, "a_max_m_s2", "limits.a_max_m_s2", ld.a_max_m_s2, lo=0.0, lo_open=True),
+        j_max_m_s3=v.number(lm, "j_max_m_s3", "limits.j_max_m_s3", ld.j_max_m_s3, lo=0.0, lo_open=True),
         shaper_wn_rad_s=v.number(lm, "shaper_wn_rad_s", "limits.shaper_wn_rad_s", ld.shaper_wn_rad_s, lo=0.0,
                                  lo_open=True),
         fault_pitch_rad=v.number(lm, "fault_pitch_rad", "limits.fault_pitch_rad", ld.fault_pitch_rad, lo=0.0,

@@ -123,7 +123,7 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
                      yaw_rad=truth["yaw_rad"], obs_x_m=out.obs_x_m, obs_v_m_s=out.obs_v_m_s,
                      desired_x_m=out.desired[:, 0], desired_v_m_s=out.desired[:, 1],
                      desired_pitch_rad=out.desired[:, 2], torque_left_nm=tl, torque_right_nm=tr,
-                     est_pitch_rad=out.est_pitch_rad, mode=out.mode)
+                     est_pitch_rad=out.est_pitch_rad, est_v_m_s=out.est_v_m_s, est_x_m=out.est_x_m, mode=out.mode)
         if on_step is not None:
             on_step(k, t, plant, out)
         plant.advance(np.where(out.enable, tl, 0.0), np.where(out.enable, tr, 0.0))

@@ -15,4 +15,5 @@ robots:
   - {id: B, offset: 4.0, x0: 0.5}
   - {id: C, offset: 2.0, x0: 1.0}
 reference:
+  x0: -1.5      # x_r(0) = mean(x_i(0) - Delta_i): the reference starts at the fleet's centroid (docs/paper.md)
   velocity: [[0.0, 0.5], [20.0, -0.5]]

@@ -4,7 +4,7 @@ duration: 40.0
 seed: 1
 rates: {control_hz: 200, plant_hz: 1000, beacon_hz: 50}
 observer: second_order
-gains: {k: 1.0, k_b: 1.0, gamma: 1.0}
+gains: {k: 1.0, k_b: 2.0, gamma: 2.0}
 topology:
   directed: true
   edges: [[C, A], [A, B], [B, C]]
@@ -14,4 +14,5 @@ robots:
   - {id: B, offset: 4.0, x0: 0.5}
   - {id: C, offset: 2.0, x0: 1.0}
 reference:
+  x0: -1.5      # x_r(0) = mean(x_i(0) - Delta_i): the reference starts at the fleet's centroid (docs/paper.md)
   velocity: [[0.0, 0.5], [20.0, -0.5]]
