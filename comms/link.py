@@ -40,6 +40,9 @@ from tools.errors import BeaconRejected, CommsError
 
 #: Beacons kept per neighbour for :meth:`BeaconLink.beacons_at` (lockstep).
 HISTORY = 16
+#: Minimum silence [s] after which a neighbour's lower sequence number is taken
+#: as a restart rather than rejected (its liveliness DELETE also resets it).
+RESTART_AFTER_S = 1.0
 
 
 class Snapshot(NamedTuple):
@@ -118,7 +121,9 @@ class BeaconLink:
         self._lock = threading.Lock()
         self._arrived = threading.Condition(self._lock)
         self.table = NeighbourTable(self.hears, beacon_period_s, stale_periods)
-        self.validator = BeaconValidator(self.hears, restart_after_s=self.table.timeout_s)
+        # A lower seq after >= RESTART_AFTER_S of silence is a restarted firmware
+        # (a process restart takes longer than that; TCP never reorders one sender).
+        self.validator = BeaconValidator(self.hears, restart_after_s=max(RESTART_AFTER_S, self.table.timeout_s))
         self.reference_timeout_s = float(reference_timeout_s)
         self._history: dict[str, deque[Beacon]] = {r: deque(maxlen=HISTORY) for r in self.hears}
         self._ref: tuple[Reference, float] | None = None

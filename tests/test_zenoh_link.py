@@ -123,6 +123,15 @@ def test_session_errors_name_the_endpoint() -> None:
         open_session(ZenohConfig(mode="sideways"))
 
 
+def test_config_from_scenario_block() -> None:
+    block = {"mode": "client", "listen": [], "connect": ["tcp/127.0.0.1:7447"], "multicast_scouting": False}
+    c = ZenohConfig.from_dict(block)
+    assert (c.mode, c.listen, c.connect, c.multicast_scouting) == ("client", [], ["tcp/127.0.0.1:7447"], False)
+    c = ZenohConfig.from_dict(block, connect=["tcp/127.0.0.1:9"], mode=None)
+    assert c.connect == ["tcp/127.0.0.1:9"] and c.mode == "client"
+    assert ZenohConfig.from_dict(None) == ZenohConfig()
+
+
 def test_loopback_mesh_shape() -> None:
     cfgs = loopback_mesh(3, base_port=17000)
     assert [c.listen for c in cfgs] == [["tcp/127.0.0.1:17000"], ["tcp/127.0.0.1:17001"], ["tcp/127.0.0.1:17002"]]
@@ -437,7 +446,10 @@ def test_remote_scripted_publishes_aperiodic_reference(fleet: Callable[..., dict
         # the 0.2-0.5 s keep-alive bound itself is checked in the pure test; here only load-proof bounds
         assert max(gaps) < 1.5 and len({round(g, 3) for g in gaps}) > 1
         ref = a.reference_received()
-        assert ref is not None and ref[0].v_m_s == 0.5 and 0.0 < ref[0].x_m <= 0.5 * 1.5 + 1e-9
+        from tools.scenario import load_scenario
+
+        x0 = load_scenario(scen).reference.x0_m
+        assert ref is not None and ref[0].v_m_s == 0.5 and 0.0 < ref[0].x_m - x0 <= 0.5 * 1.5 + 1e-9
     finally:
         sub.undeclare()
 
