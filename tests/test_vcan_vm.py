@@ -175,11 +175,16 @@ def test_formation_convergence(tmp_path: pathlib.Path) -> None:
 
 def test_junit_counts_report_skips(tmp_path: pathlib.Path) -> None:
     x = tmp_path / "j.xml"
-    x.write_text('<testsuites><testsuite tests="3" failures="0" errors="0" skipped="1">'
-                 '<testcase name="a"/><testcase name="b"/><testcase name="c"><skipped message="no vcan0"/>'
-                 '</testcase></testsuite></testsuites>')
-    c = runner._junit_counts(x)
-    assert (c["tests"], c["passed"], c["skipped"], c["skip_reasons"]) == (3, 2, 1, ["no vcan0"])
+    x.write_text('<testsuites><testsuite tests="4" failures="1" errors="0" skipped="1">'
+                 '<testcase classname="tests.test_a" name="a" time="1.5"/>'
+                 '<testcase classname="tests.test_a" name="b"><failure message="x"/></testcase>'
+                 '<testcase classname="tests.test_a" name="c"><skipped message="no vcan0"/></testcase>'
+                 '<testcase classname="tests.test_b" name="d"/>'
+                 '</testsuite></testsuites>')
+    c = runner._junit_counts(x, "test_a")
+    assert (c["tests"], c["passed"], c["failures"], c["skipped"]) == (3, 1, 1, 1)
+    assert c["skip_reasons"] == ["no vcan0"] and c["failed"] == ["b"] and c["time_s"] == 1.5
+    assert runner._junit_counts(x, "test_b")["passed"] == 1 and runner._junit_counts(x)["tests"] == 4
 
 
 def test_report_of_a_guest_killed_at_the_timeout(capsys: pytest.CaptureFixture[str]) -> None:

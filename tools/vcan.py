@@ -35,7 +35,7 @@ from tools.errors import ConfigError, DualbeaconError, EnvironmentUnavailable
 
 CHECKOUT = pathlib.Path(__file__).resolve().parent.parent
 GUEST_DIR = pathlib.Path(__file__).resolve().parent / "vcan_guest"
-STEPS = ("bus", "sitl", "safety")
+STEPS = ("bus", "safety", "sitl")
 #: modules the guest needs, loaded in the initramfs with their dependencies
 GUEST_MODULES = ("virtio_pci", "9pnet_virtio", "9p", "overlay", "can", "can_raw", "vcan")
 PACKAGES = "qemu-system-x86 linux-image-amd64 busybox-static can-utils"
@@ -516,7 +516,7 @@ def main(args: argparse.Namespace) -> int:
         config.update({"scenario": args.scenario, "duration_s": args.duration,
                        "converge_ratio": args.converge_ratio})
     else:
-        config["imports"] = ["numpy", "can", "cantools", "zenoh"]
+        config["imports"] = ["can"]  # keep the smoke short: python-can for the round trip only
     expected = ("setup", *only)
     if not getattr(args, "vm", False) and mode == "test" and _host_vcan_usable():
         run = run_on_host(mode, config)

@@ -40,7 +40,9 @@ import xml.etree.ElementTree as ET
 from typing import Any, Callable
 
 CHANNEL = "vcan0"
-STEP_NAMES = ("bus", "sitl", "safety")
+STEP_NAMES = ("bus", "safety", "sitl")
+#: the steps that are pytest files (run in one pytest process)
+PYTEST_FILES = {"bus": "tests/test_bus_suite.py", "safety": "tests/test_vcan_safety.py"}
 #: default budget of each step, seconds (the whole guest run must fit in 5 min of CI)
 STEP_BUDGET_S = {"setup": 60.0, "bus": 120.0, "sitl": 180.0, "safety": 60.0}
 DEFAULT_SCENARIO = "scenarios/paper/first_order_undirected.yaml"
@@ -74,9 +76,10 @@ class Runner:
         self.deadline = self.t0 + float(config.get("deadline_s", 270.0))
         self.scratch = pathlib.Path(tempfile.mkdtemp(prefix="dualbeacon-vcan-"))
         self.steps: list[dict[str, Any]] = []
-        #: what the setup step imports (the smoke boot skips the slow numba import)
+        #: what the setup step imports. Not numba (6-20 s under TCG): the sitl step's
+        #: processes import it anyway, with NUMBA_CACHE_DIR on a tmpfs.
         self.imports: tuple[str, ...] = tuple(config.get("imports") or
-                                              ("numpy", "can", "cantools", "zenoh", "mcap", "yaml", "numba"))
+                                              ("numpy", "can", "cantools", "zenoh", "mcap", "yaml"))
         self.env = dict(os.environ)
         for key, value in {
             "PYTHONDONTWRITEBYTECODE": "1",
@@ -183,34 +186,50 @@ class Runner:
                   f"{info['roundtrips_per_s']} socketcan round trips/s on {CHANNEL}")
         return True, detail, {"info": info, "wall_s": round(time.monotonic() - t, 2)}
 
-    def _pytest(self, name: str, test_file: str) -> tuple[bool, str, dict]:
-        path = self.checkout / test_file
-        if not path.exists():
-            return False, f"{test_file} missing", {}
-        junit = self.results / f"{name}-junit.xml"
-        budget = self.remaining(name)
-        argv = [self.python, "-m", "pytest", "-p", "no:cacheprovider", str(path), "-m", "socketcan",
-                "-q", "-rA", f"--junitxml={junit}", f"--timeout={int(budget)}"]
-        rc, text = self.run(argv, f"{name}.log", budget + 10)
-        counts = _junit_counts(junit)
+    def pytest_steps(self, names: list[str]) -> None:
+        """The pytest steps (``bus``, ``safety``): one pytest process for all, one result per step.
+
+        One process saves a Python + pytest + HAL start-up (10-20 s under TCG).
+        A step fails when its file is missing, nothing was collected, a test
+        failed, or a test **skipped** (on a real vcan0 a skip would be silent).
+        """
+        present = []
+        for name in names:
+            if (self.checkout / PYTEST_FILES[name]).exists():
+                present.append(name)
+            else:
+                self.record(name, False, f"{PYTEST_FILES[name]} missing", 0.0)
+        if not present:
+            return
+        junit = self.results / "pytest-junit.xml"
+        budget = min(sum(STEP_BUDGET_S[n] for n in present), max(5.0, self.deadline - time.monotonic()))
+        # no:hypothesispytest: the plugin imports all of hypothesis (1 s here, 30 s+ under TCG);
+        # @given still works without it, and HYPOTHESIS_STORAGE_DIRECTORY keeps its database in scratch.
+        argv = [self.python, "-m", "pytest", "-p", "no:cacheprovider", "-p", "no:hypothesispytest",
+                *(str(self.checkout / PYTEST_FILES[n]) for n in present),
+                "-m", "socketcan", "-q", "-rA", f"--junitxml={junit}", f"--timeout={int(budget)}"]
+        for name in present:
+            print(f"VCAN-STEP-START {name} at {_uptime_s()} s", flush=True)
+        t = time.monotonic()
+        rc, text = self.run(argv, "pytest.log", budget + 10)
+        wall = time.monotonic() - t
         summary = _tail([ln for ln in text.splitlines() if ln.strip()], 1)
-        if rc is None:
-            return False, f"pytest killed after {budget:.0f} s: {summary}", {"counts": counts}
-        passed = counts.get("passed", 0)
-        if rc == 5 or counts.get("tests", 0) == 0:
-            return False, f"no socketcan tests collected in {test_file}", {"counts": counts}
-        if rc != 0 or counts.get("failures", 0) or counts.get("errors", 0):
-            return False, f"pytest exit {rc}: {summary}", {"counts": counts}
-        if counts.get("skipped", 0):
-            reasons = "; ".join(counts.get("skip_reasons", [])[:3])
-            return False, f"{counts['skipped']} socketcan tests skipped on a real {CHANNEL}: {reasons}", {"counts": counts}
-        return True, f"{passed} passed on {CHANNEL}", {"counts": counts}
-
-    def step_bus(self) -> tuple[bool, str, dict]:
-        return self._pytest("bus", "tests/test_bus_suite.py")
-
-    def step_safety(self) -> tuple[bool, str, dict]:
-        return self._pytest("safety", "tests/test_vcan_safety.py")
+        shared = f" (one pytest run for {'+'.join(present)}: {wall:.1f} s; log pytest.log)" if len(present) > 1 else ""
+        for name in present:
+            stem = pathlib.Path(PYTEST_FILES[name]).stem
+            c = _junit_counts(junit, stem)
+            if rc is None:
+                ok, detail = False, f"pytest killed after {budget:.0f} s: {summary}"
+            elif c.get("tests", 0) == 0:
+                ok, detail = False, f"no socketcan tests collected in {PYTEST_FILES[name]} (pytest exit {rc}: {summary})"
+            elif c["failures"] or c["errors"]:
+                ok, detail = False, f"{c['failures'] + c['errors']} of {c['tests']} failed: {', '.join(c['failed'][:4])}"
+            elif c["skipped"]:
+                reasons = "; ".join(c["skip_reasons"][:3])
+                ok, detail = False, f"{c['skipped']} socketcan tests skipped on a real {CHANNEL}: {reasons}"
+            else:
+                ok, detail = True, f"{c['passed']} passed on {CHANNEL}"
+            self.record(name, ok, detail + shared, c.get("time_s", wall), counts=c)
 
     def step_sitl(self) -> tuple[bool, str, dict]:
         rc, text = self.run(self.cmd("sitl", "--help"), "sitl-help.log", 60)
@@ -411,15 +430,31 @@ def formation_convergence(run: pathlib.Path, scenario: pathlib.Path, ratio: floa
     return True, "formation converges: " + what, info
 
 
-def _junit_counts(path: pathlib.Path) -> dict[str, Any]:
+def _junit_counts(path: pathlib.Path, stem: str | None = None) -> dict[str, Any]:
+    """Outcome counts of a pytest junit file, for the test cases of module ``stem`` (all when None)."""
     try:
         root = ET.parse(path).getroot()
     except (OSError, ET.ParseError):
         return {}
-    suites = [root] if root.tag == "testsuite" else list(root.iter("testsuite"))
-    c = {k: sum(int(s.get(k, 0)) for s in suites) for k in ("tests", "failures", "errors", "skipped")}
-    c["passed"] = c["tests"] - c["failures"] - c["errors"] - c["skipped"]
-    c["skip_reasons"] = [s.get("message", "") for s in root.iter("skipped")]
+    c: dict[str, Any] = {"tests": 0, "failures": 0, "errors": 0, "skipped": 0, "passed": 0, "time_s": 0.0,
+                         "failed": [], "skip_reasons": []}
+    for case in root.iter("testcase"):
+        if stem is not None and stem not in case.get("classname", "").split("."):
+            continue
+        c["tests"] += 1
+        c["time_s"] += float(case.get("time", 0) or 0)
+        if case.find("failure") is not None:
+            c["failures"] += 1
+            c["failed"].append(case.get("name", "?"))
+        elif case.find("error") is not None:
+            c["errors"] += 1
+            c["failed"].append(case.get("name", "?"))
+        elif case.find("skipped") is not None:
+            c["skipped"] += 1
+            c["skip_reasons"].append(case.find("skipped").get("message", ""))
+        else:
+            c["passed"] += 1
+    c["time_s"] = round(c["time_s"], 2)
     return c
 
 
@@ -458,8 +493,11 @@ def main(argv: list[str] | None = None) -> int:
         runner.run_step("setup", runner.step_setup)
         if args.mode == "test":
             only = config.get("only") or STEP_NAMES
-            for name in [n for n in STEP_NAMES if n in only]:
-                runner.run_step(name, getattr(runner, f"step_{name}"))
+            tests = [n for n in STEP_NAMES if n in only and n in PYTEST_FILES]
+            if tests:
+                runner.pytest_steps(tests)
+            if "sitl" in only:
+                runner.run_step("sitl", runner.step_sitl)
     finally:
         runner.write(finished=True)
         shutil.rmtree(runner.scratch, ignore_errors=True)

@@ -2,7 +2,8 @@
 # Stage 2 of the dualbeacon vcan guest: PID 1 after switch_root into
 # "host root (9p, read-only) + tmpfs overlay".  Brings up vcan0 and runs the
 # guest runner with the checkout's Python, then powers the guest off.
-#   $1 checkout   $2 python   $3 mode (smoke|test)
+#   $1 checkout   $2 python   $3 mode (smoke|test|direct: run `dualbeacon vcan test` itself,
+#   which finds vcan0 and takes its no-VM path: a self-check of that path)
 # Results go to /vcan_results (the host's writable 9p share); progress to the
 # serial console.  Lines starting with "VCAN-" are read by tools/vcan.py.
 CHECKOUT="$1"
@@ -53,7 +54,13 @@ export HYPOTHESIS_STORAGE_DIRECTORY=/tmp/hypothesis
 export DUALBEACON_TEST_NO_NETNS=1
 export DUALBEACON_VCAN_GUEST=1
 
-"$PYTHON" "$CHECKOUT/tools/vcan_guest/runner.py" --mode "$MODE" --results /vcan_results \
-    --checkout "$CHECKOUT" --python "$PYTHON"
-echo "VCAN-STAGE2: runner exited $? at $(uptime_s) s"
+if [ "$MODE" = "direct" ]; then
+    # Self-check of the "host kernel has vcan0" path: the guest is such a host.
+    "$PYTHON" -m tools.cli vcan test --only safety --timeout 200
+    echo "VCAN-STAGE2: direct vcan test exited $? at $(uptime_s) s"
+else
+    "$PYTHON" "$CHECKOUT/tools/vcan_guest/runner.py" --mode "$MODE" --results /vcan_results \
+        --checkout "$CHECKOUT" --python "$PYTHON"
+    echo "VCAN-STAGE2: runner exited $? at $(uptime_s) s"
+fi
 off
