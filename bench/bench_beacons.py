@@ -24,6 +24,7 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 import zenoh
@@ -37,26 +38,15 @@ from tools.bench import Figure
 
 FLEET = "bench"
 BARE_KEY = "dualbeacon/benchbare/beacon/A"
-N_BLOCKS = 4          # interleaved blocks per method
-PER_BLOCK = 400       # messages per block
+N_BLOCKS = 6          # interleaved blocks per method
+PER_BLOCK = 300       # messages per block
 GAP_S = 0.0008        # spacing between messages [s]
 N_CARS = 100
 ROUNDS = 60           # beacons per car in the throughput run
 TIME_LIMIT_S = 30.0
 
 
-def _spin_until(t: float) -> None:
-    """Sleep, then spin with ``sleep(0)`` (which releases the GIL: a spin that
-    holds it would stall Zenoh's callback and publisher threads by up to the
-    5 ms switch interval, and the bench would measure that instead)."""
-    while True:
-        d = t - time.perf_counter()
-        if d <= 0:
-            return
-        time.sleep(d - 0.0002 if d > 0.0003 else 0)
-
-
-def _wait_connected(check: callable, poke: callable, timeout_s: float = 5.0) -> None:
+def _wait_connected(check: Callable[[], bool], poke: Callable[[], object], timeout_s: float = 5.0) -> None:
     end = time.monotonic() + timeout_s
     while time.monotonic() < end and not check():
         poke()
@@ -237,6 +227,7 @@ def run() -> list[Figure]:
                "<= 30 %", bool(lp99 <= 1.3 * bp99)),
         Figure("beacon latency p50 overhead over bare zenoh", 100.0 * (lp50 / bp50 - 1.0), "%", "", None,
                "<= 30 %", bool(lp50 <= 1.3 * bp50)),
+        Figure("beacon latency p50 added by BeaconLink", lp50 - bp50, "us"),
         Figure("beacon latency p50, BeaconLink publisher_thread=False", ip50, "us", "bare zenoh put/sub, 65 B", bp50),
         Figure("beacon latency p99, BeaconLink publisher_thread=False", ip99, "us", "bare zenoh put/sub, 65 B", bp99,
                "<= 1000 us", bool(ip99 <= 1000.0)),

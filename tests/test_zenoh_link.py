@@ -483,3 +483,17 @@ def test_remote_interactive_keys_over_a_pipe(fleet: Callable[..., dict[str, Car]
         if p.poll() is None:
             p.kill()
             p.wait(5)
+
+
+def test_close_is_idempotent_and_publish_after_close_is_harmless(fleet: Callable[..., dict[str, Car]]) -> None:
+    cars = fleet(["A", "B"], [("A", "B")], directed=True)
+    a = cars["A"].link
+    a.close()
+    a.close()
+    cars["A"].beacon()  # queued, never sent, never raises
+    a.publish_telemetry(Telemetry(0.0, "A", 0))
+    assert a.snapshot(a.now()).missing == []  # A hears no one
+    inline = BeaconLink(loopback_mesh(1)[0], FLEET, "Q", [], False, publisher_thread=False)
+    inline.close()
+    inline.publish_beacon(Beacon(0.0, "Q", 0, 0, 0, 0, 0))
+    assert inline.counters()["publish_errors"] == 1
