@@ -455,6 +455,7 @@ class AsyncMcapLog:
         self.error: BaseException | None = None
         self._thread = threading.Thread(target=self._run, name=f"mcaplog:{os.path.basename(self.path)}", daemon=True)
         self._thread.start()
+        _OPEN_LOGS.discard(self._log)  # closed by the writer thread, never directly at exit
         _OPEN_LOGS.add(self)
 
     # -- front end (any thread) --------------------------------------------------------
