@@ -285,3 +285,24 @@ def test_unknown_interface_and_bad_config() -> None:
         CanConfig.from_mapping({"interface": "socketcan", "bitrate": -5})
     with pytest.raises(ConfigError, match="can.speed"):
         CanConfig.from_mapping({"speed": 1})
+
+
+@pytest.mark.parametrize("suffix", [".log", ".asc", ".csv"])
+def test_frame_log_writer_round_trip(tmp_path: pathlib.Path, suffix: str) -> None:
+    from hal.bus import FrameLogWriter, read_frame_log
+
+    frames = [Frame(arb, bytes.fromhex(payload), 1_700_000_000.0 + i * 0.001)
+              for i, (_, arb, payload) in enumerate(GOLDEN)]
+    path = tmp_path / f"cap{suffix}"
+    with FrameLogWriter(path, channel="vcan0") as w:
+        for f in frames:
+            w.write(f)
+    assert w.frames == len(frames)
+    back = list(read_frame_log(path))
+    assert [(f.arbitration_id, f.data) for f in back] == [(f.arbitration_id, f.data) for f in frames]
+    if suffix == ".log":  # candump -L format, as `cantools decode -m 0x1f` reads it
+        first = path.read_text().splitlines()[0]
+        assert first.startswith("(1700000000.000000) vcan0 021#9613A50918FC0000")  # + python-can's " R"
+    with pytest.raises(BusError, match="unsupported"):
+        FrameLogWriter(tmp_path / "x.txt")
+
