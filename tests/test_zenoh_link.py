@@ -337,34 +337,52 @@ def test_liveliness_on_close(fleet: Callable[..., dict[str, Car]]) -> None:
 CHILD = textwrap.dedent("""
     import sys, time
     from comms.link import BeaconLink
+    from comms.messages import Beacon
     from comms.session import ZenohConfig
     link = BeaconLink(ZenohConfig(listen=[], connect=[sys.argv[1]]), sys.argv[2], "K", [], False)
     print("ready", flush=True)
-    time.sleep(60)
+    t, k = time.monotonic(), 0
+    while True:  # a firmware: beacons at 50 Hz, seq from 0
+        link.publish_beacon(Beacon(time.time(), "K", k, 0.01 * k, 0.5, 0.01 * k, 0.5))
+        k += 1
+        t += 0.02
+        time.sleep(max(0.0, t - time.monotonic()))
 """)
 
 
-def test_liveliness_token_disappears_when_process_is_killed(fleet: Callable[..., dict[str, Car]],
-                                                             repo_root: object) -> None:
-    cars = fleet(["A", "K"], [("K", "A")], directed=True)
+def test_killed_firmware_degrades_neighbour_and_restart_rejoins(fleet: Callable[..., dict[str, Car]],
+                                                                repo_root: object) -> None:
+    cars = fleet(["A", "K"], [("K", "A")], directed=True, period_s=T)
     a = cars["A"].link
     cars["K"].link.close()  # the in-process K goes; a child process plays K
     assert until(lambda: "K" not in a.alive_peers())
     env = dict(os.environ, PYTHONPATH=str(repo_root))
-    child = subprocess.Popen([sys.executable, "-c", CHILD, loopback_endpoint(cars["A"]), FLEET],
+
+    def start() -> subprocess.Popen[str]:
+        p = subprocess.Popen([sys.executable, "-c", CHILD, loopback_endpoint(cars["A"]), FLEET],
                              stdout=subprocess.PIPE, text=True, env=env)
+        assert p.stdout is not None and p.stdout.readline().strip() == "ready"
+        return p
+
+    children = [start()]
     try:
-        assert child.stdout is not None and child.stdout.readline().strip() == "ready"
-        assert until(lambda: "K" in a.alive_peers(), 5.0)
-        child.kill()
-        child.wait(5)
+        assert until(lambda: "K" in a.alive_peers() and a.snapshot(a.now()).missing == [], 5.0)
+        children[0].kill()
+        children[0].wait(5)
         t0 = time.monotonic()
-        assert until(lambda: "K" not in a.alive_peers(), 5.0)
-        assert time.monotonic() - t0 < 2.0  # the TCP link closes at once; no lease wait
+        assert until(lambda: a.snapshot(a.now()).missing == ["K"], 2.0)
+        degraded_s = time.monotonic() - t0
+        assert degraded_s <= 3 * T + 0.05, degraded_s  # within 3 beacon periods (+ load slack)
+        assert until(lambda: "K" not in a.alive_peers(), 2.0)  # the TCP link closes at once; no lease wait
+        # Restart: the new process starts again at seq 0 and is accepted.
+        children.append(start())
+        assert until(lambda: a.snapshot(a.now()).missing == [] and "K" in a.alive_peers(), 5.0)
+        assert a.validator.counts["sequence"] == 0
     finally:
-        if child.poll() is None:
-            child.kill()
-            child.wait(5)
+        for c in children:
+            if c.poll() is None:
+                c.kill()
+                c.wait(5)
 
 
 # ---------------------------------------------------------------------------- lockstep + queues
