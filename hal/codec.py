@@ -326,6 +326,13 @@ _FAULT_SIGNALS: tuple[tuple[str, FaultFlags], ...] = tuple(
 )
 
 
+_hb_cycles = {MESSAGES[n].cycle_time_s for n in HEARTBEAT_BY_ROLE.values()}
+if len(_hb_cycles) != 1 or None in _hb_cycles:
+    raise ProtocolError(f"every heartbeat needs the same GenMsgCycleTime in the DBC, got {_hb_cycles}")
+HEARTBEAT_PERIOD_S: float = _hb_cycles.pop()  # type: ignore[assignment]
+"""Heartbeat period, s (the DBC's ``GenMsgCycleTime`` of the heartbeats: 0.1 s, i.e. 10 Hz)."""
+
+
 def message_info(name: str) -> MessageInfo:
     """The compiled DBC message called ``name`` (e.g. ``"Imu"``)."""
     return MESSAGES[name]
@@ -821,7 +828,7 @@ class EncoderUnwrapper:
 
 __all__ = [
     "DB", "DBC_PATH", "PROTOCOL_VERSION", "NODE_SHIFT", "COMMAND_MASK", "MIN_NODE_ID", "MAX_NODE_ID",
-    "REJECT_REASONS", "MESSAGES", "MESSAGES_BY_COMMAND", "HEARTBEAT_BY_ROLE",
+    "REJECT_REASONS", "HEARTBEAT_PERIOD_S", "MESSAGES", "MESSAGES_BY_COMMAND", "HEARTBEAT_BY_ROLE",
     "MOTOR_COMMAND", "IMU", "ENCODERS", "MOTOR_STATUS",
     "crc8_j1850", "e2e_crc", "data_id_bytes", "SignalInfo", "MessageInfo", "message_info", "signal_info",
     "arbitration_id", "split_id", "encode", "encode_motor_command", "encode_imu", "encode_encoders",
