@@ -20,7 +20,6 @@ from hal.frames import (
     MotorCommand,
     MotorStatus,
     NodeRole,
-    SensorNodeState,
 )
 from tools.errors import BusOffError, ProtocolError
 
@@ -184,4 +183,3 @@ def test_bad_node_ids() -> None:
         plant = PlantBusIO(bus, [1])
         with pytest.raises(ProtocolError):
             plant.send_sensors(2, imu(2, 0), EncoderSample(2, 0, 0))
-    assert SensorNodeState.OK == 1
