@@ -168,7 +168,7 @@ def _can_log(path, n=300):
     return frames
 
 
-@pytest.mark.parametrize("ext", [".log", ".asc", ".blf"])
+@pytest.mark.parametrize("ext", [".log", ".asc", ".blf", ".csv"])
 def test_export_can_round_trips_through_python_can(tmp_path, ext):
     src = tmp_path / "can.mcap"
     frames = _can_log(src)
@@ -192,7 +192,7 @@ def test_export_bad_suffix(tmp_path):
     src = tmp_path / "can.mcap"
     _can_log(src, 5)
     with pytest.raises(LogError, match="unsupported"):
-        cmd_log.export_can(str(src), str(tmp_path / "x.csv"))
+        cmd_log.export_can(str(src), str(tmp_path / "x.mf4"))
 
 
 def test_info_table(tmp_path, capsys):

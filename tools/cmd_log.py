@@ -8,7 +8,8 @@
   duration and metadata (including the recorder's ``loss_summary``).
 - ``dualbeacon log export LOG.mcap --can out.log|out.asc|out.blf``: write the
   raw CAN frames (``dualbeacon.CanFrame`` channels) with python-can's writers
-  (candump ``.log``, Vector ``.asc``, Vector ``.blf``).
+  (candump ``.log``, Vector ``.asc``, Vector ``.blf``, ``.csv``) through
+  :class:`hal.bus.FrameLogWriter`.
 """
 from __future__ import annotations
 
@@ -25,6 +26,7 @@ from mcap.records import Attachment, Channel, Chunk, Footer, Header, Message, Me
 from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
+from hal.frames import Frame
 from tools.errors import LogError
 
 CAN_FRAME_SCHEMA = "dualbeacon.CanFrame"
@@ -340,57 +342,50 @@ def frame_bytes(d: dict[str, Any]) -> bytes:
     return bytes.fromhex(d.get("data_hex", ""))
 
 
-def _python_can_writer(out_path: str):
-    """Open a python-can writer chosen by suffix (.log candump, .asc, .blf).
+def logged_frame(d: dict[str, Any], log_time_ns: int) -> Frame:
+    """A :class:`hal.frames.Frame` from a logged ``dualbeacon.CanFrame`` message.
 
-    The one place (with :func:`_to_can_message`) where this module uses
-    python-can directly: ``hal.bus`` has no file-writer API.
+    ``timestamp_s`` is the frame's receive time (the log time when absent), s.
     """
-    import can
-
-    ext = os.path.splitext(out_path)[1].lower()
-    writers = {".log": can.CanutilsLogWriter, ".asc": can.ASCWriter, ".blf": can.BLFWriter}
-    if ext not in writers:
-        raise LogError(f"{out_path}: unsupported CAN export format {ext!r} (use .log, .asc or .blf)")
-    try:
-        return writers[ext](out_path)
-    except OSError as exc:
-        raise LogError(f"{out_path}: cannot create: {exc.strerror or exc}") from exc
-
-
-def _to_can_message(d: dict[str, Any], log_time_ns: int):
-    import can
-
     data = frame_bytes(d)
     ts = d.get("timestamp_s")
-    return can.Message(timestamp=float(ts) if ts is not None else log_time_ns / 1e9,
-                       arbitration_id=int(d["arbitration_id"]), is_extended_id=bool(d.get("is_extended_id")),
-                       is_error_frame=bool(d.get("is_error_frame")), is_remote_frame=bool(d.get("is_remote_frame")),
-                       dlc=int(d.get("dlc", len(data))), data=data, channel=d.get("channel"), check=False)
+    return Frame(arbitration_id=int(d["arbitration_id"]), data=data,
+                 timestamp_s=float(ts) if ts is not None else log_time_ns / 1e9,
+                 is_extended_id=bool(d.get("is_extended_id")), is_error_frame=bool(d.get("is_error_frame")),
+                 is_remote_frame=bool(d.get("is_remote_frame")), dlc=int(d.get("dlc", len(data))),
+                 channel=d.get("channel"))
 
 
 def export_can(path: str, out_path: str) -> int:
-    """Write every raw CAN frame of ``path`` to ``out_path`` (.log, .asc or .blf).
+    """Write every raw CAN frame of ``path`` to ``out_path`` (.log candump, .asc, .blf).
+
+    Uses python-can's writers through :class:`hal.bus.FrameLogWriter`.
 
     Returns
     -------
     int
         Frames written.
+
+    Raises
+    ------
+    LogError
+        Bad log, unsupported suffix, or the output cannot be created.
     """
+    from hal.bus import FrameLogWriter
+    from tools.errors import BusError
+
     frames = iter_can_frames(path)
     first = next(frames, None)  # open the log (and fail) before creating the output
-    writer = _python_can_writer(out_path)
-    n = 0
     try:
+        writer = FrameLogWriter(out_path)
+    except BusError as exc:
+        raise LogError(str(exc).replace("unsupported CAN log format", "unsupported CAN export format")) from exc
+    with writer:
         if first is not None:
-            writer.on_message_received(_to_can_message(first[2], first[1]))
-            n = 1
+            writer.write(logged_frame(first[2], first[1]))
             for _topic, t, d in frames:
-                writer.on_message_received(_to_can_message(d, t))
-                n += 1
-    finally:
-        writer.stop()
-    return n
+                writer.write(logged_frame(d, t))
+    return writer.frames
 
 
 # --------------------------------------------------------------------------- CLI
@@ -405,7 +400,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     i.add_argument("--json", action="store_true", help="print as JSON")
     e = sub.add_parser("export", help="export raw CAN frames with python-can's writers")
     e.add_argument("src", metavar="LOG.mcap")
-    e.add_argument("--can", required=True, metavar="OUT.{log,asc,blf}")
+    e.add_argument("--can", required=True, metavar="OUT.{log,asc,blf,csv}")
 
 
 def main(args: argparse.Namespace) -> int:

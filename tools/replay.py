@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterable, Iterator
 
 from hal.frames import Frame
-from tools.cmd_log import frame_bytes, iter_can_frames
+from tools.cmd_log import iter_can_frames, logged_frame
 from tools.errors import ConfigError, LogError
 
 
@@ -67,13 +67,8 @@ def logged_frames(path: str) -> Iterator[tuple[float, Frame]]:
     ``timestamp_s`` is the frame's receive time (the log time when absent), s.
     """
     for _topic, log_time_ns, d in iter_can_frames(path):
-        ts = d.get("timestamp_s")
-        ts = float(ts) if ts is not None else log_time_ns / 1e9
-        data = frame_bytes(d)
-        yield ts, Frame(arbitration_id=int(d["arbitration_id"]), data=data, timestamp_s=ts,
-                        is_extended_id=bool(d.get("is_extended_id")), is_error_frame=bool(d.get("is_error_frame")),
-                        is_remote_frame=bool(d.get("is_remote_frame")), dlc=int(d.get("dlc", len(data))),
-                        channel=d.get("channel"))
+        f = logged_frame(d, log_time_ns)
+        yield f.timestamp_s, f
 
 
 def _sleep_until(deadline: float, clock: Callable[[], float]) -> None:
