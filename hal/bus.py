@@ -49,7 +49,7 @@ import socket
 import subprocess
 import time
 from dataclasses import dataclass, field
-from typing import Any, ClassVar, Mapping
+from typing import Any, ClassVar, Iterator, Mapping
 
 import can
 
@@ -643,7 +643,7 @@ class FrameLogWriter:
         self.close()
 
 
-def read_frame_log(path: str | os.PathLike[str]):
+def read_frame_log(path: str | os.PathLike[str]) -> Iterator[Frame]:
     """Iterate the frames of a CAN log file (any format python-can's ``LogReader`` reads).
 
     Yields
