@@ -337,6 +337,8 @@ def _header(payload: bytes, expected: MsgType, size: int, exact: bool = True) ->
 _ID_CACHE: dict[bytes, str] = {}
 _KEY_CACHE: dict[tuple[str, str], str | None] = {}
 _MODES = tuple(SafetyMode)
+_N_MODES = len(_MODES)
+_BEACON_UNPACK = BEACON_STRUCT.unpack
 _CACHE_MAX = 4096
 
 
@@ -417,6 +419,23 @@ def decode_beacon(payload: bytes, key: str | None = None) -> Beacon:
         ``reason`` is ``decode`` (length, magic, type, id, mode), ``version``,
         ``non_finite`` or ``sender_mismatch``.
     """
+    # Fast path for the common, valid case: one unpack, cached id and key checks.
+    # Anything unusual falls through to the step-by-step checks for the reason.
+    try:
+        magic, version, mtype, ts, seq, rid, x, v, ox, ov, mode = _BEACON_UNPACK(payload)
+    except (struct.error, TypeError):
+        return _decode_beacon_checked(payload, key)
+    robot = _ID_CACHE.get(rid)
+    isf = math.isfinite
+    if (magic != MAGIC or version != VERSION or mtype != 1 or robot is None or mode >= _N_MODES
+            or not (isf(ts) and isf(x) and isf(v) and isf(ox) and isf(ov))
+            or (key is not None and _KEY_CACHE.get((key, "beacon")) != robot)):
+        return _decode_beacon_checked(payload, key)
+    return Beacon(ts, robot, seq, x, v, ox, ov, _MODES[mode])
+
+
+def _decode_beacon_checked(payload: bytes, key: str | None) -> Beacon:
+    """Full step-by-step checks: gives the precise rejection reason."""
     _header(payload, MsgType.BEACON, BEACON_STRUCT.size)
     _, _, _, ts, seq, rid, x, v, ox, ov, mode = BEACON_STRUCT.unpack(payload)
     robot = _robot_id(rid)
