@@ -21,6 +21,7 @@ import time
 
 import pytest
 
+ROOT = pathlib.Path(__file__).resolve().parent.parent
 CHANNEL = "vcan0"
 ARPHRD_CAN = 280
 HOW = "run `make test-vcan` (QEMU guest with a real vcan0) or `dualbeacon vcan up` on a kernel with vcan"
@@ -168,3 +169,46 @@ def test_link_down_reaches_the_hal_on_receive(car) -> None:
         car.read_sensors(timeout_s=3.0)
     assert time.monotonic() - t < 2.5, "the HAL waited out its timeout instead of reporting the error"
     assert car.health().rx_errors == 1
+
+
+def test_candump_capture_of_hal_traffic_decodes_with_cantools(tmp_path: pathlib.Path) -> None:
+    """The sitl step's external check, on HAL traffic: candump -L records it, cantools decode -m 0x1f decodes all."""
+    import sys
+
+    from hal.bus import open_bus
+    from hal.car_io import CarIO, PlantBusIO
+    from hal.frames import DriverState, EncoderSample, FirmwareState, ImuSample, MotorCommand, MotorStatus, NodeRole
+    from tools.vcan_guest.runner import Runner
+
+    capture = tmp_path / "capture.log"
+    with open(capture, "w") as out:
+        dump = subprocess.Popen(["candump", "-L", CHANNEL], stdout=out, stderr=subprocess.PIPE)
+    time.sleep(0.5)
+    assert dump.poll() is None, dump.stderr.read()
+    plant_bus = open_bus({"interface": "socketcan", "channel": CHANNEL})
+    car_buses = [open_bus({"interface": "socketcan", "channel": CHANNEL}) for _ in (1, 2)]
+    try:
+        plant = PlantBusIO(plant_bus, [1, 2])
+        cars = [CarIO(b, n) for b, n in zip(car_buses, (1, 2))]
+        for k in range(5):
+            for n in (1, 2):
+                plant.send_sensors(n, ImuSample(n, 0.01 * k, 0.0, 0.1, 9.8), EncoderSample(n, 10 * k, -10 * k))
+            for car in cars:
+                assert car.read_sensors(timeout_s=5.0) is not None
+                car.write_motor(MotorCommand(car.node_id, 0.1 * k, -0.1 * k, True))
+                car.send_heartbeat(FirmwareState.BALANCING)
+            assert len(plant.recv_commands(timeout_s=5.0)) == 2
+        plant.send_status(MotorStatus(1, DriverState.ARMED, bus_voltage_v=24.0))
+        plant.send_heartbeat(2, NodeRole.IMU, 1, 1234)
+        time.sleep(0.3)
+    finally:
+        for b in (plant_bus, *car_buses):
+            b.close()
+        dump.send_signal(2)
+        dump.wait(timeout=5)
+    results = tmp_path / "results"
+    results.mkdir()
+    ok, detail, info = Runner(ROOT, sys.executable, results, {"deadline_s": 60}).decode_capture(
+        capture, ROOT / "hal" / "protocol.dbc")
+    assert ok, detail
+    assert info["frames"] == 5 * (4 + 2 + 2) + 2 and info["undecodable"] == 0 and info["node_ids"] == [1, 2], info

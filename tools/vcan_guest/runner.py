@@ -44,7 +44,7 @@ STEP_NAMES = ("bus", "safety", "sitl")
 #: the steps that are pytest files (run in one pytest process)
 PYTEST_FILES = {"bus": "tests/test_bus_suite.py", "safety": "tests/test_vcan_safety.py"}
 #: default budget of each step, seconds (the whole guest run must fit in 5 min of CI)
-STEP_BUDGET_S = {"setup": 60.0, "bus": 120.0, "sitl": 180.0, "safety": 60.0}
+STEP_BUDGET_S = {"setup": 60.0, "bus": 120.0, "sitl": 180.0, "safety": 90.0}
 DEFAULT_SCENARIO = "scenarios/paper/first_order_undirected.yaml"
 X_TOLERANCE_M = 1e-6
 STATE_TOPIC = re.compile(r"/plant/([^/]+)/state")
@@ -85,7 +85,6 @@ class Runner:
             "PYTHONDONTWRITEBYTECODE": "1",
             "PYTHONUNBUFFERED": "1",
             "NUMBA_CACHE_DIR": str(self.scratch / "numba-cache"),
-            "MPLCONFIGDIR": str(self.scratch / "mpl"),
             "MPLBACKEND": "Agg",
             "HYPOTHESIS_STORAGE_DIRECTORY": str(self.scratch / "hypothesis"),
             # vcan0 lives in this network namespace: the test session must stay in it.
@@ -135,19 +134,26 @@ class Runner:
         """A ``dualbeacon`` command line run with the checkout's Python."""
         return [self.python, "-m", "tools.cli", *args]
 
-    def run(self, argv: list[str], log: str, timeout: float, stdin: Any = None) -> tuple[int | None, str]:
-        """Run a command with output to ``RESULTS/<log>``; returns (rc or None on timeout, output)."""
+    def run(self, argv: list[str], log: str, timeout: float, stdin: Any = None,
+            stderr_log: str | None = None) -> tuple[int | None, str]:
+        """Run a command with output to ``RESULTS/<log>``; returns (rc or None on timeout, output).
+
+        With ``stderr_log``, stderr goes to that file instead (for parsed output).
+        """
         path = self.results / log
-        with open(path, "w") as out:
+        with open(path, "w") as out, open(self.results / (stderr_log or log + ".unused"), "w") as err:
             out.write("$ " + " ".join(argv) + "\n")
             out.flush()
             proc = subprocess.Popen(argv, cwd=self.checkout, env=self.env, stdout=out,
-                                    stderr=subprocess.STDOUT, stdin=stdin, start_new_session=True)
+                                    stderr=err if stderr_log else subprocess.STDOUT, stdin=stdin,
+                                    start_new_session=True)
             try:
                 rc: int | None = proc.wait(timeout=timeout)
             except subprocess.TimeoutExpired:
                 _kill_group(proc)
                 rc = None
+        if not stderr_log:
+            (self.results / (log + ".unused")).unlink(missing_ok=True)
         return rc, path.read_text(errors="replace")
 
     # -- steps -------------------------------------------------------------
@@ -308,7 +314,8 @@ class Runner:
         commands = {m.frame_id & mask for m in db.messages}
         with open(capture) as cap:
             rc, text = self.run([self.python, "-m", "cantools", "decode", "-s", "-m", hex(mask), str(dbc)],
-                                "decoded.log", max(10.0, self.deadline - time.monotonic()), stdin=cap)
+                                "decoded.log", max(10.0, self.deadline - time.monotonic()), stdin=cap,
+                                stderr_log="decoded.stderr.log")
         lines = [ln for ln in text.splitlines()[1:] if ln.strip()]
         frame_re = re.compile(r"^\(\d+\.\d+\)\s+\S+\s+([0-9A-Fa-f]+)#")
         decoded_re = re.compile(r" :: (\w+)\(")
@@ -331,7 +338,8 @@ class Runner:
         info = {"frames": len(lines), "undecodable": bad, "frame_ids": len(seen_ids),
                 "foreign_ids": [hex(i) for i in sorted(foreign)], "node_ids": nodes}
         if rc != 0:
-            return False, f"cantools decode exit {rc}: {_tail(text, 1)}", info
+            err = (self.results / "decoded.stderr.log").read_text(errors="replace")
+            return False, f"cantools decode exit {rc}: {_tail(err or text, 1)}", info
         if not lines:
             return False, f"candump captured 0 frames on {CHANNEL}", info
         if bad or foreign:

@@ -10,7 +10,10 @@ CHECKOUT="$1"
 PYTHON="$2"
 MODE="${3:-test}"
 export PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:/usr/bin:/sbin:/bin
-export HOME=/tmp/home
+# HOME stays the host's (read through the overlay, writes land in the guest's tmpfs): so
+# matplotlib (imported by the cantools CLI) reuses the host's font cache instead of
+# rebuilding it under TCG.
+export HOME=/root  # the guest runs as root (the kernel hands PID 1 HOME=/)
 
 off() {
     sync
@@ -28,7 +31,7 @@ uptime_s() { cut -d' ' -f1 /proc/uptime; }
 # Fresh writable scratch: the host's /tmp and /run show through the overlay.
 mount -t tmpfs -o size=256m tmpfs /tmp || fail "mount tmpfs /tmp"
 mount -t tmpfs tmpfs /run 2>/dev/null
-mkdir -p /tmp/home /dev/shm /dev/pts
+mkdir -p /dev/shm /dev/pts
 mount -t tmpfs tmpfs /dev/shm 2>/dev/null
 mount -t devpts devpts /dev/pts 2>/dev/null
 ip link set lo up
@@ -46,7 +49,6 @@ cd "$CHECKOUT" || fail "cd $CHECKOUT"
 export PYTHONDONTWRITEBYTECODE=1
 export PYTHONUNBUFFERED=1
 export NUMBA_CACHE_DIR=/tmp/numba-cache
-export MPLCONFIGDIR=/tmp/mpl
 export MPLBACKEND=Agg
 export HYPOTHESIS_STORAGE_DIRECTORY=/tmp/hypothesis
 # The guest has no network but lo, so the test session needs no private namespace
