@@ -40,6 +40,8 @@ from tools.errors import BeaconRejected, CommsError
 
 #: Beacons kept per neighbour for :meth:`BeaconLink.beacons_at` (lockstep).
 HISTORY = 16
+#: References kept for :meth:`BeaconLink.reference_at` (lockstep: scheduled updates).
+REF_HISTORY = 64
 #: Minimum silence [s] after which a neighbour's lower sequence number is taken
 #: as a restart rather than rejected (its liveliness DELETE also resets it).
 RESTART_AFTER_S = 1.0
@@ -127,6 +129,7 @@ class BeaconLink:
         self.reference_timeout_s = float(reference_timeout_s)
         self._history: dict[str, deque[Beacon]] = {r: deque(maxlen=HISTORY) for r in self.hears}
         self._ref: tuple[Reference, float] | None = None
+        self._ref_history: deque[Reference] = deque(maxlen=REF_HISTORY)
         self.reference_rejected: dict[str, int] = {r: 0 for r in msg.REJECT_REASONS}
         self._alive: set[str] = set()
         self.received = 0
@@ -288,6 +291,13 @@ class BeaconLink:
                 self.reference_rejected["sequence"] += 1
                 return
             self._ref = (ref, now)
+            # keep one entry per sender timestamp (a lockstep remote re-sends its schedule)
+            if not self._ref_history or self._ref_history[-1].timestamp_s != ref.timestamp_s:
+                if any(r.timestamp_s == ref.timestamp_s for r in self._ref_history):
+                    self._ref_history = deque((r for r in self._ref_history if r.timestamp_s != ref.timestamp_s),
+                                              maxlen=REF_HISTORY)
+                self._ref_history.append(ref)
+            self._arrived.notify_all()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
@@ -326,6 +336,30 @@ class BeaconLink:
         """The last accepted reference and its receive time [s], whatever its age."""
         with self._lock:
             return self._ref
+
+    def reference_at(self, t_s: float) -> Reference | None:
+        """The latest received update whose sender timestamp is at or before ``t_s`` (lockstep).
+
+        A lockstep remote sends its schedule ahead (timestamps in simulated time), so this is
+        deterministic: the answer does not depend on when the updates arrived.
+        """
+        with self._lock:
+            best = None
+            for r in self._ref_history:
+                if r.timestamp_s <= t_s and (best is None or r.timestamp_s >= best.timestamp_s):
+                    best = r
+            return best
+
+    def wait_reference(self, timeout_s: float) -> bool:
+        """Block until some reference has arrived (bounded, wall clock). Returns False on timeout."""
+        end = time.monotonic() + max(0.0, timeout_s)
+        with self._arrived:
+            while self._ref is None:
+                left = end - time.monotonic()
+                if left <= 0:
+                    return False
+                self._arrived.wait(left)
+            return True
 
     def wait_for(self, seq_by_robot: dict[str, int], timeout_s: float) -> bool:
         """Block until each listed neighbour's beacon with ``seq >= `` the given one has arrived.

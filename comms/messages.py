@@ -121,6 +121,11 @@ def telemetry_key(fleet: str, robot: str) -> str:
     return f"{ROOT}/{_check_id(fleet, 'fleet')}/telemetry/{_check_id(robot, 'robot id')}"
 
 
+def plant_key(fleet: str, robot: str) -> str:
+    """``dualbeacon/<fleet>/plant/<robot>``: the plant's ground truth of a car (SITL only; a Telemetry payload)."""
+    return f"{ROOT}/{_check_id(fleet, 'fleet')}/plant/{_check_id(robot, 'robot id')}"
+
+
 def alive_key(fleet: str, robot: str) -> str:
     """``dualbeacon/<fleet>/alive/<robot>``: the car's liveliness token."""
     return f"{ROOT}/{_check_id(fleet, 'fleet')}/alive/{_check_id(robot, 'robot id')}"
@@ -142,7 +147,7 @@ def parse_key(key: str) -> tuple[str, str, str | None]:
     Returns
     -------
     tuple of (str, str, str or None)
-        fleet, kind (``beacon``, ``reference``, ``telemetry``, ``alive``) and
+        fleet, kind (``beacon``, ``reference``, ``telemetry``, ``alive``, ``plant``) and
         robot id (None for ``reference``).
 
     Raises
@@ -153,7 +158,7 @@ def parse_key(key: str) -> tuple[str, str, str | None]:
     parts = str(key).split("/")
     if len(parts) == 3 and parts[0] == ROOT and parts[2] == "reference" and ID_RE.match(parts[1]):
         return parts[1], "reference", None
-    if (len(parts) == 4 and parts[0] == ROOT and parts[2] in ("beacon", "telemetry", "alive")
+    if (len(parts) == 4 and parts[0] == ROOT and parts[2] in ("beacon", "telemetry", "alive", "plant")
             and ID_RE.match(parts[1]) and ID_RE.match(parts[3])):
         return parts[1], parts[2], parts[3]
     raise ProtocolError(f"not a dualbeacon key: {key!r}")

@@ -19,6 +19,7 @@ import os
 import random
 import select
 import sys
+import threading
 import time
 from collections.abc import Iterator, Sequence
 from typing import Any
@@ -219,6 +220,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--fleet", default=None, help="fleet name (default: scenario's)")
     parser.add_argument("--duration", type=float, default=None, help="scripted run length [s] (default: scenario's)")
     parser.add_argument("--seed", type=int, default=None, help="keep-alive jitter seed (default: scenario's)")
+    parser.add_argument("--lockstep", action="store_true",
+                        help="lockstep SITL: send the whole schedule ahead, stamped in simulated time, and again "
+                             "whenever a car appears; run until stopped")
     parser.add_argument("--start-delay", type=float, default=0.0,
                         help="wait this long [s] after the session opens before t = 0 (lets peers connect)")
 
@@ -238,8 +242,9 @@ class _Publisher:
         self.seq = 0
         self.sent = 0
 
-    def send(self, x_m: float, v_m_s: float) -> Reference:
-        ref = Reference(time.time(), self.seq, float(x_m), float(v_m_s), 0.0)
+    def send(self, x_m: float, v_m_s: float, timestamp_s: float | None = None) -> Reference:
+        ref = Reference(time.time() if timestamp_s is None else float(timestamp_s), self.seq, float(x_m),
+                        float(v_m_s), 0.0)
         self.pub.put(msg.encode_reference(ref))
         self.seq += 1
         self.sent += 1
@@ -265,6 +270,42 @@ def run_scripted(pub: _Publisher, script: ReferenceScript, duration_s: float, se
         _sleep_until(t0 + t)
         x, v = script(t)
         pub.send(x, v)
+    return pub.sent
+
+
+def lockstep_schedule(script: ReferenceScript, duration_s: float) -> list[tuple[float, float, float]]:
+    """(t_s, x_r, v_r) at t = 0 and at every speed change up to ``duration_s``: the lockstep schedule."""
+    times = sorted({0.0, *(t for t in script.change_times_s if 0.0 <= t <= duration_s)})
+    return [(t, *script(t)) for t in times]
+
+
+def run_lockstep(pub: _Publisher, script: ReferenceScript, duration_s: float, fleet: str,
+                 stop: "threading.Event") -> int:
+    """Send the schedule stamped in simulated time; re-send it whenever a car's liveliness token appears.
+
+    Receivers keep the updates and use, at simulated time t, the latest one stamped at or before t
+    (:meth:`comms.link.BeaconLink.reference_at`), so the result does not depend on arrival times.
+    """
+    import zenoh
+
+    sched = lockstep_schedule(script, duration_s)
+    resend = threading.Event()
+
+    def on_alive(sample: Any) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            resend.set()
+
+    sub = pub.session.liveliness().declare_subscriber(msg.alive_wildcard(fleet), on_alive, history=True)
+    try:
+        resend.set()
+        while not stop.is_set():
+            if resend.wait(0.1):
+                resend.clear()
+                for t, x, v in sched:
+                    pub.send(x, v, timestamp_s=t)
+    finally:
+        with contextlib.suppress(Exception):
+            sub.undeclare()
     return pub.sent
 
 
@@ -355,7 +396,16 @@ def main(args: argparse.Namespace) -> int:
     try:
         if args.start_delay > 0:
             time.sleep(args.start_delay)
-        if args.interactive:
+        if args.lockstep:
+            import signal
+
+            stop = threading.Event()
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                signal.signal(sig, lambda *_: stop.set())
+            ref = sc.reference
+            duration = args.duration if args.duration is not None else float(sc.duration_s)
+            run_lockstep(pub, ReferenceScript(ref.velocity, getattr(ref, "x0_m", 0.0)), duration, fleet, stop)
+        elif args.interactive:
             v_max = float(getattr(getattr(sc, "limits", None), "v_max_m_s", 1.0))
             run_interactive(pub, v_max, seed)
         else:
