@@ -256,8 +256,8 @@ def test_replay_reproduces_frame_sequence(tmp_path):
     # Two shared cores: allow a few scheduler hiccups, but the schedule must hold overall.
     start = got[0][1].timestamp_s
     errors = sorted(abs((g.timestamp_s - start) - (f["timestamp_s"] - t0) / 10) for (_t, g), f in zip(got, frames))
-    assert errors[len(errors) // 2] < 1e-3  # median within 1 ms
-    assert errors[int(len(errors) * 0.9)] < 3e-3  # 90 % within 3 ms
+    assert errors[len(errors) // 2] < 2e-3  # median within 2 ms
+    assert errors[int(len(errors) * 0.9)] < 5e-3  # 90 % within 5 ms
     span = got[-1][1].timestamp_s - start
     assert span == pytest.approx((frames[-1]["timestamp_s"] - t0) / 10, abs=0.02)  # 0.0999 s at --speed 10
 

@@ -607,7 +607,7 @@ class AsyncMcapLog:
                 elif self._stop:
                     break
                 else:
-                    time.sleep(0.002)
+                    time.sleep(0.005)  # idle poll: ~0.4 % of a core; no lock shared with write()
                 if (self.flush_interval_s > 0 and log.message_count
                         and time.monotonic() - log.last_chunk_time > self.flush_interval_s):
                     log.flush()

@@ -58,6 +58,8 @@ from tools.errors import DualbeaconError, EnvironmentUnavailable, FrameRejected
 from tools.mcaplog import AsyncMcapLog
 
 KIND_BY_MESSAGE = schemas.KIND_BY_MESSAGE
+#: The recorder's liveliness token name, ``dualbeacon/<fleet>/alive/recorder``.
+RECORDER_TOKEN = "recorder"
 HEARTBEAT_NODE = schemas.HEARTBEAT_NODE
 VIZ_HZ = 20.0
 
@@ -83,6 +85,13 @@ class _SeqTrack:
             self.gaps += missing
         self.last = seq
         return missing
+
+
+def _publish_ns(timestamp_s: float) -> int:
+    """A sender's timestamp as an MCAP publish time: clamped to [0, 2^63) (a sender's clock is not trusted)."""
+    if not (timestamp_s == timestamp_s) or timestamp_s <= 0.0:  # NaN or negative
+        return 0
+    return min(int(timestamp_s * 1e9), (1 << 63) - 1)
 
 
 @dataclass
@@ -178,7 +187,7 @@ class Recorder:
         self.order = list(order or [])
         self.clock_ns = clock_ns
         self.loss = LossAccounting()
-        self._can_lock = threading.Lock()  # CAN accounting (one tap normally, but be safe)
+        # CAN accounting is updated without a lock: feed on_can_frame from one thread (one CanTap).
         self._zen_lock = threading.Lock()
         self._plant: dict[str, dict[str, Any]] = {}
         self._beacon: dict[str, dict[str, Any]] = {}
@@ -198,9 +207,9 @@ class Recorder:
     def robot_name(self, node_id: int) -> str:
         return self.robots.get(node_id) or f"node{node_id}"
 
-    def _channel(self, topic: str, name_schema: tuple[str, Any]) -> None:
+    def _channel(self, topic: str, schema_fn: Callable[[], tuple[str, Any]]) -> None:
         if topic not in self._registered:
-            self.log.add_channel(topic, *name_schema)
+            self.log.add_channel(topic, *schema_fn())
             self._registered.add(topic)
 
     def event(self, t_ns: int, level: int, message: str, name: str = "recorder") -> None:
@@ -209,7 +218,7 @@ class Recorder:
 
     # -- CAN ------------------------------------------------------------------------
     def on_can_frame(self, frame: Frame, recv_ns: int | None = None) -> None:
-        """Log one received frame raw and decoded, and account for it.
+        """Log one received frame raw and decoded, and account for it (call from one thread).
 
         Parameters
         ----------
@@ -225,30 +234,28 @@ class Recorder:
         arb = frame.arbitration_id
         raw_topic = f"/can/{chan}"
         if raw_topic not in self._registered:
-            self._channel(raw_topic, schemas.can_frame())
+            self._channel(raw_topic, schemas.can_frame)
         self.log.write(raw_topic, t_ns, {
             "timestamp_s": frame.timestamp_s, "channel": chan, "arbitration_id": arb,
             "is_extended_id": frame.is_extended_id, "is_error_frame": frame.is_error_frame,
             "is_remote_frame": frame.is_remote_frame, "dlc": frame.length, "data_hex": data.hex(),
             "data": list(data)})
         if frame.is_error_frame:
-            with self._can_lock:
-                self.loss.error_frames += 1
+            self.loss.error_frames += 1
             self.event(t_ns, fx.ERROR, f"CAN error frame on {chan}: class 0x{arb:x} data {data.hex()}", "can")
             return
         node = arb >> codec.NODE_SHIFT if not frame.is_extended_id else 0
-        with self._can_lock:
-            self.loss.can_frames[node] = self.loss.can_frames.get(node, 0) + 1
+        counts = self.loss.can_frames
+        counts[node] = counts.get(node, 0) + 1
         try:
             codec.decode(frame)  # id, flags, length and E2E CRC checks
             dbm = self._db_by_command[arb & codec.COMMAND_MASK]
             sig = dbm.decode(data, decode_choices=False)
         except (FrameRejected, KeyError, ValueError) as exc:
             reason = getattr(exc, "reason", type(exc).__name__)
-            with self._can_lock:
-                self.loss.decode_errors[reason] = self.loss.decode_errors.get(reason, 0) + 1
-                total = sum(self.loss.decode_errors.values())
-            self._channel("/can/decode_errors", schemas.decode_error())
+            self.loss.decode_errors[reason] = self.loss.decode_errors.get(reason, 0) + 1
+            total = sum(self.loss.decode_errors.values())
+            self._channel("/can/decode_errors", schemas.decode_error)
             self.log.write("/can/decode_errors", t_ns, {
                 "timestamp_s": frame.timestamp_s, "channel": chan, "arbitration_id": arb, "data_hex": data.hex(),
                 "reason": reason, "detail": str(exc), "errors_total": total})
@@ -257,17 +264,16 @@ class Recorder:
         kind = KIND_BY_MESSAGE.get(dbm.name, dbm.name)
         topic = f"/robot/{robot}/{kind}"
         if topic not in self._registered:
-            self._channel(topic, self._decoded_schema[kind])
+            self._channel(topic, lambda: self._decoded_schema[kind])
         msg = {"timestamp_s": frame.timestamp_s, "arbitration_id": arb, "message": dbm.name, **sig}
         if kind == "heartbeat":
             msg["node"] = HEARTBEAT_NODE[dbm.name]
         self.log.write(topic, t_ns, msg)
         if "counter" in sig:
-            with self._can_lock:
-                tr = self.loss.can_counters.get(arb)
-                if tr is None:
-                    tr = self.loss.can_counters[arb] = _SeqTrack()
-                missing = tr.see(int(sig["counter"]), modulo=16)
+            tr = self.loss.can_counters.get(arb)
+            if tr is None:
+                tr = self.loss.can_counters[arb] = _SeqTrack()
+            missing = tr.see(sig["counter"], modulo=16)
             if missing:
                 self.event(t_ns, fx.WARNING, f"{robot} {dbm.name}: {missing} frame(s) missing before counter "
                            f"{sig['counter']}", "recorder")
@@ -306,17 +312,17 @@ class Recorder:
                      "v_m_s": b.v_m_s, "obs_x_m": b.obs_x_m, "obs_v_m_s": b.obs_v_m_s,
                      "mode": b.mode.name.lower(), "version": m.VERSION}
                 self._seq(t_ns, f"beacon/{b.robot_id}", b.seq)
-                self._channel(f"/robot/{b.robot_id}/beacon", schemas.beacon())
-                self.log.write(f"/robot/{b.robot_id}/beacon", t_ns, d, int(b.timestamp_s * 1e9))
+                self._channel(f"/robot/{b.robot_id}/beacon", schemas.beacon)
+                self.log.write(f"/robot/{b.robot_id}/beacon", t_ns, d, _publish_ns(b.timestamp_s))
                 self._beacon[b.robot_id] = d
                 self._mode_events(t_ns, b.robot_id, b.mode.name.lower(), None)
             elif kind == "reference":
                 r = m.decode_reference(payload, key)
                 self._seq(t_ns, "reference", r.seq)
-                self._channel("/reference", schemas.reference())
+                self._channel("/reference", schemas.reference)
                 self.log.write("/reference", t_ns, {"timestamp_s": r.timestamp_s, "seq": r.seq, "x_m": r.x_m,
                                                     "v_m_s": r.v_m_s, "a_m_s2": r.a_m_s2, "version": m.VERSION},
-                               int(r.timestamp_s * 1e9))
+                               _publish_ns(r.timestamp_s))
             elif kind == "telemetry":
                 t = m.decode_telemetry(payload, key)
                 mode = t.mode.name.lower()
@@ -324,10 +330,16 @@ class Recorder:
                      "missing_neighbours": list(t.missing_ids),
                      "degraded": t.mode == m.SafetyMode.DEGRADED or bool(t.missing_ids), "version": m.VERSION}
                 self._seq(t_ns, f"telemetry/{t.robot_id}", t.seq)
-                self._channel(f"/robot/{t.robot_id}/telemetry", schemas.telemetry())
-                self.log.write(f"/robot/{t.robot_id}/telemetry", t_ns, d, int(t.timestamp_s * 1e9))
+                self._channel(f"/robot/{t.robot_id}/telemetry", schemas.telemetry)
+                self.log.write(f"/robot/{t.robot_id}/telemetry", t_ns, d, _publish_ns(t.timestamp_s))
                 self._telemetry[t.robot_id] = d
                 self._mode_events(t_ns, t.robot_id, mode, tuple(t.missing_ids))
+            elif kind == "plant":  # the plant's ground truth (a Telemetry payload, SITL only)
+                t = m.decode_telemetry(payload, key, kind="plant")
+                self._seq(t_ns, f"plant/{t.robot_id}", t.seq)
+                st: dict[str, Any] = {"timestamp_s": t.timestamp_s, **t.fields}
+                st["fallen"] = bool(st.get("fallen", 0.0))
+                self.on_plant_state(t.robot_id, st, t_ns)
             else:  # alive tokens are liveliness, not data
                 return
         except BeaconRejected as exc:
@@ -364,7 +376,7 @@ class Recorder:
         """Log one car's ground truth (``dualbeacon.PlantState`` fields) on ``/plant/<robot>/state``."""
         t = t_ns if t_ns is not None else self.clock_ns()
         topic = f"/plant/{robot}/state"
-        self._channel(topic, schemas.plant_state())
+        self._channel(topic, schemas.plant_state)
         self.log.write(topic, t, state)
         self._plant[robot] = dict(state)
 
@@ -393,8 +405,8 @@ class Recorder:
         cars = self.cars()
         if not cars:
             return
-        self._channel("/viz/scene", schemas.scene_update())
-        self._channel("/tf", schemas.frame_transforms())
+        self._channel("/viz/scene", schemas.scene_update)
+        self._channel("/tf", schemas.frame_transforms)
         self.log.write("/viz/scene", t, fx.scene_update(t, cars))
         self.log.write("/tf", t, fx.frame_transforms(t, cars))
         if len(cars) > 1:
@@ -406,7 +418,7 @@ class Recorder:
                 gaps[f"gap_{a['id']}_{b['id']}_m"] = g
                 if a["id"] in self.offsets_m and b["id"] in self.offsets_m:
                     gaps[f"error_{a['id']}_{b['id']}_m"] = g - (self.offsets_m[a["id"]] - self.offsets_m[b["id"]])
-            self._channel("/formation/gaps", schemas.formation_gaps())
+            self._channel("/formation/gaps", schemas.formation_gaps)
             self.log.write("/formation/gaps", t, gaps)
 
     # -- end ---------------------------------------------------------------------------
@@ -524,13 +536,16 @@ class ZenohTap:
     """
 
     def __init__(self, session: Any, fleet: str, recorder: Recorder) -> None:
-        from comms.messages import fleet_wildcard
+        from comms.messages import alive_key, fleet_wildcard
 
         self.session = session
         self.recorder = recorder
         self.samples = 0
         self.key = fleet_wildcard(fleet)
         self._sub = session.declare_subscriber(self.key, self._on_sample)
+        # Declared after the subscriber: a peer that sees this token already knows the subscription
+        # (the SITL's firmware and plant wait for it, so nothing is published before the recorder listens).
+        self._token = session.liveliness().declare_token(alive_key(fleet, RECORDER_TOKEN))
 
     def _on_sample(self, sample: Any) -> None:
         self.samples += 1
@@ -540,10 +555,11 @@ class ZenohTap:
             self.recorder.event(time.time_ns(), fx.ERROR, f"recorder failed on {sample.key_expr}: {exc}", "recorder")
 
     def stop(self) -> None:
-        try:
-            self._sub.undeclare()
-        except Exception:
-            pass
+        for ent in (self._token, self._sub):
+            try:
+                ent.undeclare()
+            except Exception:
+                pass
         try:
             self.session.close()
         except Exception:
@@ -625,6 +641,10 @@ def main(args: argparse.Namespace) -> int:
     rec = Recorder(log, robots, offsets, order)
     log.metadata("recording", {"scenario": args.scenario or "", "fleet": fleet, "robots": json.dumps(robots),
                                "started_ns": str(time.time_ns()), "tool": "dualbeacon record"})
+    if scen is not None:
+        from tools.runlog import scenario_metadata
+
+        log.metadata("scenario", scenario_metadata(scen))  # lets `dualbeacon report` read the log alone
     if scen is not None and scen.source and scen.source != "<memory>":
         try:
             with open(scen.source, "rb") as f:
