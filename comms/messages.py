@@ -482,7 +482,7 @@ def decode_reference(payload: bytes, key: str | None = None) -> Reference:
     return Reference(ts, seq, x, v, a)
 
 
-def decode_telemetry(payload: bytes, key: str | None = None) -> Telemetry:
+def decode_telemetry(payload: bytes, key: str | None = None, kind: str = "telemetry") -> Telemetry:
     """Decode a telemetry message (non-finite field values are allowed).
 
     Parameters
@@ -491,6 +491,8 @@ def decode_telemetry(payload: bytes, key: str | None = None) -> Telemetry:
         Received bytes.
     key : str or None
         Key it arrived on; when given its last chunk must equal ``robot_id``.
+    kind : str
+        The key's kind: ``telemetry``, or ``plant`` for the plant's ground truth (same payload).
 
     Returns
     -------
@@ -516,6 +518,6 @@ def decode_telemetry(payload: bytes, key: str | None = None) -> Telemetry:
         raise BeaconRejected("decode", f"telemetry body: {exc}") from exc
     if not all(isinstance(i, str) and ID_RE.match(i) for i in missing):
         raise BeaconRejected("decode", "telemetry missing_ids are not robot ids")
-    if key is not None and _key_robot(key, "telemetry") != robot:
-        raise BeaconRejected("sender_mismatch", f"telemetry from {robot!r} on key {key!r}")
+    if key is not None and _key_robot(key, kind) != robot:
+        raise BeaconRejected("sender_mismatch", f"{kind} from {robot!r} on key {key!r}")
     return Telemetry(ts, robot, seq, m, missing, fields)

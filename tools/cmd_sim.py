@@ -83,7 +83,22 @@ def run_to_dir(sc: Scenario, out: pathlib.Path, *, figures: bool = True, quiet: 
         bar.close()
     wall = time.perf_counter() - t0
     series = Series(res["t_s"], res["x_m"], res["v_m_s"], res["pitch_rad"], res["fallen"], res["saturated_fraction"])
+    return write_summary(sc, series, out, wall, figures)
+
+
+def summarise_log(out: pathlib.Path, wall_s: float, figures: bool = True) -> dict[str, object]:
+    """summary.json and figures for a run directory whose ``run.mcap`` was written by the SITL recorder."""
+    from tools.runlog import read_run
+
+    data = read_run(out / "run.mcap")
+    return write_summary(data.scenario, data.series, out, wall_s, figures)
+
+
+def write_summary(sc: Scenario, series: Series, out: pathlib.Path, wall: float, figures: bool) -> dict[str, object]:
+    """Evaluate the claims on a run and write ``summary.json`` (and the figures) into ``out``."""
     claims = evaluate(sc, series)
+    res = {"x_m": series.x_m, "v_m_s": series.v_m_s, "pitch_rad": series.pitch_rad, "fallen": series.fallen,
+           "saturated_fraction": series.saturated_fraction}
     summary = {"scenario": sc.name, "source": sc.source, "duration_s": sc.duration_s, "seed": sc.seed,
                "cars": sc.robot_ids, "wall_time_s": wall, "real_time_factor": sc.duration_s / wall,
                "final": {rid: {"x_m": float(res["x_m"][-1, i]), "v_m_s": float(res["v_m_s"][-1, i])}

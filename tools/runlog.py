@@ -9,7 +9,8 @@ Topics written here (the SITL recorder writes the same ones, and more):
 - ``/events``: ``foxglove.Log`` on every mode change and fall;
 - metadata ``scenario``: the scenario file's text and the overrides, so a log explains itself.
 
-Log time is simulated time (SITL: the plant's clock), in ns.
+In ``sim`` the log time is simulated time; in SITL it is the recorder's receive time. Either way
+every message's ``timestamp_s`` is the plant's (simulated) time, and the reader uses that.
 """
 from __future__ import annotations
 
@@ -166,7 +167,8 @@ def read_run(path: str | pathlib.Path) -> RunData:
                     if rid not in pos:
                         continue
                     d = json.loads(message.data)
-                    row = rows.setdefault(message.log_time, {})
+                    # the message's own timestamp is plant (simulated) time in sim and SITL alike
+                    row = rows.setdefault(int(round(float(d.get("timestamp_s", message.log_time * 1e-9)) * 1e9)), {})
                     for k in ("x_m", "v_m_s", "pitch_rad", "fallen"):
                         row.setdefault(k, [np.nan] * len(ids))[pos[rid]] = float(d[k])
                 elif topic.startswith("/robot/") and topic.endswith("/telemetry"):

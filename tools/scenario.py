@@ -377,6 +377,21 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
                     zenoh=dict(zenoh), source=path)
 
 
+def can_config(sc: Scenario, bus_arg: str | None = None) -> Any:
+    """The CAN bus config: ``--bus INTERFACE[:CHANNEL]`` when given, else the scenario's ``can:`` block.
+
+    Returns
+    -------
+    hal.bus.CanConfig
+    """
+    from hal.bus import CanConfig
+
+    if bus_arg:
+        iface, _, chan = bus_arg.partition(":")
+        return CanConfig(iface, chan or None, None, {})
+    return CanConfig.from_mapping(sc.can or None, sc.source)
+
+
 def load_scenario(path: str | pathlib.Path) -> Scenario:
     """Read and validate a scenario file.
 

@@ -1,0 +1,379 @@
+"""``dualbeacon firmware --scenario S --robot A``: one car's firmware process (the shell).
+
+Each cycle: sensors from the HAL, then the pure control core, then the motor
+command; beacons and telemetry are queued for the Zenoh thread. Two schedulers:
+
+- **timer** (default): absolute deadlines at the control period (``--speed``
+  scales them). A cycle that overruns is counted and the missed cycles are
+  skipped, never burst through to catch up.
+- **lockstep** (``--lockstep``): one step per sensor set from the plant. Step k
+  uses its neighbours' beacons of step k-1 (sequence number k // beacon_div),
+  waited for with a bound, so runs are deterministic.
+
+Safety: the core's state machine (STANDBY, BALANCING, FAULT) cuts torque on pitch
+beyond the limit, on sensor frames missing for 3 periods, on bus-off and on a
+motor-driver fault; FAULT needs an explicit re-arm (``--arm`` at start, then
+SIGUSR1). On SIGINT/SIGTERM the firmware sends a disable command and exits.
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from firmware_py import core
+from firmware_py.observers import Neighbours, RefInput
+from firmware_py.safety import Mode
+from hal.bus import open_bus
+from hal.car_io import CarIO, SensorSet
+from hal.frames import DriverState, FirmwareState, MotorCommand
+from sim_plant.params import load_car_params
+from tools.errors import BusOffError, DualbeaconError, LockstepTimeout
+from tools.scenario import Scenario, can_config, load_scenario
+
+SPIN_S = 0.0003          # sleep to this long before a deadline, then spin
+HEARTBEAT_HZ = 10.0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", required=True, help="scenario YAML")
+    p.add_argument("--robot", required=True, help="this car's id in the scenario")
+    p.add_argument("--lockstep", action="store_true", help="one step per sensor set (deterministic SITL)")
+    p.add_argument("--arm", action="store_true", help="arm (BALANCING) at the first cycle; SIGUSR1 re-arms later")
+    p.add_argument("--bus", default=None, metavar="INTERFACE[:CHANNEL]", help="CAN bus (default: scenario's can block)")
+    p.add_argument("--duration", type=float, default=None, help="stop after this much control time [s]")
+    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--speed", type=float, default=1.0, help="timer mode: run this many times faster than real time")
+    p.add_argument("--lockstep-timeout", type=float, default=5.0, help="lockstep: longest wait for sensors/beacons [s]")
+    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
+    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
+    p.add_argument("--no-zenoh", action="store_true", help="no beacons: the car hears no one")
+    p.add_argument("--ready-timeout", type=float, default=30.0, help="wait this long for peers and the plant [s]")
+    p.add_argument("--wait-peer", action="append", default=None, metavar="NAME",
+                   help="also wait for this liveliness token (e.g. recorder) before starting")
+
+
+class CarShell:
+    """Assembles the core's inputs from the HAL and the beacon link, and acts on its outputs.
+
+    Parameters
+    ----------
+    sc : Scenario
+    robot_id : str
+    io : CarIO
+        The car's HAL.
+    link : comms.link.BeaconLink or None
+        Beacons and reference; None for a car that hears no one.
+    lockstep : bool
+    lockstep_timeout_s : float
+    """
+
+    def __init__(self, sc: Scenario, robot_id: str, io: CarIO, link: Any, lockstep: bool,
+                 lockstep_timeout_s: float = 5.0) -> None:
+        self.sc, self.robot_id, self.io, self.link = sc, robot_id, io, link
+        self.lockstep, self.timeout_s = lockstep, lockstep_timeout_s
+        robot = next(r for r in sc.robots if r.id == robot_id)
+        self.node_id = robot.node_id
+        self.cfg = core.make_config(sc, load_car_params(sc.car, sc.source), [robot_id])
+        self.state = core.init_state(np.array([robot.x0_m]))
+        self.dt = 1.0 / sc.rates.control_hz
+        self.beacon_div = int(round(sc.rates.control_hz / sc.rates.beacon_hz))
+        self.telemetry_div = int(round(sc.rates.control_hz / sc.rates.telemetry_hz))
+        self.hb_div = max(1, int(round(sc.rates.control_hz / HEARTBEAT_HZ)))
+        self.hears = sc.topology.hears(sc.robot_ids)[robot_id]
+        offsets = {r.id: r.offset_m for r in sc.robots}
+        self.nb_offsets = np.array([[offsets[j] for j in self.hears]])
+        self.hears_ref = robot_id in sc.topology.reference_to
+        self.k = 0
+        self.arm_request = False
+        self.sensors_last: SensorSet | None = None
+        self.overruns = 0
+        self.loop_period_s = 0.0
+        self.compute_s = 0.0
+        self.sat_steps = 0
+        self.seq = 0
+        self.telemetry_seq = 0
+        self.out: core.CoreOutputs | None = None
+        self.missing: list[str] = []
+
+    # ---------------------------------------------------------------- inputs
+    def neighbours(self, t_s: float) -> Neighbours:
+        """Neighbours' observer states: exact step k-1 beacons in lockstep, fresh ones otherwise."""
+        m = len(self.hears)
+        x, v, w = np.zeros((1, m)), np.zeros((1, m)), np.zeros((1, m))
+        if self.link is None or m == 0:
+            self.missing = list(self.hears)
+            return Neighbours(x, v, self.nb_offsets, w)
+        if self.lockstep:
+            want = {j: self.k // self.beacon_div for j in self.hears}
+            if not self.link.wait_for(want, self.timeout_s):
+                raise LockstepTimeout(f"{self.robot_id}: no beacon seq {want} from {self.hears} within "
+                                      f"{self.timeout_s:g} s at step {self.k}")
+            got = self.link.beacons_at(want)
+        else:
+            got = self.link.snapshot(self.link.now()).neighbours
+        for i, j in enumerate(self.hears):
+            b = got.get(j)
+            if b is not None:
+                x[0, i], v[0, i], w[0, i] = b.obs_x_m, b.obs_v_m_s, 1.0
+        self.missing = [j for j in self.hears if j not in got]
+        return Neighbours(x, v, self.nb_offsets, w)
+
+    def reference(self, t_s: float) -> RefInput:
+        """The remote's reference integrated to t_s (sender time in lockstep, receive time otherwise)."""
+        from comms.remote import integrate_reference
+
+        none = RefInput(np.zeros(1), np.zeros(1), np.zeros(1))
+        if self.link is None or not self.hears_ref:
+            return none
+        if self.lockstep:
+            ref = self.link.reference_at(t_s)
+            if ref is None:
+                return none
+            xr, vr = integrate_reference(ref, t_s - ref.timestamp_s)
+        else:
+            got = self.link.reference_received()
+            now = self.link.now()
+            if got is None or now - got[1] > self.link.reference_timeout_s:
+                return none
+            xr, vr = integrate_reference(got[0], now - got[1])
+        return RefInput(np.array([xr]), np.array([vr]), np.ones(1))
+
+    # ---------------------------------------------------------------- one cycle
+    def cycle(self, sensors: SensorSet | None) -> core.CoreOutputs:
+        """Step the core on this period's sensors (None: none arrived) and send the command."""
+        t_s = self.k * self.dt
+        if sensors is not None:
+            self.sensors_last = sensors
+        s = self.sensors_last
+        imu, enc = (s.imu, s.encoders) if s is not None else (None, None)
+        health = self.io.health()
+        status = self.io.last_status
+        driver_fault = status is not None and status.state in (DriverState.FAULT, DriverState.WATCHDOG_TRIPPED) \
+            and self.state.mode[0] == Mode.BALANCING
+        arm = self.arm_request
+        self.arm_request = False
+        inp = core.CoreInputs(
+            np.array([imu.gyro_pitch_rad_s if imu else 0.0]), np.array([imu.gyro_yaw_rad_s if imu else 0.0]),
+            np.array([imu.accel_x_m_s2 if imu else 0.0]), np.array([imu.accel_z_m_s2 if imu else 9.81]),
+            np.array([[enc.left_counts, enc.right_counts] if enc else [0, 0]], dtype=np.int64),
+            np.array([sensors is not None]), self.neighbours(t_s), self.reference(t_s),
+            np.array([bool(health.bus_off)]), np.array([driver_fault]), np.array([arm]), np.array([False]))
+        self.state, out = core.step(self.cfg, self.state, inp, self.dt)
+        self.io.write_motor(MotorCommand(self.node_id, float(out.torque_left_nm[0]), float(out.torque_right_nm[0]),
+                                         bool(out.enable[0])))
+        self.out = out
+        self.sat_steps += int(out.saturated[0])
+        self.k += 1
+        if self.k % self.beacon_div == 0:
+            self.publish_beacon(t_s)
+        if (self.k - 1) % self.telemetry_div == 0:
+            self.publish_telemetry(t_s)
+        if (self.k - 1) % self.hb_div == 0:
+            self.io.send_heartbeat(FirmwareState(int(out.mode[0])))
+        return out
+
+    # ---------------------------------------------------------------- outputs (queued, off this thread)
+    def beacon_mode(self) -> Any:
+        from comms.messages import SafetyMode
+
+        mode = int(self.state.mode[0])
+        if mode == Mode.FAULT:
+            return SafetyMode.FAULT
+        if mode == Mode.STANDBY:
+            return SafetyMode.STANDBY
+        if self.out is not None and bool(self.out.isolated[0]):
+            return SafetyMode.STOPPING
+        return SafetyMode.DEGRADED if self.missing else SafetyMode.BALANCING
+
+    def publish_beacon(self, t_s: float) -> None:
+        if self.link is None:
+            return
+        from comms.messages import Beacon
+
+        st = self.state
+        self.link.publish_beacon(Beacon(t_s, self.robot_id, self.seq, float(st.est.x_m[0]), float(st.est.v_m_s[0]),
+                                        float(st.obs_x_m[0]), float(st.obs_v_m_s[0]), self.beacon_mode()))
+        self.seq += 1
+
+    def publish_telemetry(self, t_s: float) -> None:
+        if self.link is None or self.out is None:
+            return
+        from comms.messages import Telemetry
+
+        o = self.out
+        fields = {"mode_code": float(o.mode[0]), "fault_cause": float(o.cause[0]),
+                  "obs_x_m": float(o.obs_x_m[0]), "obs_v_m_s": float(o.obs_v_m_s[0]),
+                  "desired_x_m": float(o.desired[0, 0]), "desired_v_m_s": float(o.desired[0, 1]),
+                  "desired_pitch_rad": float(o.desired[0, 2]), "desired_pitch_rate_rad_s": float(o.desired[0, 3]),
+                  "csi_eta1": float(o.csi_eta[0, 0]), "csi_eta2": float(o.csi_eta[0, 1]),
+                  "est_x_m": float(o.est_x_m[0]), "est_v_m_s": float(o.est_v_m_s[0]),
+                  "est_pitch_rad": float(o.est_pitch_rad[0]),
+                  "torque_left_nm": float(o.torque_left_nm[0]), "torque_right_nm": float(o.torque_right_nm[0]),
+                  "saturated_steps": float(self.sat_steps),
+                  "steps": float(self.k), "loop_period_s": self.loop_period_s, "compute_s": self.compute_s,
+                  "overruns": float(self.overruns), "degraded": float(bool(self.missing))}
+        self.link.publish_telemetry(Telemetry(t_s, self.robot_id, self.telemetry_seq, self.beacon_mode(),
+                                              tuple(self.missing), fields))
+        self.telemetry_seq += 1
+
+    def initial_beacon(self) -> None:
+        """Beacon seq 0 with the start state: what neighbours' step 0 uses (as in ``sim``)."""
+        self.publish_beacon(0.0)
+
+    def listeners(self) -> set[str]:
+        """Cars that hear this one (they must be subscribed before its first beacon)."""
+        hears = self.sc.topology.hears(self.sc.robot_ids)
+        return {r for r, h in hears.items() if self.robot_id in h}
+
+    def stop_motors(self) -> None:
+        try:
+            self.io.write_motor(MotorCommand(self.node_id, 0.0, 0.0, False))
+        except DualbeaconError:
+            pass
+
+
+def latest_sensors(io: CarIO) -> SensorSet | None:
+    """The newest complete sensor set already queued (older ones are dropped)."""
+    last = None
+    while True:
+        s = io.read_sensors(0.0)
+        if s is None:
+            return last
+        last = s
+
+
+def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool]) -> None:
+    """Fixed-rate loop on absolute deadlines; overruns are counted and missed cycles skipped."""
+    period = shell.dt / speed
+    next_t = time.monotonic() + period
+    last_start = None
+    while shell.k < steps and not stop[0]:
+        while (wait := next_t - time.monotonic()) > 0:        # sleep, then spin the last SPIN_S
+            time.sleep(wait - SPIN_S) if wait > SPIN_S else None
+        start = time.monotonic()
+        shell.loop_period_s = 0.0 if last_start is None else start - last_start
+        last_start = start
+        shell.cycle(latest_sensors(shell.io))
+        shell.compute_s = time.monotonic() - start
+        next_t += period
+        late = time.monotonic() - next_t
+        if late > 0:                                           # overrun: skip, don't burst
+            missed = int(late // period) + 1
+            shell.overruns += missed
+            next_t += missed * period
+
+
+def start_up(shell: CarShell, link: Any, timeout_s: float, wait_peers: set[str], stop: list[bool]) -> SensorSet | None:
+    """Wait until the cars that hear this one (and ``wait_peers``) are present, then say "ready" until
+    the plant's first sensor set arrives; publish beacon seq 0 and return that sensor set.
+
+    A car's liveliness token is declared after its subscriptions, so once its token is seen here,
+    this session knows its subscriptions and beacon seq 0 will reach it.
+
+    Raises
+    ------
+    LockstepTimeout
+        When the peers or the plant do not show up within ``timeout_s``.
+    """
+    end = time.monotonic() + timeout_s
+    need = (shell.listeners() | wait_peers) if link is not None else set()
+    while need - link.alive_peers() if link is not None else False:
+        if time.monotonic() > end or stop[0]:
+            raise LockstepTimeout(f"{shell.robot_id}: peers {sorted(need - link.alive_peers())} not present within "
+                                  f"{timeout_s:g} s")
+        time.sleep(0.02)
+    while not stop[0]:
+        shell.io.send_heartbeat(FirmwareState.STANDBY)  # "ready": the plant starts when every car said so
+        sensors = shell.io.read_sensors(0.1)
+        if sensors is not None:
+            shell.initial_beacon()
+            if link is not None and shell.hears_ref and shell.lockstep:
+                link.wait_reference(shell.timeout_s)
+            return sensors
+        if time.monotonic() > end:
+            raise LockstepTimeout(f"{shell.robot_id}: no sensor frames from the plant within {timeout_s:g} s")
+    return None
+
+
+def run_lockstep(shell: CarShell, steps: int, timeout_s: float, stop: list[bool],
+                 first: SensorSet | None = None) -> None:
+    """One step per sensor set; the plant paces the run."""
+    while shell.k < steps and not stop[0]:
+        sensors, first = (first, None) if first is not None else (shell.io.read_sensors(timeout_s), None)
+        if sensors is None:
+            if shell.k == 0:
+                raise LockstepTimeout(f"{shell.robot_id}: no sensor frames from the plant within {timeout_s:g} s")
+            return  # the plant finished (or died): the launcher decides which
+        start = time.monotonic()
+        shell.cycle(sensors)
+        shell.compute_s = time.monotonic() - start
+
+
+def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace, clock: Any) -> Any:
+    if args.no_zenoh:
+        return None
+    from comms.link import BeaconLink
+    from comms.session import ZenohConfig
+
+    cfg = ZenohConfig.from_dict(sc.zenoh, listen=args.zenoh_listen, connect=args.zenoh_connect)
+    return BeaconLink(cfg, sc.fleet, robot_id, sc.topology.hears(sc.robot_ids)[robot_id],
+                      robot_id in sc.topology.reference_to, beacon_period_s=1.0 / sc.rates.beacon_hz, clock=clock)
+
+
+def main(args: argparse.Namespace) -> int:
+    sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
+    if args.robot not in sc.robot_ids:
+        from tools.errors import ConfigError
+
+        raise ConfigError(sc.source, "robots", f"a robot with id {args.robot!r}", sc.robot_ids)
+    stop = [False]
+    bus = open_bus(can_config(sc, args.bus))
+    t_ref = time.monotonic()
+    shell: CarShell | None = None
+    # lockstep: staleness on the simulated clock; timer mode: on the (scaled) wall clock
+    clock = (lambda: shell.k * shell.dt if shell is not None else 0.0) if args.lockstep else (lambda: (time.monotonic() - t_ref) * args.speed)
+    link = open_link(sc, args.robot, args, clock)
+    shell = CarShell(sc, args.robot, CarIO(bus, next(r.node_id for r in sc.robots if r.id == args.robot)), link,
+                     args.lockstep, args.lockstep_timeout)
+    shell.arm_request = bool(args.arm)
+
+    def on_stop(signum: int, _frame: Any) -> None:
+        stop[0] = True
+
+    def on_rearm(signum: int, _frame: Any) -> None:
+        shell.arm_request = True
+
+    signal.signal(signal.SIGTERM, on_stop)
+    signal.signal(signal.SIGINT, on_stop)
+    signal.signal(signal.SIGUSR1, on_rearm)
+    steps = int(round(sc.duration_s * sc.rates.control_hz))
+    print(f"firmware {args.robot}: node {shell.node_id}, bus {bus.interface}:{bus.channel} ({bus.reason}), hears "
+          f"{shell.hears or 'no one'}{' + reference' if shell.hears_ref else ''}, "
+          f"{'lockstep' if args.lockstep else 'timer'}", file=sys.stderr, flush=True)
+    code = 0
+    try:
+        first = start_up(shell, link, args.ready_timeout, set(args.wait_peer or []), stop)
+        if args.lockstep:
+            run_lockstep(shell, steps, args.lockstep_timeout, stop, first)
+        else:
+            run_timer(shell, steps, args.speed, stop)
+    except BusOffError as exc:
+        print(f"firmware {args.robot}: bus-off: {exc}; torque cut", file=sys.stderr)
+        code = 1
+    finally:
+        shell.stop_motors()
+        mode = Mode(int(shell.state.mode[0])).name
+        counters = link.counters() if link is not None else {}
+        print(f"firmware {args.robot}: stopped at step {shell.k} in {mode}; overruns {shell.overruns}; rejected CAN "
+              f"{ {k: v for k, v in shell.io.rejected.items() if v} or 'none'}; beacons "
+              f"{ {k: v for k, v in counters.get('rejected', {}).items() if v} or 'none rejected'}",
+              file=sys.stderr, flush=True)
+        if link is not None:
+            link.close()
+        bus.close()
+    return code

@@ -1,0 +1,232 @@
+"""``dualbeacon plant --scenario S``: the physics and every car's emulated CAN nodes.
+
+Each control period the plant samples every car's IMU and encoders and sends them
+as CAN frames (through the DBC and the E2E counters and CRC), takes the motor
+commands that arrived, runs each motor driver's watchdog and integrates the
+physics one control period. Ground truth goes out on Zenoh
+(``dualbeacon/<fleet>/plant/<id>``) for the recorder.
+
+- Real-time mode steps on absolute wall-clock deadlines (``--speed`` scales them).
+- Lockstep mode steps once every car's command for the step has arrived. A car that
+  does not answer within ``--lockstep-timeout`` ends the run with an error naming it
+  (a dead firmware never hangs the run).
+"""
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+from hal.bus import open_bus
+from hal.car_io import PlantBusIO
+from hal.frames import DriverState, NodeRole, SensorNodeState
+from sim_plant.nodes import MotorDriver, applied_torques, sensor_samples
+from sim_plant.params import load_car_params
+from sim_plant.plant import Plant
+from tools.errors import LockstepTimeout
+from tools.scenario import Scenario, can_config, load_scenario
+
+HEARTBEAT_HZ = 10.0
+STATUS_HZ = 50.0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--scenario", required=True, help="scenario YAML")
+    p.add_argument("--lockstep", action="store_true", help="step once every car's command has arrived")
+    p.add_argument("--bus", default=None, metavar="INTERFACE[:CHANNEL]", help="CAN bus (default: scenario's can block)")
+    p.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
+    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--speed", type=float, default=1.0, help="real-time mode: run this many times faster than real time")
+    p.add_argument("--lockstep-timeout", type=float, default=2.0, help="lockstep: longest wait for a command [s]")
+    p.add_argument("--ready-timeout", type=float, default=20.0, help="wait this long for every firmware's heartbeat [s]")
+    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
+    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
+    p.add_argument("--no-zenoh", action="store_true", help="do not publish ground truth")
+    p.add_argument("--wait-peer", action="append", default=None, metavar="NAME",
+                   help="wait for this liveliness token (e.g. recorder) before starting")
+
+
+class PlantNodes:
+    """The plant and the emulated nodes of every car; one :meth:`step` per control period."""
+
+    def __init__(self, sc: Scenario, io: PlantBusIO, publish: Any = None) -> None:
+        self.sc = sc
+        self.io = io
+        self.publish = publish
+        car = load_car_params(sc.car, sc.source)
+        self.plant = Plant(car, np.array([r.x0_m for r in sc.robots]), sc.seed, sc.noise, sc.rates.plant_hz,
+                           sc.rates.control_hz)
+        self.ids = sc.robot_ids
+        self.nodes = [r.node_id for r in sc.robots]
+        self.node_index = {n: i for i, n in enumerate(self.nodes)}
+        self.drivers = [MotorDriver(n) for n in self.nodes]
+        self.dt = 1.0 / sc.rates.control_hz
+        self.status_div = max(1, int(round(sc.rates.control_hz / STATUS_HZ)))
+        self.hb_div = max(1, int(round(sc.rates.control_hz / HEARTBEAT_HZ)))
+        self.k = 0
+        self.seq = 0
+
+    @property
+    def t_s(self) -> float:
+        return self.k * self.dt
+
+    def send_sensors(self) -> None:
+        """Sample every car now and send its IMU and encoder frames; publish ground truth."""
+        for node, (imu, enc) in zip(self.nodes, sensor_samples(self.nodes, self.plant.sample())):
+            self.io.send_sensors(node, imu, enc)
+        if self.publish is not None:
+            self.publish(self.t_s, self.plant.truth())
+
+    def take_commands(self, cmds: list) -> None:
+        for c in cmds:
+            i = self.node_index.get(c.node_id)
+            if i is not None:
+                self.drivers[i].command(c, self.t_s)
+
+    def advance(self) -> None:
+        """Watchdogs, status and heartbeats, then integrate one control period."""
+        t = self.t_s
+        for d in self.drivers:
+            d.tick(t)
+        if self.k % self.status_div == 0:
+            for d in self.drivers:
+                self.io.send_status(d.status())
+        if self.k % self.hb_div == 0:
+            up = int(t * 1000)
+            for d in self.drivers:
+                self.io.send_heartbeat(d.node_id, NodeRole.MOTOR_DRIVER, int(d.state), up)
+                self.io.send_heartbeat(d.node_id, NodeRole.IMU, int(SensorNodeState.OK), up)
+                self.io.send_heartbeat(d.node_id, NodeRole.ENCODERS, int(SensorNodeState.OK), up)
+        tl, tr = applied_torques(self.drivers)
+        self.plant.advance(tl, tr)
+        self.k += 1
+
+    def missing_commands(self, cmds: list) -> list[str]:
+        got = {c.node_id for c in cmds}
+        return [self.ids[i] for i, n in enumerate(self.nodes) if n not in got]
+
+
+def wait_for_firmware(io: PlantBusIO, sc: Scenario, timeout_s: float) -> None:
+    """Block until every car's firmware heartbeat has been seen.
+
+    Raises
+    ------
+    LockstepTimeout
+        Naming the cars that never said hello.
+    """
+    end = time.monotonic() + timeout_s
+    want = {r.node_id: r.id for r in sc.robots}
+    while time.monotonic() < end:
+        io.recv_commands(0.05, until_all=False)
+        if all(n in io.firmware_heartbeats for n in want):
+            return
+    missing = [rid for n, rid in want.items() if n not in io.firmware_heartbeats]
+    raise LockstepTimeout(f"no firmware heartbeat from car(s) {', '.join(missing)} within {timeout_s:g} s")
+
+
+def run_lockstep(nodes: PlantNodes, steps: int, timeout_s: float, stop: list[bool]) -> None:
+    """One step per complete set of motor commands."""
+    for _ in range(steps):
+        if stop[0]:
+            return
+        nodes.send_sensors()
+        cmds = nodes.io.recv_commands(timeout_s, until_all=True)
+        missing = nodes.missing_commands(cmds)
+        if missing:
+            raise LockstepTimeout(f"lockstep: no motor command from car(s) {', '.join(missing)} within "
+                                  f"{timeout_s:g} s at t = {nodes.t_s:.3f} s (firmware dead or stalled)")
+        nodes.take_commands(cmds)
+        nodes.advance()
+
+
+def run_realtime(nodes: PlantNodes, steps: int, speed: float, stop: list[bool]) -> dict[str, float]:
+    """Step on absolute deadlines; commands are whatever arrived during the last period."""
+    period = nodes.dt / speed
+    t0 = time.monotonic()
+    late = 0
+    for k in range(steps):
+        if stop[0]:
+            break
+        deadline = t0 + k * period
+        delay = deadline - time.monotonic()
+        if delay > 0:
+            time.sleep(delay)
+        elif delay < -period:
+            late += 1
+        nodes.take_commands(nodes.io.recv_commands(0.0, until_all=False))
+        nodes.send_sensors()
+        nodes.advance()
+    return {"late_steps": late}
+
+
+def make_truth_publisher(sc: Scenario, args: argparse.Namespace) -> tuple[Any, Any]:
+    """A function publishing ground truth on Zenoh, and the object to close (or (None, None))."""
+    if args.no_zenoh:
+        return None, None
+    from comms import messages as m
+    from comms.pubthread import QueuedPublisher
+    from comms.session import ZenohConfig
+
+    pub = QueuedPublisher(ZenohConfig.from_dict(sc.zenoh, listen=args.zenoh_listen, connect=args.zenoh_connect))
+    for peer in args.wait_peer or []:
+        wait_token(pub.session, m.alive_key(sc.fleet, peer), args.ready_timeout)
+    ids = sc.robot_ids
+    seq = [0]
+
+    def publish(t_s: float, truth: dict[str, np.ndarray]) -> None:
+        cols = {k: v.tolist() for k, v in truth.items()}
+        for i, rid in enumerate(ids):
+            fields = {k: float(v[i]) for k, v in cols.items()}
+            pub.put(m.plant_key(sc.fleet, rid), m.encode_telemetry(m.Telemetry(t_s, rid, seq[0], fields=fields)))
+        seq[0] += 1
+
+    return publish, pub
+
+
+def wait_token(session: Any, key: str, timeout_s: float) -> None:
+    """Block until a liveliness token on ``key`` is visible (bounded)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
+            return
+        time.sleep(0.05)
+    raise LockstepTimeout(f"plant: {key} not present within {timeout_s:g} s")
+
+
+def main(args: argparse.Namespace) -> int:
+    sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
+    stop = [False]
+
+    def on_signal(signum: int, _frame: Any) -> None:
+        stop[0] = True
+
+    signal.signal(signal.SIGTERM, on_signal)
+    signal.signal(signal.SIGINT, on_signal)
+    publish, pub = make_truth_publisher(sc, args)
+    bus = open_bus(can_config(sc, args.bus))
+    print(f"plant: {len(sc.robots)} car(s), bus {bus.interface}:{bus.channel} ({bus.reason}), "
+          f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}", file=sys.stderr, flush=True)
+    try:
+        io = PlantBusIO(bus, [r.node_id for r in sc.robots])
+        nodes = PlantNodes(sc, io, publish)
+        wait_for_firmware(io, sc, args.ready_timeout)
+        steps = int(round(sc.duration_s * sc.rates.control_hz))
+        if args.lockstep:
+            run_lockstep(nodes, steps, args.lockstep_timeout, stop)
+        else:
+            run_realtime(nodes, steps, args.speed, stop)
+        trips = {nodes.ids[i]: d.trips for i, d in enumerate(nodes.drivers) if d.trips}
+        fallen = [nodes.ids[i] for i, f in enumerate(nodes.plant.fallen) if f]
+        print(f"plant: done at t = {nodes.t_s:.3f} s; rejected frames {io.rejected}; watchdog trips {trips or 'none'}; "
+              f"fallen {fallen or 'none'}", file=sys.stderr, flush=True)
+        if any(d.state == DriverState.WATCHDOG_TRIPPED for d in nodes.drivers):
+            print("plant: a motor driver watchdog tripped (see status)", file=sys.stderr)
+    finally:
+        bus.close()
+        if pub is not None:
+            pub.close()
+    return 0

@@ -1,0 +1,234 @@
+"""``dualbeacon sitl SCENARIO.yaml --out DIR``: the multi-process software-in-the-loop run.
+
+Starts, in this order, the recorder, one firmware per car, the remote and the
+plant, all on one CAN bus (python-can) and one Zenoh mesh on 127.0.0.1, and
+supervises them:
+
+- Ctrl-C or SIGTERM stops every child cleanly (the recorder finishes its file);
+- a child that exits with an error fails the run, naming it and showing the end of its log;
+- when the plant has run the scenario's duration, the others are stopped and
+  ``DIR/run.mcap``, ``DIR/summary.json`` and the figures are written, as ``sim`` does.
+
+``--bus auto`` picks socketcan on vcan0 when it exists, otherwise python-can's
+udp_multicast inside a private network namespace this command makes for itself
+and its children, otherwise fails (the virtual bus cannot cross processes).
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import IO
+
+from tools.errors import ChildProcessFailed, EnvironmentUnavailable
+from tools.scenario import Scenario, load_scenario
+
+POLL_S = 0.1
+STOP_GRACE_S = 10.0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", help="scenario YAML")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--lockstep", action="store_true", help="deterministic: the plant steps once all commands arrived")
+    p.add_argument("--speed", type=float, default=1.0, help="real-time mode: this many times faster than real time")
+    p.add_argument("--bus", default="auto", metavar="auto|INTERFACE[:CHANNEL]",
+                   help="CAN bus shared by all processes (default auto)")
+    p.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
+    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--no-record", action="store_true", help="do not start the recorder (no run.mcap)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--lockstep-timeout", type=float, default=3.0, help="lockstep wait bound [s]")
+
+
+@dataclass
+class Child:
+    """A supervised child process."""
+
+    name: str
+    argv: list[str]
+    log_path: pathlib.Path
+    proc: subprocess.Popen | None = None
+    log: IO[bytes] | None = field(default=None, repr=False)
+
+    def start(self, env: dict[str, str]) -> None:
+        self.log = self.log_path.open("wb")
+        self.proc = subprocess.Popen(self.argv, stdout=self.log, stderr=subprocess.STDOUT, env=env,
+                                     start_new_session=True)
+
+    def tail(self, n: int = 15) -> str:
+        try:
+            lines = self.log_path.read_text(errors="replace").splitlines()
+        except OSError:
+            return ""
+        return "\n".join(f"    {line}" for line in lines[-n:])
+
+    def signal(self, sig: int) -> None:
+        if self.proc is not None and self.proc.poll() is None:
+            try:
+                self.proc.send_signal(sig)
+            except ProcessLookupError:
+                pass
+
+    def wait(self, timeout_s: float) -> int | None:
+        if self.proc is None:
+            return None
+        try:
+            return self.proc.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            return self.proc.wait()
+
+
+def resolve_bus(arg: str) -> tuple[str, str]:
+    """``(interface, channel)`` every process will use; enters a private netns for udp_multicast.
+
+    Raises
+    ------
+    EnvironmentUnavailable
+        When no bus can be shared between processes here.
+    """
+    from hal import netns
+    from hal.bus import CanConfig, resolve_auto
+
+    if arg == "auto":
+        iface, chan, reason = resolve_auto(CanConfig())
+        print(f"dualbeacon sitl: bus {iface}:{chan} ({reason})", file=sys.stderr, flush=True)
+    else:
+        iface, _, chan = arg.partition(":")
+        from hal.bus import DEFAULT_CHANNELS
+
+        chan = chan or DEFAULT_CHANNELS.get(iface, "")
+    if iface == "virtual":
+        raise EnvironmentUnavailable("the virtual bus cannot connect separate processes: use socketcan (vcan0, "
+                                     "see `dualbeacon vcan up`) or udp_multicast (needs root for a private network "
+                                     "namespace); `dualbeacon sim` runs everything in one process")
+    if iface == "udp_multicast" and not netns.in_private_netns():
+        netns.enter_private_netns()
+        print("dualbeacon sitl: entered a private network namespace for udp_multicast (loopback only)",
+              file=sys.stderr, flush=True)
+    return iface, chan
+
+
+class Supervisor:
+    """Start children in order, watch them, stop them all on the first failure or a signal."""
+
+    def __init__(self, children: list[Child]) -> None:
+        self.children = children
+        self.stopping = False
+
+    def start(self, env: dict[str, str]) -> None:
+        for c in self.children:
+            c.start(env)
+
+    def failed(self, ignore: set[str]) -> Child | None:
+        for c in self.children:
+            code = c.proc.poll() if c.proc else None
+            if code not in (None, 0) and c.name not in ignore:
+                return c
+        return None
+
+    def stop_all(self, order: list[str] | None = None) -> dict[str, int | None]:
+        """SIGTERM in ``order`` (default: reverse start order), wait, then SIGKILL stragglers."""
+        names = order or [c.name for c in reversed(self.children)]
+        by = {c.name: c for c in self.children}
+        codes: dict[str, int | None] = {}
+        for n in names:
+            c = by[n]
+            c.signal(signal.SIGINT if n == "recorder" else signal.SIGTERM)
+            codes[n] = c.wait(STOP_GRACE_S)
+        for c in self.children:
+            if c.log:
+                c.log.close()
+        return codes
+
+
+def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: argparse.Namespace, iface: str,
+                   chan: str) -> list[Child]:
+    from comms.session import loopback_mesh
+
+    py = [sys.executable, "-m", "tools.cli"]
+    bus = f"{iface}:{chan}" if chan else iface
+    logs = out / "logs"
+    logs.mkdir(parents=True, exist_ok=True)
+    names = (["recorder"] if not args.no_record else []) + [f"firmware-{r}" for r in sc.robot_ids] + ["remote", "plant"]
+    mesh = loopback_mesh(len(names))
+    zen = {n: [*(x for ep in m.listen for x in ("--zenoh-listen", ep)),
+               *(x for ep in m.connect for x in ("--zenoh-connect", ep))] for n, m in zip(names, mesh)}
+    common = ["--duration", repr(sc.duration_s), "--seed", str(sc.seed)]
+    wait = [] if args.no_record else ["--wait-peer", "recorder"]
+    kids = []
+    if not args.no_record:
+        kids.append(Child("recorder", [*py, "record", "--scenario", scenario_path, "--out", str(out / "run.mcap"),
+                                       "--bus", bus, *zen["recorder"]], logs / "recorder.log"))
+    mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
+        ["--speed", repr(args.speed)]
+    for r in sc.robot_ids:
+        n = f"firmware-{r}"
+        kids.append(Child(n, [*py, "firmware", "--scenario", scenario_path, "--robot", r, "--arm", "--bus", bus,
+                              *common, *mode, *wait, *zen[n]], logs / f"{n}.log"))
+    remote_mode = ["--lockstep"] if args.lockstep else []
+    kids.append(Child("remote", [*py, "remote", "--scenario", scenario_path, "--duration", repr(sc.duration_s + 5.0),
+                                 *remote_mode, *zen["remote"]], logs / "remote.log"))
+    plant_mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
+        ["--speed", repr(args.speed)]
+    kids.append(Child("plant", [*py, "plant", "--scenario", scenario_path, "--bus", bus, *common, *plant_mode,
+                                *wait, *zen["plant"]], logs / "plant.log"))
+    return kids
+
+
+def main(args: argparse.Namespace) -> int:
+    sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
+    out = pathlib.Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    iface, chan = resolve_bus(args.bus)
+    kids = build_children(sc, args.scenario, out, args, iface, chan)
+    sup = Supervisor(kids)
+    interrupted = [0]
+
+    def on_signal(signum: int, _frame: object) -> None:
+        interrupted[0] = signum
+
+    old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    t0 = time.monotonic()
+    sup.start(env)
+    plant = next(c for c in kids if c.name == "plant")
+    print(f"dualbeacon sitl: {sc.name}: {len(sc.robots)} car(s), {'lockstep' if args.lockstep else f'real time x{args.speed:g}'}"
+          f", bus {iface}:{chan}, logs in {out / 'logs'}", file=sys.stderr, flush=True)
+    try:
+        while True:
+            if interrupted[0]:
+                print(f"dualbeacon sitl: {signal.Signals(interrupted[0]).name}: stopping every process",
+                      file=sys.stderr, flush=True)
+                sup.stop_all()
+                return 130
+            bad = sup.failed(ignore=set())
+            if bad is not None:
+                sup.stop_all()
+                raise ChildProcessFailed(f"{bad.name} exited with code {bad.proc.returncode}; the run failed. "
+                                         f"End of {bad.log_path}:\n{bad.tail()}")
+            if plant.proc.poll() == 0:
+                break
+            time.sleep(POLL_S)
+        order = [c.name for c in kids if c.name.startswith("firmware")] + ["remote", "recorder"]
+        codes = sup.stop_all([n for n in order if any(c.name == n for c in kids)] + ["plant"])
+        bad = [n for n, c in codes.items() if c not in (0, None, -signal.SIGTERM, -signal.SIGINT)]
+        if bad:
+            raise ChildProcessFailed(f"{', '.join(bad)} exited with an error at shutdown (codes "
+                                     f"{ {n: codes[n] for n in bad} }); see {out / 'logs'}")
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+    wall = time.monotonic() - t0
+    print(f"dualbeacon sitl: done in {wall:.1f} s ({sc.duration_s / wall:.2f}x real time)", file=sys.stderr)
+    if not args.no_record:
+        from tools.cmd_sim import summarise_log
+
+        summarise_log(out, wall, figures=not args.no_figures)
+    return 0
