@@ -287,7 +287,7 @@ def formation_gaps() -> tuple[str, dict[str, Any]]:
     s = _obj("dualbeacon.FormationGaps",
              "Formation gaps: gap_<A>_<B>_m = x_A - x_B, m; error_<A>_<B>_m = gap - desired gap, m.",
              {}, [], additional=False)
-    s["patternProperties"] = {r"^(gap|error)_[A-Za-z0-9]+_[A-Za-z0-9]+_m$": _NULLNUM}
+    s["patternProperties"] = {r"^(gap|error)_[A-Za-z0-9_]+_m$": _NULLNUM}  # ids may contain _
     return "dualbeacon.FormationGaps", s
 
 
