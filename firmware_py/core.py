@@ -1,7 +1,15 @@
 """The control core: one pure step for N cars.
 
 ``step(cfg, state, inputs, dt) -> (state, outputs)`` reads no clock, opens no
-socket and logs nothing. The order inside a step:
+socket and logs nothing. It runs as one compiled kernel (:func:`_kernel`) that
+loops over the cars and calls each building block's per-car function
+(:func:`firmware_py.estimator.estimate_car`, :func:`firmware_py.safety.safety_car`,
+:func:`firmware_py.observers.observer_car`, :func:`firmware_py.shaping.shape_car`,
+:func:`firmware_py.csi.csi_car`), the same functions the blocks' array APIs use.
+One car and N cars run the same per-car arithmetic, so they agree bit for bit.
+State and outputs are packed arrays with named columns (like a C struct per car).
+
+The order inside a step:
 
 1. estimate the state from the raw sensors;
 2. advance the safety state machine;
@@ -13,17 +21,18 @@ socket and logs nothing. The order inside a step:
 """
 from __future__ import annotations
 
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
+import numba
 import numpy as np
 
-from firmware_py.csi import CsiDesign, csi_forcing, csi_steady_state, csi_step, design_csi, desired_state
-from firmware_py.estimator import EstimatorParams, EstimatorState, estimator_step, init_estimator
+from firmware_py.csi import CsiDesign, csi_car, design_csi, foh_matrices
+from firmware_py.estimator import EstimatorParams, EstimatorState, estimate_car
 from firmware_py.model import LinearModel, model_from_params
-from firmware_py.observers import Neighbours, ObserverGains, RefInput, observer_step
-from firmware_py.safety import FaultCause, Mode, safety_step
-from firmware_py.shaping import shaper_step
-from firmware_py.tracking import heading_hold, lqi_gain, lqr_gain, placement_gain, split_and_saturate, tracking_torque
+from firmware_py.observers import Neighbours, ObserverGains, RefInput, gains_vector, kind_code, observer_car
+from firmware_py.safety import FaultCause, Mode, safety_car
+from firmware_py.shaping import shape_car
+from firmware_py.tracking import lqi_gain, lqr_gain, placement_gain
 
 
 INTEGRATE_WITHIN_M = 0.1
@@ -52,6 +61,11 @@ class CoreConfig:
     feedforward: bool
     fault_pitch_rad: float
     sensor_timeout_periods: int
+    dt_s: float = 0.005
+    kernel: tuple = field(default=(), repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "kernel", _kernel_args(self))
 
 
 def make_config(scenario: object, car: object, robot_ids: list[str] | None = None) -> CoreConfig:
@@ -90,37 +104,69 @@ def make_config(scenario: object, car: object, robot_ids: list[str] | None = Non
         v_max_m_s=lim.v_max_m_s, a_max_m_s2=lim.a_max_m_s2, j_max_m_s3=lim.j_max_m_s3, shaper_wn_rad_s=lim.shaper_wn_rad_s,
         heading_kp_nm_rad=ctl.heading_kp_nm_rad, heading_kd_nm_s_rad=ctl.heading_kd_nm_s_rad,
         feedforward=ctl.feedforward, fault_pitch_rad=lim.fault_pitch_rad,
-        sensor_timeout_periods=lim.sensor_timeout_periods)
+        sensor_timeout_periods=lim.sensor_timeout_periods, dt_s=dt)
 
 
-@dataclass(frozen=True)
+# ---------------------------------------------------------------- packed state, inputs and outputs
+# float state columns
+(F_PITCH, F_BIAS, F_P00, F_P01, F_P10, F_P11, F_X, F_V, F_A, F_YAW, F_X0, F_OBS_X, F_OBS_V, F_SHP_X, F_SHP_V,
+ F_SHP_A, F_W0, F_W1, F_W2, F_W3, F_Q0, F_Q1, F_XI, F_UPREV) = range(24)
+NF = 24
+# int state columns
+I_CNT_L, I_CNT_R, I_RAW_L, I_RAW_R, I_MODE, I_CAUSE, I_MISSED = range(7)
+NI = 7
+# float input columns
+(N_GP, N_GY, N_AX, N_AZ, N_VALID, N_BUS_OFF, N_DRV, N_ARM, N_DISARM, N_REF_X, N_REF_V, N_REF_W) = range(12)
+NIN = 12
+# output columns
+(O_TL, O_TR, O_ENABLE, O_SAT, O_MODE, O_CAUSE, O_XD, O_VD, O_PSID, O_PSIDOTD, O_UD, O_EST_X, O_EST_V, O_EST_PITCH,
+ O_EST_YAW, O_OBS_X, O_OBS_V, O_ETA1, O_ETA2, O_ISOLATED) = range(20)
+NO = 20
+
+
 class CoreState:
-    """State of N cars' cores; every field is an (N,) or (N, k) array."""
+    """State of N cars' cores: packed arrays ``f`` (N, NF) and ``i`` (N, NI), read through named views."""
 
-    est: EstimatorState
-    x0_m: np.ndarray
-    obs_x_m: np.ndarray
-    obs_v_m_s: np.ndarray
-    shp_x_m: np.ndarray
-    shp_v_m_s: np.ndarray
-    shp_a_m_s2: np.ndarray
-    csi_w: np.ndarray      # (N, 4)
-    csi_q: np.ndarray      # (N, 2)
-    xi_m_s: np.ndarray     # integral of the position error [m s]
-    u_prev_nm: np.ndarray
-    mode: np.ndarray
-    cause: np.ndarray
-    missed: np.ndarray
+    __slots__ = ("f", "i")
+
+    def __init__(self, f: np.ndarray, i: np.ndarray) -> None:
+        self.f, self.i = f, i
+
+    def __len__(self) -> int:
+        return self.f.shape[0]
+
+    @property
+    def est(self) -> EstimatorState:
+        f, i = self.f, self.i
+        return EstimatorState(f[:, F_PITCH], f[:, F_BIAS], (f[:, F_P00], f[:, F_P01], f[:, F_P10], f[:, F_P11]),
+                              i[:, I_CNT_L:I_CNT_R + 1], i[:, I_RAW_L:I_RAW_R + 1], f[:, F_X], f[:, F_V], f[:, F_A],
+                              f[:, F_YAW])
+
+    x0_m = property(lambda s: s.f[:, F_X0])
+    obs_x_m = property(lambda s: s.f[:, F_OBS_X])
+    obs_v_m_s = property(lambda s: s.f[:, F_OBS_V])
+    shp_x_m = property(lambda s: s.f[:, F_SHP_X])
+    shp_v_m_s = property(lambda s: s.f[:, F_SHP_V])
+    shp_a_m_s2 = property(lambda s: s.f[:, F_SHP_A])
+    csi_w = property(lambda s: s.f[:, F_W0:F_W3 + 1])
+    csi_q = property(lambda s: s.f[:, F_Q0:F_Q1 + 1])
+    xi_m_s = property(lambda s: s.f[:, F_XI])
+    u_prev_nm = property(lambda s: s.f[:, F_UPREV])
+    mode = property(lambda s: s.i[:, I_MODE])
+    cause = property(lambda s: s.i[:, I_CAUSE])
+    missed = property(lambda s: s.i[:, I_MISSED])
 
 
 def init_state(x0_m: np.ndarray) -> CoreState:
-    """Cores in STANDBY at known start positions x0_m (N,) [m]."""
-    x0 = np.asarray(x0_m, dtype=float).copy()
+    """Cores in STANDBY at known start positions x0_m (N,) [m]; the first encoder reading is the zero."""
+    x0 = np.asarray(x0_m, dtype=float)
     n = len(x0)
-    z = np.zeros(n)
-    return CoreState(init_estimator(n, x0), x0, x0.copy(), z.copy(), x0.copy(), z.copy(), z.copy(), np.zeros((n, 4)),
-                     np.zeros((n, 2)), z.copy(), z.copy(), np.full(n, int(Mode.STANDBY), dtype=np.int64),
-                     np.zeros(n, dtype=np.int64), np.zeros(n, dtype=np.int64))
+    f = np.zeros((n, NF))
+    f[:, F_P00], f[:, F_P11] = 1e-2, 1e-3
+    f[:, F_X] = f[:, F_X0] = f[:, F_OBS_X] = f[:, F_SHP_X] = x0
+    i = np.zeros((n, NI), dtype=np.int64)
+    i[:, I_MODE] = int(Mode.STANDBY)
+    return CoreState(f, i)
 
 
 @dataclass(frozen=True)
@@ -155,27 +201,135 @@ class CoreInputs:
     arm: np.ndarray
     disarm: np.ndarray
 
+    def packed(self) -> np.ndarray:
+        """The (N, NIN) float array the kernel reads."""
+        return np.stack([self.gyro_pitch_rad_s, self.gyro_yaw_rad_s, self.accel_x_m_s2, self.accel_z_m_s2,
+                         self.sensors_valid, self.bus_off, self.driver_fault, self.arm, self.disarm,
+                         self.reference.x_m, self.reference.v_m_s, self.reference.weight], axis=1).astype(np.float64)
 
-@dataclass(frozen=True)
+
 class CoreOutputs:
-    """One control period's outputs for N cars ((N,) arrays unless noted)."""
+    """One control period's outputs for N cars: a packed (N, NO) array read through named views."""
 
-    torque_left_nm: np.ndarray
-    torque_right_nm: np.ndarray
-    enable: np.ndarray
-    saturated: np.ndarray
-    mode: np.ndarray
-    cause: np.ndarray
-    desired: np.ndarray        # (N, 4): x_d, v_d, psi_d, psi_dot_d
-    u_d_nm: np.ndarray
-    est_x_m: np.ndarray
-    est_v_m_s: np.ndarray
-    est_pitch_rad: np.ndarray
-    est_yaw_rad: np.ndarray
-    obs_x_m: np.ndarray
-    obs_v_m_s: np.ndarray
-    csi_eta: np.ndarray        # (N, 2)
-    isolated: np.ndarray
+    __slots__ = ("o",)
+
+    def __init__(self, o: np.ndarray) -> None:
+        self.o = o
+
+    torque_left_nm = property(lambda s: s.o[:, O_TL])
+    torque_right_nm = property(lambda s: s.o[:, O_TR])
+    enable = property(lambda s: s.o[:, O_ENABLE] > 0.5)
+    saturated = property(lambda s: s.o[:, O_SAT] > 0.5)
+    mode = property(lambda s: s.o[:, O_MODE].astype(np.int64))
+    cause = property(lambda s: s.o[:, O_CAUSE].astype(np.int64))
+    desired = property(lambda s: s.o[:, O_XD:O_PSIDOTD + 1])     # (N, 4): x_d, v_d, psi_d, psi_dot_d
+    u_d_nm = property(lambda s: s.o[:, O_UD])
+    est_x_m = property(lambda s: s.o[:, O_EST_X])
+    est_v_m_s = property(lambda s: s.o[:, O_EST_V])
+    est_pitch_rad = property(lambda s: s.o[:, O_EST_PITCH])
+    est_yaw_rad = property(lambda s: s.o[:, O_EST_YAW])
+    obs_x_m = property(lambda s: s.o[:, O_OBS_X])
+    obs_v_m_s = property(lambda s: s.o[:, O_OBS_V])
+    csi_eta = property(lambda s: s.o[:, O_ETA1:O_ETA2 + 1])     # (N, 2)
+    isolated = property(lambda s: s.o[:, O_ISOLATED] > 0.5)
+
+
+def _kernel_args(cfg: CoreConfig) -> tuple:
+    """Everything constant the kernel takes, computed once per configuration."""
+    m, c, e = cfg.model, cfg.csi, cfg.est
+    Phi, G0, G1 = foh_matrices(c.C1, c.C0, float(cfg.dt_s))
+    g = c.G[0, 1]
+    ss = -(np.linalg.inv(c.D) @ c.G[:, 1])           # CSI rest state per unit speed: eta = -D^-1 G xi
+    est = np.array([e.wheel_radius_m, e.track_width_m, 2.0 * np.pi / e.counts_per_rev, e.q_angle, e.q_bias,
+                    e.r_angle, e.alpha, e.beta, e.yaw_blend, e.accel_blend])
+    ctl = np.array([m.b1, m.b2, m.a2, c.C1, c.C0, cfg.k_i, cfg.integral_limit_m_s, cfg.torque_max_nm,
+                    cfg.heading_kp_nm_rad, cfg.heading_kd_nm_s_rad, float(cfg.feedforward), cfg.v_max_m_s,
+                    cfg.a_max_m_s2, cfg.j_max_m_s3, cfg.shaper_wn_rad_s, cfg.fault_pitch_rad, INTEGRATE_WITHIN_M])
+    return (est, ctl, np.ascontiguousarray(cfg.K, np.float64), np.ascontiguousarray(Phi), np.ascontiguousarray(G0),
+            np.ascontiguousarray(G1), g * np.ascontiguousarray(c.Pi1[:, 0]), g * np.ascontiguousarray(c.Pi0[:, 0]),
+            np.ascontiguousarray(ss), gains_vector(cfg.gains), kind_code(cfg.observer), int(cfg.sensor_timeout_periods))
+
+
+@numba.njit(cache=True)
+def _kernel(est, ctl, K, Phi, G0, G1, pi1, pi0, ss, gv, kind, timeout, offsets, f_in, i_in, inp, enc, nbx, nbv, nboff,
+            nbw, dt):
+    n = f_in.shape[0]
+    f = f_in.copy()
+    iv = i_in.copy()
+    o = np.zeros((n, NO))
+    b1, b2, a2, C1, C0, k_i, xi_lim, tmax = ctl[0], ctl[1], ctl[2], ctl[3], ctl[4], ctl[5], ctl[6], ctl[7]
+    hkp, hkd, ff, vmax, amax, jmax, wn, fault_pitch, within = (ctl[8], ctl[9], ctl[10], ctl[11], ctl[12], ctl[13],
+                                                                ctl[14], ctl[15], ctl[16])
+    q = np.empty(2)
+    for c in range(n):
+        r = f[c]
+        ri = iv[c]
+        gp, gy, valid = inp[c, N_GP], inp[c, N_GY], inp[c, N_VALID] > 0.5
+        # 1. estimate
+        (r[F_PITCH], r[F_BIAS], r[F_P00], r[F_P01], r[F_P10], r[F_P11], ri[I_CNT_L], ri[I_CNT_R], ri[I_RAW_L],
+         ri[I_RAW_R], r[F_X], r[F_V], r[F_A], r[F_YAW]) = estimate_car(
+            est[0], est[1], est[2], est[3], est[4], est[5], est[6], est[7], est[8], est[9], r[F_PITCH], r[F_BIAS],
+            r[F_P00], r[F_P01], r[F_P10], r[F_P11], ri[I_CNT_L], ri[I_CNT_R], ri[I_RAW_L], ri[I_RAW_R], r[F_X],
+            r[F_V], r[F_A], r[F_YAW], r[F_X0], gp, gy, inp[c, N_AX], inp[c, N_AZ], enc[c, 0], enc[c, 1], valid, dt)
+        # 2. safety
+        old_mode = ri[I_MODE]
+        ri[I_MODE], ri[I_CAUSE], ri[I_MISSED] = safety_car(
+            old_mode, ri[I_CAUSE], ri[I_MISSED], r[F_PITCH], valid, inp[c, N_BUS_OFF] > 0.5, inp[c, N_DRV] > 0.5,
+            inp[c, N_ARM] > 0.5, inp[c, N_DISARM] > 0.5, fault_pitch, timeout)
+        balancing = ri[I_MODE] == 1
+        armed_now = balancing and old_mode != 1
+        # 3. just armed: start observer, shaper and CSI at the estimate, at rest
+        if armed_now:
+            r[F_OBS_X], r[F_OBS_V] = r[F_X], r[F_V]
+            r[F_SHP_X], r[F_SHP_V], r[F_SHP_A] = r[F_X], r[F_V], 0.0
+            r[F_W0], r[F_W1], r[F_W2], r[F_W3] = ss[0] * r[F_V], ss[1] * r[F_V], 0.0, 0.0
+            r[F_Q0], r[F_Q1] = pi0[0] * r[F_V], pi0[1] * r[F_V]
+            r[F_XI] = 0.0
+        # 4. distributed observer
+        ref_w = inp[c, N_REF_W]
+        deg = 0.0
+        for j in range(nbw.shape[1]):
+            deg += nbw[c, j]
+        isolated = deg == 0.0 and ref_w == 0.0
+        r[F_OBS_X], r[F_OBS_V] = observer_car(kind, gv[0], gv[1], gv[2], gv[3], gv[4], gv[5], gv[6], gv[7], gv[8],
+                                              r[F_OBS_X], r[F_OBS_V], offsets[c], nbx[c], nbv[c], nboff[c], nbw[c],
+                                              inp[c, N_REF_X], inp[c, N_REF_V], ref_w, dt)
+        # 5. shaping
+        r[F_SHP_X], r[F_SHP_V], r[F_SHP_A] = shape_car(r[F_SHP_X], r[F_SHP_V], r[F_SHP_A], r[F_OBS_X], r[F_OBS_V],
+                                                       dt, vmax, amax, jmax, wn)
+        # 6. CSI: forcing q = P_i1 G xi_d' + P_i0 G xi_d, filter, full desired state
+        q[0] = pi1[0] * r[F_SHP_A] + pi0[0] * r[F_SHP_V]
+        q[1] = pi1[1] * r[F_SHP_A] + pi0[1] * r[F_SHP_V]
+        w = csi_car(Phi, G0, G1, r[F_W0:F_W3 + 1], r[F_Q0:F_Q1 + 1], q)
+        r[F_W0], r[F_W1], r[F_W2], r[F_W3], r[F_Q0], r[F_Q1] = w[0], w[1], w[2], w[3], q[0], q[1]
+        xd, vd, psid, psidotd = r[F_SHP_X], r[F_SHP_V], w[0], (b2 * r[F_SHP_V] - w[1]) / b1
+        u_d = 0.0
+        if ff > 0.5:
+            psi_dd_d = -C1 * w[2] - C0 * w[0] - q[0]
+            u_d = (psi_dd_d - a2 * psid) / b2
+        # 7. tracking law, heading hold, saturation
+        e0, e1, e2, e3 = xd - r[F_X], vd - r[F_V], psid - r[F_PITCH], psidotd - (gp - r[F_BIAS])
+        u = u_d + K[0] * e0 + K[1] * e1 + K[2] * e2 + K[3] * e3 - k_i * r[F_XI]
+        diff = -(hkp * r[F_YAW] + hkd * gy)
+        left, right = 0.5 * (u - diff), 0.5 * (u + diff)
+        tl, tr = min(max(left, -tmax), tmax), min(max(right, -tmax), tmax)
+        sat = tl != left or tr != right
+        if balancing and not sat and abs(e0) < within:   # conditional integration: trims friction only
+            r[F_XI] = min(max(r[F_XI] + e0 * dt, -xi_lim), xi_lim)
+        if not balancing:
+            tl = tr = 0.0
+            r[F_OBS_X], r[F_OBS_V] = r[F_X], 0.0   # arming starts from where the car is
+        r[F_UPREV] = tl + tr
+        oc = o[c]
+        oc[O_TL], oc[O_TR] = tl, tr
+        oc[O_ENABLE] = 1.0 if balancing else 0.0
+        oc[O_SAT] = 1.0 if (sat and balancing) else 0.0
+        oc[O_MODE], oc[O_CAUSE] = ri[I_MODE], ri[I_CAUSE]
+        oc[O_XD], oc[O_VD], oc[O_PSID], oc[O_PSIDOTD], oc[O_UD] = xd, vd, psid, psidotd, u_d
+        oc[O_EST_X], oc[O_EST_V], oc[O_EST_PITCH], oc[O_EST_YAW] = r[F_X], r[F_V], r[F_PITCH], r[F_YAW]
+        oc[O_OBS_X], oc[O_OBS_V], oc[O_ETA1], oc[O_ETA2] = r[F_OBS_X], r[F_OBS_V], w[0], w[1]
+        oc[O_ISOLATED] = 1.0 if isolated else 0.0
+    return f, iv, o
 
 
 def step(cfg: CoreConfig, s: CoreState, inp: CoreInputs, dt: float) -> tuple[CoreState, CoreOutputs]:
@@ -187,65 +341,21 @@ def step(cfg: CoreConfig, s: CoreState, inp: CoreInputs, dt: float) -> tuple[Cor
     s : CoreState
     inp : CoreInputs
     dt : float
-        Control period [s].
+        Control period [s]; must equal ``cfg.dt_s`` (the CSI is discretised for it).
 
     Returns
     -------
     (CoreState, CoreOutputs)
+        New state and outputs; ``s`` is not modified.
     """
-    m = cfg.model
-    est = estimator_step(cfg.est, s.est, s.x0_m, inp.gyro_pitch_rad_s, inp.gyro_yaw_rad_s, inp.accel_x_m_s2,
-                         inp.accel_z_m_s2, inp.enc_counts, inp.sensors_valid, dt)
-    mode, cause, missed = safety_step(s.mode, s.cause, s.missed, pitch_rad=est.pitch_rad,
-                                      sensors_valid=inp.sensors_valid, bus_off=inp.bus_off,
-                                      driver_fault=inp.driver_fault, arm=inp.arm, disarm=inp.disarm,
-                                      fault_pitch_rad=cfg.fault_pitch_rad, timeout_periods=cfg.sensor_timeout_periods)
-    balancing = mode == Mode.BALANCING
-    armed_now = balancing & (s.mode != Mode.BALANCING)
-    obs_x, obs_v, shp_x, shp_v, shp_a = s.obs_x_m, s.obs_v_m_s, s.shp_x_m, s.shp_v_m_s, s.shp_a_m_s2
-    csi_w, csi_q = s.csi_w, s.csi_q
-    if np.any(armed_now):
-        obs_x = np.where(armed_now, est.x_m, obs_x)
-        obs_v = np.where(armed_now, est.v_m_s, obs_v)
-        shp_x = np.where(armed_now, est.x_m, shp_x)
-        shp_v = np.where(armed_now, est.v_m_s, shp_v)
-        shp_a = np.where(armed_now, 0.0, shp_a)
-        csi_w = np.where(armed_now[:, None], csi_steady_state(cfg.csi, est.v_m_s), csi_w)
-        csi_q = np.where(armed_now[:, None], csi_forcing(cfg.csi, est.v_m_s, np.zeros_like(est.v_m_s)), csi_q)
+    if dt != cfg.dt_s:
+        cfg = replace(cfg, dt_s=float(dt))
     nb = inp.neighbours
-    isolated = (nb.weight.sum(axis=1) == 0) & (inp.reference.weight == 0)
-    obs_x, obs_v = observer_step(cfg.observer, cfg.gains, obs_x, obs_v, cfg.offsets_m, nb, inp.reference, dt)
-    shp_x, shp_v, shp_a = shaper_step(shp_x, shp_v, shp_a, obs_x, obs_v, dt, v_max_m_s=cfg.v_max_m_s,
-                                      a_max_m_s2=cfg.a_max_m_s2, j_max_m_s3=cfg.j_max_m_s3,
-                                      wn_rad_s=cfg.shaper_wn_rad_s)
-    q = csi_forcing(cfg.csi, shp_v, shp_a)
-    csi_w = csi_step(cfg.csi, csi_w, csi_q, q, dt)
-    X_d = desired_state(m.b1, m.b2, shp_x, shp_v, csi_w)
-    if cfg.feedforward:
-        psi_dd_d = -cfg.csi.C1 * csi_w[:, 2] - cfg.csi.C0 * csi_w[:, 0] - q[:, 0]
-        u_d = (psi_dd_d - m.a2 * X_d[:, 2]) / m.b2
-    else:
-        u_d = np.zeros_like(shp_x)
-    X = np.stack([est.x_m, est.v_m_s, est.pitch_rad, inp.gyro_pitch_rad_s - est.gyro_bias_rad_s], axis=1)
-    xi = np.where(armed_now, 0.0, s.xi_m_s)
-    u = tracking_torque(cfg.K, X_d, X, u_d, cfg.k_i, xi)
-    diff = heading_hold(est.yaw_rad, inp.gyro_yaw_rad_s, cfg.heading_kp_nm_rad, cfg.heading_kd_nm_s_rad)
-    tl, tr, sat = split_and_saturate(u, diff, cfg.torque_max_nm)
-    # integrate only while balancing, not saturated and near the desired position (conditional
-    # integration: the integral trims friction, it must not wind up during large transients)
-    grow = balancing & ~sat & (np.abs(X_d[:, 0] - X[:, 0]) < INTEGRATE_WITHIN_M)
-    xi = np.where(grow, np.minimum(np.maximum(xi + (X_d[:, 0] - X[:, 0]) * dt, -cfg.integral_limit_m_s),
-                                   cfg.integral_limit_m_s), xi)
-    tl = np.where(balancing, tl, 0.0)
-    tr = np.where(balancing, tr, 0.0)
-    # keep the observer where the car is while it is not balancing, so arming starts from rest
-    idle = ~balancing
-    obs_x = np.where(idle, est.x_m, obs_x)
-    obs_v = np.where(idle, 0.0, obs_v)
-    new = CoreState(est, s.x0_m, obs_x, obs_v, shp_x, shp_v, shp_a, csi_w, q, xi, tl + tr, mode, cause, missed)
-    out = CoreOutputs(tl, tr, balancing, sat & balancing, mode, cause, X_d, u_d, est.x_m, est.v_m_s, est.pitch_rad,
-                      est.yaw_rad, obs_x, obs_v, csi_w[:, 0:2].copy(), isolated)
-    return new, out
+    fl = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    f, i, o = _kernel(*cfg.kernel, fl(cfg.offsets_m), s.f, s.i, inp.packed(),
+                      np.ascontiguousarray(inp.enc_counts, np.int64), fl(nb.x_m), fl(nb.v_m_s), fl(nb.offset_m),
+                      fl(nb.weight), float(dt))
+    return CoreState(f, i), CoreOutputs(o)
 
 
 __all__ = ["CoreConfig", "CoreState", "CoreInputs", "CoreOutputs", "make_config", "init_state", "step", "Mode",

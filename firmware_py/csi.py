@@ -16,6 +16,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from functools import lru_cache
 
+import numba
 import numpy as np
 import scipy.linalg
 
@@ -69,7 +70,7 @@ def design_csi(D: np.ndarray, G: np.ndarray, poles: tuple[float, float]) -> CsiD
 
 
 @lru_cache(maxsize=32)
-def _foh(C1: float, C0: float, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def foh_matrices(C1: float, C0: float, dt: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Exact first-order-hold discretisation of w' = F w + H q, w = (eta1, eta2, eta1', eta2')."""
     F = np.zeros((4, 4))
     F[0:2, 2:4] = np.eye(2)
@@ -120,8 +121,28 @@ def csi_step(design: CsiDesign, w: np.ndarray, q_prev: np.ndarray, q: np.ndarray
     ndarray
         New state (N, 4).
     """
-    Phi, G0, G1 = _foh(design.C1, design.C0, float(dt))
-    return w @ Phi.T + q_prev @ G0.T + (q - q_prev) @ G1.T
+    Phi, G0, G1 = foh_matrices(design.C1, design.C0, float(dt))
+    w = np.ascontiguousarray(w, dtype=np.float64)
+    out = np.empty_like(w)
+    for i in range(w.shape[0]):
+        out[i] = csi_car(Phi, G0, G1, w[i], np.ascontiguousarray(q_prev[i], np.float64),
+                         np.ascontiguousarray(q[i], np.float64))
+    return out
+
+
+@numba.njit(cache=True)
+def csi_car(Phi: np.ndarray, G0: np.ndarray, G1: np.ndarray, w: np.ndarray, q_prev: np.ndarray, q: np.ndarray
+            ) -> np.ndarray:
+    """One car's filter step (compiled): Phi w + G0 q_prev + G1 (q - q_prev), written out term by term."""
+    out = np.empty(4)
+    for r in range(4):
+        acc = 0.0
+        for c in range(4):
+            acc += Phi[r, c] * w[c]
+        for c in range(2):
+            acc += G0[r, c] * q_prev[c] + G1[r, c] * (q[c] - q_prev[c])
+        out[r] = acc
+    return out
 
 
 def csi_steady_state(design: CsiDesign, v_d: np.ndarray) -> np.ndarray:

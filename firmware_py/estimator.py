@@ -16,6 +16,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 ENCODER_MODULUS = 1 << 24
@@ -81,10 +82,79 @@ def init_estimator(n: int, x0_m: np.ndarray, raw_counts: np.ndarray | None = Non
                           z.copy(), z.copy(), z.copy())
 
 
+@numba.njit(cache=True)
+def estimate_car(wheel_radius_m: float, track_width_m: float, rad_per_count: float, q_angle: float, q_bias: float,
+                 r_angle: float, alpha: float, beta: float, yaw_blend: float, accel_blend: float,
+                 pitch: float, bias: float, P00: float, P01: float, P10: float, P11: float,
+                 cnt_l: int, cnt_r: int, raw_l: int, raw_r: int, x: float, v: float, a: float, yaw: float,
+                 x0_m: float, gyro_pitch: float, gyro_yaw: float, accel_x: float, accel_z: float,
+                 enc_l: int, enc_r: int, valid: bool, dt: float) -> tuple:
+    """One car's estimation step on scalars (compiled; called by :func:`estimator_step` and the core kernel).
+
+    Returns
+    -------
+    tuple
+        New (pitch, bias, P00, P01, P10, P11, cnt_l, cnt_r, raw_l, raw_r, x, v, a, yaw).
+    """
+    # --- pitch Kalman filter: predict
+    ang = pitch + dt * (gyro_pitch - bias) if valid else pitch
+    n00 = P00 + dt * (dt * P11 - P01 - P10 + q_angle)
+    n01 = P01 - dt * P11
+    n10 = P10 - dt * P11
+    n11 = P11 + q_bias * dt
+    # --- update with the accelerometer's gravity direction, own (encoder) acceleration removed
+    K0 = K1 = 0.0
+    if valid:
+        meas = np.arctan2(a * np.cos(pitch) - accel_x, accel_z - a * np.sin(pitch))
+        y = meas - ang
+        S = n00 + r_angle
+        K0, K1 = n00 / S, n10 / S
+        ang = ang + K0 * y
+        bias = bias + K1 * y
+    P00, P01, P10, P11 = n00 - K0 * n00, n01 - K0 * n01, n10 - K1 * n00, n11 - K1 * n01
+    # --- encoders: unwrap with modular deltas, then wheel travel x = r (phi_rel + psi)
+    if valid:
+        half = ENCODER_MODULUS // 2
+        cnt_l += (enc_l - raw_l + half) % ENCODER_MODULUS - half
+        cnt_r += (enc_r - raw_r + half) % ENCODER_MODULUS - half
+        raw_l, raw_r = enc_l, enc_r
+    x_left = x0_m + wheel_radius_m * (cnt_l * rad_per_count + ang)
+    x_right = x0_m + wheel_radius_m * (cnt_r * rad_per_count + ang)
+    x_meas = 0.5 * (x_left + x_right)
+    # --- alpha-beta filter, predicting with the filtered acceleration
+    x_pred = x + v * dt + 0.5 * a * dt * dt
+    v_pred = v + a * dt
+    resid = x_meas - x_pred if valid else 0.0
+    x_new = x_pred + alpha * resid
+    v_new = v_pred + (beta / dt) * resid
+    a_new = a + accel_blend * ((v_new - v) / dt - a)
+    # --- heading: yaw gyro, pulled slowly to the encoders' differential odometry
+    if valid:
+        yaw = yaw + dt * gyro_yaw
+        yaw = yaw + yaw_blend * ((x_right - x_left) / track_width_m - yaw)
+    return ang, bias, P00, P01, P10, P11, cnt_l, cnt_r, raw_l, raw_r, x_new, v_new, a_new, yaw
+
+
+@numba.njit(cache=True)
+def _estimator_loop(wr, tw, rpc, qa, qb, ra, al, be, yb, ab, pitch, bias, P00, P01, P10, P11, counts, raw, x, v, a,
+                    yaw, x0, gp, gy, ax, az, enc, valid, dt):
+    n = pitch.shape[0]
+    out = np.empty((10, n))
+    c_out = np.empty((n, 2), np.int64)
+    r_out = np.empty((n, 2), np.int64)
+    for i in range(n):
+        (out[0, i], out[1, i], out[2, i], out[3, i], out[4, i], out[5, i], c_out[i, 0], c_out[i, 1], r_out[i, 0],
+         r_out[i, 1], out[6, i], out[7, i], out[8, i], out[9, i]) = estimate_car(
+            wr, tw, rpc, qa, qb, ra, al, be, yb, ab, pitch[i], bias[i], P00[i], P01[i], P10[i], P11[i],
+            counts[i, 0], counts[i, 1], raw[i, 0], raw[i, 1], x[i], v[i], a[i], yaw[i], x0[i], gp[i],
+            gy[i], ax[i], az[i], enc[i, 0], enc[i, 1], valid[i], dt)
+    return out, c_out, r_out
+
+
 def estimator_step(p: EstimatorParams, s: EstimatorState, x0_m: np.ndarray, gyro_pitch: np.ndarray,
                    gyro_yaw: np.ndarray, accel_x: np.ndarray, accel_z: np.ndarray, enc_raw: np.ndarray,
                    valid: np.ndarray, dt: float) -> EstimatorState:
-    """One estimation step.
+    """One estimation step for N cars (see :func:`estimate_car`).
 
     Parameters
     ----------
@@ -107,42 +177,12 @@ def estimator_step(p: EstimatorParams, s: EstimatorState, x0_m: np.ndarray, gyro
     -------
     EstimatorState
     """
-    a_model = s.a_m_s2
-    # --- pitch Kalman filter: predict
-    rate = gyro_pitch - s.gyro_bias_rad_s
-    ang = s.pitch_rad + dt * np.where(valid, rate, 0.0)
-    P00, P01, P10, P11 = s.P
-    P00 = P00 + dt * (dt * P11 - P01 - P10 + p.q_angle)
-    P01 = P01 - dt * P11
-    P10 = P10 - dt * P11
-    P11 = P11 + p.q_bias * dt
-    # --- update with the accelerometer's gravity direction, own acceleration removed
-    c, sn = np.cos(s.pitch_rad), np.sin(s.pitch_rad)
-    meas = np.arctan2(a_model * c - accel_x, accel_z - a_model * sn)
-    y = meas - ang
-    S = P00 + p.r_angle
-    K0, K1 = P00 / S, P10 / S
-    K0, K1 = np.where(valid, K0, 0.0), np.where(valid, K1, 0.0)
-    ang = ang + K0 * y
-    bias = s.gyro_bias_rad_s + K1 * y
-    P = (P00 - K0 * P00, P01 - K0 * P01, P10 - K1 * P00, P11 - K1 * P01)
-    # --- encoders: unwrap, then wheel travel x = r (phi_rel + psi)
-    raw = np.where(valid[:, None], enc_raw.astype(np.int64), s.raw_counts)
-    delta = (raw - s.raw_counts + ENCODER_MODULUS // 2) % ENCODER_MODULUS - ENCODER_MODULUS // 2
-    counts = s.counts + delta
-    rad_per_count = 2.0 * np.pi / p.counts_per_rev
-    wheel = counts * rad_per_count + ang[:, None]
-    x_wheels = x0_m[:, None] + p.wheel_radius_m * wheel
-    x_meas = 0.5 * (x_wheels[:, 0] + x_wheels[:, 1])
-    # --- alpha-beta filter with the model's acceleration as prediction
-    x_pred = s.x_m + s.v_m_s * dt + 0.5 * a_model * dt * dt
-    v_pred = s.v_m_s + a_model * dt
-    resid = np.where(valid, x_meas - x_pred, 0.0)
-    x_new = x_pred + p.alpha * resid
-    v_new = v_pred + (p.beta / dt) * resid
-    a_new = s.a_m_s2 + p.accel_blend * ((v_new - s.v_m_s) / dt - s.a_m_s2)
-    # --- heading
-    yaw_enc = (x_wheels[:, 1] - x_wheels[:, 0]) / p.track_width_m
-    yaw = s.yaw_rad + dt * np.where(valid, gyro_yaw, 0.0)
-    yaw = yaw + np.where(valid, p.yaw_blend * (yaw_enc - yaw), 0.0)
-    return EstimatorState(ang, bias, P, counts, raw, x_new, v_new, a_new, yaw)
+    f = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    out, counts, raw = _estimator_loop(
+        p.wheel_radius_m, p.track_width_m, 2.0 * np.pi / p.counts_per_rev, p.q_angle, p.q_bias, p.r_angle, p.alpha,
+        p.beta, p.yaw_blend, p.accel_blend, f(s.pitch_rad), f(s.gyro_bias_rad_s), *(f(x) for x in s.P),
+        np.ascontiguousarray(s.counts, np.int64), np.ascontiguousarray(s.raw_counts, np.int64), f(s.x_m), f(s.v_m_s),
+        f(s.a_m_s2), f(s.yaw_rad), f(x0_m), f(gyro_pitch), f(gyro_yaw), f(accel_x), f(accel_z),
+        np.ascontiguousarray(enc_raw, np.int64), np.ascontiguousarray(valid, np.bool_), float(dt))
+    return EstimatorState(out[0].copy(), out[1].copy(), (out[2].copy(), out[3].copy(), out[4].copy(), out[5].copy()),
+                          counts, raw, out[6].copy(), out[7].copy(), out[8].copy(), out[9].copy())

@@ -13,9 +13,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 KINDS = ("position_sync", "speed_sync", "first_order", "second_order")
+POSITION_SYNC, SPEED_SYNC, FIRST_ORDER, SECOND_ORDER = range(4)   # codes of KINDS inside compiled code
 
 
 @dataclass(frozen=True)
@@ -75,9 +77,68 @@ class RefInput:
     weight: np.ndarray
 
 
+@numba.njit(cache=True)
+def observer_car(kind: int, k: float, k_bx: float, k_bv: float, k_b: float, gamma: float, k_B: float, k_BX: float,
+                 k_BV: float, stop_decel_m_s2: float, x: float, v: float, offset_m: float, nb_x: np.ndarray,
+                 nb_v: np.ndarray, nb_off: np.ndarray, nb_w: np.ndarray, ref_x: float, ref_v: float, ref_w: float,
+                 dt: float) -> tuple[float, float]:
+    """One car's observer step (compiled). ``kind`` is an index into :data:`KINDS`. Returns (x_hat, v_hat)."""
+    deg = 0.0
+    pos_sum = 0.0
+    vel_sum = 0.0
+    for j in range(nb_w.shape[0]):
+        deg += nb_w[j]
+        pos_sum += nb_w[j] * (nb_x[j] - nb_off[j])
+        vel_sum += nb_w[j] * nb_v[j]
+    # sum_j a_ij (x_j - x_i + Delta_i - Delta_j)
+    pos_err = pos_sum - deg * (x - offset_m)
+    ref_pos_err = ref_x + offset_m - x
+    if deg == 0.0 and ref_w == 0.0:
+        # hears no one: a controlled stop, never a stale speed
+        dv = min(max(v, -stop_decel_m_s2 * dt), stop_decel_m_s2 * dt)
+        v_stop = v - dv
+        return x + v_stop * dt, v_stop
+    if kind == FIRST_ORDER:
+        v_new = (k * pos_err + k_bx * ref_w * ref_pos_err + k_bv * ref_w * ref_v) / (1.0 + k_bv * ref_w)
+    elif kind == SECOND_ORDER:
+        vel_err = vel_sum - deg * v
+        acc = k * (pos_err + gamma * vel_err) + k_b * ref_w * (ref_pos_err + gamma * (ref_v - v))
+        v_new = v + acc * dt
+    elif kind == POSITION_SYNC:
+        v_new = k_B * pos_err
+    else:  # SPEED_SYNC
+        v_new = (k_BX * pos_err + k_BV * vel_sum) / (1.0 + k_BV * deg)
+    if kind == POSITION_SYNC or kind == SPEED_SYNC:
+        if ref_w > 0:  # the leader tracks the reference exactly: x_Ar = x_0, v_Ar = v_0
+            return ref_x + offset_m, ref_v
+    return x + v_new * dt, v_new
+
+
+@numba.njit(cache=True)
+def _observer_loop(kind, gv, x, v, offset, nbx, nbv, nboff, nbw, rx, rv, rw, dt):
+    n = x.shape[0]
+    xo, vo = np.empty(n), np.empty(n)
+    for i in range(n):
+        xo[i], vo[i] = observer_car(kind, gv[0], gv[1], gv[2], gv[3], gv[4], gv[5], gv[6], gv[7], gv[8], x[i], v[i],
+                                    offset[i], nbx[i], nbv[i], nboff[i], nbw[i], rx[i], rv[i], rw[i], dt)
+    return xo, vo
+
+
+def gains_vector(g: ObserverGains) -> np.ndarray:
+    """The gains in the order :func:`observer_car` takes them."""
+    return np.array([g.k, g.k_bx, g.k_bv, g.k_b, g.gamma, g.k_B, g.k_BX, g.k_BV, g.stop_decel_m_s2])
+
+
+def kind_code(kind: str) -> int:
+    """Index of an observer name in :data:`KINDS`."""
+    if kind not in KINDS:
+        raise ValueError(f"unknown observer {kind!r}; expected one of {KINDS}")
+    return KINDS.index(kind)
+
+
 def observer_step(kind: str, g: ObserverGains, x: np.ndarray, v: np.ndarray, offset_m: np.ndarray,
                   nb: Neighbours, ref: RefInput, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Advance every car's observer by dt.
+    """Advance every car's observer by dt (see :func:`observer_car`).
 
     Parameters
     ----------
@@ -98,38 +159,9 @@ def observer_step(kind: str, g: ObserverGains, x: np.ndarray, v: np.ndarray, off
     (ndarray, ndarray)
         New (x_hat, v_hat), each (N,).
     """
-    w = nb.weight
-    deg = w.sum(axis=1)
-    # sum_j a_ij (x_j - x_i + Delta_i - Delta_j)
-    pos_err = (w * (nb.x_m - nb.offset_m)).sum(axis=1) - deg * (x - offset_m)
-    ref_pos_err = ref.x_m + offset_m - x
-    hr = ref.weight
-    if kind == "first_order":
-        v_new = (g.k * pos_err + g.k_bx * hr * ref_pos_err + g.k_bv * hr * ref.v_m_s) / (1.0 + g.k_bv * hr)
-    elif kind == "second_order":
-        vel_err = (w * nb.v_m_s).sum(axis=1) - deg * v
-        acc = g.k * (pos_err + g.gamma * vel_err) + g.k_b * hr * (ref_pos_err + g.gamma * (ref.v_m_s - v))
-        v_new = v + acc * dt
-    elif kind == "position_sync":
-        v_new = g.k_B * pos_err
-    elif kind == "speed_sync":
-        vel_sum = (w * nb.v_m_s).sum(axis=1)
-        v_new = (g.k_BX * pos_err + g.k_BV * vel_sum) / (1.0 + g.k_BV * deg)
-    else:
-        raise ValueError(f"unknown observer {kind!r}; expected one of {KINDS}")
-    if kind in ("position_sync", "speed_sync"):
-        # the leader (the car that hears the reference) tracks it exactly: x_Ar = x_0, v_Ar = v_0
-        leader = hr > 0
-        x_new = np.where(leader, ref.x_m + offset_m, x + v_new * dt)
-        v_new = np.where(leader, ref.v_m_s, v_new)
-    else:
-        x_new = x + v_new * dt
-    isolated = (deg == 0) & (hr == 0)
-    if np.any(isolated):
-        v_stop = v - np.clip(v, -g.stop_decel_m_s2 * dt, g.stop_decel_m_s2 * dt)
-        v_new = np.where(isolated, v_stop, v_new)
-        x_new = np.where(isolated, x + v_stop * dt, x_new)
-    return x_new, v_new
+    f = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    return _observer_loop(kind_code(kind), gains_vector(g), f(x), f(v), f(offset_m), f(nb.x_m), f(nb.v_m_s),
+                          f(nb.offset_m), f(nb.weight), f(ref.x_m), f(ref.v_m_s), f(ref.weight), float(dt))
 
 
 def observer_equilibrium_residual(kind: str, g: ObserverGains, offset_m: np.ndarray, adjacency: np.ndarray,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from enum import IntEnum
 
+import numba
 import numpy as np
 
 
@@ -36,11 +37,47 @@ _PITCH, _TIMEOUT = int(FaultCause.PITCH_LIMIT), int(FaultCause.SENSOR_TIMEOUT)
 _BUS_OFF, _DRIVER = int(FaultCause.BUS_OFF), int(FaultCause.DRIVER_FAULT)
 
 
+@numba.njit(cache=True)
+def safety_car(mode: int, cause: int, missed: int, pitch_rad: float, sensors_valid: bool, bus_off: bool,
+               driver_fault: bool, arm: bool, disarm: bool, fault_pitch_rad: float, timeout_periods: int
+               ) -> tuple[int, int, int]:
+    """One car's mode transition for one period (compiled). Returns (mode, cause, missed)."""
+    missed = 0 if sensors_valid else missed + 1
+    now = 0
+    if abs(pitch_rad) > fault_pitch_rad:
+        now |= _PITCH
+    if missed >= timeout_periods:
+        now |= _TIMEOUT
+    if bus_off:
+        now |= _BUS_OFF
+    if driver_fault:
+        now |= _DRIVER
+    if mode == _BALANCING:
+        if now != 0:
+            return _FAULT, now, missed
+        if disarm:
+            return _STANDBY, cause, missed
+        return mode, cause, missed
+    if arm and now == 0:
+        return _BALANCING, 0, missed
+    return mode, cause, missed
+
+
+@numba.njit(cache=True)
+def _safety_loop(mode, cause, missed, pitch, valid, bus_off, drv, arm, disarm, limit, timeout):
+    n = mode.shape[0]
+    m2, c2, k2 = np.empty(n, np.int64), np.empty(n, np.int64), np.empty(n, np.int64)
+    for i in range(n):
+        m2[i], c2[i], k2[i] = safety_car(mode[i], cause[i], missed[i], pitch[i], valid[i], bus_off[i], drv[i], arm[i],
+                                         disarm[i], limit, timeout)
+    return m2, c2, k2
+
+
 def safety_step(mode: np.ndarray, cause: np.ndarray, missed: np.ndarray, *, pitch_rad: np.ndarray,
                 sensors_valid: np.ndarray, bus_off: np.ndarray, driver_fault: np.ndarray, arm: np.ndarray,
                 disarm: np.ndarray, fault_pitch_rad: float, timeout_periods: int
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Advance the mode of N cars by one control period.
+    """Advance the mode of N cars by one control period (see :func:`safety_car`).
 
     Parameters
     ----------
@@ -62,13 +99,8 @@ def safety_step(mode: np.ndarray, cause: np.ndarray, missed: np.ndarray, *, pitc
     (ndarray, ndarray, ndarray)
         New mode, cause and missed-period count.
     """
-    missed = np.where(sensors_valid, 0, missed + 1)
-    now = ((np.abs(pitch_rad) > fault_pitch_rad) * _PITCH | (missed >= timeout_periods) * _TIMEOUT
-           | bus_off * _BUS_OFF | driver_fault * _DRIVER)
-    balancing = mode == _BALANCING
-    trip = balancing & (now != 0)
-    can_arm = arm & (now == 0) & ~balancing
-    off = disarm & balancing
-    new_mode = np.where(trip, _FAULT, np.where(can_arm, _BALANCING, np.where(off, _STANDBY, mode)))
-    new_cause = np.where(trip, now, np.where(can_arm, 0, cause))
-    return new_mode, new_cause, missed
+    i64 = lambda a: np.ascontiguousarray(a, np.int64)  # noqa: E731
+    b = lambda a: np.ascontiguousarray(a, np.bool_)  # noqa: E731
+    return _safety_loop(i64(mode), i64(cause), i64(missed), np.ascontiguousarray(pitch_rad, np.float64),
+                        b(sensors_valid), b(bus_off), b(driver_fault), b(arm), b(disarm), float(fault_pitch_rad),
+                        int(timeout_periods))

@@ -12,6 +12,7 @@ NaN is rejected with :class:`tools.errors.ProtocolError`, as the encoder does.
 """
 from __future__ import annotations
 
+import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -19,13 +20,27 @@ from hal.codec import ENCODERS, IMU, MOTOR_COMMAND, SignalInfo, signal_info
 from tools.errors import ProtocolError
 
 
+@numba.njit(cache=True)
+def _quantise_kernel(x: np.ndarray, lo: float, hi: float, offset: float, scale: float) -> tuple[np.ndarray, bool]:
+    """Clip, round half to even (np.rint, as np.round and cantools), scale back; flags NaN."""
+    out = np.empty_like(x)
+    bad = False
+    for i in range(x.shape[0]):
+        v = x[i]
+        if v != v:
+            bad = True
+            v = 0.0
+        v = min(max(v, lo), hi)
+        out[i] = np.rint((v - offset) / scale) * scale + offset
+    return out, bad
+
+
 def _quantise(values: ArrayLike, sig: SignalInfo) -> NDArray[np.float64]:
     x = np.asarray(values, dtype=np.float64)
-    if np.isnan(x).any():
+    out, bad = _quantise_kernel(np.ascontiguousarray(x.ravel()), sig.minimum, sig.maximum, sig.offset, sig.scale)
+    if bad:
         raise ProtocolError(f"{sig.name}: NaN cannot be encoded")
-    x = np.clip(x, sig.minimum, sig.maximum)
-    raw = np.round((x - sig.offset) / sig.scale)
-    return raw * sig.scale + sig.offset
+    return out.reshape(x.shape)
 
 
 _GP = signal_info(IMU, "gyro_pitch_rad_s")
