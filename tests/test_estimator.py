@@ -1,0 +1,139 @@
+"""State estimation: pitch/bias Kalman filter, encoder unwrapping, speed from the encoders."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from firmware_py.estimator import EstimatorParams, estimator_step, init_estimator
+from firmware_py.model import model_from_params
+from sim_plant.params import load_car_params
+
+DT = 0.005
+G = 9.81
+
+
+@pytest.fixture(scope="module")
+def params():
+    car = load_car_params()
+    m = model_from_params(car)
+    return car, EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev, m.a1, m.b1)
+
+
+def _wrap24(c):
+    return ((np.asarray(c, dtype=np.int64) + (1 << 23)) % (1 << 24)) - (1 << 23)
+
+
+@pytest.mark.parametrize("noise", [False, True])
+def test_held_still_at_tilt_with_biased_gyro(params, noise):
+    car, p = params
+    tilt = np.array([0.1, -0.05, 0.0, 0.2])
+    bias = np.array([0.01, -0.02, 0.015, -0.005])
+    n = len(tilt)
+    x0 = np.zeros(n)
+    s = init_estimator(n, x0)
+    rng = np.random.default_rng(7)
+    k = car.counts_per_rev / (2 * np.pi)
+    # held still: the wheels do not turn on the ground, so relative to the tilted body they read -tilt
+    enc = np.stack([np.floor(-tilt * k), np.floor(-tilt * k)], axis=1).astype(np.int64)
+    valid = np.ones(n, bool)
+    for _ in range(int(60.0 / DT)):
+        gn = rng.standard_normal(n) * 0.002 if noise else 0.0
+        an = rng.standard_normal((2, n)) * 0.04 if noise else 0.0
+        s = estimator_step(p, s, x0, bias + gn, np.zeros(n), -G * np.sin(tilt) + (an[0] if noise else 0),
+                           G * np.cos(tilt) + (an[1] if noise else 0), enc, valid, DT)
+    tol_p, tol_b = (2e-3, 1e-3) if noise else (1e-5, 1e-4)  # bias: within 1 % of 0.01 rad/s
+    np.testing.assert_allclose(s.pitch_rad, tilt, atol=tol_p)
+    np.testing.assert_allclose(s.gyro_bias_rad_s, bias, atol=tol_b)
+    # and the position estimate stays at the (held) position, to within one encoder count of wheel travel
+    np.testing.assert_allclose(s.x_m, 0.0, atol=car.wheel_radius_m * 2 * np.pi / car.counts_per_rev + tol_p * car.wheel_radius_m)
+    np.testing.assert_allclose(s.v_m_s, 0.0, atol=1e-3)
+
+
+def test_without_correction_the_bias_would_drift_the_pitch(params):
+    # integrating a gyro with a 0.01 rad/s bias for 10 s gives 0.1 rad; the filter's pitch stays near 0
+    car, p = params
+    s = init_estimator(1, np.zeros(1))
+    for _ in range(int(10.0 / DT)):
+        s = estimator_step(p, s, np.zeros(1), np.array([0.01]), np.zeros(1), np.zeros(1), np.array([G]),
+                           np.zeros((1, 2), np.int64), np.ones(1, bool), DT)
+    assert abs(s.pitch_rad[0]) < 0.01 < 0.1  # gyro integral would be 0.1 rad
+
+
+@pytest.mark.parametrize("start", [(1 << 23) - 3000, -(1 << 23) + 3000])
+def test_encoder_counts_unwrap_across_24bit_wrap(params, start):
+    car, p = params
+    n = 1
+    direction = 1 if start > 0 else -1
+    true0 = np.array([[start, start]], dtype=np.int64)
+    s = init_estimator(n, np.zeros(n), raw_counts=_wrap24(true0))
+    xs, wrapped = [], False
+    for k in range(1, 601):
+        true = true0 + direction * 10 * k       # 10 counts per step: crosses the wrap after 300 steps
+        raw = _wrap24(true)
+        wrapped |= bool(np.sign(raw[0, 0]) != np.sign(start))
+        s = estimator_step(p, s, np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.full(n, G), raw,
+                           np.ones(n, bool), DT)
+        np.testing.assert_array_equal(s.counts, true - true0)
+        xs.append(s.x_m[0])
+    assert wrapped  # the raw counts really did wrap
+    # position continuous: steps all of one sign and no jump near a full-scale count
+    dx = np.diff(xs)
+    step_m = 10 * 2 * np.pi / car.counts_per_rev * car.wheel_radius_m
+    assert np.all(direction * dx > 0) and np.abs(dx).max() < 2 * step_m
+    assert xs[-1] == pytest.approx(direction * 600 * step_m, rel=0.02)
+
+
+def test_speed_estimate_of_constant_speed_ramp_converges(params):
+    car, p = params
+    v = 0.5
+    n = 1
+    s = init_estimator(n, np.zeros(n))
+    k = car.counts_per_rev / (2 * np.pi) / car.wheel_radius_m
+    for i in range(1, int(5.0 / DT) + 1):
+        c = int(np.floor(v * i * DT * k))
+        s = estimator_step(p, s, np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.full(n, G),
+                           np.array([[c, c]]), np.ones(n, bool), DT)
+    assert s.v_m_s[0] == pytest.approx(v, abs=0.01)
+    assert s.x_m[0] == pytest.approx(v * 5.0, abs=0.005)
+    # the acceleration estimate has settled to ~0
+    assert abs(s.a_m_s2[0]) < 0.2
+
+
+def test_invalid_sensors_only_predict(params):
+    car, p = params
+    s = init_estimator(2, np.zeros(2))
+    s2 = estimator_step(p, s, np.zeros(2), np.array([5.0, 5.0]), np.zeros(2), np.array([3.0, 3.0]),
+                        np.array([G, G]), np.array([[1000, 1000], [1000, 1000]]), np.array([True, False]), DT)
+    assert s2.counts[1, 0] == 0 and s2.counts[0, 0] == 1000
+    assert s2.pitch_rad[1] == 0.0 and s2.pitch_rad[0] != 0.0
+
+
+@pytest.mark.xfail(strict=True, reason="BUG: firmware_py/estimator.py init_estimator says 'the first encoder reading "
+                   "defines the zero' but with raw_counts=None the zero is count 0, so an estimator started while the "
+                   "encoders read N counts takes them as N counts of travel")
+def test_first_encoder_reading_defines_the_zero(params):
+    car, p = params
+    s = init_estimator(1, np.array([2.0]))
+    enc = np.array([[5000, 5000]])  # a car at rest whose encoders did not start at 0 (reboot, real hardware)
+    for _ in range(10):
+        s = estimator_step(p, s, np.array([2.0]), np.zeros(1), np.zeros(1), np.zeros(1), np.full(1, G), enc,
+                           np.ones(1, bool), DT)
+    assert s.x_m[0] == pytest.approx(2.0, abs=1e-3)
+
+
+@pytest.mark.xfail(strict=True, reason="BUG: firmware_py/core.py init_state says 'the first encoder reading is the "
+                   "zero' but sets I_RAW_L/I_RAW_R to 0, so the first reading of N counts is taken as N counts of travel")
+def test_core_first_encoder_reading_is_the_zero():
+    from firmware_py import core
+    from firmware_py.observers import Neighbours, RefInput
+    from tools.scenario import parse_scenario
+    sc = parse_scenario({"name": "t", "duration": 1.0, "robots": [{"id": "A", "x0": 2.0}]})
+    cfg = core.make_config(sc, load_car_params())
+    st = core.init_state(np.array([2.0]))
+    f = np.zeros(1, bool)
+    inp = core.CoreInputs(np.zeros(1), np.zeros(1), np.zeros(1), np.full(1, G), np.array([[5000, 5000]]),
+                          np.ones(1, bool), Neighbours.none(1), RefInput(np.zeros(1), np.zeros(1), np.zeros(1)),
+                          f, f, f, f)
+    for _ in range(10):
+        st, out = core.step(cfg, st, inp, 0.005)
+    assert out.est_x_m[0] == pytest.approx(2.0, abs=1e-3)

@@ -1,0 +1,184 @@
+"""The nonlinear plant: falling, RK4 accuracy against solve_ivp, seeded noise, encoder quantisation."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.integrate
+
+from firmware_py.model import model_from_params
+from firmware_py.tracking import lqr_gain
+from sim_plant.params import load_car_params
+from sim_plant.physics import NSTATE, pack_params, rk4_advance
+from sim_plant.plant import Plant
+
+
+@pytest.fixture(scope="module")
+def car():
+    return load_car_params()
+
+
+def test_big_constant_torque_falls_and_stays_frozen(car):
+    pl = Plant(car, np.array([0.0, 1.0]), seed=1, noise=False, plant_hz=1000, control_hz=200)
+    big = np.array([car.torque_max_nm, 0.0])  # car 0 gets full torque on both wheels, car 1 none
+    fell_at = None
+    for k in range(400):
+        pl.advance(big, big)
+        if pl.fallen[0] and fell_at is None:
+            fell_at = k
+            frozen = pl.state[0].copy()
+    assert fell_at is not None and fell_at < 200
+    assert pl.fallen[0]
+    # torque forward pitches the body back: it fell backwards, lies at -pi/2, at rest
+    assert frozen[2] == pytest.approx(-math.pi / 2)
+    assert frozen[1] == 0.0 and frozen[3] == 0.0 and frozen[6] == 0.0 and frozen[7] == 0.0
+    np.testing.assert_array_equal(pl.state[0], frozen)   # frozen ever after, torque or not
+    assert pl.truth()["fallen"][0]
+    # the car with no torque (upright, at rest, noise-free) is an equilibrium and did not fall
+    assert not pl.fallen[1]
+    np.testing.assert_array_equal(pl.state[1], [1.0, 0, 0, 0, 0, 0, 0, 0])
+    # falling the other way too, and a fallen car never gets up
+    pl2 = Plant(car, np.zeros(1), seed=1, noise=False, plant_hz=1000, control_hz=200)
+    for _ in range(300):
+        pl2.advance(-big[:1], -big[:1])
+    assert pl2.fallen[0] and pl2.state[0, 2] == pytest.approx(math.pi / 2)
+    pl2.advance(big[:1], big[:1])
+    assert pl2.fallen[0] and pl2.state[0, 2] == pytest.approx(math.pi / 2)
+
+
+def _rhs(car, tgt_l, tgt_r):
+    """The plant's equations written out independently from the physics module's docstring."""
+    r, M, l = car.wheel_radius_m, car.body_mass_kg, car.com_height_m
+    a = M + 2 * car.wheel_mass_kg + 2 * car.wheel_inertia_kg_m2 / r ** 2
+    b = M * l
+    c = car.body_inertia_kg_m2 + M * l ** 2
+    d = M * car.gravity_m_s2 * l
+    W = car.track_width_m
+    J = car.yaw_inertia_kg_m2 + 2 * (car.wheel_mass_kg + car.wheel_inertia_kg_m2 / r ** 2) * (W / 2) ** 2
+
+    def f(t, s):
+        x, v, psi, dpsi, yaw, dyaw, tl, tr = s
+        tau = tl + tr - 2 * car.friction_nm_s_rad * (v / r - dpsi)
+        Mm = np.array([[a, b * math.cos(psi)], [b * math.cos(psi), c]])
+        rhs = np.array([b * math.sin(psi) * dpsi ** 2 + tau / r, d * math.sin(psi) - tau])
+        xdd, pdd = np.linalg.solve(Mm, rhs)
+        ydd = W / (2 * r) * (tr - tl) / J
+        return [v, xdd, dpsi, pdd, dyaw, ydd, (tgt_l - tl) / car.current_lag_s, (tgt_r - tr) / car.current_lag_s]
+
+    return f
+
+
+DT_LOOP = 1e-3
+S0 = np.array([0.2, 0.0, 0.08, -0.3, 0.05, 0.0, 0.0, 0.0])
+
+
+def _feedback(car):
+    m = model_from_params(car)
+    K = lqr_gain(m.A, m.B, (100.0, 100.0, 10.0, 1.0), 10.0, DT_LOOP)
+
+    def command(s):
+        u = -float(K @ s[0:4])
+        dyaw = -(0.05 * s[4] + 0.02 * s[5])
+        return 0.5 * (u - dyaw), 0.5 * (u + dyaw)
+
+    return command
+
+
+@pytest.fixture(scope="module")
+def ivp_reference(car):
+    """Fixed LQR state feedback sampled every 1 ms (zero-order hold), integrated by solve_ivp on each interval."""
+    command = _feedback(car)
+    gl, gr, tmax = 1.0, 1.0 + car.gain_mismatch, car.torque_max_nm
+    ref = S0.copy()
+    traj = [ref.copy()]
+    for _ in range(int(2.0 / DT_LOOP)):
+        cl, cr = command(ref)
+        tl, tr = min(max(cl * gl, -tmax), tmax), min(max(cr * gr, -tmax), tmax)
+        sol = scipy.integrate.solve_ivp(_rhs(car, tl, tr), (0.0, DT_LOOP), ref, method="DOP853", rtol=1e-9,
+                                        atol=1e-12)
+        assert sol.success
+        ref = sol.y[:, -1]
+        traj.append(ref.copy())
+    return np.array(traj)
+
+
+def _rk4_errors(car, ref, nsub):
+    """The plant's RK4 (nsub steps per 1 ms) under the same feedback: max abs error of each state vs ``ref``."""
+    command = _feedback(car)
+    pp = pack_params(car)
+    rk = S0.reshape(1, NSTATE).copy()
+    fallen = np.zeros(1, dtype=np.bool_)
+    err = np.zeros(NSTATE)
+    for k in range(1, len(ref)):
+        cl, cr = command(rk[0])
+        rk4_advance(rk, fallen, np.array([cl]), np.array([cr]), pp, DT_LOOP / nsub, nsub)
+        err = np.maximum(err, np.abs(rk[0] - ref[k]))
+    assert not fallen[0]
+    return err, rk[0]
+
+
+def test_rk4_closed_loop_converges_to_solve_ivp_at_fourth_order(car, ivp_reference):
+    ref = ivp_reference
+    assert abs(ref[:, 2]).max() >= 0.08 and abs(ref[-1, 2]) < 0.02   # the loop is doing something, and stable
+    e = {n: _rk4_errors(car, ref, n)[0][:6].max() for n in (1, 2, 4, 8)}
+    # RK4: halving the step cuts the error ~16x
+    assert e[1] / e[2] > 12 and e[2] / e[4] > 12 and e[4] / e[8] > 12, e
+    assert e[8] < 1e-6, e          # at 8 kHz the plant matches solve_ivp to 1e-6 over 2 s
+    assert e[1] < 1e-3, e          # at 1 kHz: 5e-4 rad/s on the pitch rate (see the xfail below)
+
+
+@pytest.mark.xfail(strict=True, reason="BUG (accuracy): RK4 at plant_hz=1000 is ~5e-4 rad/s (pitch rate) and "
+                   "~4e-5 m/s from solve_ivp over 2 s, not 1e-6: h = 1 ms is half the 2 ms current lag, "
+                   "so each command change costs ~2.4e-4 of the torque step")
+def test_rk4_at_1khz_matches_solve_ivp_within_1e6(car, ivp_reference):
+    err, _ = _rk4_errors(car, ivp_reference, 1)
+    assert err[:6].max() < 1e-6, err
+
+
+def test_same_seed_same_noise_different_seed_different(car):
+    def draw(seed):
+        pl = Plant(car, np.array([0.0, 0.5, 1.0]), seed=seed, noise=True, plant_hz=1000, control_hz=200)
+        out = []
+        for _ in range(20):
+            s = pl.sample()
+            out.append(np.concatenate([s.gyro_pitch_rad_s, s.gyro_yaw_rad_s, s.accel_x_m_s2, s.accel_z_m_s2]))
+            pl.advance(np.zeros(3), np.zeros(3))
+        return np.array(out), pl.gyro_bias.copy()
+
+    a, ba = draw(1)
+    b, bb = draw(1)
+    c, bc = draw(2)
+    np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(ba, bb)
+    assert not np.array_equal(a, c) and not np.array_equal(ba, bc)
+    # there is noise at all (consecutive samples of a car at rest differ), with the configured size
+    assert np.std(np.diff(a[:, 0])) > 0
+    assert np.all(np.abs(ba) <= car.gyro_bias_rad_s)
+    # noise off: no bias and no noise
+    pl = Plant(car, np.zeros(1), seed=1, noise=False, plant_hz=1000, control_hz=200)
+    s = pl.sample()
+    assert s.gyro_pitch_rad_s[0] == 0.0 and s.accel_x_m_s2[0] == 0.0
+    assert s.accel_z_m_s2[0] == pytest.approx(car.gravity_m_s2)
+
+
+def test_encoder_counts_integer_and_floor_of_rotation(car):
+    pl = Plant(car, np.array([0.3, -2.0, 5.0, 0.0]), seed=3, noise=True, plant_hz=1000, control_hz=200)
+    rng = np.random.default_rng(5)
+    k = car.counts_per_rev / (2 * math.pi)
+    for trial in range(50):
+        pl.state[:, 0] = pl.x0_m + rng.uniform(-3, 3, 4)
+        pl.state[:, 2] = rng.uniform(-0.3, 0.3, 4)
+        pl.state[:, 4] = rng.uniform(-1, 1, 4)
+        enc = pl.sample().enc_counts
+        assert enc.dtype.kind == "i" and enc.shape == (4, 2)
+        for i in range(4):
+            x, psi, yaw = pl.state[i, 0] - pl.x0_m[i], pl.state[i, 2], pl.state[i, 4]
+            rot_l = (x - 0.5 * car.track_width_m * yaw) / car.wheel_radius_m - psi
+            rot_r = (x + 0.5 * car.track_width_m * yaw) / car.wheel_radius_m - psi
+            assert enc[i, 0] == math.floor(rot_l * k) and enc[i, 1] == math.floor(rot_r * k)
+    # at the start (x = x0, upright) the count is 0, and one count is 2 pi / CPR of wheel rotation
+    pl = Plant(car, np.array([1.0]), seed=3, noise=False, plant_hz=1000, control_hz=200)
+    assert pl.sample().enc_counts.tolist() == [[0, 0]]
+    pl.state[0, 0] = 1.0 + car.wheel_radius_m * 2 * math.pi / car.counts_per_rev * 10.5
+    assert pl.sample().enc_counts.tolist() == [[10, 10]]
