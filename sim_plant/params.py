@@ -1,6 +1,7 @@
 """Car parameters: loaded from ``car_default.yaml`` with a scenario's overrides."""
 from __future__ import annotations
 
+import math
 import pathlib
 from dataclasses import dataclass, fields
 from typing import Any
@@ -75,12 +76,14 @@ def load_car_params(overrides: dict[str, Any] | None = None, source: str = "<sce
     out: dict[str, Any] = {}
     for f in fields(CarParams):
         v = base.get(f.name)
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise ConfigError(source, f"car.{f.name}", "a number", v)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            raise ConfigError(source, f"car.{f.name}", "a finite number", v)
         if f.name not in ("gain_mismatch",) and v < 0:
             raise ConfigError(source, f"car.{f.name}", "a non-negative number", v)
         out[f.name] = int(v) if f.name == "counts_per_rev" else float(v)
-    for must in ("body_mass_kg", "wheel_radius_m", "com_height_m", "track_width_m", "torque_max_nm", "counts_per_rev"):
+    for must in ("body_mass_kg", "wheel_mass_kg", "wheel_radius_m", "com_height_m", "body_inertia_kg_m2",
+                 "yaw_inertia_kg_m2", "track_width_m", "gravity_m_s2", "torque_max_nm", "current_lag_s",
+                 "counts_per_rev", "fall_pitch_rad"):
         if out[must] <= 0:
             raise ConfigError(source, f"car.{must}", "a positive number", out[must])
     return CarParams(**out)

@@ -11,7 +11,9 @@ c = I_b + M l^2, d = M g l and tau = tau_l + tau_r minus viscous friction:
 
     J_yaw yaw_ddot = (W / 2 r)(tau_r - tau_l),  J_yaw = I_z + 2 (m_w + I_w / r^2)(W / 2)^2
 
-A car whose |psi| passes ``fall_pitch_rad`` has fallen: it lies at +/- pi/2 and stays.
+The motor torques are advanced with the exact solution of their lag (the target is constant over a
+step), and RK4 sees the torque at each stage's time. A car whose |psi| passes ``fall_pitch_rad``
+has fallen: it lies at +/- pi/2 and stays.
 The kernels are compiled with numba; they loop over cars and substeps.
 """
 from __future__ import annotations
@@ -102,19 +104,29 @@ def rk4_advance(state: np.ndarray, fallen: np.ndarray, cmd_l: np.ndarray, cmd_r:
         tl = min(max(cmd_l[i] * pp[P_GL], -tmax), tmax)
         tr = min(max(cmd_r[i] * pp[P_GR], -tmax), tmax)
         s = state[i]
+        lag = pp[P_TLAG]
+        e_half, e_full = math.exp(-0.5 * dt / lag), math.exp(-dt / lag)
         for _ in range(nsub):
+            # the motor torques follow their first-order lag exactly (constant target over the step);
+            # RK4 integrates the mechanics with the torque at each stage's time
+            l0, r0 = s[6], s[7]
+            lh, rh = tl + (l0 - tl) * e_half, tr + (r0 - tr) * e_half
+            l1, r1 = tl + (l0 - tl) * e_full, tr + (r0 - tr) * e_full
             _deriv(s, tl, tr, pp, k1)
-            for j in range(NSTATE):
+            for j in range(6):
                 tmp[j] = s[j] + 0.5 * dt * k1[j]
+            tmp[6], tmp[7] = lh, rh
             _deriv(tmp, tl, tr, pp, k2)
-            for j in range(NSTATE):
+            for j in range(6):
                 tmp[j] = s[j] + 0.5 * dt * k2[j]
             _deriv(tmp, tl, tr, pp, k3)
-            for j in range(NSTATE):
+            for j in range(6):
                 tmp[j] = s[j] + dt * k3[j]
+            tmp[6], tmp[7] = l1, r1
             _deriv(tmp, tl, tr, pp, k4)
-            for j in range(NSTATE):
+            for j in range(6):
                 s[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
+            s[6], s[7] = l1, r1
             if abs(s[2]) > pp[P_FALL]:
                 fallen[i] = True
                 s[2] = math.copysign(0.5 * math.pi, s[2])

@@ -366,6 +366,9 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
     car = d.get("car", {})
     if not isinstance(car, dict):
         raise v.err("car", "a mapping of car parameter overrides (see sim_plant/car_default.yaml)", car)
+    from sim_plant.params import load_car_params
+
+    load_car_params(car, path)  # every car parameter is checked now, not when a run starts
     fleet = d.get("fleet", "fleet0")
     if not isinstance(fleet, str) or not ID_RE.match(fleet):
         raise v.err("fleet", "a fleet name: 1-16 letters, digits or _", fleet)
