@@ -113,8 +113,8 @@ def make_config(scenario: object, car: object, robot_ids: list[str] | None = Non
  F_SHP_A, F_W0, F_W1, F_W2, F_W3, F_Q0, F_Q1, F_XI, F_UPREV) = range(24)
 NF = 24
 # int state columns
-I_CNT_L, I_CNT_R, I_RAW_L, I_RAW_R, I_MODE, I_CAUSE, I_MISSED = range(7)
-NI = 7
+I_CNT_L, I_CNT_R, I_RAW_L, I_RAW_R, I_MODE, I_CAUSE, I_MISSED, I_ENC_SEEN = range(8)
+NI = 8
 # float input columns
 (N_GP, N_GY, N_AX, N_AZ, N_VALID, N_BUS_OFF, N_DRV, N_ARM, N_DISARM, N_REF_X, N_REF_V, N_REF_W) = range(12)
 NIN = 12
@@ -140,7 +140,7 @@ class CoreState:
         f, i = self.f, self.i
         return EstimatorState(f[:, F_PITCH], f[:, F_BIAS], (f[:, F_P00], f[:, F_P01], f[:, F_P10], f[:, F_P11]),
                               i[:, I_CNT_L:I_CNT_R + 1], i[:, I_RAW_L:I_RAW_R + 1], f[:, F_X], f[:, F_V], f[:, F_A],
-                              f[:, F_YAW])
+                              f[:, F_YAW], i[:, I_ENC_SEEN])
 
     x0_m = property(lambda s: s.f[:, F_X0])
     obs_x_m = property(lambda s: s.f[:, F_OBS_X])
@@ -267,10 +267,11 @@ def _kernel(est, ctl, K, Phi, G0, G1, pi1, pi0, ss, gv, kind, timeout, offsets, 
         gp, gy, valid = inp[c, N_GP], inp[c, N_GY], inp[c, N_VALID] > 0.5
         # 1. estimate
         (r[F_PITCH], r[F_BIAS], r[F_P00], r[F_P01], r[F_P10], r[F_P11], ri[I_CNT_L], ri[I_CNT_R], ri[I_RAW_L],
-         ri[I_RAW_R], r[F_X], r[F_V], r[F_A], r[F_YAW]) = estimate_car(
+         ri[I_RAW_R], r[F_X], r[F_V], r[F_A], r[F_YAW], ri[I_ENC_SEEN]) = estimate_car(
             est[0], est[1], est[2], est[3], est[4], est[5], est[6], est[7], est[8], est[9], r[F_PITCH], r[F_BIAS],
             r[F_P00], r[F_P01], r[F_P10], r[F_P11], ri[I_CNT_L], ri[I_CNT_R], ri[I_RAW_L], ri[I_RAW_R], r[F_X],
-            r[F_V], r[F_A], r[F_YAW], r[F_X0], gp, gy, inp[c, N_AX], inp[c, N_AZ], enc[c, 0], enc[c, 1], valid, dt)
+            r[F_V], r[F_A], r[F_YAW], r[F_X0], gp, gy, inp[c, N_AX], inp[c, N_AZ], enc[c, 0], enc[c, 1], ri[I_ENC_SEEN], valid,
+            dt)
         # 2. safety
         old_mode = ri[I_MODE]
         ri[I_MODE], ri[I_CAUSE], ri[I_MISSED] = safety_car(

@@ -71,15 +71,21 @@ class EstimatorState:
     v_m_s: np.ndarray
     a_m_s2: np.ndarray
     yaw_rad: np.ndarray
+    enc_seen: np.ndarray | None = None   # (N,) int64: 1 once a valid encoder reading set the zero
 
 
 def init_estimator(n: int, x0_m: np.ndarray, raw_counts: np.ndarray | None = None) -> EstimatorState:
-    """Estimator at rest and upright at x0_m; the first encoder reading defines the zero."""
+    """Estimator at rest and upright at x0_m.
+
+    The first valid encoder reading defines the zero (position x0_m), unless ``raw_counts`` gives the
+    reading that does.
+    """
     raw = np.zeros((n, 2), dtype=np.int64) if raw_counts is None else raw_counts.astype(np.int64)
+    seen = np.full(n, 0 if raw_counts is None else 1, dtype=np.int64)
     P = (np.full(n, 1e-2), np.zeros(n), np.zeros(n), np.full(n, 1e-3))
     z = np.zeros(n)
     return EstimatorState(z.copy(), z.copy(), P, np.zeros((n, 2), dtype=np.int64), raw, np.asarray(x0_m, float).copy(),
-                          z.copy(), z.copy(), z.copy())
+                          z.copy(), z.copy(), z.copy(), seen)
 
 
 @numba.njit(cache=True)
@@ -88,13 +94,14 @@ def estimate_car(wheel_radius_m: float, track_width_m: float, rad_per_count: flo
                  pitch: float, bias: float, P00: float, P01: float, P10: float, P11: float,
                  cnt_l: int, cnt_r: int, raw_l: int, raw_r: int, x: float, v: float, a: float, yaw: float,
                  x0_m: float, gyro_pitch: float, gyro_yaw: float, accel_x: float, accel_z: float,
-                 enc_l: int, enc_r: int, valid: bool, dt: float) -> tuple:
+                 enc_l: int, enc_r: int, enc_seen: int, valid: bool, dt: float) -> tuple:
     """One car's estimation step on scalars (compiled; called by :func:`estimator_step` and the core kernel).
 
     Returns
     -------
     tuple
-        New (pitch, bias, P00, P01, P10, P11, cnt_l, cnt_r, raw_l, raw_r, x, v, a, yaw).
+        New (pitch, bias, P00, P01, P10, P11, cnt_l, cnt_r, raw_l, raw_r, x, v, a, yaw, enc_seen).
+        The first valid reading after start (``enc_seen == 0``) is the encoders' zero, not travel.
     """
     # --- pitch Kalman filter: predict
     ang = pitch + dt * (gyro_pitch - bias) if valid else pitch
@@ -113,6 +120,8 @@ def estimate_car(wheel_radius_m: float, track_width_m: float, rad_per_count: flo
         bias = bias + K1 * y
     P00, P01, P10, P11 = n00 - K0 * n00, n01 - K0 * n01, n10 - K1 * n00, n11 - K1 * n01
     # --- encoders: unwrap with modular deltas, then wheel travel x = r (phi_rel + psi)
+    if valid and enc_seen == 0:
+        raw_l, raw_r, enc_seen = enc_l, enc_r, 1
     if valid:
         half = ENCODER_MODULUS // 2
         cnt_l += (enc_l - raw_l + half) % ENCODER_MODULUS - half
@@ -132,23 +141,24 @@ def estimate_car(wheel_radius_m: float, track_width_m: float, rad_per_count: flo
     if valid:
         yaw = yaw + dt * gyro_yaw
         yaw = yaw + yaw_blend * ((x_right - x_left) / track_width_m - yaw)
-    return ang, bias, P00, P01, P10, P11, cnt_l, cnt_r, raw_l, raw_r, x_new, v_new, a_new, yaw
+    return ang, bias, P00, P01, P10, P11, cnt_l, cnt_r, raw_l, raw_r, x_new, v_new, a_new, yaw, enc_seen
 
 
 @numba.njit(cache=True)
 def _estimator_loop(wr, tw, rpc, qa, qb, ra, al, be, yb, ab, pitch, bias, P00, P01, P10, P11, counts, raw, x, v, a,
-                    yaw, x0, gp, gy, ax, az, enc, valid, dt):
+                    yaw, seen, x0, gp, gy, ax, az, enc, valid, dt):
     n = pitch.shape[0]
     out = np.empty((10, n))
+    s_out = np.empty(n, np.int64)
     c_out = np.empty((n, 2), np.int64)
     r_out = np.empty((n, 2), np.int64)
     for i in range(n):
         (out[0, i], out[1, i], out[2, i], out[3, i], out[4, i], out[5, i], c_out[i, 0], c_out[i, 1], r_out[i, 0],
-         r_out[i, 1], out[6, i], out[7, i], out[8, i], out[9, i]) = estimate_car(
+         r_out[i, 1], out[6, i], out[7, i], out[8, i], out[9, i], s_out[i]) = estimate_car(
             wr, tw, rpc, qa, qb, ra, al, be, yb, ab, pitch[i], bias[i], P00[i], P01[i], P10[i], P11[i],
             counts[i, 0], counts[i, 1], raw[i, 0], raw[i, 1], x[i], v[i], a[i], yaw[i], x0[i], gp[i],
-            gy[i], ax[i], az[i], enc[i, 0], enc[i, 1], valid[i], dt)
-    return out, c_out, r_out
+            gy[i], ax[i], az[i], enc[i, 0], enc[i, 1], seen[i], valid[i], dt)
+    return out, c_out, r_out, s_out
 
 
 def estimator_step(p: EstimatorParams, s: EstimatorState, x0_m: np.ndarray, gyro_pitch: np.ndarray,
@@ -178,11 +188,12 @@ def estimator_step(p: EstimatorParams, s: EstimatorState, x0_m: np.ndarray, gyro
     EstimatorState
     """
     f = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
-    out, counts, raw = _estimator_loop(
+    seen = np.ones(len(s.x_m), np.int64) if s.enc_seen is None else np.ascontiguousarray(s.enc_seen, np.int64)
+    out, counts, raw, seen = _estimator_loop(
         p.wheel_radius_m, p.track_width_m, 2.0 * np.pi / p.counts_per_rev, p.q_angle, p.q_bias, p.r_angle, p.alpha,
         p.beta, p.yaw_blend, p.accel_blend, f(s.pitch_rad), f(s.gyro_bias_rad_s), *(f(x) for x in s.P),
         np.ascontiguousarray(s.counts, np.int64), np.ascontiguousarray(s.raw_counts, np.int64), f(s.x_m), f(s.v_m_s),
-        f(s.a_m_s2), f(s.yaw_rad), f(x0_m), f(gyro_pitch), f(gyro_yaw), f(accel_x), f(accel_z),
+        f(s.a_m_s2), f(s.yaw_rad), seen, f(x0_m), f(gyro_pitch), f(gyro_yaw), f(accel_x), f(accel_z),
         np.ascontiguousarray(enc_raw, np.int64), np.ascontiguousarray(valid, np.bool_), float(dt))
     return EstimatorState(out[0].copy(), out[1].copy(), (out[2].copy(), out[3].copy(), out[4].copy(), out[5].copy()),
-                          counts, raw, out[6].copy(), out[7].copy(), out[8].copy(), out[9].copy())
+                          counts, raw, out[6].copy(), out[7].copy(), out[8].copy(), out[9].copy(), seen)
