@@ -125,12 +125,13 @@ def test_rk4_closed_loop_converges_to_solve_ivp_at_fourth_order(car, ivp_referen
     # RK4: halving the step cuts the error ~16x
     assert e[1] / e[2] > 12 and e[2] / e[4] > 12 and e[4] / e[8] > 12, e
     assert e[8] < 1e-6, e          # at 8 kHz the plant matches solve_ivp to 1e-6 over 2 s
-    assert e[1] < 1e-3, e          # at 1 kHz: 5e-4 rad/s on the pitch rate (see the xfail below)
+    assert e[1] < 1e-4, e          # at 1 kHz: ~2e-5 rad/s on the pitch rate (see the xfail below)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG (accuracy): RK4 at plant_hz=1000 is ~5e-4 rad/s (pitch rate) and "
-                   "~4e-5 m/s from solve_ivp over 2 s, not 1e-6: h = 1 ms is half the 2 ms current lag, "
-                   "so each command change costs ~2.4e-4 of the torque step")
+@pytest.mark.xfail(strict=True, reason="BUG (accuracy): RK4 at plant_hz=1000 misses 1e-6 against solve_ivp over 2 s: "
+                   "pitch rate off by 5e-4 rad/s at 3a6d10e, 2e-5 rad/s after eafc5f6 (exact motor lag); the 2 ms lag "
+                   "is 2 steps long, so RK4's quadrature of the torque within a step still errs after each command "
+                   "change")
 def test_rk4_at_1khz_matches_solve_ivp_within_1e6(car, ivp_reference):
     err, _ = _rk4_errors(car, ivp_reference, 1)
     assert err[:6].max() < 1e-6, err

@@ -84,7 +84,7 @@ def mutation(draw):
     """(mutated doc, field named in the error)."""
     doc = copy.deepcopy(BASE)
     kind = draw(st.sampled_from(["number", "nan", "type", "unknown_key", "unknown_id", "duplicate", "self_loop",
-                                 "rates", "empty", "too_many", "node_id"]))
+                                 "rates", "empty", "too_many", "node_id", "car"]))
     if kind == "number":
         (dotted, field), v = draw(numeric_fields), draw(bad_number)
         _set(doc, dotted, copy.deepcopy(v))
@@ -136,6 +136,14 @@ def mutation(draw):
     if kind == "empty":
         doc["robots"] = draw(st.sampled_from([[], None, "A,B,C", {}]))
         return doc, "robots"
+    if kind == "car":
+        override, field = draw(st.sampled_from([
+            ({"body_mass_kg": math.nan}, "car.body_mass_kg"), ({"com_height_m": -0.1}, "car.com_height_m"),
+            ({"motor": {"current_lag_s": 0.0}}, "car.current_lag_s"), ({"motor": {"bogus": 1}}, "car.motor.bogus"),
+            ({"imu": {"gyro_noise_rad_s": "low"}}, "car.gyro_noise_rad_s"), ({"wheels": 2}, "car.wheels"),
+            ({"encoder": 5}, "car.encoder"), ({"fall_pitch_rad": math.inf}, "car.fall_pitch_rad")]))
+        doc["car"] = copy.deepcopy(override)
+        return doc, field
     if kind == "node_id":
         doc["robots"][1]["node_id"] = draw(st.sampled_from([0, 64, -1, "x"]))
         return doc, "robots[1].node_id"
@@ -239,8 +247,7 @@ def test_car_overrides_validated(override, field):
     assert ei.value.field == field and "s.yaml" in str(ei.value)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: sim_plant/params.py load_car_params accepts NaN and inf (the `v < 0` "
-                   "and `<= 0` checks are False for NaN) and current_lag_s = 0 (physics divides by it)")
+# (found as a bug at 8f8a67a: NaN/inf passed the `v < 0` and `<= 0` checks; fixed in eafc5f6)
 @pytest.mark.parametrize("override,field", [({"body_mass_kg": math.nan}, "car.body_mass_kg"),
                                             ({"com_height_m": math.inf}, "car.com_height_m"),
                                             ({"imu": {"gyro_noise_rad_s": math.nan}}, "car.gyro_noise_rad_s"),
@@ -252,12 +259,16 @@ def test_car_overrides_reject_non_finite_and_zero_lag(override, field):
     assert ei.value.field == field
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: tools/scenario.py parse_scenario only checks that `car:` is a mapping; "
-                   "unknown or bad car parameters surface only when a run starts (after `sim` has created DIR and "
-                   "run.mcap), not on load")
-def test_bad_car_block_rejected_on_load():
+# (found as a bug at 8f8a67a: the car block was checked only when a run started; fixed in eafc5f6)
+def test_bad_car_block_rejected_on_load(tmp_path):
     doc = copy.deepcopy(BASE)
     doc["car"] = {"bogus": 1}
+    p = _write(doc, "badcar.yaml")
     with pytest.raises(ConfigError) as ei:
-        load_scenario(_write(doc, "badcar.yaml"))
-    assert ei.value.field == "car.bogus"
+        load_scenario(p)
+    assert ei.value.field == "car.bogus" and str(p) in str(ei.value)
+    # and `sim` stops before writing anything
+    out = tmp_path / "out"
+    r = _cli("sim", p, "--out", out)
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "car.bogus" in r.stderr
+    assert not (out / "run.mcap").exists()

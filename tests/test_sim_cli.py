@@ -108,3 +108,25 @@ def test_report_missing_dir_one_clear_line(tmp_path):
     lines = r.stderr.strip().splitlines()
     assert len(lines) == 1, r.stderr
     assert "no_such_run" in lines[0] and "Traceback" not in r.stderr
+
+
+@pytest.mark.xfail(strict=True, reason="BUG: tools/runlog.py:189 read_run takes the saturated share from the last "
+                   "telemetry sample (saturated_steps / steps at that sample), but tools/cmd_sim.py:49 SimTelemetry "
+                   "writes telemetry only every control_hz/telemetry_hz steps, so the steps after the last sample "
+                   "are missing: `report` and summary.json disagree on torque_saturated_share")
+def test_report_saturation_share_matches_summary(tmp_path):
+    import yaml
+    doc = yaml.safe_load(SCEN.read_text())
+    doc.update(duration=3.0, car={"motor": {"torque_max_nm": 0.03}},   # a weak motor: it saturates
+               rates={"control_hz": 200, "plant_hz": 1000, "beacon_hz": 50, "telemetry_hz": 10})
+    p = tmp_path / "weak.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    out = tmp_path / "run"
+    r = _cli("sim", p, "--out", out, "--quiet", "--no-figures")
+    assert r.returncode == 0, r.stderr
+    s = {c["key"]: c for c in json.loads((out / "summary.json").read_text())["claims"]}
+    assert s["torque_saturated_share"]["measured"] > 0.0
+    rj = _cli("report", out, "--json")
+    rep = {c["key"]: c for c in json.loads(rj.stdout)[str(out)]}
+    assert rep["torque_saturated_share"]["measured"] == pytest.approx(s["torque_saturated_share"]["measured"],
+                                                                      rel=1e-9)
