@@ -30,7 +30,8 @@ def test_held_still_at_tilt_with_biased_gyro(params, noise):
     bias = np.array([0.01, -0.02, 0.015, -0.005])
     n = len(tilt)
     x0 = np.zeros(n)
-    s = init_estimator(n, x0)
+    # the encoders read 0 at x0 upright (the plant's convention); held tilted, they read -tilt
+    s = init_estimator(n, x0, raw_counts=np.zeros((n, 2), np.int64))
     rng = np.random.default_rng(7)
     k = car.counts_per_rev / (2 * np.pi)
     # held still: the wheels do not turn on the ground, so relative to the tilted body they read -tilt
@@ -89,28 +90,26 @@ def test_speed_estimate_of_constant_speed_ramp_converges(params):
     n = 1
     s = init_estimator(n, np.zeros(n))
     k = car.counts_per_rev / (2 * np.pi) / car.wheel_radius_m
-    for i in range(1, int(5.0 / DT) + 1):
+    for i in range(0, int(5.0 / DT) + 1):   # the first reading (i = 0, count 0) is the zero
         c = int(np.floor(v * i * DT * k))
         s = estimator_step(p, s, np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.full(n, G),
                            np.array([[c, c]]), np.ones(n, bool), DT)
     assert s.v_m_s[0] == pytest.approx(v, abs=0.01)
-    assert s.x_m[0] == pytest.approx(v * 5.0, abs=0.005)
+    assert s.x_m[0] == pytest.approx(v * 5.0, abs=0.002)
     # the acceleration estimate has settled to ~0
     assert abs(s.a_m_s2[0]) < 0.2
 
 
 def test_invalid_sensors_only_predict(params):
     car, p = params
-    s = init_estimator(2, np.zeros(2))
+    s = init_estimator(2, np.zeros(2), raw_counts=np.zeros((2, 2), np.int64))
     s2 = estimator_step(p, s, np.zeros(2), np.array([5.0, 5.0]), np.zeros(2), np.array([3.0, 3.0]),
                         np.array([G, G]), np.array([[1000, 1000], [1000, 1000]]), np.array([True, False]), DT)
     assert s2.counts[1, 0] == 0 and s2.counts[0, 0] == 1000
     assert s2.pitch_rad[1] == 0.0 and s2.pitch_rad[0] != 0.0
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: firmware_py/estimator.py init_estimator says 'the first encoder reading "
-                   "defines the zero' but with raw_counts=None the zero is count 0, so an estimator started while the "
-                   "encoders read N counts takes them as N counts of travel")
+# (found as a bug at 8f8a67a: the zero was count 0, not the first reading; fixed in cdaee77)
 def test_first_encoder_reading_defines_the_zero(params):
     car, p = params
     s = init_estimator(1, np.array([2.0]))
@@ -119,10 +118,14 @@ def test_first_encoder_reading_defines_the_zero(params):
         s = estimator_step(p, s, np.array([2.0]), np.zeros(1), np.zeros(1), np.zeros(1), np.full(1, G), enc,
                            np.ones(1, bool), DT)
     assert s.x_m[0] == pytest.approx(2.0, abs=1e-3)
+    # travel after the zero is counted: 1560 more counts = one wheel turn
+    for _ in range(400):
+        s = estimator_step(p, s, np.array([2.0]), np.zeros(1), np.zeros(1), np.zeros(1), np.full(1, G),
+                           enc + car.counts_per_rev, np.ones(1, bool), DT)
+    assert s.x_m[0] == pytest.approx(2.0 + 2 * np.pi * car.wheel_radius_m, abs=1e-3)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: firmware_py/core.py init_state says 'the first encoder reading is the "
-                   "zero' but sets I_RAW_L/I_RAW_R to 0, so the first reading of N counts is taken as N counts of travel")
+# (same bug through the core: init_state set the raw counts to 0; fixed in cdaee77)
 def test_core_first_encoder_reading_is_the_zero():
     from firmware_py import core
     from firmware_py.observers import Neighbours, RefInput
