@@ -272,3 +272,29 @@ def test_bad_car_block_rejected_on_load(tmp_path):
     r = _cli("sim", p, "--out", out)
     assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1 and "car.bogus" in r.stderr
     assert not (out / "run.mcap").exists()
+
+
+# ------------------------------------------------------------------ durations and seeds the run cannot use
+@pytest.mark.xfail(strict=True, reason="BUG: tools/scenario.py parse_scenario accepts any duration > 0, but one "
+                   "shorter than a control period (e.g. 0.001 s at 200 Hz) gives a run of zero steps and "
+                   "`dualbeacon sim` dies with KeyError 'x_m' in tools/cmd_sim.py run_to_dir (traceback, exit 1)")
+def test_duration_shorter_than_a_control_period_is_a_config_error():
+    doc = copy.deepcopy(BASE)
+    doc["duration"] = 0.001
+    with pytest.raises(ConfigError) as ei:
+        load_scenario(_write(doc, "short.yaml"))
+    assert ei.value.field == "duration"
+
+
+@pytest.mark.xfail(strict=True, reason="BUG: Scenario.with_overrides (tools/scenario.py) does not validate the "
+                   "command line's --duration / --seed: --duration -1 or 0.001 -> KeyError 'x_m' (tools/cmd_sim.py "
+                   "run_to_dir), nan -> ValueError, --seed -4 -> numpy ValueError in sim_plant/plant.py Plant.__init__; "
+                   "each a traceback with exit 1 instead of one line and exit 2")
+@pytest.mark.parametrize("flag,value", [("--duration", "-1"), ("--duration", "nan"), ("--seed", "-4")])
+def test_cli_bad_overrides_one_line_exit_2(tmp_path, flag, value):
+    args = ["--duration", "1"] if flag == "--seed" else []
+    r = _cli("sim", ROOT / "scenarios" / "paper" / "first_order_undirected.yaml", "--out", tmp_path / "o",
+             "--quiet", "--no-figures", flag, value, *args)
+    assert "Traceback" not in r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and flag.lstrip("-") in lines[0], r.stderr[-300:]
