@@ -298,3 +298,14 @@ def test_cli_bad_overrides_one_line_exit_2(tmp_path, flag, value):
     assert "Traceback" not in r.stderr
     lines = r.stderr.strip().splitlines()
     assert r.returncode == 2 and len(lines) == 1 and flag.lstrip("-") in lines[0], r.stderr[-300:]
+
+
+@pytest.mark.xfail(strict=True, reason="BUG: tools/scenario.py parse_scenario accepts a negative first start time in "
+                   "reference.velocity (it checks only that times increase), but comms/remote.py ReferenceScript "
+                   "raises ValueError for t < 0: `sim` dies with a traceback instead of naming reference.velocity[0][0]")
+def test_negative_reference_start_time_is_a_config_error():
+    doc = copy.deepcopy(BASE)
+    doc["reference"]["velocity"] = [[-1.0, 0.5], [20.0, -0.5]]
+    with pytest.raises(ConfigError) as ei:
+        load_scenario(_write(doc, "negref.yaml"))
+    assert ei.value.field == "reference.velocity[0][0]"
