@@ -425,16 +425,22 @@ def host_reference_sim(work: pathlib.Path, config: dict) -> dict:
     if help_.returncode != 0:
         return {"ran": False, "why": "dualbeacon sitl not available; the guest reports it"}
     out = work / "results" / "sim"
+    # The run also fills a numba cache for a generic x86-64 CPU, which the guest (TCG, another
+    # CPU model) can load: compiling the jitted core costs ~2 minutes under TCG, loading it seconds.
+    cache = work / "results" / "numba-cache"
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(cache), NUMBA_CPU_NAME="generic")
     t = time.monotonic()
     try:
         r = subprocess.run([py, "-m", "tools.cli", "sim", str(CHECKOUT / config["scenario"]), "--out", str(out),
                             "--duration", f"{config['duration_s']:g}", "--no-figures", "--quiet"],
-                           cwd=CHECKOUT, capture_output=True, text=True, timeout=120)
+                           cwd=CHECKOUT, capture_output=True, text=True, timeout=120, env=env)
     except subprocess.TimeoutExpired:
         return {"ran": False, "why": "dualbeacon sim took over 120 s on the host; the guest runs it itself"}
     (work / "results" / "sim-host.log").write_text(r.stdout + r.stderr)
     if r.returncode == 0 and (out / "run.mcap").exists():
         config["sim_ref"] = "/vcan_results/sim"  # as the guest sees it
+        if cache.is_dir():
+            config["numba_cache"] = "/vcan_results/numba-cache"
         return {"ran": True, "seconds": round(time.monotonic() - t, 2)}
     return {"ran": False, "why": f"dualbeacon sim exit {r.returncode}; the guest runs it itself"}
 

@@ -91,6 +91,12 @@ class Runner:
             "DUALBEACON_TEST_NO_NETNS": "1",
         }.items():
             self.env.setdefault(key, value)
+        seed = config.get("numba_cache")
+        if seed and pathlib.Path(seed).is_dir():
+            # The host's reference sim compiled the jitted code for a generic CPU: start from a copy.
+            shutil.copytree(seed, self.scratch / "numba-cache", dirs_exist_ok=True)
+            self.env["NUMBA_CACHE_DIR"] = str(self.scratch / "numba-cache")
+            self.env["NUMBA_CPU_NAME"] = "generic"
         self.env["PYTHONPATH"] = os.pathsep.join(
             p for p in (str(checkout), self.env.get("PYTHONPATH", "")) if p
         )
@@ -238,9 +244,9 @@ class Runner:
             self.record(name, ok, detail + shared, c.get("time_s", wall), counts=c)
 
     def step_sitl(self) -> tuple[bool, str, dict]:
-        rc, text = self.run(self.cmd("sitl", "--help"), "sitl-help.log", 60)
+        rc, help_text = self.run(self.cmd("sitl", "--help"), "sitl-help.log", 60)
         if rc != 0:
-            return False, f"sitl command not available yet (dualbeacon sitl --help: {_tail(text, 1)})", {}
+            return False, f"sitl command not available yet (dualbeacon sitl --help: {_tail(help_text, 1)})", {}
         scenario = self.checkout / self.config.get("scenario", DEFAULT_SCENARIO)
         duration = float(self.config.get("duration_s", 10.0))
         if not scenario.exists():
@@ -248,7 +254,7 @@ class Runner:
         dbc = self.checkout / "hal" / "protocol.dbc"
         if not dbc.exists():
             return False, "hal/protocol.dbc missing", {}
-        out = self.scratch / "sitl"
+        out = self.results / "sitl"  # kept with the results (logs/ of every process) for debugging
         capture = self.results / "capture.log"
         extra: dict[str, Any] = {"scenario": str(scenario.relative_to(self.checkout)), "duration_s": duration}
 
@@ -260,9 +266,16 @@ class Runner:
         if dump.poll() is not None:
             return False, f"candump -L {CHANNEL} exited {dump.returncode}: {dump.stderr.read().decode()[-200:]}", extra
         t = time.monotonic()
-        rc, text = self.run(self.cmd("sitl", str(scenario), "--out", str(out), "--lockstep",
-                                     "--bus", f"socketcan:{CHANNEL}", "--duration", f"{duration:g}"),
-                            "sitl.log", self.remaining("sitl"))
+        argv = self.cmd("sitl", str(scenario), "--out", str(out), "--lockstep",
+                        "--bus", f"socketcan:{CHANNEL}", "--duration", f"{duration:g}")
+        if "--no-figures" in help_text:
+            argv.append("--no-figures")  # figures are not checked here and cost minutes under TCG
+        # Under TCG each process needs ~1 min to import its stack: wait for peers that long.
+        if "--ready-timeout" in help_text:
+            argv += ["--ready-timeout", "150"]
+        if "--lockstep-timeout" in help_text:
+            argv += ["--lockstep-timeout", "60"]
+        rc, text = self.run(argv, "sitl.log", self.remaining("sitl"))
         extra["sitl_s"] = round(time.monotonic() - t, 2)
         time.sleep(0.3)
         dump.send_signal(signal.SIGINT)
@@ -283,7 +296,7 @@ class Runner:
             extra["sim_ran_on"] = "host"
         else:
             t = time.monotonic()
-            sim_out = self.scratch / "sim"
+            sim_out = self.results / "sim-here"
             rc, text = self.run(self.cmd("sim", str(scenario), "--out", str(sim_out), "--duration", f"{duration:g}",
                                          "--no-figures", "--quiet"),
                                 "sim.log", max(5.0, self.deadline - time.monotonic()))

@@ -28,8 +28,11 @@ fail() {
 
 uptime_s() { cut -d' ' -f1 /proc/uptime; }
 
-# Fresh writable scratch: the host's /tmp and /run show through the overlay.
-mount -t tmpfs -o size=256m tmpfs /tmp || fail "mount tmpfs /tmp"
+# Fresh writable scratch at /vcan_tmp (TMPDIR). /tmp is left as the overlay shows it
+# (host /tmp, writes to tmpfs): the checkout itself may live under the host's /tmp.
+mkdir -p /vcan_tmp
+mount -t tmpfs -o size=256m tmpfs /vcan_tmp || fail "mount tmpfs /vcan_tmp"
+export TMPDIR=/vcan_tmp
 mount -t tmpfs tmpfs /run 2>/dev/null
 mkdir -p /dev/shm /dev/pts
 mount -t tmpfs tmpfs /dev/shm 2>/dev/null
@@ -48,7 +51,7 @@ echo "VCAN-STAGE2: vcan0 up at $(uptime_s) s: $(ip -brief link show vcan0 2>/dev
 cd "$CHECKOUT" || fail "cd $CHECKOUT"
 export PYTHONDONTWRITEBYTECODE=1
 export PYTHONUNBUFFERED=1
-export NUMBA_CACHE_DIR=/tmp/numba-cache
+export NUMBA_CACHE_DIR=/vcan_tmp/numba-cache
 export MPLBACKEND=Agg
 export HYPOTHESIS_STORAGE_DIRECTORY=/tmp/hypothesis
 # The guest has no network but lo, so the test session needs no private namespace
