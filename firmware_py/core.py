@@ -17,7 +17,9 @@ The order inside a step:
 4. distributed observer on neighbours' beacons and the reference;
 5. shape the desired signal (speed and acceleration limits);
 6. causal steady-state inverse -> full desired state X_d;
-7. u = u_d + K (X_d - X), heading hold, split per wheel, saturate; zero unless BALANCING.
+7. u = u_d + K (X_d - X) - k_i xi - k_u u_prev, heading hold, split per wheel, saturate; zero unless
+   BALANCING. The command acts from the next control period on (the real loop's sample delay), which
+   the discrete LQR design includes (:func:`firmware_py.tracking.delayed_lqi_gain`).
 """
 from __future__ import annotations
 
@@ -32,7 +34,7 @@ from firmware_py.model import LinearModel, model_from_params
 from firmware_py.observers import Neighbours, ObserverGains, RefInput, gains_vector, kind_code, observer_car
 from firmware_py.safety import FaultCause, Mode, safety_car
 from firmware_py.shaping import shape_car
-from firmware_py.tracking import lqi_gain, lqr_gain, placement_gain
+from firmware_py.tracking import delayed_lqi_gain, placement_gain
 
 
 INTEGRATE_WITHIN_M = 0.1
@@ -45,6 +47,7 @@ class CoreConfig:
     model: LinearModel
     K: np.ndarray
     k_i: float
+    k_u: float
     integral_limit_m_s: float
     csi: CsiDesign
     est: EstimatorParams
@@ -85,17 +88,15 @@ def make_config(scenario: object, car: object, robot_ids: list[str] | None = Non
     m = model_from_params(car)
     ctl = sc.controller  # type: ignore[attr-defined]
     dt = 1.0 / sc.rates.control_hz  # type: ignore[attr-defined]
-    k_i = 0.0
+    k_i = k_u = 0.0
     if ctl.method == "place":
         K = placement_gain(m.A, m.B, ctl.poles)
-    elif ctl.integral_weight > 0:
-        K, k_i = lqi_gain(m.A, m.B, ctl.q, ctl.integral_weight, ctl.r, dt)
-    else:
-        K = lqr_gain(m.A, m.B, ctl.q, ctl.r, dt)
+    else:  # discrete LQR with the loop's one-sample command delay (and the integral when weighted)
+        K, k_i, k_u = delayed_lqi_gain(m.A, m.B, ctl.q, ctl.integral_weight, ctl.r, dt)
     g = sc.gains  # type: ignore[attr-defined]
     lim = sc.limits  # type: ignore[attr-defined]
     return CoreConfig(
-        model=m, K=K, k_i=k_i, integral_limit_m_s=ctl.integral_limit_m_s, csi=design_csi(m.D, m.G, g.csi_poles),
+        model=m, K=K, k_i=k_i, k_u=k_u, integral_limit_m_s=ctl.integral_limit_m_s, csi=design_csi(m.D, m.G, g.csi_poles),
         est=EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev, m.a1, m.b1),  # type: ignore[attr-defined]
         observer=sc.observer,  # type: ignore[attr-defined]
         gains=ObserverGains(g.k, g.k_bx, g.k_bv, g.k_b, g.gamma, g.k_B, g.k_BX, g.k_BV, 0.5 * lim.a_max_m_s2),
@@ -244,7 +245,7 @@ def _kernel_args(cfg: CoreConfig) -> tuple:
                     e.r_angle, e.alpha, e.beta, e.yaw_blend, e.accel_blend])
     ctl = np.array([m.b1, m.b2, m.a2, c.C1, c.C0, cfg.k_i, cfg.integral_limit_m_s, cfg.torque_max_nm,
                     cfg.heading_kp_nm_rad, cfg.heading_kd_nm_s_rad, float(cfg.feedforward), cfg.v_max_m_s,
-                    cfg.a_max_m_s2, cfg.j_max_m_s3, cfg.shaper_wn_rad_s, cfg.fault_pitch_rad, INTEGRATE_WITHIN_M])
+                    cfg.a_max_m_s2, cfg.j_max_m_s3, cfg.shaper_wn_rad_s, cfg.fault_pitch_rad, INTEGRATE_WITHIN_M, cfg.k_u])
     return (est, ctl, np.ascontiguousarray(cfg.K, np.float64), np.ascontiguousarray(Phi), np.ascontiguousarray(G0),
             np.ascontiguousarray(G1), g * np.ascontiguousarray(c.Pi1[:, 0]), g * np.ascontiguousarray(c.Pi0[:, 0]),
             np.ascontiguousarray(ss), gains_vector(cfg.gains), kind_code(cfg.observer), int(cfg.sensor_timeout_periods))
@@ -260,6 +261,7 @@ def _kernel(est, ctl, K, Phi, G0, G1, pi1, pi0, ss, gv, kind, timeout, offsets, 
     b1, b2, a2, C1, C0, k_i, xi_lim, tmax = ctl[0], ctl[1], ctl[2], ctl[3], ctl[4], ctl[5], ctl[6], ctl[7]
     hkp, hkd, ff, vmax, amax, jmax, wn, fault_pitch, within = (ctl[8], ctl[9], ctl[10], ctl[11], ctl[12], ctl[13],
                                                                 ctl[14], ctl[15], ctl[16])
+    k_u = ctl[17]
     q = np.empty(2)
     for c in range(n):
         r = f[c]
@@ -310,7 +312,7 @@ def _kernel(est, ctl, K, Phi, G0, G1, pi1, pi0, ss, gv, kind, timeout, offsets, 
             u_d = (psi_dd_d - a2 * psid) / b2
         # 7. tracking law, heading hold, saturation
         e0, e1, e2, e3 = xd - r[F_X], vd - r[F_V], psid - r[F_PITCH], psidotd - (gp - r[F_BIAS])
-        u = u_d + K[0] * e0 + K[1] * e1 + K[2] * e2 + K[3] * e3 - k_i * r[F_XI]
+        u = u_d + K[0] * e0 + K[1] * e1 + K[2] * e2 + K[3] * e3 - k_i * r[F_XI] - k_u * r[F_UPREV]
         diff = -(hkp * r[F_YAW] + hkd * gy)
         left, right = 0.5 * (u - diff), 0.5 * (u + diff)
         tl, tr = min(max(left, -tmax), tmax), min(max(right, -tmax), tmax)

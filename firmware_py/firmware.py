@@ -35,7 +35,6 @@ from sim_plant.params import load_car_params
 from tools.errors import BusOffError, DualbeaconError, LockstepTimeout
 from tools.scenario import Scenario, can_config, load_scenario
 
-SPIN_S = 0.0003          # sleep to this long before a deadline, then spin
 HEARTBEAT_HZ = 10.0
 
 
@@ -52,6 +51,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
     p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
     p.add_argument("--no-zenoh", action="store_true", help="no beacons: the car hears no one")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="run under SCHED_FIFO priority N (1-99; needs root); 0: normal scheduling")
     p.add_argument("--ready-timeout", type=float, default=30.0, help="wait this long for peers and the plant [s]")
     p.add_argument("--wait-peer", action="append", default=None, metavar="NAME",
                    help="also wait for this liveliness token (e.g. recorder) before starting")
@@ -89,6 +90,7 @@ class CarShell:
         self.nb_offsets = np.array([[offsets[j] for j in self.hears]])
         self.hears_ref = robot_id in sc.topology.reference_to
         self.k = 0
+        self.last_step = int(round(sc.duration_s * sc.rates.control_hz))   # telemetry on the last step too
         self.arm_request = False
         self.sensors_last: SensorSet | None = None
         self.overruns = 0
@@ -99,6 +101,18 @@ class CarShell:
         self.telemetry_seq = 0
         self.out: core.CoreOutputs | None = None
         self.missing: list[str] = []
+        self.warm_up()
+
+    def warm_up(self) -> None:
+        """Run the compiled core once on a throw-away state, so the first real cycle is not the one that
+        loads (or compiles) it: that takes longer than the driver watchdog allows."""
+        m = len(self.hears)
+        z = np.zeros(1)
+        nb = Neighbours(np.zeros((1, m)), np.zeros((1, m)), self.nb_offsets, np.zeros((1, m)))
+        inp = core.CoreInputs(z, z, z, np.full(1, 9.81), np.zeros((1, 2), np.int64), np.ones(1, bool), nb,
+                              RefInput(z, z, z), np.zeros(1, bool), np.zeros(1, bool), np.ones(1, bool),
+                              np.zeros(1, bool))
+        core.step(self.cfg, core.init_state(np.zeros(1)), inp, self.dt)
 
     # ---------------------------------------------------------------- inputs
     def neighbours(self, t_s: float) -> Neighbours:
@@ -171,7 +185,7 @@ class CarShell:
         self.k += 1
         if self.k % self.beacon_div == 0:
             self.publish_beacon(t_s)
-        if (self.k - 1) % self.telemetry_div == 0:
+        if (self.k - 1) % self.telemetry_div == 0 or self.k == self.last_step:
             self.publish_telemetry(t_s)
         if (self.k - 1) % self.hb_div == 0:
             self.io.send_heartbeat(FirmwareState(int(out.mode[0])))
@@ -253,8 +267,9 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool]) -> No
     next_t = time.monotonic() + period
     last_start = None
     while shell.k < steps and not stop[0]:
-        while (wait := next_t - time.monotonic()) > 0:        # sleep, then spin the last SPIN_S
-            time.sleep(wait - SPIN_S) if wait > SPIN_S else None
+        wait = next_t - time.monotonic()
+        if wait > 0:
+            time.sleep(wait)          # no spinning: a spin holds the GIL and starves the Zenoh threads
         start = time.monotonic()
         shell.loop_period_s = 0.0 if last_start is None else start - last_start
         last_start = start
@@ -314,6 +329,19 @@ def run_lockstep(shell: CarShell, steps: int, timeout_s: float, stop: list[bool]
         shell.compute_s = time.monotonic() - start
 
 
+def set_realtime_priority(priority: int) -> str:
+    """Run this process under SCHED_FIFO at ``priority`` (needs root or CAP_SYS_NICE); say what happened."""
+    if priority <= 0:
+        return "normal scheduling"
+    import os
+
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return f"SCHED_FIFO priority {priority}"
+    except (PermissionError, OSError) as exc:
+        return f"normal scheduling (SCHED_FIFO {priority} refused: {exc.strerror or exc})"
+
+
 def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace, clock: Any) -> Any:
     if args.no_zenoh:
         return None
@@ -332,6 +360,7 @@ def main(args: argparse.Namespace) -> int:
 
         raise ConfigError(sc.source, "robots", f"a robot with id {args.robot!r}", sc.robot_ids)
     stop = [False]
+    sched = set_realtime_priority(args.rt_priority)
     bus = open_bus(can_config(sc, args.bus))
     t_ref = time.monotonic()
     shell: CarShell | None = None
@@ -354,7 +383,7 @@ def main(args: argparse.Namespace) -> int:
     steps = int(round(sc.duration_s * sc.rates.control_hz))
     print(f"firmware {args.robot}: node {shell.node_id}, bus {bus.interface}:{bus.channel} ({bus.reason}), hears "
           f"{shell.hears or 'no one'}{' + reference' if shell.hears_ref else ''}, "
-          f"{'lockstep' if args.lockstep else 'timer'}", file=sys.stderr, flush=True)
+          f"{'lockstep' if args.lockstep else 'timer'}, {sched}", file=sys.stderr, flush=True)
     code = 0
     try:
         first = start_up(shell, link, args.ready_timeout, set(args.wait_peer or []), stop)

@@ -166,13 +166,18 @@ def observer_step(kind: str, g: ObserverGains, x: np.ndarray, v: np.ndarray, off
 
 def observer_equilibrium_residual(kind: str, g: ObserverGains, offset_m: np.ndarray, adjacency: np.ndarray,
                                   hears_ref: np.ndarray, x_r: float, v_r: float) -> np.ndarray:
-    """Time derivative residual of every observer at the formation (x_hat_i = x_r + Delta_i, v_hat_i = v_r).
+    """Time derivative residual of every observer at the formation (x_hat_i = x_r + Delta_i - lag, v_hat_i = v_r).
 
-    At the formation, a correct observer moves exactly with the reference: returns v_hat_new - v_r
+    ``lag`` is v_r / k_bx for the first-order observer (eq. 13 keeps the whole formation that far behind a
+    moving reference) and 0 for the others. At the formation, a correct observer moves exactly with the
+    reference: returns v_hat_new - v_r
     for a dense adjacency (N, N). Used by tests to show each observer's equilibrium is the formation.
     """
     n = len(offset_m)
-    x = x_r + offset_m
+    # eq. 13 solved for v_hat settles v_r / k_bx behind the reference when moving (all cars alike, so the
+    # formation itself is exact); the other observers track the reference without a lag
+    lag = v_r / g.k_bx if kind == "first_order" and g.k_bx > 0 and np.any(hears_ref) else 0.0
+    x = x_r + offset_m - lag
     v = np.full(n, v_r)
     nb = Neighbours(np.broadcast_to(x, (n, n)).copy(), np.broadcast_to(v, (n, n)).copy(),
                     np.broadcast_to(offset_m, (n, n)).copy(), adjacency.astype(float))

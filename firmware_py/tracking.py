@@ -69,6 +69,60 @@ def lqi_gain(A: np.ndarray, B: np.ndarray, q: tuple[float, ...], q_int: float, r
     return Ka[:4], float(Ka[4])
 
 
+def delayed_lqi_gain(A: np.ndarray, B: np.ndarray, q: tuple[float, ...], q_int: float, r: float, dt: float
+                     ) -> tuple[np.ndarray, float, float]:
+    """Discrete LQR for the real loop: the command computed from sample k acts from sample k+1 on.
+
+    A firmware samples its sensors, computes and sends; the motor driver applies the command at the
+    next control period. That one-sample delay is part of the design model: the state is augmented
+    with the previous command, z = (X - X_d, xi, u_prev), and the gain on u_prev compensates the delay.
+    With ``q_int = 0`` there is no integral state (k_i = 0).
+
+    Returns
+    -------
+    (ndarray, float, float)
+        K (4,), k_i [N m/(m s)] and k_u [-]: u = u_d + K (X_d - X) - k_i xi - k_u u_prev.
+    """
+    n = A.shape[0]
+    if q_int > 0:
+        Ac = np.zeros((n + 1, n + 1))
+        Ac[:n, :n] = A
+        Ac[n, 0] = -1.0
+        Bc = np.vstack([B, [[0.0]]])
+        qa = (*q, q_int)
+    else:
+        Ac, Bc, qa = A, B, tuple(q)
+    Ad, Bd = discretise(Ac, Bc, dt)
+    m = Ad.shape[0]
+    Az = np.zeros((m + 1, m + 1))
+    Az[:m, :m], Az[:m, m:] = Ad, Bd
+    Bz = np.zeros((m + 1, 1))
+    Bz[m, 0] = 1.0
+    Qz = np.diag((*qa, 0.0)) * dt
+    Rz = np.array([[r]]) * dt
+    P = scipy.linalg.solve_discrete_are(Az, Bz, Qz, Rz)
+    Kz = np.linalg.solve(Rz + Bz.T @ P @ Bz, Bz.T @ P @ Az).ravel()
+    return Kz[:n], (float(Kz[n]) if q_int > 0 else 0.0), float(Kz[m])
+
+
+def delayed_closed_loop_eigenvalues(A: np.ndarray, B: np.ndarray, K: np.ndarray, k_i: float, k_u: float,
+                                    dt: float) -> np.ndarray:
+    """Eigenvalues (z-plane) of the sampled loop with one sample of command delay."""
+    n = A.shape[0]
+    Ac = np.zeros((n + 1, n + 1))
+    Ac[:n, :n] = A
+    Ac[n, 0] = -1.0
+    Bc = np.vstack([B, [[0.0]]])
+    Ad, Bd = discretise(Ac, Bc, dt)
+    m = n + 1
+    Az = np.zeros((m + 1, m + 1))
+    Az[:m, :m], Az[:m, m:] = Ad, Bd
+    Kz = np.concatenate([K, [k_i, k_u]])
+    Bz = np.zeros((m + 1, 1))
+    Bz[m, 0] = 1.0
+    return np.linalg.eigvals(Az - Bz @ Kz.reshape(1, -1))
+
+
 def placement_gain(A: np.ndarray, B: np.ndarray, poles: tuple[float, ...]) -> np.ndarray:
     """Pole-placement gain K (4,) with eig(A - B K) = poles [1/s]."""
     return scipy.signal.place_poles(A, B, np.asarray(poles, dtype=float)).gain_matrix.ravel()

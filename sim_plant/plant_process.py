@@ -46,6 +46,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
     p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
     p.add_argument("--no-zenoh", action="store_true", help="do not publish ground truth")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="run under SCHED_FIFO priority N (1-99; needs root); 0: normal scheduling")
     p.add_argument("--wait-peer", action="append", default=None, metavar="NAME",
                    help="wait for this liveliness token (e.g. recorder) before starting")
 
@@ -69,6 +71,13 @@ class PlantNodes:
         self.hb_div = max(1, int(round(sc.rates.control_hz / HEARTBEAT_HZ)))
         self.k = 0
         self.seq = 0
+        self.warm_up(car)
+
+    def warm_up(self, car: Any) -> None:
+        """Load the compiled physics before the first real step (a throw-away copy of the fleet)."""
+        spare = Plant(car, np.zeros(1), 0, False, self.sc.rates.plant_hz, self.sc.rates.control_hz)
+        spare.sample()
+        spare.advance(np.zeros(1), np.zeros(1))
 
     @property
     def t_s(self) -> float:
@@ -139,8 +148,8 @@ def run_lockstep(nodes: PlantNodes, steps: int, timeout_s: float, stop: list[boo
         if missing:
             raise LockstepTimeout(f"lockstep: no motor command from car(s) {', '.join(missing)} within "
                                   f"{timeout_s:g} s at t = {nodes.t_s:.3f} s (firmware dead or stalled)")
+        nodes.advance()           # with the previous commands: a command acts from the next period on
         nodes.take_commands(cmds)
-        nodes.advance()
 
 
 def run_realtime(nodes: PlantNodes, steps: int, speed: float, stop: list[bool]) -> dict[str, float]:
@@ -206,10 +215,13 @@ def main(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
+    from firmware_py.firmware import set_realtime_priority
+
+    sched = set_realtime_priority(args.rt_priority)
     publish, pub = make_truth_publisher(sc, args)
     bus = open_bus(can_config(sc, args.bus))
     print(f"plant: {len(sc.robots)} car(s), bus {bus.interface}:{bus.channel} ({bus.reason}), "
-          f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}", file=sys.stderr, flush=True)
+          f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}, {sched}", file=sys.stderr, flush=True)
     try:
         io = PlantBusIO(bus, [r.node_id for r in sc.robots])
         nodes = PlantNodes(sc, io, publish)

@@ -78,9 +78,6 @@ def test_first_order_moving_formation_is_equilibrium_with_common_lag(A, data, g,
     assert np.abs(v_new - v_r).max() <= 1e-9 * (1 + abs(x_r) + np.abs(off).max() + abs(v_r / g.k_bx)) * (1 + g.k_bx)
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: observer_equilibrium_residual('first_order', ..., v_r != 0) is not 0: "
-                   "it evaluates at x_r + Delta_i, but eq. 13 (implicit k_bv (v_r - v_hat)) settles v_r/k_bx behind it; "
-                   "at the formation v_hat = k_bv v_r / (1 + k_bv), residual -v_r / (1 + k_bv)")
 def test_first_order_equilibrium_residual_any_reference_speed():
     # (plain examples, not hypothesis: an xfail property test would spend seconds shrinking)
     rng = np.random.default_rng(3)

@@ -275,9 +275,6 @@ def test_bad_car_block_rejected_on_load(tmp_path):
 
 
 # ------------------------------------------------------------------ durations and seeds the run cannot use
-@pytest.mark.xfail(strict=True, reason="BUG: tools/scenario.py parse_scenario accepts any duration > 0, but one "
-                   "shorter than a control period (e.g. 0.001 s at 200 Hz) gives a run of zero steps and "
-                   "`dualbeacon sim` dies with KeyError 'x_m' in tools/cmd_sim.py run_to_dir (traceback, exit 1)")
 def test_duration_shorter_than_a_control_period_is_a_config_error():
     doc = copy.deepcopy(BASE)
     doc["duration"] = 0.001
@@ -286,10 +283,6 @@ def test_duration_shorter_than_a_control_period_is_a_config_error():
     assert ei.value.field == "duration"
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: Scenario.with_overrides (tools/scenario.py) does not validate the "
-                   "command line's --duration / --seed: --duration -1 or 0.001 -> KeyError 'x_m' (tools/cmd_sim.py "
-                   "run_to_dir), nan -> ValueError, --seed -4 -> numpy ValueError in sim_plant/plant.py Plant.__init__; "
-                   "each a traceback with exit 1 instead of one line and exit 2")
 @pytest.mark.parametrize("flag,value", [("--duration", "-1"), ("--duration", "nan"), ("--seed", "-4")])
 def test_cli_bad_overrides_one_line_exit_2(tmp_path, flag, value):
     args = ["--duration", "1"] if flag == "--seed" else []
@@ -300,9 +293,6 @@ def test_cli_bad_overrides_one_line_exit_2(tmp_path, flag, value):
     assert r.returncode == 2 and len(lines) == 1 and flag.lstrip("-") in lines[0], r.stderr[-300:]
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: tools/scenario.py parse_scenario accepts a negative first start time in "
-                   "reference.velocity (it checks only that times increase), but comms/remote.py ReferenceScript "
-                   "raises ValueError for t < 0: `sim` dies with a traceback instead of naming reference.velocity[0][0]")
 def test_negative_reference_start_time_is_a_config_error():
     doc = copy.deepcopy(BASE)
     doc["reference"]["velocity"] = [[-1.0, 0.5], [20.0, -0.5]]

@@ -110,10 +110,6 @@ def test_report_missing_dir_one_clear_line(tmp_path):
     assert "no_such_run" in lines[0] and "Traceback" not in r.stderr
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: tools/runlog.py:189 read_run takes the saturated share from the last "
-                   "telemetry sample (saturated_steps / steps at that sample), but tools/cmd_sim.py:49 SimTelemetry "
-                   "writes telemetry only every control_hz/telemetry_hz steps, so the steps after the last sample "
-                   "are missing: `report` and summary.json disagree on torque_saturated_share")
 def test_report_saturation_share_matches_summary(tmp_path):
     import yaml
     doc = yaml.safe_load(SCEN.read_text())

@@ -8,8 +8,9 @@ import pytest
 
 from firmware_py import core
 from firmware_py.model import model_from_params
-from firmware_py.tracking import (closed_loop_eigenvalues, discretise, heading_hold, lqi_gain, lqr_gain,
-                                  placement_gain, split_and_saturate, tracking_torque)
+from firmware_py.tracking import (closed_loop_eigenvalues, delayed_closed_loop_eigenvalues, delayed_lqi_gain,
+                                  discretise, heading_hold, lqi_gain, lqr_gain, placement_gain, split_and_saturate,
+                                  tracking_torque)
 from sim_plant.params import load_car_params
 from sim_plant.physics import _accels, pack_params, NSTATE
 from tools.scenario import load_scenario
@@ -159,11 +160,17 @@ def test_core_config_honours_controller_method():
     np.testing.assert_allclose(np.sort(closed_loop_eigenvalues(cfg.model.A, cfg.model.B, cfg.K).real),
                                np.sort(poles), rtol=1e-6)
     assert cfg.k_i == 0.0
-    # lqr without the integral: the paper's law, the discrete LQR gain at the control period
+    # lqr without the integral: the paper's law, the discrete LQR gain at the control period, designed
+    # with the loop's one-sample command delay (k_u feeds back the previous command)
     cfg = core.make_config(parse_scenario({**base, "controller": {"integral_weight": 0.0}}), load_car_params())
     m = cfg.model
-    np.testing.assert_allclose(cfg.K, lqr_gain(m.A, m.B, (100.0, 100.0, 10.0, 1.0), 10.0, 1 / 200), rtol=1e-12)
-    assert cfg.k_i == 0.0
+    K, k_i, k_u = delayed_lqi_gain(m.A, m.B, (100.0, 100.0, 10.0, 1.0), 0.0, 10.0, 1 / 200)
+    np.testing.assert_allclose(cfg.K, K, rtol=1e-12)
+    assert cfg.k_i == 0.0 and k_i == 0.0 and cfg.k_u == pytest.approx(k_u) and k_u != 0.0
+    # the default (with the integral) is stable on the delayed sampled loop
+    cfg = core.make_config(parse_scenario(base), load_car_params())
+    z = delayed_closed_loop_eigenvalues(m.A, m.B, cfg.K, cfg.k_i, cfg.k_u, 1 / 200)
+    assert np.all(np.abs(z) < 1.0), np.abs(z)
 
 
 def test_core_n_cars_bit_identical_to_single_cars():

@@ -39,6 +39,7 @@ class SimTelemetry:
         self.w = writer
         self.ids = sc.robot_ids
         self.div = int(round(sc.rates.control_hz / sc.rates.telemetry_hz))
+        self.last = int(round(sc.duration_s * sc.rates.control_hz)) - 1
         self.steps = 0
         self.sat = np.zeros(len(self.ids), dtype=np.int64)
 
@@ -46,7 +47,7 @@ class SimTelemetry:
         self.steps += 1
         self.sat += out.saturated
         self.w.plant(t_s, plant.truth())
-        if k % self.div:
+        if k % self.div and k != self.last:   # the last step too, so the final counters are logged
             return
         for i, rid in enumerate(self.ids):
             self.w.telemetry(t_s, rid, {

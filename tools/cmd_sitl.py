@@ -44,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-record", action="store_true", help="do not start the recorder (no run.mcap)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--lockstep-timeout", type=float, default=3.0, help="lockstep wait bound [s]")
+    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
+                   help="SCHED_FIFO priority of the plant and firmware in real-time mode (default 50 as root, "
+                        "else 0 = normal scheduling)")
 
 
 @dataclass
@@ -166,8 +169,9 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     if not args.no_record:
         kids.append(Child("recorder", [*py, "record", "--scenario", scenario_path, "--out", str(out / "run.mcap"),
                                        "--bus", bus, *zen["recorder"]], logs / "recorder.log"))
+    rt = args.rt_priority if args.rt_priority is not None else (50 if os.geteuid() == 0 else 0)
     mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
-        ["--speed", repr(args.speed)]
+        ["--speed", repr(args.speed), "--rt-priority", str(rt)]
     for r in sc.robot_ids:
         n = f"firmware-{r}"
         kids.append(Child(n, [*py, "firmware", "--scenario", scenario_path, "--robot", r, "--arm", "--bus", bus,
@@ -176,7 +180,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     kids.append(Child("remote", [*py, "remote", "--scenario", scenario_path, "--duration", repr(sc.duration_s + 5.0),
                                  *remote_mode, *zen["remote"]], logs / "remote.log"))
     plant_mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
-        ["--speed", repr(args.speed)]
+        ["--speed", repr(args.speed), "--rt-priority", str(rt)]
     kids.append(Child("plant", [*py, "plant", "--scenario", scenario_path, "--bus", bus, *common, *plant_mode,
                                 *wait, *zen["plant"]], logs / "plant.log"))
     return kids

@@ -68,7 +68,7 @@ class Limits:
 
     v_max_m_s: float = 1.5
     a_max_m_s2: float = 0.8
-    j_max_m_s3: float = 4.0
+    j_max_m_s3: float = 2.5
     shaper_wn_rad_s: float = 2.0
     fault_pitch_rad: float = 0.6
     sensor_timeout_periods: int = 3
@@ -138,7 +138,21 @@ class Scenario:
         return [r.id for r in self.robots]
 
     def with_overrides(self, duration_s: float | None = None, seed: int | None = None) -> "Scenario":
-        """A copy with the command line's ``--duration`` / ``--seed`` applied."""
+        """A copy with the command line's ``--duration`` / ``--seed`` applied.
+
+        Raises
+        ------
+        ConfigError
+            A duration shorter than one control period (or not finite), or a negative seed.
+        """
+        if duration_s is not None:
+            d = float(duration_s)
+            if not math.isfinite(d) or d < 1.0 / self.rates.control_hz:
+                raise ConfigError("command line", "--duration",
+                                  f"a number of seconds >= one control period ({1.0 / self.rates.control_hz:g} s)",
+                                  duration_s)
+        if seed is not None and (isinstance(seed, bool) or int(seed) < 0):
+            raise ConfigError("command line", "--seed", "an integer >= 0", seed)
         return replace(self, duration_s=self.duration_s if duration_s is None else float(duration_s),
                        seed=self.seed if seed is None else int(seed))
 
@@ -250,6 +264,9 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
             raise v.err(f"rates.{fast}", f"a whole multiple of rates.{slow} ({getattr(rates, slow):g} Hz)",
                         getattr(rates, fast))
 
+    if duration < 1.0 / rates.control_hz:
+        raise v.err("duration", f"at least one control period ({1.0 / rates.control_hz:g} s)", duration)
+
     observer = d.get("observer", "first_order")
     if observer not in OBSERVERS:
         raise v.err("observer", f"one of {', '.join(OBSERVERS)}", observer)
@@ -355,6 +372,8 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
             isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in p)
         if not ok:
             raise v.err(f"reference.velocity[{i}]", "a pair [t_start_s, v_m_s] of finite numbers", p)
+        if not profile and p[0] < 0:
+            raise v.err(f"reference.velocity[{i}][0]", "a start time >= 0 s", p[0])
         if profile and p[0] <= profile[-1][0]:
             raise v.err(f"reference.velocity[{i}][0]", f"a start time after {profile[-1][0]:g} s", p[0])
         if abs(p[1]) > limits.v_max_m_s:

@@ -5,7 +5,8 @@ Per control step k, at t_k = k / control_hz:
 1. the plant's sensors are sampled and passed through the DBC's scaled integers;
 2. each car's core steps on them, on its neighbours' last beacons (published at step
    k-1 or earlier) and on the reference;
-3. the motor commands pass through the DBC too, and the plant integrates to t_{k+1};
+3. the motor commands pass through the DBC too; the plant integrates to t_{k+1} with the commands
+   of step k-1 (a command acts from the next period on, as the motor driver does in the SITL);
 4. every ``control_hz / beacon_hz`` steps each car publishes a beacon (its observer state).
 
 This is the same order the lockstep SITL follows, so the two agree.
@@ -102,6 +103,7 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
     arm = np.ones(n, dtype=bool)
     valid = np.ones(n, dtype=bool)
     sat_count = np.zeros(n)
+    applied_l, applied_r = np.zeros(n), np.zeros(n)
     hist = History()
     every = max(1, steps // 100)
     for k in range(steps):
@@ -126,7 +128,8 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
                      est_pitch_rad=out.est_pitch_rad, est_v_m_s=out.est_v_m_s, est_x_m=out.est_x_m, mode=out.mode)
         if on_step is not None:
             on_step(k, t, plant, out)
-        plant.advance(np.where(out.enable, tl, 0.0), np.where(out.enable, tr, 0.0))
+        plant.advance(applied_l, applied_r)   # the command of step k-1: a real loop's one-sample delay
+        applied_l, applied_r = np.where(out.enable, tl, 0.0), np.where(out.enable, tr, 0.0)
         if (k + 1) % beacon_div == 0:
             pub_x, pub_v = out.obs_x_m.copy(), out.obs_v_m_s.copy()
         if progress is not None and (k % every == 0 or k == steps - 1):
