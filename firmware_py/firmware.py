@@ -280,6 +280,7 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool]) -> No
         if late > 0:                                           # overrun: skip, don't burst
             missed = int(late // period) + 1
             shell.overruns += missed
+            shell.k += missed                                  # the skipped cycles' time still passes
             next_t += missed * period
 
 
