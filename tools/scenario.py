@@ -93,14 +93,10 @@ class Topology:
     reference_to: tuple[str, ...]
 
     def hears(self, robot_ids: list[str]) -> dict[str, list[str]]:
-        """Whom each car hears, in robot order."""
-        heard: dict[str, set[str]] = {r: set() for r in robot_ids}
-        for a, b in self.edges:
-            heard[b].add(a)
-            if not self.directed:
-                heard[a].add(b)
-        order = {r: i for i, r in enumerate(robot_ids)}
-        return {r: sorted(h, key=order.__getitem__) for r, h in heard.items()}
+        """Whom each car hears, in robot order (:func:`comms.topology.hears`)."""
+        from comms.topology import hears
+
+        return hears(robot_ids, self.edges, self.directed)
 
 
 @dataclass(frozen=True)
