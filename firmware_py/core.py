@@ -68,6 +68,7 @@ class CoreConfig:
     kernel: tuple = field(default=(), repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        object.__setattr__(self, "offsets_m", np.ascontiguousarray(self.offsets_m, dtype=np.float64))
         object.__setattr__(self, "kernel", _kernel_args(self))
 
 
@@ -351,15 +352,31 @@ def step(cfg: CoreConfig, s: CoreState, inp: CoreInputs, dt: float) -> tuple[Cor
     (CoreState, CoreOutputs)
         New state and outputs; ``s`` is not modified.
     """
-    if dt != cfg.dt_s:
-        cfg = replace(cfg, dt_s=float(dt))
     nb = inp.neighbours
     fl = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
-    f, i, o = _kernel(*cfg.kernel, fl(cfg.offsets_m), s.f, s.i, inp.packed(),
-                      np.ascontiguousarray(inp.enc_counts, np.int64), fl(nb.x_m), fl(nb.v_m_s), fl(nb.offset_m),
-                      fl(nb.weight), float(dt))
+    return step_packed(cfg, s, inp.packed(), np.ascontiguousarray(inp.enc_counts, np.int64), fl(nb.x_m),
+                       fl(nb.v_m_s), fl(nb.offset_m), fl(nb.weight), dt)
+
+
+def step_packed(cfg: CoreConfig, s: CoreState, inp: np.ndarray, enc: np.ndarray, nb_x: np.ndarray,
+                nb_v: np.ndarray, nb_off: np.ndarray, nb_w: np.ndarray, dt: float) -> tuple[CoreState, CoreOutputs]:
+    """:func:`step` on already packed inputs (the firmware fills these arrays in place every cycle).
+
+    Parameters
+    ----------
+    inp : ndarray
+        (N, NIN) float64, columns ``N_*`` of this module.
+    enc : ndarray
+        (N, 2) int64 encoder counts.
+    nb_x, nb_v, nb_off, nb_w : ndarray
+        (N, M) float64 neighbour observer states, offsets and weights (see :class:`Neighbours`).
+    """
+    if dt != cfg.dt_s:
+        cfg = replace(cfg, dt_s=float(dt))
+    f, i, o = _kernel(*cfg.kernel, cfg.offsets_m, s.f, s.i, inp, enc, nb_x, nb_v, nb_off, nb_w, float(dt))
     return CoreState(f, i), CoreOutputs(o)
 
 
-__all__ = ["CoreConfig", "CoreState", "CoreInputs", "CoreOutputs", "make_config", "init_state", "step", "Mode",
+__all__ = ["CoreConfig", "CoreState", "CoreInputs", "CoreOutputs", "make_config", "init_state", "step", "step_packed",
+           "Mode",
            "FaultCause", "Neighbours", "RefInput", "replace"]

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from comms.remote import integrate_reference
 from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
 from firmware_py.safety import Mode
@@ -53,7 +54,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-zenoh", action="store_true", help="no beacons: the car hears no one")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="run under SCHED_FIFO priority N (1-99; needs root); 0: normal scheduling")
-    p.add_argument("--ready-timeout", type=float, default=30.0, help="wait this long for peers and the plant [s]")
+    p.add_argument("--ready-timeout", type=float, default=60.0, help="wait this long for peers and the plant [s]")
     p.add_argument("--wait-peer", action="append", default=None, metavar="NAME",
                    help="also wait for this liveliness token (e.g. recorder) before starting")
 
@@ -87,7 +88,13 @@ class CarShell:
         self.hb_div = max(1, int(round(sc.rates.control_hz / HEARTBEAT_HZ)))
         self.hears = sc.topology.hears(sc.robot_ids)[robot_id]
         offsets = {r.id: r.offset_m for r in sc.robots}
-        self.nb_offsets = np.array([[offsets[j] for j in self.hears]])
+        m = len(self.hears)
+        self.nb_offsets = np.array([[offsets[j] for j in self.hears]], dtype=np.float64).reshape(1, m)
+        # the core's inputs, filled in place every cycle (no allocation on the control path)
+        self.nb_x, self.nb_v, self.nb_w = np.zeros((1, m)), np.zeros((1, m)), np.zeros((1, m))
+        self.inp = np.zeros((1, core.NIN))
+        self.inp[0, core.N_AZ] = 9.81
+        self.enc = np.zeros((1, 2), dtype=np.int64)
         self.hears_ref = robot_id in sc.topology.reference_to
         self.k = 0
         self.last_step = int(round(sc.duration_s * sc.rates.control_hz))   # telemetry on the last step too
@@ -115,13 +122,14 @@ class CarShell:
         core.step(self.cfg, core.init_state(np.zeros(1)), inp, self.dt)
 
     # ---------------------------------------------------------------- inputs
-    def neighbours(self, t_s: float) -> Neighbours:
-        """Neighbours' observer states: exact step k-1 beacons in lockstep, fresh ones otherwise."""
-        m = len(self.hears)
-        x, v, w = np.zeros((1, m)), np.zeros((1, m)), np.zeros((1, m))
-        if self.link is None or m == 0:
+    def neighbours(self, t_s: float) -> None:
+        """Neighbours' observer states into ``self.nb_x/nb_v/nb_w``: exact step k-1 beacons in lockstep,
+        fresh ones otherwise."""
+        x, v, w = self.nb_x, self.nb_v, self.nb_w
+        w[:] = 0.0
+        if self.link is None or not self.hears:
             self.missing = list(self.hears)
-            return Neighbours(x, v, self.nb_offsets, w)
+            return
         if self.lockstep:
             want = {j: self.k // self.beacon_div for j in self.hears}
             if not self.link.wait_for(want, self.timeout_s):
@@ -135,27 +143,24 @@ class CarShell:
             if b is not None:
                 x[0, i], v[0, i], w[0, i] = b.obs_x_m, b.obs_v_m_s, 1.0
         self.missing = [j for j in self.hears if j not in got]
-        return Neighbours(x, v, self.nb_offsets, w)
 
-    def reference(self, t_s: float) -> RefInput:
-        """The remote's reference integrated to t_s (sender time in lockstep, receive time otherwise)."""
-        from comms.remote import integrate_reference
-
-        none = RefInput(np.zeros(1), np.zeros(1), np.zeros(1))
+    def reference(self, t_s: float) -> tuple[float, float, float]:
+        """(x_r [m], v_r [m/s], weight) of the remote's reference integrated to t_s: sender time in
+        lockstep, receive time otherwise; weight 0 when there is none (or it is stale)."""
         if self.link is None or not self.hears_ref:
-            return none
+            return 0.0, 0.0, 0.0
         if self.lockstep:
             ref = self.link.reference_at(t_s)
             if ref is None:
-                return none
+                return 0.0, 0.0, 0.0
             xr, vr = integrate_reference(ref, t_s - ref.timestamp_s)
         else:
             got = self.link.reference_received()
             now = self.link.now()
             if got is None or now - got[1] > self.link.reference_timeout_s:
-                return none
+                return 0.0, 0.0, 0.0
             xr, vr = integrate_reference(got[0], now - got[1])
-        return RefInput(np.array([xr]), np.array([vr]), np.ones(1))
+        return xr, vr, 1.0
 
     # ---------------------------------------------------------------- one cycle
     def cycle(self, sensors: SensorSet | None) -> core.CoreOutputs:
@@ -163,21 +168,22 @@ class CarShell:
         t_s = self.k * self.dt
         if sensors is not None:
             self.sensors_last = sensors
-        s = self.sensors_last
-        imu, enc = (s.imu, s.encoders) if s is not None else (None, None)
-        health = self.io.health()
+        s, inp = self.sensors_last, self.inp
+        if s is not None:
+            imu, enc = s.imu, s.encoders
+            inp[0, core.N_GP], inp[0, core.N_GY] = imu.gyro_pitch_rad_s, imu.gyro_yaw_rad_s
+            inp[0, core.N_AX], inp[0, core.N_AZ] = imu.accel_x_m_s2, imu.accel_z_m_s2
+            self.enc[0, 0], self.enc[0, 1] = enc.left_counts, enc.right_counts
         status = self.io.last_status
-        driver_fault = status is not None and status.state in (DriverState.FAULT, DriverState.WATCHDOG_TRIPPED) \
-            and self.state.mode[0] == Mode.BALANCING
-        arm = self.arm_request
-        self.arm_request = False
-        inp = core.CoreInputs(
-            np.array([imu.gyro_pitch_rad_s if imu else 0.0]), np.array([imu.gyro_yaw_rad_s if imu else 0.0]),
-            np.array([imu.accel_x_m_s2 if imu else 0.0]), np.array([imu.accel_z_m_s2 if imu else 9.81]),
-            np.array([[enc.left_counts, enc.right_counts] if enc else [0, 0]], dtype=np.int64),
-            np.array([sensors is not None]), self.neighbours(t_s), self.reference(t_s),
-            np.array([bool(health.bus_off)]), np.array([driver_fault]), np.array([arm]), np.array([False]))
-        self.state, out = core.step(self.cfg, self.state, inp, self.dt)
+        inp[0, core.N_VALID] = sensors is not None
+        inp[0, core.N_BUS_OFF] = bool(self.io.health().bus_off)
+        inp[0, core.N_DRV] = (status is not None and status.state in (DriverState.FAULT, DriverState.WATCHDOG_TRIPPED)
+                              and self.state.mode[0] == Mode.BALANCING)
+        inp[0, core.N_ARM], self.arm_request = self.arm_request, False
+        self.neighbours(t_s)
+        inp[0, core.N_REF_X], inp[0, core.N_REF_V], inp[0, core.N_REF_W] = self.reference(t_s)
+        self.state, out = core.step_packed(self.cfg, self.state, inp, self.enc, self.nb_x, self.nb_v,
+                                           self.nb_offsets, self.nb_w, self.dt)
         self.io.write_motor(MotorCommand(self.node_id, float(out.torque_left_nm[0]), float(out.torque_right_nm[0]),
                                          bool(out.enable[0])))
         self.out = out

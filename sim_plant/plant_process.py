@@ -42,7 +42,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--speed", type=float, default=1.0, help="real-time mode: run this many times faster than real time")
     p.add_argument("--lockstep-timeout", type=float, default=2.0, help="lockstep: longest wait for a command [s]")
-    p.add_argument("--ready-timeout", type=float, default=20.0, help="wait this long for every firmware's heartbeat [s]")
+    p.add_argument("--ready-timeout", type=float, default=60.0, help="wait this long for every firmware's heartbeat [s]")
     p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
     p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
     p.add_argument("--no-zenoh", action="store_true", help="do not publish ground truth")

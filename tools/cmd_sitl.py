@@ -186,10 +186,34 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     return kids
 
 
+def warm_compiled_code(sc: Scenario) -> None:
+    """Compile (or load) the numba kernels once here, so the children load them from the cache instead of
+    each compiling them at once (seconds, on a fresh checkout) while the others wait for them."""
+    import numpy as np
+
+    from firmware_py import core
+    from firmware_py.observers import Neighbours, RefInput
+    from sim_plant.params import load_car_params
+    from sim_plant.plant import Plant
+
+    car = load_car_params(sc.car, sc.source)
+    cfg = core.make_config(sc, car, sc.robot_ids[:1])
+    z = np.zeros(1)
+    nb = Neighbours(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)))
+    core.step(cfg, core.init_state(z), core.CoreInputs(z, z, z, z + 9.81, np.zeros((1, 2), np.int64),
+                                                       np.ones(1, bool), nb, RefInput(z, z, z), np.zeros(1, bool),
+                                                       np.zeros(1, bool), np.ones(1, bool), np.zeros(1, bool)),
+              1.0 / sc.rates.control_hz)
+    plant = Plant(car, z, 0, False, sc.rates.plant_hz, sc.rates.control_hz)
+    plant.sample()
+    plant.advance(z, z)
+
+
 def main(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    warm_compiled_code(sc)
     iface, chan = resolve_bus(args.bus)
     kids = build_children(sc, args.scenario, out, args, iface, chan)
     sup = Supervisor(kids)

@@ -6,8 +6,10 @@ log order, keeping the original spacing of their receive timestamps divided by
 ``--speed`` (``--speed 0``: as fast as possible). Error frames are counted and
 skipped (a controller cannot transmit them).
 
-``--resim`` (re-run each car's firmware on the logged sensor frames) is not
-implemented here yet: see :func:`resim`.
+``dualbeacon replay LOG.mcap --resim [--robot ID] [--json]`` re-runs each
+car's firmware shell on the logged sensor frames and compares its motor
+commands with the logged ones (:func:`resim`, :mod:`tools.resim`): exact for
+a lockstep log, statistics for a real-time one.
 """
 from __future__ import annotations
 
@@ -123,20 +125,44 @@ def play(frames: Iterable[tuple[float, Frame]], send: Callable[[Frame], None], s
     return st
 
 
-def resim(log_path: str, **options: Any) -> int:
-    """Re-run each car's firmware on the logged sensor frames and compare its motor commands (not yet).
+def resim(log_path: str, robot: str | None = None, as_json: bool = False, out: Any = None) -> int:
+    """Re-run each car's firmware on the logged sensor frames and compare its motor commands.
 
-    This is the hook for ``dualbeacon replay LOG.mcap --resim``; it is written
-    separately (it needs the firmware core's lockstep entry point).
+    The work is in :mod:`tools.resim`; this prints its table (or JSON) and picks the exit code.
+
+    Parameters
+    ----------
+    log_path : str
+        A ``run.mcap`` from ``dualbeacon sitl``.
+    robot : str, optional
+        Only this car (default: every car of the logged scenario).
+    as_json : bool, optional
+        Print one JSON document instead of the table.
+    out : file, optional
+        Where to print (default stdout).
+
+    Returns
+    -------
+    int
+        0 when every command is identical (lockstep log) or for any real-time log
+        (exact agreement is not expected there); 1 on a mismatch in a lockstep log.
 
     Raises
     ------
-    NotImplementedError
-        Always, for now.
+    LogError
+        Missing or unreadable log, no scenario metadata, no raw CAN frames, unknown robot.
     """
-    raise NotImplementedError(
-        "dualbeacon replay --resim is not implemented yet (tools.replay.resim is the hook; "
-        "it needs the firmware's lockstep step function)")
+    import json
+
+    from tools.resim import format_report, report_json, resim_log
+
+    out = out or sys.stdout
+    rep = resim_log(log_path, robot)
+    if as_json:
+        print(json.dumps(report_json(rep), indent=2), file=out)
+    else:
+        print(format_report(rep), file=out)
+    return 0 if rep.ok() else 1
 
 
 # --------------------------------------------------------------------------- CLI
@@ -147,16 +173,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed", type=float, default=1.0,
                         help="time scale: 1 = original timing, 10 = ten times faster, 0 = as fast as possible")
     parser.add_argument("--resim", action="store_true",
-                        help="re-run the firmware on the logged sensor frames instead (not implemented yet)")
+                        help="re-run each car's firmware on the logged sensor frames and compare its motor "
+                             "commands with the logged ones (exact for a lockstep log)")
+    parser.add_argument("--robot", metavar="ID", default=None, help="--resim: only this car")
+    parser.add_argument("--json", action="store_true", help="--resim: print a JSON report instead of the table")
 
 
 def main(args: argparse.Namespace) -> int:
     if args.resim:
-        try:
-            return resim(args.log)
-        except NotImplementedError as exc:
-            print(f"dualbeacon replay: {exc}", file=sys.stderr)
-            return 2
+        return resim(args.log, robot=args.robot, as_json=args.json)
     if not args.bus:
         raise ConfigError("--bus", "bus", "INTERFACE[:CHANNEL] (or --resim)")
     frames = logged_frames(args.log)
