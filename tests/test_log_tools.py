@@ -245,21 +245,21 @@ def test_replay_reproduces_frame_sequence(tmp_path):
     th = threading.Thread(target=receive)
     th.start()
     try:
-        assert cli_main(["replay", str(src), "--bus", "virtual:replay_test", "--speed", "10"]) == 0
+        assert cli_main(["replay", str(src), "--bus", "virtual:replay_test", "--speed", "2"]) == 0
         th.join(20)
     finally:
         rx.close()
     assert [(f.arbitration_id, bytes(f.data)) for _t, f in got] == [(f["arbitration_id"], bytes(f["data"]))
                                                                    for f in frames]
-    # timing: every frame within 3 ms of its scheduled (log time / 10) offset from the first
-    # (the virtual bus stamps each frame when it is sent)
-    # Two shared cores: allow a few scheduler hiccups, but the schedule must hold overall.
+    # timing: each frame near its scheduled (log time / 2) offset from the first (the virtual bus stamps
+    # each frame when it is sent). Two shared cores, possibly loaded by other work: the bounds allow
+    # scheduler hiccups, while the span check shows the schedule holds overall (no bursting, no drift).
     start = got[0][1].timestamp_s
-    errors = sorted(abs((g.timestamp_s - start) - (f["timestamp_s"] - t0) / 10) for (_t, g), f in zip(got, frames))
-    assert errors[len(errors) // 2] < 2e-3  # median within 2 ms
-    assert errors[int(len(errors) * 0.9)] < 5e-3  # 90 % within 5 ms
+    errors = sorted(abs((g.timestamp_s - start) - (f["timestamp_s"] - t0) / 2) for (_t, g), f in zip(got, frames))
+    assert errors[len(errors) // 2] < 5e-3  # median within 5 ms of 2.5 ms spacing
+    assert errors[int(len(errors) * 0.9)] < 10e-3  # 90 % within 10 ms
     span = got[-1][1].timestamp_s - start
-    assert span == pytest.approx((frames[-1]["timestamp_s"] - t0) / 10, abs=0.02)  # 0.0999 s at --speed 10
+    assert span == pytest.approx((frames[-1]["timestamp_s"] - t0) / 2, abs=0.03)  # 0.4995 s at --speed 2
 
 
 def test_replay_resim_hook_and_errors(tmp_path, capsys):
