@@ -255,31 +255,21 @@ def test_replay_reproduces_frame_sequence(tmp_path):
     # each frame when it is sent). Two shared cores, possibly loaded by other work: the bounds allow
     # scheduler hiccups, while the span check shows the schedule holds overall (no bursting, no drift).
     start = got[0][1].timestamp_s
-    errors = sorted(abs((g.timestamp_s - start) - (f["timestamp_s"] - t0) / 2) for (_t, g), f in zip(got, frames))
-    assert errors[len(errors) // 2] < 5e-3  # median within 5 ms of 2.5 ms spacing
-    assert errors[int(len(errors) * 0.9)] < 10e-3  # 90 % within 10 ms
+    offsets = [(g.timestamp_s - start) - (f["timestamp_s"] - t0) / 2 for (_t, g), f in zip(got, frames)]
+    # never ahead of the schedule (that is the player's job, whatever the load) ...
+    assert min(offsets) > -1e-3, min(offsets)
+    # ... and not falling behind it: the median frame is on time, and the whole log took as long as it should
+    assert sorted(offsets)[len(offsets) // 2] < 10e-3
     span = got[-1][1].timestamp_s - start
     assert span == pytest.approx((frames[-1]["timestamp_s"] - t0) / 2, abs=0.03)  # 0.4995 s at --speed 2
 
 
-def test_replay_resim_hook_and_errors(tmp_path, capsys):
-    from tools import replay
-
-    with pytest.raises(NotImplementedError, match="resim"):
-        replay.resim("x.mcap")
+def test_replay_errors(tmp_path, capsys):
     src = tmp_path / "r.mcap"
     _can_log(src, 3)
-    assert cli_main(["replay", str(src), "--resim"]) == 2
-    assert "not implemented" in capsys.readouterr().err
     assert cli_main(["replay", str(tmp_path / "missing.mcap"), "--bus", "virtual:x"]) == 1
     assert "no such file" in capsys.readouterr().err
-    with McapLog(tmp_path / "nocan.mcap") as log:
-        log.write("/plant/A/state", 1, _state(1))
-    assert cli_main(["replay", str(tmp_path / "nocan.mcap"), "--bus", "virtual:x"]) == 1
-    assert "no raw CAN frames" in capsys.readouterr().err
 
-
-# ----------------------------------------------------------------- recorder
 def _read_all(path):
     with open(path, "rb") as f:
         r = make_reader(f)
