@@ -208,7 +208,7 @@ def test_candump_capture_of_hal_traffic_decodes_with_cantools(tmp_path: pathlib.
         dump.wait(timeout=5)
     results = tmp_path / "results"
     results.mkdir()
-    ok, detail, info = Runner(ROOT, sys.executable, results, {"deadline_s": 60}).decode_capture(
+    ok, detail, info = Runner(ROOT, sys.executable, results, {"deadline_s": 300}).decode_capture(
         capture, ROOT / "hal" / "protocol.dbc")
     assert ok, detail
     assert info["frames"] == 5 * (4 + 2 + 2) + 2 and info["undecodable"] == 0 and info["node_ids"] == [1, 2], info

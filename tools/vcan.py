@@ -356,6 +356,8 @@ def run_guest(mode: str, timeout: float, config: dict, keep: bool, echo: bool = 
     results = work / "results"
     results.mkdir(parents=True, exist_ok=True)
     initrd = build_initramfs(work, kernel)
+    # The guest's runner stops starting work this long after boot, leaving time to report and power off.
+    config = dict(config, deadline_s=max(10.0, timeout - 15.0), deadline_is_uptime=True)
     (results / "config.json").write_text(json.dumps(config, indent=2))
     cmd = qemu_command(kernel, initrd, results, mode, venv_python())
     (work / "qemu-command.txt").write_text(" ".join(f"'{a}'" if " " in a else a for a in cmd) + "\n")
@@ -534,15 +536,19 @@ def main(args: argparse.Namespace) -> int:
     missing = missing_prerequisites()
     if missing:
         raise EnvironmentUnavailable(f"the vcan VM needs {', '.join(missing)}: {INSTALL_HINT}")
+    t0 = time.monotonic()
     work = pathlib.Path(tempfile.mkdtemp(prefix="dualbeacon-vcan-vm-"))
     (work / "results").mkdir()
     if mode == "test" and "sitl" in only:
         ref = host_reference_sim(work, config)
-        if ref.get("ran"):
-            print(f"reference `dualbeacon sim` on the host: {ref['seconds']} s")
+        print(f"reference `dualbeacon sim` on the host: "
+              + (f"{ref['seconds']} s" if ref.get("ran") else ref.get("why", "not run")), flush=True)
     kernel = find_kernel()
-    print(f"booting {QEMU} (TCG) with {kernel.image.name}; timeout {args.timeout:.0f} s; work dir {work}", flush=True)
-    run = run_guest(mode, args.timeout, config, args.keep, workdir=work)
+    # --timeout bounds the whole command: the guest gets what the host-side preparation left.
+    guest_timeout = max(30.0, args.timeout - (time.monotonic() - t0))
+    print(f"booting {QEMU} (TCG) with {kernel.image.name}; guest timeout {guest_timeout:.0f} s; work dir {work}",
+          flush=True)
+    run = run_guest(mode, guest_timeout, config, args.keep, workdir=work)
     ok = report(run, f"QEMU guest, {mode}", expected)
     keep = args.keep or not ok
     if keep:
@@ -551,5 +557,5 @@ def main(args: argparse.Namespace) -> int:
         shutil.rmtree(work, ignore_errors=True)
     if not ok:
         raise VcanTestFailed("vcan suite failed (see the report above)" if not run.timed_out
-                             else f"the guest did not finish within {args.timeout:.0f} s and was killed")
+                             else f"the guest did not finish within {guest_timeout:.0f} s and was killed")
     return 0

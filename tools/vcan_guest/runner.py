@@ -73,7 +73,10 @@ class Runner:
         self.results = results
         self.config = config
         self.t0 = time.monotonic()
-        self.deadline = self.t0 + float(config.get("deadline_s", 270.0))
+        budget = float(config.get("deadline_s", 270.0))
+        up = _uptime_s() if config.get("deadline_is_uptime") else None
+        # In the guest the deadline counts from boot (the host kills QEMU --timeout after starting it).
+        self.deadline = self.t0 + (budget - up if up is not None else budget)
         self.scratch = pathlib.Path(tempfile.mkdtemp(prefix="dualbeacon-vcan-"))
         self.steps: list[dict[str, Any]] = []
         #: what the setup step imports. Not numba (6-20 s under TCG): the sitl step's
@@ -275,7 +278,8 @@ class Runner:
             argv += ["--ready-timeout", "150"]
         if "--lockstep-timeout" in help_text:
             argv += ["--lockstep-timeout", "60"]
-        rc, text = self.run(argv, "sitl.log", self.remaining("sitl"))
+        budget = self.remaining("sitl")
+        rc, text = self.run(argv, "sitl.log", budget)
         extra["sitl_s"] = round(time.monotonic() - t, 2)
         time.sleep(0.3)
         dump.send_signal(signal.SIGINT)
@@ -284,8 +288,13 @@ class Runner:
         except subprocess.TimeoutExpired:
             _kill_group(dump)
         if rc != 0:
-            why = "killed at its time budget" if rc is None else f"exit {rc}"
-            return False, f"dualbeacon sitl --lockstep --bus socketcan:{CHANNEL} failed ({why}): {_tail(text, 2)}", extra
+            why = f"killed at its time budget of {budget:.0f} s" if rc is None else f"exit {rc}"
+            detail = f"dualbeacon sitl --lockstep --bus socketcan:{CHANNEL} failed ({why}): {_tail(text, 2)}"
+            if capture.stat().st_size and self.deadline - time.monotonic() > 40:
+                _ok, detail_dec, dec = self.decode_capture(capture, dbc)  # what the partial run put on the bus
+                extra.update(dec)
+                detail += f"; its partial capture: {detail_dec}"
+            return False, detail, extra
 
         ok_dec, detail_dec, dec = self.decode_capture(capture, dbc)
         extra.update(dec)
