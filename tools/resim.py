@@ -99,6 +99,7 @@ class ResimLog:
     beacons: dict[str, list[Beacon]]
     references: list[Reference]
     loop_periods_s: list[float] = field(default_factory=list)
+    recorder_can_gaps: int | None = None     #: CAN frames the recorder counted as lost (None: no loss_summary)
 
 
 def _scenario_from_metadata(path: str, meta: Mapping[str, str] | None) -> Scenario:
@@ -155,10 +156,16 @@ def read_log(path: str) -> ResimLog:
     f, reader, summary = open_reader(path)
     with f:
         meta = None
+        gaps: int | None = None
         try:
             for m in reader.iter_metadata():
                 if m.name == "scenario":
                     meta = dict(m.metadata)
+                elif m.name == "loss_summary":
+                    try:
+                        gaps = int(m.metadata.get("can_counter_gaps_total", "0"))
+                    except ValueError:
+                        gaps = None
         except Exception as exc:
             raise LogError(f"{path}: cannot read MCAP metadata ({exc})") from None
         sc = _scenario_from_metadata(path, meta)
@@ -196,7 +203,7 @@ def read_log(path: str) -> ResimLog:
             raise LogError(f"{path}: log is damaged ({exc}); try `dualbeacon log recover`") from None
     if not frames:
         raise LogError(f"{path}: no raw CAN frames in the {', '.join(sorted(can_topics))} channel(s)")
-    return ResimLog(path, sc, frames, beacons, refs, periods)
+    return ResimLog(path, sc, frames, beacons, refs, periods, gaps)
 
 
 def detect_lockstep(log: ResimLog) -> tuple[bool, str]:
@@ -636,6 +643,7 @@ class ResimReport:
     lockstep: bool
     basis: str
     robots: list[RobotResult]
+    recorder_can_gaps: int | None = None
 
     def ok(self) -> bool:
         """Lockstep: every car exact. Real time: always (exact agreement is not expected)."""
@@ -657,7 +665,7 @@ def resim_log(path: str, robot: str | None = None) -> ResimReport:
                        f"(robots: {', '.join(ids)})")
     lockstep, basis = detect_lockstep(log)
     results = [resim_robot(log, r, lockstep) for r in ([robot] if robot else ids)]
-    return ResimReport(path, log.scenario.name, lockstep, basis, results)
+    return ResimReport(path, log.scenario.name, lockstep, basis, results, log.recorder_can_gaps)
 
 
 # --------------------------------------------------------------------------- output (pure)
@@ -679,6 +687,9 @@ def format_report(rep: ResimReport) -> str:
     else:
         lines.append("  real-time log: exact agreement is NOT expected (the timer decided which beacons and "
                      "sensor sets each step used); differences are reported as statistics")
+    if rep.recorder_can_gaps:
+        lines.append(f"  the recorder lost {rep.recorder_can_gaps} CAN frame(s) in this log (counter gaps in its "
+                     f"loss_summary): the cars' inputs are incomplete, so agreement ends where frames are missing")
     head = ("robot", "node", "logged", "resim", "compared", "same bytes", "same values", "max |dT| N·m",
             "first mismatch")
     rows = []
@@ -726,4 +737,5 @@ def report_json(rep: ResimReport) -> dict[str, Any]:
         d["exact"] = r.exact()
         robots.append(d)
     return {"log": rep.path, "scenario": rep.scenario, "lockstep": rep.lockstep, "basis": rep.basis,
-            "exact_expected": rep.lockstep, "ok": rep.ok(), "robots": robots}
+            "exact_expected": rep.lockstep, "recorder_can_gaps": rep.recorder_can_gaps, "ok": rep.ok(),
+            "robots": robots}
