@@ -132,7 +132,7 @@ def test_decode_capture_counts_undecodable_and_foreign_frames(tmp_path: pathlib.
     assert "0x2f" in info["foreign_ids"]
 
 
-def _write_mcap(path: pathlib.Path, xs: dict[str, list[float]], dt_ns: int = 5_000_000) -> None:
+def _write_mcap(path: pathlib.Path, xs: dict[str, list[float]], dt_ns: int = 5_000_000, log0_ns: int = 0) -> None:
     from mcap.writer import Writer
 
     with open(path, "wb") as f:
@@ -144,15 +144,15 @@ def _write_mcap(path: pathlib.Path, xs: dict[str, list[float]], dt_ns: int = 5_0
         w.add_message(other, 0, b"{}", 0)
         for car, series in xs.items():
             for i, x in enumerate(series):
-                w.add_message(chans[car], i * dt_ns, json.dumps({"timestamp_s": i * dt_ns / 1e9, "x_m": x}).encode(),
-                              i * dt_ns)
+                t = log0_ns + i * dt_ns + 1234 * i  # a recorder's wall-clock log time, unlike sim's
+                w.add_message(chans[car], t, json.dumps({"timestamp_s": i * dt_ns / 1e9, "x_m": x}).encode(), t)
         w.finish()
 
 
 def test_compare_trajectories(tmp_path: pathlib.Path) -> None:
     a, b, c = tmp_path / "a.mcap", tmp_path / "b.mcap", tmp_path / "c.mcap"
     _write_mcap(a, {"A": [0.0, 0.1, 0.2], "B": [4.0, 4.1, 4.2]})
-    _write_mcap(b, {"A": [0.0, 0.1, 0.2 + 5e-7], "B": [4.0, 4.1, 4.2]})
+    _write_mcap(b, {"A": [0.0, 0.1, 0.2 + 5e-7], "B": [4.0, 4.1, 4.2]}, log0_ns=1_797_000_000 * 10**9)
     _write_mcap(c, {"A": [0.0, 0.1, 0.2 + 5e-6], "B": [4.0, 4.1, 4.2]})
     ok, detail, _ = runner.compare_trajectories(a, b)
     assert ok, detail

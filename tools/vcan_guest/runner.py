@@ -384,7 +384,13 @@ def _id_layout() -> tuple[int, int]:
 
 
 def read_x(path: pathlib.Path) -> dict[str, dict[int, float]]:
-    """``x_m`` of every ``/plant/<id>/state`` message of an MCAP file, by car id and log time (ns)."""
+    """``x_m`` of every ``/plant/<id>/state`` message of an MCAP file, by car id and time (ns).
+
+    The time is the message's own ``timestamp_s`` (simulated time, in both ``sim`` and
+    lockstep SITL), rounded to the microsecond; the MCAP log time only when a message
+    has none. (A SITL recorder logs at wall-clock receive time, ``sim`` at simulated
+    time, so the log times of the two runs never match.)
+    """
     from mcap.reader import make_reader
 
     out: dict[str, dict[int, float]] = {}
@@ -392,12 +398,15 @@ def read_x(path: pathlib.Path) -> dict[str, dict[int, float]]:
         for _schema, channel, message in make_reader(f).iter_messages():
             m = STATE_TOPIC.fullmatch(channel.topic)
             if m:
-                out.setdefault(m.group(1), {})[message.log_time] = float(json.loads(message.data)["x_m"])
+                doc = json.loads(message.data)
+                ts = doc.get("timestamp_s")
+                key = round(float(ts) * 1e6) * 1000 if ts is not None else message.log_time
+                out.setdefault(m.group(1), {})[key] = float(doc["x_m"])
     return out
 
 
 def compare_trajectories(sitl: pathlib.Path, sim: pathlib.Path) -> tuple[bool, str, dict]:
-    """Compare ``x_m`` of the two runs at equal log times (tolerance :data:`X_TOLERANCE_M`)."""
+    """Compare ``x_m`` of the two runs at equal simulated times (tolerance :data:`X_TOLERANCE_M`)."""
     for p in (sitl, sim):
         if not p.exists():
             return False, f"{p} missing", {}
@@ -415,7 +424,7 @@ def compare_trajectories(sitl: pathlib.Path, sim: pathlib.Path) -> tuple[bool, s
         common_min = len(common) if common_min is None else min(common_min, len(common))
         shortest = n_short if shortest is None else min(shortest, n_short)
         if len(common) < max(1, int(0.95 * n_short)):
-            return False, (f"car {car}: only {len(common)} equal log times of {len(a[car])} (sitl) and "
+            return False, (f"car {car}: only {len(common)} equal timestamps of {len(a[car])} (sitl) and "
                            f"{len(b[car])} (sim)"), info
         worst = max(worst, max(abs(a[car][t] - b[car][t]) for t in common))
         x_first_last[car] = [round(a[car][common[0]], 4), round(a[car][common[-1]], 4)]
