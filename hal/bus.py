@@ -425,6 +425,26 @@ class SocketcanBus(CanBus):
         return can.Bus(interface="socketcan", channel=channel, receive_own_messages=False, **cfg.options)
 
 
+#: Kernel receive buffer asked for on udp_multicast sockets [bytes]. The default (about 200 kB, a few
+#: hundred datagrams with their overhead) overflows when a busy reader (the recorder) falls behind a
+#: lockstep burst for a few milliseconds; the lost frames then show as counter gaps.
+UDP_RCVBUF_BYTES = 16 * 1024 * 1024
+
+
+def _grow_receive_buffer(bus: can.BusABC) -> None:
+    """Enlarge the socket's receive buffer (SO_RCVBUFFORCE as root, else SO_RCVBUF up to rmem_max)."""
+    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+    if sock is None:
+        return
+    force = getattr(socket, "SO_RCVBUFFORCE", 33)
+    for opt in (force, socket.SO_RCVBUF):
+        try:
+            sock.setsockopt(socket.SOL_SOCKET, opt, UDP_RCVBUF_BYTES)
+            return
+        except OSError:
+            continue
+
+
 class UdpMulticastBus(CanBus):
     """python-can ``udp_multicast``, refused outside a private network namespace."""
 
@@ -440,7 +460,9 @@ class UdpMulticastBus(CanBus):
                 "(hal.netns.enter_private_netns(), as root) or use the virtual interface")
         # Every datagram carries this bus's tag in its channel field, so own frames can be dropped.
         self._tx_channel = f"{channel}#{os.getpid()}.{next(_TAGS)}"
-        return can.Bus(interface="udp_multicast", channel=channel, receive_own_messages=False, **cfg.options)
+        bus = can.Bus(interface="udp_multicast", channel=channel, receive_own_messages=False, **cfg.options)
+        _grow_receive_buffer(bus)
+        return bus
 
     def _is_own(self, msg: can.Message) -> bool:
         return msg.channel == self._tx_channel

@@ -168,7 +168,9 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     kids = []
     if not args.no_record:
         kids.append(Child("recorder", [*py, "record", "--scenario", scenario_path, "--out", str(out / "run.mcap"),
-                                       "--bus", bus, *zen["recorder"]], logs / "recorder.log"))
+                                       "--bus", bus, "--run-duration", repr(sc.duration_s), "--run-seed",
+                                       str(sc.seed), "--run-mode", "lockstep" if args.lockstep else "realtime",
+                                       *zen["recorder"]], logs / "recorder.log"))
     rt = args.rt_priority if args.rt_priority is not None else (50 if os.geteuid() == 0 else 0)
     mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
         ["--speed", repr(args.speed), "--rt-priority", str(rt)]

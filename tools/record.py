@@ -599,6 +599,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-zenoh", action="store_true", help="do not subscribe to Zenoh")
     parser.add_argument("--fleet", help="fleet name (default: the scenario's, else fleet0)")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    parser.add_argument("--run-duration", type=float, default=None, metavar="S",
+                        help="the run's --duration override, kept in the log's scenario metadata")
+    parser.add_argument("--run-seed", type=int, default=None, metavar="N",
+                        help="the run's --seed override, kept in the log's scenario metadata")
+    parser.add_argument("--run-mode", choices=("lockstep", "realtime"), default=None,
+                        help="how the run was stepped, kept in the log's recording metadata")
     parser.add_argument("--foxglove-ws", type=int, default=None, metavar="PORT",
                         help="also serve the messages live to Foxglove on ws://127.0.0.1:PORT (needs foxglove-sdk)")
 
@@ -614,7 +620,7 @@ def main(args: argparse.Namespace) -> int:
     if args.scenario:
         from tools.scenario import load_scenario
 
-        scen = load_scenario(args.scenario)
+        scen = load_scenario(args.scenario).with_overrides(args.run_duration, args.run_seed)
         robots = {r.node_id: r.id for r in scen.robots}
         offsets = {r.id: r.offset_m for r in scen.robots}
         order = [r.id for r in scen.robots]
@@ -640,7 +646,8 @@ def main(args: argparse.Namespace) -> int:
         log = TeeLog(log, live)
     rec = Recorder(log, robots, offsets, order)
     log.metadata("recording", {"scenario": args.scenario or "", "fleet": fleet, "robots": json.dumps(robots),
-                               "started_ns": str(time.time_ns()), "tool": "dualbeacon record"})
+                               "started_ns": str(time.time_ns()), "tool": "dualbeacon record",
+                               "mode": args.run_mode or "unknown"})
     if scen is not None:
         from tools.runlog import scenario_metadata
 
