@@ -47,6 +47,8 @@ PYTEST_FILES = {"bus": "tests/test_bus_suite.py", "safety": "tests/test_vcan_saf
 STEP_BUDGET_S = {"setup": 60.0, "bus": 120.0, "sitl": 180.0, "safety": 90.0}
 DEFAULT_SCENARIO = "scenarios/paper/first_order_undirected.yaml"
 X_TOLERANCE_M = 1e-6
+#: a step is not started with less than this left of the run's budget, s
+MIN_STEP_S = 20.0
 STATE_TOPIC = re.compile(r"/plant/([^/]+)/state")
 
 
@@ -129,7 +131,18 @@ class Runner:
         tmp.write_text(json.dumps(doc, indent=2))
         os.replace(tmp, self.results / "results.json")
 
+    def out_of_time(self, name: str) -> bool:
+        """Record ``name`` as failed, not started, when the run's time budget is (nearly) used up."""
+        left = self.deadline - time.monotonic()
+        if left >= MIN_STEP_S:
+            return False
+        self.record(name, False, f"not started: only {max(0.0, left):.0f} s of the run's time budget left "
+                                 f"(raise --timeout, or run it alone with --only {name})", 0.0)
+        return True
+
     def run_step(self, name: str, fn: Callable[[], tuple[bool, str, dict]]) -> None:
+        if self.out_of_time(name):
+            return
         print(f"VCAN-STEP-START {name} at {_uptime_s()} s", flush=True)
         t = time.monotonic()
         try:
@@ -210,6 +223,8 @@ class Runner:
         """
         present = []
         for name in names:
+            if self.out_of_time(name):
+                continue
             if (self.checkout / PYTEST_FILES[name]).exists():
                 present.append(name)
             else:
@@ -247,7 +262,7 @@ class Runner:
             self.record(name, ok, detail + shared, c.get("time_s", wall), counts=c)
 
     def step_sitl(self) -> tuple[bool, str, dict]:
-        rc, help_text = self.run(self.cmd("sitl", "--help"), "sitl-help.log", 60)
+        rc, help_text = self.run(self.cmd("sitl", "--help"), "sitl-help.log", min(60.0, self.remaining("sitl")))
         if rc != 0:
             return False, f"sitl command not available yet (dualbeacon sitl --help: {_tail(help_text, 1)})", {}
         scenario = self.checkout / self.config.get("scenario", DEFAULT_SCENARIO)
