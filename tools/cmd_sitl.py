@@ -165,15 +165,19 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
                *(x for ep in m.connect for x in ("--zenoh-connect", ep))] for n, m in zip(names, mesh)}
     common = ["--duration", repr(sc.duration_s), "--seed", str(sc.seed)]
     wait = [] if args.no_record else ["--wait-peer", "recorder"]
+    # real-time priorities: the plant (the cars' physics and sensor nodes) above the firmware, the
+    # recorder below both and above everything else
+    rt = args.rt_priority if args.rt_priority is not None else (50 if os.geteuid() == 0 else 0)
+    prio = {"plant": rt + 10 if rt else 0, "firmware": rt, "recorder": max(rt - 10, 1) if rt else 0}
     kids = []
     if not args.no_record:
         kids.append(Child("recorder", [*py, "record", "--scenario", scenario_path, "--out", str(out / "run.mcap"),
-                                       "--bus", bus, "--run-duration", repr(sc.duration_s), "--run-seed",
+                                       "--bus", bus, "--rt-priority", str(0 if args.lockstep else prio["recorder"]),
+                                       "--run-duration", repr(sc.duration_s), "--run-seed",
                                        str(sc.seed), "--run-mode", "lockstep" if args.lockstep else "realtime",
                                        *zen["recorder"]], logs / "recorder.log"))
-    rt = args.rt_priority if args.rt_priority is not None else (50 if os.geteuid() == 0 else 0)
     mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
-        ["--speed", repr(args.speed), "--rt-priority", str(rt)]
+        ["--speed", repr(args.speed), "--rt-priority", str(prio["firmware"])]
     for r in sc.robot_ids:
         n = f"firmware-{r}"
         kids.append(Child(n, [*py, "firmware", "--scenario", scenario_path, "--robot", r, "--arm", "--bus", bus,
@@ -182,7 +186,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     kids.append(Child("remote", [*py, "remote", "--scenario", scenario_path, "--duration", repr(sc.duration_s + 5.0),
                                  *remote_mode, *zen["remote"]], logs / "remote.log"))
     plant_mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
-        ["--speed", repr(args.speed), "--rt-priority", str(rt)]
+        ["--speed", repr(args.speed), "--rt-priority", str(prio["plant"])]
     kids.append(Child("plant", [*py, "plant", "--scenario", scenario_path, "--bus", bus, *common, *plant_mode,
                                 *wait, *zen["plant"]], logs / "plant.log"))
     return kids

@@ -599,6 +599,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-zenoh", action="store_true", help="do not subscribe to Zenoh")
     parser.add_argument("--fleet", help="fleet name (default: the scenario's, else fleet0)")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
+    parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                        help="run under SCHED_FIFO priority N (needs root): below the control processes, above "
+                             "everything else, so a busy machine does not make the recorder drop frames")
     parser.add_argument("--run-duration", type=float, default=None, metavar="S",
                         help="the run's --duration override, kept in the log's scenario metadata")
     parser.add_argument("--run-seed", type=int, default=None, metavar="N",
@@ -633,6 +636,10 @@ def main(args: argparse.Namespace) -> int:
         stop["sig"] = signum
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    if args.rt_priority:
+        from firmware_py.firmware import set_realtime_priority
+
+        print(f"dualbeacon record: {set_realtime_priority(args.rt_priority)}", flush=True)
     log: Any = AsyncMcapLog(args.out)
     if args.foxglove_ws is not None:
         from tools.foxglove import LiveView
