@@ -1,0 +1,245 @@
+"""Helpers for the process-level SITL tests (real processes, real buses, real Zenoh, real MCAP).
+
+- :func:`write_scenario`: a scenario YAML derived from a paper scenario, written into the test's tmp dir
+  (so every command line names a file unique to the test: nothing else on the machine matches it).
+- :class:`Fleet`: the launcher's own command lines (:func:`tools.cmd_sitl.build_children`), started and
+  supervised by the test itself, so a test can kill, stop, continue and restart single children. Every
+  child runs in its own session; the finaliser SIGKILLs every process group it started.
+- :func:`mcap_messages`: every message of some topics from a ``run.mcap`` with the mcap library's reader.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import signal
+import subprocess
+import sys
+import time
+from typing import Any
+
+import yaml
+from mcap.reader import make_reader
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+PAPER = ROOT / "scenarios" / "paper"
+DUALBEACON = pathlib.Path(sys.executable).with_name("dualbeacon")
+
+_GROUP = [0]
+
+
+def bus_channel() -> str:
+    """A multicast group for one test (distinct per test in this session, so leftovers never cross)."""
+    _GROUP[0] += 1
+    return f"udp_multicast:239.74.{170 + os.getpid() % 50}.{_GROUP[0] % 250 + 1}"
+
+
+def write_scenario(tmp: pathlib.Path, base: str, name: str, **changes: Any) -> pathlib.Path:
+    """A copy of ``scenarios/paper/<base>.yaml`` with top-level keys replaced, as ``tmp/<name>.yaml``."""
+    doc = yaml.safe_load((PAPER / f"{base}.yaml").read_text())
+    doc.update(changes)
+    doc["name"] = name
+    p = tmp / f"{name}.yaml"
+    p.write_text(yaml.safe_dump(doc, sort_keys=False))
+    return p
+
+
+def one_car(tmp: pathlib.Path, name: str, **changes: Any) -> pathlib.Path:
+    """A one-car scenario (car A, no neighbours, no reference) derived from first_order_undirected."""
+    return write_scenario(tmp, "first_order_undirected", name,
+                          topology={"directed": False, "edges": [], "reference_to": []},
+                          robots=[{"id": "A", "offset": 0.0, "x0": 0.0}], **changes)
+
+
+def sitl_args(lockstep: bool = False, record: bool = True, lockstep_timeout: float = 3.0) -> argparse.Namespace:
+    """The launcher's argument namespace, as :func:`tools.cmd_sitl.build_children` reads it."""
+    return argparse.Namespace(no_record=not record, lockstep=lockstep, lockstep_timeout=lockstep_timeout, speed=1.0,
+                              rt_priority=None)
+
+
+class Fleet:
+    """The SITL children of one scenario, started and watched by the test."""
+
+    def __init__(self, scenario: pathlib.Path, out: pathlib.Path, bus: str, *, lockstep: bool = False,
+                 duration_s: float | None = None) -> None:
+        from tools.cmd_sitl import build_children
+        from tools.scenario import load_scenario
+
+        self.sc = load_scenario(str(scenario)).with_overrides(duration_s, None)
+        self.out = out
+        iface, _, chan = bus.partition(":")
+        self.children = build_children(self.sc, str(scenario), out, sitl_args(lockstep), iface, chan)
+        self.by_name = {c.name: c for c in self.children}
+        self.extra: list[subprocess.Popen] = []
+        self.env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.t_start = 0.0
+
+    def start(self) -> None:
+        self.t_start = time.monotonic()
+        for c in self.children:
+            c.start(self.env)
+
+    def pid(self, name: str) -> int:
+        p = self.by_name[name].proc
+        assert p is not None
+        return p.pid
+
+    def alive(self, name: str) -> bool:
+        p = self.by_name[name].proc
+        return p is not None and p.poll() is None
+
+    def signal(self, name: str, sig: int) -> None:
+        os.kill(self.pid(name), sig)
+
+    def restart(self, name: str) -> None:
+        """Start ``name`` again with exactly the same command line (new log ``<name>-restart.log``)."""
+        c = self.by_name[name]
+        assert c.proc is not None and c.proc.poll() is not None, f"{name} is still running"
+        self.extra.append(c.proc)
+        c.log_path = c.log_path.with_name(f"{name}-restart.log")
+        c.start(self.env)
+
+    def check_running(self, names: list[str]) -> None:
+        for n in names:
+            c = self.by_name[n]
+            assert c.proc is not None and c.proc.poll() is None, \
+                f"{n} exited with {c.proc.returncode if c.proc else None}:\n{c.tail(30)}"
+
+    def wait_exit(self, name: str, timeout_s: float) -> int:
+        p = self.by_name[name].proc
+        assert p is not None
+        try:
+            return p.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            raise AssertionError(f"{name} did not exit within {timeout_s} s:\n{self.by_name[name].tail(30)}")
+
+    def stop(self) -> dict[str, int | None]:
+        """Firmware, remote and recorder (SIGINT: it finishes its file) first, then the plant, as the launcher."""
+        order = [c.name for c in self.children if c.name.startswith("firmware")] + ["remote", "recorder", "plant"]
+        codes: dict[str, int | None] = {}
+        for n in order:
+            c = self.by_name.get(n)
+            if c is None or c.proc is None:
+                continue
+            if c.proc.poll() is None:
+                try:
+                    c.proc.send_signal(signal.SIGINT if n == "recorder" else signal.SIGTERM)
+                except ProcessLookupError:
+                    pass
+            try:
+                codes[n] = c.proc.wait(timeout=15)
+            except subprocess.TimeoutExpired:
+                codes[n] = None
+        return codes
+
+    def kill_all(self) -> None:
+        """Finaliser: SIGCONT + SIGKILL every process group this fleet started."""
+        procs = [c.proc for c in self.children if c.proc is not None] + self.extra
+        for p in procs:
+            if p.poll() is None:
+                for sig in (signal.SIGCONT, signal.SIGKILL):
+                    try:
+                        os.killpg(p.pid, sig)
+                    except (ProcessLookupError, PermissionError):
+                        pass
+        for p in procs:
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                pass
+        for c in self.children:
+            if c.log is not None and not c.log.closed:
+                c.log.close()
+
+    def logs(self) -> str:
+        return "\n".join(f"--- {c.name}\n{c.tail(12)}" for c in self.children)
+
+
+def mcap_messages(path: pathlib.Path, topics: list[str] | None = None) -> list[tuple[str, int, dict[str, Any]]]:
+    """(topic, log_time_ns, message) of every message on ``topics`` (all when None), in log-time order."""
+    out = []
+    with open(path, "rb") as f:
+        for _s, ch, m in make_reader(f).iter_messages(topics=topics, log_time_order=True):
+            out.append((ch.topic, m.log_time, json.loads(m.data)))
+    return out
+
+
+def mcap_metadata(path: pathlib.Path, name: str) -> dict[str, str] | None:
+    with open(path, "rb") as f:
+        for m in make_reader(f).iter_metadata():
+            if m.name == name:
+                return dict(m.metadata)
+    return None
+
+
+def cli(*args: Any, timeout: float = 120) -> subprocess.CompletedProcess:
+    return subprocess.run([str(DUALBEACON), *map(str, args)], capture_output=True, text=True, timeout=timeout,
+                          start_new_session=True)
+
+
+def wait_for(pred, timeout_s: float, poll_s: float = 0.02) -> float | None:
+    """Seconds until ``pred()`` was true, or None at the timeout."""
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        if pred():
+            return time.monotonic() - t0
+        time.sleep(poll_s)
+    return None
+
+
+def file_has(path: pathlib.Path, text: str) -> bool:
+    try:
+        return text in path.read_text(errors="replace")
+    except OSError:
+        return False
+
+
+class CanWatch:
+    """A thread on the shared CAN bus that decodes every frame: ``(wall receive time [s], message)``.
+
+    Parameters
+    ----------
+    bus : str
+        ``INTERFACE:CHANNEL`` as the children get it.
+    """
+
+    def __init__(self, bus: str) -> None:
+        import threading
+
+        from hal.bus import CanConfig, open_bus
+
+        iface, _, chan = bus.partition(":")
+        self.bus = open_bus(CanConfig(interface=iface, channel=chan))
+        self.frames: list[tuple[float, Any]] = []
+        self.errors = 0
+        self._stop = False
+        self._t = threading.Thread(target=self._run, daemon=True)
+        self._t.start()
+
+    def _run(self) -> None:
+        from hal import codec
+
+        while not self._stop:
+            try:
+                f = self.bus.recv(0.05)
+            except Exception:  # noqa: BLE001 - closed at the end
+                return
+            if f is None:
+                continue
+            now = time.time()
+            try:
+                self.frames.append((f.timestamp_s or now, codec.decode(f)))
+            except Exception:  # noqa: BLE001 - counted, not fatal
+                self.errors += 1
+
+    def of(self, kind: type, node_id: int | None = None) -> list[tuple[float, Any]]:
+        return [(t, m) for t, m in list(self.frames) if isinstance(m, kind) and (node_id is None or m.node_id == node_id)]
+
+    def count(self, kind: type, node_id: int | None = None) -> int:
+        return len(self.of(kind, node_id))
+
+    def close(self) -> None:
+        self._stop = True
+        self._t.join(2)
+        self.bus.close()
