@@ -223,6 +223,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lockstep", action="store_true",
                         help="lockstep SITL: send the whole schedule ahead, stamped in simulated time, and again "
                              "whenever a car appears; run until stopped")
+    parser.add_argument("--wait-peer", default=None, metavar="NAME",
+                        help="start the scripted profile when this liveliness token appears (the SITL passes "
+                             "'plant': t = 0 is the plant's step 0)")
     parser.add_argument("--start-delay", type=float, default=0.0,
                         help="wait this long [s] after the session opens before t = 0 (lets peers connect)")
 
@@ -271,6 +274,18 @@ def run_scripted(pub: _Publisher, script: ReferenceScript, duration_s: float, se
         x, v = script(t)
         pub.send(x, v)
     return pub.sent
+
+
+def wait_for_token(session: Any, key: str, timeout_s: float = 120.0) -> None:
+    """Block until a liveliness token on ``key`` is visible (bounded; raises CommsError on timeout)."""
+    from tools.errors import CommsError
+
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
+            return
+        time.sleep(0.01)
+    raise CommsError(f"remote: {key} did not appear within {timeout_s:g} s")
 
 
 def lockstep_schedule(script: ReferenceScript, duration_s: float) -> list[tuple[float, float, float]]:
@@ -394,6 +409,8 @@ def main(args: argparse.Namespace) -> int:
     seed = args.seed if args.seed is not None else int(getattr(sc, "seed", 0) or 0)
     pub = _Publisher(cfg, fleet)
     try:
+        if args.wait_peer and not args.lockstep:
+            wait_for_token(pub.session, msg.alive_key(fleet, args.wait_peer))
         if args.start_delay > 0:
             time.sleep(args.start_delay)
         if args.lockstep:

@@ -25,6 +25,7 @@ from typing import Any
 
 import numpy as np
 
+from comms.messages import SafetyMode
 from comms.remote import integrate_reference
 from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
@@ -37,6 +38,8 @@ from tools.errors import BusOffError, DualbeaconError, LockstepTimeout
 from tools.scenario import Scenario, can_config, load_scenario
 
 HEARTBEAT_HZ = 10.0
+#: A neighbour in these modes is not steering (torque off): it leaves the consensus, as a stale one does.
+NOT_CONTROLLING = (SafetyMode.STANDBY, SafetyMode.FAULT)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -140,9 +143,9 @@ class CarShell:
             got = self.link.snapshot(self.link.now()).neighbours
         for i, j in enumerate(self.hears):
             b = got.get(j)
-            if b is not None:
+            if b is not None and b.mode not in NOT_CONTROLLING:
                 x[0, i], v[0, i], w[0, i] = b.obs_x_m, b.obs_v_m_s, 1.0
-        self.missing = [j for j in self.hears if j not in got]
+        self.missing = [j for i, j in enumerate(self.hears) if w[0, i] == 0.0]
 
     def reference(self, t_s: float) -> tuple[float, float, float]:
         """(x_r [m], v_r [m/s], weight) of the remote's reference integrated to t_s: sender time in
@@ -210,14 +213,15 @@ class CarShell:
             return SafetyMode.STOPPING
         return SafetyMode.DEGRADED if self.missing else SafetyMode.BALANCING
 
-    def publish_beacon(self, t_s: float) -> None:
+    def publish_beacon(self, t_s: float, mode: Any = None) -> None:
         if self.link is None:
             return
         from comms.messages import Beacon
 
         st = self.state
         self.link.publish_beacon(Beacon(t_s, self.robot_id, self.seq, float(st.est.x_m[0]), float(st.est.v_m_s[0]),
-                                        float(st.obs_x_m[0]), float(st.obs_v_m_s[0]), self.beacon_mode()))
+                                        float(st.obs_x_m[0]), float(st.obs_v_m_s[0]),
+                                        self.beacon_mode() if mode is None else mode))
         self.seq += 1
 
     def publish_telemetry(self, t_s: float) -> None:
@@ -242,8 +246,9 @@ class CarShell:
         self.telemetry_seq += 1
 
     def initial_beacon(self) -> None:
-        """Beacon seq 0 with the start state: what neighbours' step 0 uses (as in ``sim``)."""
-        self.publish_beacon(0.0)
+        """Beacon seq 0 with the start state: what neighbours' step 0 uses (as in ``sim``). A car that arms
+        at its first step says BALANCING already, so its neighbours count it from step 0 on."""
+        self.publish_beacon(0.0, SafetyMode.BALANCING if self.arm_request else None)
 
     def listeners(self) -> set[str]:
         """Cars that hear this one (they must be subscribed before its first beacon)."""

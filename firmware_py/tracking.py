@@ -18,7 +18,7 @@ def discretise(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.
 def lqr_gain(A: np.ndarray, B: np.ndarray, q: tuple[float, ...], r: float, dt: float | None = None) -> np.ndarray:
     """LQR gain, discrete-time at the control period when ``dt`` is given (the default in the core).
 
-    A continuous-time design for this light car puts a closed-loop pitch pole near -375 rad/s,
+    A continuous-time design for this light car puts a closed-loop pitch pole at several hundred rad/s,
     beyond what a 200 Hz loop with a 2 ms motor lag can realise; the discrete design at the
     control period accounts for the sampling and stays realisable.
 

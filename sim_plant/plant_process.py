@@ -32,6 +32,8 @@ from tools.scenario import Scenario, can_config, load_scenario
 
 HEARTBEAT_HZ = 10.0
 STATUS_HZ = 50.0
+#: Liveliness token the plant declares when its step 0 begins: ``dualbeacon/<fleet>/alive/plant``.
+PLANT_TOKEN = "plant"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -220,12 +222,18 @@ def main(args: argparse.Namespace) -> int:
     sched = set_realtime_priority(args.rt_priority)
     publish, pub = make_truth_publisher(sc, args)
     bus = open_bus(can_config(sc, args.bus))
+    token = None
     print(f"plant: {len(sc.robots)} car(s), bus {bus.interface}:{bus.channel} ({bus.reason}), "
           f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}, {sched}", file=sys.stderr, flush=True)
     try:
         io = PlantBusIO(bus, [r.node_id for r in sc.robots])
         nodes = PlantNodes(sc, io, publish)
         wait_for_firmware(io, sc, args.ready_timeout)
+        if pub is not None:
+            # "the plant's clock starts now": a real-time remote waits for this token to start its script
+            from comms import messages as m
+
+            token = pub.session.liveliness().declare_token(m.alive_key(sc.fleet, PLANT_TOKEN))
         steps = int(round(sc.duration_s * sc.rates.control_hz))
         if args.lockstep:
             run_lockstep(nodes, steps, args.lockstep_timeout, stop)
@@ -239,6 +247,11 @@ def main(args: argparse.Namespace) -> int:
             print("plant: a motor driver watchdog tripped (see status)", file=sys.stderr)
     finally:
         bus.close()
+        if token is not None:
+            try:
+                token.undeclare()
+            except Exception:  # noqa: BLE001 - the session may be gone
+                pass
         if pub is not None:
             pub.close()
     return 0

@@ -182,7 +182,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
         n = f"firmware-{r}"
         kids.append(Child(n, [*py, "firmware", "--scenario", scenario_path, "--robot", r, "--arm", "--bus", bus,
                               *common, *mode, *wait, *zen[n]], logs / f"{n}.log"))
-    remote_mode = ["--lockstep"] if args.lockstep else []
+    remote_mode = ["--lockstep"] if args.lockstep else ["--wait-peer", "plant"]
     kids.append(Child("remote", [*py, "remote", "--scenario", scenario_path, "--duration", repr(sc.duration_s + 5.0),
                                  *remote_mode, *zen["remote"]], logs / "remote.log"))
     plant_mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
@@ -217,6 +217,11 @@ def warm_compiled_code(sc: Scenario) -> None:
 
 def main(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
+    if len(sc.robots) > 63:
+        from tools.errors import ConfigError
+
+        raise ConfigError(sc.source, "robots", "at most 63 cars for a SITL (CAN node ids 1..63 on one bus); "
+                          "`dualbeacon sim` runs up to 1000", f"{len(sc.robots)} cars")
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     warm_compiled_code(sc)

@@ -388,7 +388,25 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
     if not isinstance(fleet, str) or not ID_RE.match(fleet):
         raise v.err("fleet", "a fleet name: 1-16 letters, digits or _", fleet)
     can = v.mapping(d.get("can"), "can", ("interface", "channel", "bitrate", "options"))
-    zenoh = v.mapping(d.get("zenoh"), "zenoh", ("mode", "listen", "connect", "multicast_scouting"))
+    for key, kinds, what in (("interface", (str,), "a python-can interface name or auto"),
+                             ("channel", (str, type(None)), "a channel name, e.g. vcan0 (or null)"),
+                             ("bitrate", (int, type(None)), "a bitrate in bit/s (or null)"),
+                             ("options", (dict,), "a mapping of python-can bus options")):
+        if key in can and (not isinstance(can[key], kinds) or isinstance(can[key], bool)):
+            raise v.err(f"can.{key}", what, can[key])
+    zenoh = v.mapping(d.get("zenoh"), "zenoh", ("mode", "listen", "connect", "multicast_scouting", "lease_ms"))
+    if "mode" in zenoh and zenoh["mode"] not in ("peer", "client", "router"):
+        raise v.err("zenoh.mode", "peer, client or router", zenoh["mode"])
+    for key in ("listen", "connect"):
+        eps = zenoh.get(key, [])
+        if not isinstance(eps, list) or not all(isinstance(e, str) and "/" in e for e in eps):
+            raise v.err(f"zenoh.{key}", "a list of endpoints like tcp/127.0.0.1:7447", eps)
+    if "multicast_scouting" in zenoh and not isinstance(zenoh["multicast_scouting"], bool):
+        raise v.err("zenoh.multicast_scouting", "true or false (false keeps Zenoh off the network)",
+                    zenoh["multicast_scouting"])
+    if "lease_ms" in zenoh and (isinstance(zenoh["lease_ms"], bool) or not isinstance(zenoh["lease_ms"], int)
+                                or zenoh["lease_ms"] <= 0):
+        raise v.err("zenoh.lease_ms", "a positive number of milliseconds", zenoh["lease_ms"])
     return Scenario(name=name, duration_s=duration, seed=seed, rates=rates, observer=observer, gains=gains,
                     controller=controller, limits=limits, topology=topology, robots=tuple(robots),
                     reference=reference, noise=noise, car=dict(car), fleet=fleet, can=dict(can),

@@ -99,6 +99,7 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
     ref_x, ref_v = ReferenceScript(sc.reference.velocity, sc.reference.x0_m)(np.arange(steps) * dt)
     pub_x = state.obs_x_m.copy()
     pub_v = state.obs_v_m_s.copy()
+    pub_on = np.ones(n)        # 1 while a car is balancing: cars in STANDBY or FAULT leave the consensus
     false = np.zeros(n, dtype=bool)
     arm = np.ones(n, dtype=bool)
     valid = np.ones(n, dtype=bool)
@@ -113,7 +114,7 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
                                                raw.accel_z_m_s2)
         enc = quantise.wrap_encoder_counts(raw.enc_counts)
         inp = core.CoreInputs(gp, gy, ax, az, enc, valid,
-                              Neighbours(pub_x[idx], pub_v[idx], nb_offsets, mask),
+                              Neighbours(pub_x[idx], pub_v[idx], nb_offsets, mask * pub_on[idx]),
                               RefInput(np.full(n, ref_x[k]), np.full(n, ref_v[k]), hears_ref),
                               false, false, arm if k == 0 else false, false)
         state, out = core.step(cfg, state, inp, dt)
@@ -132,6 +133,7 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
         applied_l, applied_r = np.where(out.enable, tl, 0.0), np.where(out.enable, tr, 0.0)
         if (k + 1) % beacon_div == 0:
             pub_x, pub_v = out.obs_x_m.copy(), out.obs_v_m_s.copy()
+            pub_on = (out.mode == core.Mode.BALANCING).astype(float)
         if progress is not None and (k % every == 0 or k == steps - 1):
             progress((k + 1) / steps)
     res = hist.arrays() if record else {"t_s": np.array([])}
