@@ -356,8 +356,10 @@ def run_guest(mode: str, timeout: float, config: dict, keep: bool, echo: bool = 
     results = work / "results"
     results.mkdir(parents=True, exist_ok=True)
     initrd = build_initramfs(work, kernel)
-    # The guest's runner stops starting work this long after boot, leaving time to report and power off.
-    config = dict(config, deadline_s=max(10.0, timeout - 15.0), deadline_is_uptime=True)
+    # The guest's runner stops its work this long after boot, leaving time to report and power
+    # off. Guest uptime lags QEMU's start by the BIOS and kernel loading: 3 s on a quiet
+    # machine, up to 12 s measured on a loaded one.
+    config = dict(config, deadline_s=max(10.0, timeout - 30.0), deadline_is_uptime=True)
     (results / "config.json").write_text(json.dumps(config, indent=2))
     cmd = qemu_command(kernel, initrd, results, mode, venv_python())
     (work / "qemu-command.txt").write_text(" ".join(f"'{a}'" if " " in a else a for a in cmd) + "\n")

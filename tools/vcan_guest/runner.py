@@ -163,7 +163,7 @@ class Runner:
         With ``stderr_log``, stderr goes to that file instead (for parsed output).
         """
         path = self.results / log
-        with open(path, "w") as out, open(self.results / (stderr_log or log + ".unused"), "w") as err:
+        with open(path, "w") as out, open(self.results / stderr_log if stderr_log else os.devnull, "w") as err:
             out.write("$ " + " ".join(argv) + "\n")
             out.flush()
             proc = subprocess.Popen(argv, cwd=self.checkout, env=self.env, stdout=out,
@@ -174,8 +174,6 @@ class Runner:
             except subprocess.TimeoutExpired:
                 _kill_group(proc)
                 rc = None
-        if not stderr_log:
-            (self.results / (log + ".unused")).unlink(missing_ok=True)
         return rc, path.read_text(errors="replace")
 
     # -- steps -------------------------------------------------------------
