@@ -67,8 +67,8 @@ class Limits:
     """Desired-signal shaping and safety limits."""
 
     v_max_m_s: float = 1.5
-    a_max_m_s2: float = 0.8
-    j_max_m_s3: float = 2.5
+    a_max_m_s2: float = 0.5
+    j_max_m_s3: float = 1.5
     shaper_wn_rad_s: float = 2.0
     fault_pitch_rad: float = 0.6
     sensor_timeout_periods: int = 3

@@ -5,6 +5,9 @@ seed: 1
 rates: {control_hz: 200, plant_hz: 1000, beacon_hz: 50}
 observer: second_order
 gains: {k: 3.0, k_b: 1.0, gamma: 1.0}
+# The paper has this formation hold by t = 6 s: that needs more of the car's agility than the
+# defaults (a_max 0.5 m/s^2, j_max 1.5 m/s^3). With these limits the pitch peaks near 0.32 rad.
+limits: {a_max_m_s2: 0.8, j_max_m_s3: 2.5}
 topology:
   directed: false
   edges: [[A, B], [B, C], [A, C]]
