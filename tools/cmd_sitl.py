@@ -165,10 +165,11 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
                *(x for ep in m.connect for x in ("--zenoh-connect", ep))] for n, m in zip(names, mesh)}
     common = ["--duration", repr(sc.duration_s), "--seed", str(sc.seed)]
     wait = [] if args.no_record else ["--wait-peer", "recorder"]
-    # real-time priorities: the plant (the cars' physics and sensor nodes) above the firmware, the
-    # recorder below both and above everything else
+    # real-time priorities: the plant (the cars' physics and sensor nodes) above the firmware. The
+    # recorder stays at normal priority: it is the heaviest process, and real-time tasks that use more
+    # than sched_rt_runtime_us (95 %) of the CPU get throttled for ~50 ms, which stalls the plant.
     rt = args.rt_priority if args.rt_priority is not None else (50 if os.geteuid() == 0 else 0)
-    prio = {"plant": rt + 10 if rt else 0, "firmware": rt, "recorder": max(rt - 10, 1) if rt else 0}
+    prio = {"plant": rt + 10 if rt else 0, "firmware": rt, "recorder": 0}
     kids = []
     if not args.no_record:
         kids.append(Child("recorder", [*py, "record", "--scenario", scenario_path, "--out", str(out / "run.mcap"),
