@@ -44,9 +44,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-record", action="store_true", help="do not start the recorder (no run.mcap)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--lockstep-timeout", type=float, default=3.0, help="lockstep wait bound [s]")
-    p.add_argument("--rt-priority", type=int, default=None, metavar="N",
-                   help="SCHED_FIFO priority of the plant and firmware in real-time mode (default 50 as root, "
-                        "else 0 = normal scheduling)")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="real-time mode: run the firmware under SCHED_FIFO priority N and the plant at N+10 "
+                        "(needs root; default 0 = normal scheduling). Mind the kernel's RT throttling: "
+                        "real-time tasks using over 95 %% of a CPU are stopped for ~50 ms")
 
 
 @dataclass
@@ -165,10 +166,11 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
                *(x for ep in m.connect for x in ("--zenoh-connect", ep))] for n, m in zip(names, mesh)}
     common = ["--duration", repr(sc.duration_s), "--seed", str(sc.seed)]
     wait = [] if args.no_record else ["--wait-peer", "recorder"]
-    # real-time priorities: the plant (the cars' physics and sensor nodes) above the firmware. The
-    # recorder stays at normal priority: it is the heaviest process, and real-time tasks that use more
-    # than sched_rt_runtime_us (95 %) of the CPU get throttled for ~50 ms, which stalls the plant.
-    rt = args.rt_priority if args.rt_priority is not None else (50 if os.geteuid() == 0 else 0)
+    # optional real-time priorities: the plant (the cars' physics and sensor nodes) above the firmware.
+    # The recorder stays at normal priority: it is the heaviest process. Seen here: on a loaded 2-core
+    # machine, SCHED_FIFO processes hit the kernel's RT throttling (sched_rt_runtime_us = 95 %) and every
+    # one of them stalled for ~50 ms, long enough for the driver watchdog. So it is opt-in.
+    rt = args.rt_priority
     prio = {"plant": rt + 10 if rt else 0, "firmware": rt, "recorder": 0}
     kids = []
     if not args.no_record:
