@@ -38,6 +38,7 @@ from tools.errors import BusOffError, DualbeaconError, LockstepTimeout
 from tools.scenario import Scenario, can_config, load_scenario
 
 HEARTBEAT_HZ = 10.0
+SENSOR_PHASE_S = 0.001   # timer mode: a cycle starts this long after its sensor set is due
 #: A neighbour in these modes is not steering (torque off): it leaves the consensus, as a stale one does.
 NOT_CONTROLLING = (SafetyMode.STANDBY, SafetyMode.FAULT)
 
@@ -272,10 +273,16 @@ def latest_sensors(io: CarIO) -> SensorSet | None:
         last = s
 
 
-def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool]) -> None:
-    """Fixed-rate loop on absolute deadlines; overruns are counted and missed cycles skipped."""
+def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first: SensorSet | None = None,
+              first_rx_s: float | None = None) -> None:
+    """Fixed-rate loop on absolute deadlines; overruns are counted and missed cycles skipped.
+
+    The deadlines are phased ``SENSOR_PHASE_S`` after the sensor stream (the first set's arrival), so
+    each cycle reads a set sampled just before it and its command reaches the driver before the next
+    period: the one-sample delay the controller is designed for.
+    """
     period = shell.dt / speed
-    next_t = time.monotonic() + period
+    next_t = (time.monotonic() if first_rx_s is None else first_rx_s) + SENSOR_PHASE_S
     last_start = None
     while shell.k < steps and not stop[0]:
         wait = next_t - time.monotonic()
@@ -284,7 +291,9 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool]) -> No
         start = time.monotonic()
         shell.loop_period_s = 0.0 if last_start is None else start - last_start
         last_start = start
-        shell.cycle(latest_sensors(shell.io))
+        sensors = latest_sensors(shell.io) or first
+        first = None
+        shell.cycle(sensors)
         shell.compute_s = time.monotonic() - start
         next_t += period
         late = time.monotonic() - next_t
@@ -402,7 +411,7 @@ def main(args: argparse.Namespace) -> int:
         if args.lockstep:
             run_lockstep(shell, steps, args.lockstep_timeout, stop, first)
         else:
-            run_timer(shell, steps, args.speed, stop)
+            run_timer(shell, steps, args.speed, stop, first, time.monotonic())
     except BusOffError as exc:
         print(f"firmware {args.robot}: bus-off: {exc}; torque cut", file=sys.stderr)
         code = 1
