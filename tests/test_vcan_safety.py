@@ -208,7 +208,10 @@ def test_candump_capture_of_hal_traffic_decodes_with_cantools(tmp_path: pathlib.
         dump.wait(timeout=5)
     results = tmp_path / "results"
     results.mkdir()
-    ok, detail, info = Runner(ROOT, sys.executable, results, {"deadline_s": 300}).decode_capture(
-        capture, ROOT / "hal" / "protocol.dbc")
+    runner = Runner(ROOT, sys.executable, results, {"deadline_s": 300})
+    try:
+        ok, detail, info = runner.decode_capture(capture, ROOT / "hal" / "protocol.dbc")
+    finally:
+        shutil.rmtree(runner.scratch, ignore_errors=True)
     assert ok, detail
     assert info["frames"] == 5 * (4 + 2 + 2) + 2 and info["undecodable"] == 0 and info["node_ids"] == [1, 2], info

@@ -105,7 +105,10 @@ def test_static_elf_check() -> None:
 def _runner(tmp_path: pathlib.Path) -> runner.Runner:
     res = tmp_path / "results"
     res.mkdir()
-    return runner.Runner(ROOT, sys.executable, res, {"deadline_s": 60})
+    r = runner.Runner(ROOT, sys.executable, res, {"deadline_s": 60})
+    shutil.rmtree(r.scratch)
+    r.scratch = tmp_path / "scratch"  # inside pytest's tmp_path, cleaned with it
+    return r
 
 
 def test_decode_capture_counts_undecodable_and_foreign_frames(tmp_path: pathlib.Path) -> None:
