@@ -32,8 +32,12 @@ test: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python -m tools.bench
 
+# The QEMU guest runs under TCG (emulated CPU): its SITL step is a short lockstep run of the 2-car
+# position-sync scenario, enough to prove SocketCAN end to end (candump + cantools decode, bit-exact
+# against `dualbeacon sim`) within CI's 5-minute budget. `dualbeacon vcan test` takes longer runs.
+VCAN_ARGS ?= --scenario scenarios/paper/position_sync.yaml --duration 1 --converge-ratio 0.6
 test-vcan: $(STAMP)
-	$(BIN)/dualbeacon vcan test
+	$(BIN)/dualbeacon vcan test $(VCAN_ARGS)
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

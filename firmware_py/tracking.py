@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import numpy as np
 import scipy.linalg
-import scipy.signal
 
 
 def discretise(A: np.ndarray, B: np.ndarray, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -125,6 +124,8 @@ def delayed_closed_loop_eigenvalues(A: np.ndarray, B: np.ndarray, K: np.ndarray,
 
 def placement_gain(A: np.ndarray, B: np.ndarray, poles: tuple[float, ...]) -> np.ndarray:
     """Pole-placement gain K (4,) with eig(A - B K) = poles [1/s]."""
+    import scipy.signal  # only here: importing it costs half a second at every process start
+
     return scipy.signal.place_poles(A, B, np.asarray(poles, dtype=float)).gain_matrix.ravel()
 
 

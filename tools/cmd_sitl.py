@@ -44,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-record", action="store_true", help="do not start the recorder (no run.mcap)")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--lockstep-timeout", type=float, default=3.0, help="lockstep wait bound [s]")
+    p.add_argument("--ready-timeout", type=float, default=60.0,
+                   help="how long the plant and firmware wait for each other at start-up [s] (raise it on slow "
+                        "machines, e.g. an emulated guest)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="real-time mode: run the firmware under SCHED_FIFO priority N and the plant at N+10 "
                         "(needs root; default 0 = normal scheduling). Mind the kernel's RT throttling: "
@@ -165,7 +168,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     zen = {n: [*(x for ep in m.listen for x in ("--zenoh-listen", ep)),
                *(x for ep in m.connect for x in ("--zenoh-connect", ep))] for n, m in zip(names, mesh)}
     common = ["--duration", repr(sc.duration_s), "--seed", str(sc.seed)]
-    wait = [] if args.no_record else ["--wait-peer", "recorder"]
+    wait = ([] if args.no_record else ["--wait-peer", "recorder"]) + ["--ready-timeout", repr(args.ready_timeout)]
     # optional real-time priorities: the plant (the cars' physics and sensor nodes) above the firmware.
     # The recorder stays at normal priority: it is the heaviest process. Seen here: on a loaded 2-core
     # machine, SCHED_FIFO processes hit the kernel's RT throttling (sched_rt_runtime_us = 95 %) and every
