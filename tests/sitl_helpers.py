@@ -52,24 +52,31 @@ def one_car(tmp: pathlib.Path, name: str, **changes: Any) -> pathlib.Path:
                           robots=[{"id": "A", "offset": 0.0, "x0": 0.0}], **changes)
 
 
-def sitl_args(lockstep: bool = False, record: bool = True, lockstep_timeout: float = 3.0) -> argparse.Namespace:
-    """The launcher's argument namespace, as :func:`tools.cmd_sitl.build_children` reads it."""
-    return argparse.Namespace(no_record=not record, lockstep=lockstep, lockstep_timeout=lockstep_timeout, speed=1.0,
-                              rt_priority=None)
+def sitl_args(scenario: pathlib.Path, out: pathlib.Path, *extra: str) -> argparse.Namespace:
+    """The launcher's own argument namespace (its parser and defaults), as ``build_children`` reads it."""
+    from tools import cmd_sitl
+
+    p = argparse.ArgumentParser()
+    cmd_sitl.add_arguments(p)
+    return p.parse_args([str(scenario), "--out", str(out), *extra])
 
 
 class Fleet:
     """The SITL children of one scenario, started and watched by the test."""
 
     def __init__(self, scenario: pathlib.Path, out: pathlib.Path, bus: str, *, lockstep: bool = False,
-                 duration_s: float | None = None) -> None:
+                 duration_s: float | None = None, rt_priority: int | None = None) -> None:
         from tools.cmd_sitl import build_children
         from tools.scenario import load_scenario
 
         self.sc = load_scenario(str(scenario)).with_overrides(duration_s, None)
         self.out = out
         iface, _, chan = bus.partition(":")
-        self.children = build_children(self.sc, str(scenario), out, sitl_args(lockstep), iface, chan)
+        # the launcher's defaults (normal scheduling since 9d49d16; rt_priority opts in to SCHED_FIFO)
+        extra = (["--lockstep"] if lockstep else []) + \
+            (["--rt-priority", str(rt_priority)] if rt_priority is not None and os.geteuid() == 0 else [])
+        args = sitl_args(scenario, out, *extra)
+        self.children = build_children(self.sc, str(scenario), out, args, iface, chan)
         self.by_name = {c.name: c for c in self.children}
         self.extra: list[subprocess.Popen] = []
         self.env = dict(os.environ, PYTHONUNBUFFERED="1")

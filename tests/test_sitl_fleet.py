@@ -10,8 +10,8 @@ What must hold (measured on the recorder's run.mcap, receive times on one clock)
 - A and C report B missing (DEGRADED) within 3 beacon periods + one telemetry period + a load margin
   of B's last beacon;
 - A and C keep their gap, |x_A - x_C + 2| <= 0.05 m, while B is dead;
-- B restarted with the same command line rejoins: its beacons arrive again and A and C report all
-  neighbours fresh.
+- B restarted with the same command line rejoins: its beacons arrive again; A and C report all neighbours
+  fresh if B balances, and keep B out (a FAULT neighbour leaves the consensus) if its car fell.
 
 B's car is not held while its firmware is dead: its motor driver's watchdog cuts the torque and it falls
 (a real car would). The restarted firmware must then not drive a fallen car: it ends in FAULT, torque off.
@@ -129,25 +129,34 @@ def test_kill_degrades_neighbours_keeps_formation_and_rejoins(run):
     fell = [t for t, m in b_plant if m["fallen"]]
     print(f"car B fell {fell[0] - t_kill:.2f} s after its firmware was killed" if fell else "car B did not fall")
 
-    # --- rejoin: B's beacons again, A and C fresh again
-    again = [t for t in b_beacons if t > t_restart]
+    # --- rejoin: B's beacons arrive again. A neighbour in STANDBY or FAULT leaves the consensus (490799f), so
+    # A and C count B as fresh again only if the restarted B balances; on a fallen car it must be in FAULT
+    # and they keep it out (missing, DEGRADED) although its beacons arrive.
+    again = [(t, m) for t, m in by["/robot/B/beacon"] if t > t_restart]
     assert again, "no beacon from the restarted B"
-    print(f"restarted B's first beacon {again[0] - t_restart:.2f} s after the restart")
+    t_again = again[0][0]
+    print(f"restarted B's first beacon {t_again - t_restart:.2f} s after the restart; "
+          f"its last beacon mode {again[-1][1]['mode']}")
+    assert len(again) >= 50 * 1.0, len(again)           # at least 1 s of beacons at 50 Hz
+    b_ok = again[-1][1]["mode"] in ("balancing", "degraded")
     for r in "AC":
         tel = by[f"/robot/{r}/telemetry"]
-        fresh = [t for t, m in tel if t > again[0] and m["missing_neighbours"] == []]
-        assert fresh, f"{r} never heard B again"
         tail = [m for t, m in tel if t_end - 1.5 <= t <= t_end]
-        assert tail and all(m["missing_neighbours"] == [] for m in tail), \
-            [m["missing_neighbours"] for m in tail if m["missing_neighbours"]][:3]
-        print(f"{r}: all neighbours fresh {fresh[0] - again[0]:.3f} s after B's first new beacon")
+        assert tail
+        if b_ok:
+            assert all(m["missing_neighbours"] == [] for m in tail), \
+                [m["missing_neighbours"] for m in tail if m["missing_neighbours"]][:3]
+        else:
+            assert all(m["missing_neighbours"] == ["B"] and m["mode"] == "degraded" for m in tail), \
+                [(m["mode"], m["missing_neighbours"]) for m in tail][:3]
+        print(f"{r} at the end: missing {tail[-1]['missing_neighbours']} (B's beacons say {again[-1][1]['mode']})")
 
 
-
-@pytest.mark.xfail(strict=True, reason="BUG: firmware_py/firmware.py arms (--arm) at its first cycle on the core's "
-                   "initial pitch estimate 0 (core.init_state), before the estimator has seen the accelerometer: a "
-                   "restarted firmware on a fallen car (pitch ~pi/2) goes BALANCING and sends an enabled torque "
-                   "command; only the driver's WATCHDOG_TRIPPED status then faults it (DRIVER_FAULT)")
+@pytest.mark.xfail(strict=True, reason="BUG: firmware_py/firmware.py main() sets arm_request from --arm for the first "
+                   "cycle, and the core starts from pitch estimate 0 (core.init_state) before the estimator has "
+                   "seen the accelerometer: a restarted firmware on a fallen car (pitch ~pi/2) goes BALANCING and "
+                   "sends enabled torque commands (1-7 seen) until the driver's WATCHDOG_TRIPPED status "
+                   "(DRIVER_FAULT) or the converging estimate (PITCH_LIMIT) faults it")
 def test_restarted_firmware_on_a_fallen_car_stays_off(run):
     """B's car fell while its firmware was dead; the restarted firmware (``--arm``) must not drive it."""
     by, t_restart = run["by"], run["t_restart"]

@@ -35,10 +35,6 @@ def rt_run(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="BUG: comms/remote.py run_scripted starts the reference clock (t0) when the "
-                   "remote starts, not when the plant starts stepping; build_children starts the remote before the "
-                   "plant, which waits for every firmware, so the reference reversal lands seconds early in plant "
-                   "time and the speed claims of the window 'before t=20 s' fail")
 def test_realtime_meets_paper_claims(rt_run):
     r = cli("report", rt_run, timeout=120)
     print(r.stdout[-2500:])

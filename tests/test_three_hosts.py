@@ -32,7 +32,9 @@ PAIRS = {(1, 2): 12, (2, 3): 23, (1, 3): 13}
 CARS = {1: "A", 2: "B", 3: "C"}
 PORT, LOCAL_PORT = 7447, 7448
 BUS = "udp_multicast:239.74.163.2"
-RT = ["--rt-priority", "50"]   # as the launcher does as root: without it, sensor frames come > 3 periods late
+# SCHED_FIFO (opt-in, as root): 9 processes on 2 cores under normal scheduling make the firmware miss
+# 3 sensor periods (SENSOR_TIMEOUT FAULT) within seconds on this loaded machine; with it the test passes.
+RT = ["--rt-priority", "50"] if os.geteuid() == 0 else []
 
 
 def _ip(*args: str) -> None:
