@@ -34,7 +34,7 @@ from firmware_py.model import LinearModel, model_from_params
 from firmware_py.observers import Neighbours, ObserverGains, RefInput, gains_vector, kind_code, observer_car
 from firmware_py.safety import FaultCause, Mode, safety_car
 from firmware_py.shaping import shape_car
-from firmware_py.tracking import delayed_lqi_gain, placement_gain
+from firmware_py.tracking import delayed_lqi_gain, delayed_placement_gain
 
 
 INTEGRATE_WITHIN_M = 0.1
@@ -90,8 +90,8 @@ def make_config(scenario: object, car: object, robot_ids: list[str] | None = Non
     ctl = sc.controller  # type: ignore[attr-defined]
     dt = 1.0 / sc.rates.control_hz  # type: ignore[attr-defined]
     k_i = k_u = 0.0
-    if ctl.method == "place":
-        K = placement_gain(m.A, m.B, ctl.poles)
+    if ctl.method == "place":  # on the sampled loop with its command delay, like the LQR
+        K, k_u = delayed_placement_gain(m.A, m.B, ctl.poles, dt)
     else:  # discrete LQR with the loop's one-sample command delay (and the integral when weighted)
         K, k_i, k_u = delayed_lqi_gain(m.A, m.B, ctl.q, ctl.integral_weight, ctl.r, dt)
     g = sc.gains  # type: ignore[attr-defined]

@@ -129,6 +129,31 @@ def placement_gain(A: np.ndarray, B: np.ndarray, poles: tuple[float, ...]) -> np
     return scipy.signal.place_poles(A, B, np.asarray(poles, dtype=float)).gain_matrix.ravel()
 
 
+def delayed_placement_gain(A: np.ndarray, B: np.ndarray, poles: tuple[float, ...], dt: float,
+                           delay_pole_z: float = 0.1) -> tuple[np.ndarray, float]:
+    """Pole placement for the real sampled loop with its one-sample command delay.
+
+    The continuous ``poles`` [1/s] are mapped to z = exp(p dt) and placed on the ZOH model augmented
+    with the previous command; the extra (delay) pole goes to ``delay_pole_z``.
+
+    Returns
+    -------
+    (ndarray, float)
+        K (4,) and k_u: u = u_d + K (X_d - X) - k_u u_prev.
+    """
+    import scipy.signal  # only here: importing it costs half a second at every process start
+
+    n = A.shape[0]
+    Ad, Bd = discretise(A, B, dt)
+    Az = np.zeros((n + 1, n + 1))
+    Az[:n, :n], Az[:n, n:] = Ad, Bd
+    Bz = np.zeros((n + 1, 1))
+    Bz[n, 0] = 1.0
+    z = np.concatenate([np.exp(np.asarray(poles, dtype=float) * dt), [delay_pole_z]])
+    Kz = scipy.signal.place_poles(Az, Bz, z).gain_matrix.ravel()
+    return Kz[:n], float(Kz[n])
+
+
 def closed_loop_eigenvalues(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> np.ndarray:
     """Eigenvalues of A - B K [1/s]."""
     return np.linalg.eigvals(A - B @ K.reshape(1, -1))

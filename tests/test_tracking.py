@@ -157,8 +157,10 @@ def test_core_config_honours_controller_method():
     poles = [-2.0, -3.0, -12.0, -14.0]
     cfg = core.make_config(parse_scenario({**base, "controller": {"method": "place", "poles": poles}}),
                            load_car_params())
-    np.testing.assert_allclose(np.sort(closed_loop_eigenvalues(cfg.model.A, cfg.model.B, cfg.K).real),
-                               np.sort(poles), rtol=1e-6)
+    # placed on the sampled loop with its one-sample command delay: z = exp(p dt), plus the delay pole
+    z = np.sort(np.abs(delayed_closed_loop_eigenvalues(cfg.model.A, cfg.model.B, cfg.K, 0.0, cfg.k_u, 1 / 200)))
+    want = np.sort(np.concatenate([np.exp(np.array(poles) / 200), [0.1], [1.0]]))  # 1.0: the unused integrator
+    np.testing.assert_allclose(z, want, rtol=1e-6, atol=1e-9)
     assert cfg.k_i == 0.0
     # lqr without the integral: the paper's law, the discrete LQR gain at the control period, designed
     # with the loop's one-sample command delay (k_u feeds back the previous command)

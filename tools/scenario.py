@@ -56,7 +56,7 @@ class Controller:
     r: float = 10.0
     integral_weight: float = 50.0                        # LQI weight on the position-error integral; 0 = paper's law
     integral_limit_m_s: float = 0.1                      # anti-windup clamp of that integral [m s]
-    poles: tuple[float, float, float, float] = (-2.0, -3.0, -12.0, -14.0)
+    poles: tuple[float, float, float, float] = (-1.0, -5.0, -8.0, -400.0)  # near the LQR's own [1/s]
     feedforward: bool = False                            # the paper sets u_d = 0
     heading_kp_nm_rad: float = 0.05
     heading_kd_nm_s_rad: float = 0.02
