@@ -128,3 +128,18 @@ def test_claims_can_fail(runs):
                  s.pitch_rad * 0 + 0.4, np.array([False, True, False]), s.saturated_fraction + 0.1)
     failed = {c.key for c in evaluate(sc, bad) if c.ok is False}
     assert {"max_pitch", "fallen_cars", "torque_saturated_share", "formation_error_last_1_s"} <= failed
+
+
+@pytest.mark.slow
+def test_pole_placement_also_balances_the_fleet():
+    """``controller.method: place`` (default poles) keeps every car upright through the formation transient."""
+    import yaml
+
+    from tools.scenario import parse_scenario
+
+    doc = yaml.safe_load((ROOT / "scenarios" / "paper" / "first_order_undirected.yaml").read_text())
+    doc["controller"] = {"method": "place"}
+    doc["duration"] = 15.0
+    res = run_simulation(parse_scenario(doc, "place.yaml"))
+    assert not res["fallen"].any()
+    assert np.abs(res["pitch_rad"]).max() < 0.35
