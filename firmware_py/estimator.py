@@ -101,8 +101,13 @@ def estimate_car(wheel_radius_m: float, track_width_m: float, rad_per_count: flo
     -------
     tuple
         New (pitch, bias, P00, P01, P10, P11, cnt_l, cnt_r, raw_l, raw_r, x, v, a, yaw, enc_seen).
-        The first valid reading after start (``enc_seen == 0``) is the encoders' zero, not travel.
+        The first valid reading after start (``enc_seen == 0``) is the encoders' zero, not travel, and
+        starts the pitch estimate at the accelerometer's tilt (so a car lying down is seen as such and
+        the safety state machine refuses to arm it).
     """
+    # --- the first valid sample starts the pitch at the accelerometer's tilt (a car may boot lying down)
+    if valid and enc_seen == 0:
+        pitch = np.arctan2(-accel_x, accel_z)
     # --- pitch Kalman filter: predict
     ang = pitch + dt * (gyro_pitch - bias) if valid else pitch
     n00 = P00 + dt * (dt * P11 - P01 - P10 + q_angle)

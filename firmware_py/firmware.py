@@ -39,6 +39,7 @@ from tools.scenario import Scenario, can_config, load_scenario
 
 HEARTBEAT_HZ = 10.0
 SENSOR_PHASE_S = 0.001   # timer mode: a cycle starts this long after its sensor set is due
+TIMER_GRACE_S = 2.0      # timer mode: run this long past --duration (the plant, not the firmware, ends a run)
 #: A neighbour in these modes is not steering (torque off): it leaves the consensus, as a stale one does.
 NOT_CONTROLLING = (SafetyMode.STANDBY, SafetyMode.FAULT)
 
@@ -411,7 +412,9 @@ def main(args: argparse.Namespace) -> int:
         if args.lockstep:
             run_lockstep(shell, steps, args.lockstep_timeout, stop, first)
         else:
-            run_timer(shell, steps, args.speed, stop, first, time.monotonic())
+            # the plant ends the run: keep controlling a little past it rather than stop the motors first
+            run_timer(shell, steps + int(TIMER_GRACE_S * sc.rates.control_hz), args.speed, stop, first,
+                      time.monotonic())
     except BusOffError as exc:
         print(f"firmware {args.robot}: bus-off: {exc}; torque cut", file=sys.stderr)
         code = 1

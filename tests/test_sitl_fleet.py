@@ -152,11 +152,6 @@ def test_kill_degrades_neighbours_keeps_formation_and_rejoins(run):
         print(f"{r} at the end: missing {tail[-1]['missing_neighbours']} (B's beacons say {again[-1][1]['mode']})")
 
 
-@pytest.mark.xfail(strict=True, reason="BUG: firmware_py/firmware.py main() sets arm_request from --arm for the first "
-                   "cycle, and the core starts from pitch estimate 0 (core.init_state) before the estimator has "
-                   "seen the accelerometer: a restarted firmware on a fallen car (pitch ~pi/2) goes BALANCING and "
-                   "sends enabled torque commands (1-7 seen) until the driver's WATCHDOG_TRIPPED status "
-                   "(DRIVER_FAULT) or the converging estimate (PITCH_LIMIT) faults it")
 def test_restarted_firmware_on_a_fallen_car_stays_off(run):
     """B's car fell while its firmware was dead; the restarted firmware (``--arm``) must not drive it."""
     by, t_restart = run["by"], run["t_restart"]
@@ -168,7 +163,9 @@ def test_restarted_firmware_on_a_fallen_car_stays_off(run):
     assert b_tel, "no telemetry from the restarted B"
     modes = [(round(t - t_restart, 2), int(m["mode_code"]), int(m["fault_cause"])) for t, m in b_tel]
     print(f"restarted B: first modes {modes[:3]}, last {modes[-1]}")
-    assert modes[-1][1] == 2, f"the restarted firmware is not in FAULT on a fallen car: {modes[-1]}"
+    # the first sensor set starts the pitch estimate at the accelerometer's tilt (~pi/2), so the arm
+    # request is refused: the car stays in STANDBY (or FAULT), never BALANCING
+    assert all(m != 1 for _, m, _ in modes), f"the restarted firmware armed a fallen car: {modes[:5]}"
     late = [m for t, m in b_plant if t > t_restart + 1.0]
     assert late and all(m["fallen"] and m["torque_left_nm"] == 0 and m["torque_right_nm"] == 0 for m in late)
     on = [(round(t - t_restart, 3), m) for t, m in run["cmds_B"] if t > t_restart and m.enable]
