@@ -283,7 +283,10 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
     period: the one-sample delay the controller is designed for.
     """
     period = shell.dt / speed
-    next_t = (time.monotonic() if first_rx_s is None else first_rx_s) + SENSOR_PHASE_S
+    now = time.monotonic()
+    next_t = (now if first_rx_s is None else first_rx_s) + SENSOR_PHASE_S
+    while next_t <= now:          # the first set may have waited in the queue: keep its phase, skip its time
+        next_t += period
     last_start = None
     while shell.k < steps and not stop[0]:
         wait = next_t - time.monotonic()
@@ -413,8 +416,9 @@ def main(args: argparse.Namespace) -> int:
             run_lockstep(shell, steps, args.lockstep_timeout, stop, first)
         else:
             # the plant ends the run: keep controlling a little past it rather than stop the motors first
-            run_timer(shell, steps + int(TIMER_GRACE_S * sc.rates.control_hz), args.speed, stop, first,
-                      time.monotonic())
+            # phase the deadlines on the first set's receive time (bus clock: time.time())
+            rx_mono = time.monotonic() - (time.time() - first.timestamp_s) if first is not None else None
+            run_timer(shell, steps + int(TIMER_GRACE_S * sc.rates.control_hz), args.speed, stop, first, rx_mono)
     except BusOffError as exc:
         print(f"firmware {args.robot}: bus-off: {exc}; torque cut", file=sys.stderr)
         code = 1

@@ -26,6 +26,7 @@ from hal.car_io import PlantBusIO
 from hal.frames import DriverState, NodeRole, SensorNodeState
 from sim_plant.nodes import MotorDriver, applied_torques, sensor_samples
 from sim_plant.params import load_car_params
+from sim_plant.physics import rk4_advance
 from sim_plant.plant import Plant
 from tools.errors import LockstepTimeout
 from tools.scenario import Scenario, can_config, load_scenario
@@ -98,8 +99,8 @@ class PlantNodes:
             if i is not None:
                 self.drivers[i].command(c, self.t_s)
 
-    def advance(self) -> None:
-        """Watchdogs, status and heartbeats, then integrate one control period."""
+    def housekeeping(self) -> None:
+        """Watchdogs, then the drivers' status and every node's heartbeat when due."""
         t = self.t_s
         for d in self.drivers:
             d.tick(t)
@@ -112,8 +113,31 @@ class PlantNodes:
                 self.io.send_heartbeat(d.node_id, NodeRole.MOTOR_DRIVER, int(d.state), up)
                 self.io.send_heartbeat(d.node_id, NodeRole.IMU, int(SensorNodeState.OK), up)
                 self.io.send_heartbeat(d.node_id, NodeRole.ENCODERS, int(SensorNodeState.OK), up)
+
+    def advance(self) -> None:
+        """Lockstep: integrate one control period with the torques the drivers hold."""
+        self.housekeeping()
         tl, tr = applied_torques(self.drivers)
         self.plant.advance(tl, tr)
+        self.k += 1
+
+    def advance_live(self, t0_mono: float, substep_s: float) -> None:
+        """Real time: integrate the period substep by substep, each with the commands that have arrived.
+
+        A motor driver applies a command when it receives it, not at the next control period, so a
+        command that arrives a little late costs a little, not a whole period.
+        """
+        self.housekeeping()
+        p = self.plant
+        for j in range(p.nsub):
+            if j:
+                delay = t0_mono + j * substep_s - time.monotonic()
+                if delay > 0:
+                    time.sleep(delay)
+                self.take_commands(self.io.recv_commands(0.0, until_all=False))
+            tl, tr = applied_torques(self.drivers)
+            rk4_advance(p.state, p.fallen, tl, tr, p.pp, p.dt_plant, 1)
+        p.steps += 1
         self.k += 1
 
     def missing_commands(self, cmds: list) -> list[str]:
@@ -170,7 +194,7 @@ def run_realtime(nodes: PlantNodes, steps: int, speed: float, stop: list[bool]) 
             late += 1
         nodes.take_commands(nodes.io.recv_commands(0.0, until_all=False))
         nodes.send_sensors()
-        nodes.advance()
+        nodes.advance_live(deadline, period / nodes.plant.nsub)
     return {"late_steps": late}
 
 
