@@ -252,6 +252,35 @@ def _kernel_args(cfg: CoreConfig) -> tuple:
             np.ascontiguousarray(ss), gains_vector(cfg.gains), kind_code(cfg.observer), int(cfg.sensor_timeout_periods))
 
 
+def _refresh_kernel_cache() -> None:
+    """Make numba recompile :func:`_kernel` when a block it inlines has changed.
+
+    numba's on-disk cache keys a function on its own file's modification time only, so an edit to
+    ``estimator.py`` (say) would leave the cached kernel with the old estimator compiled into it. The
+    hash of the blocks' sources is kept beside the cache; when it differs, this file's mtime is bumped,
+    which invalidates the kernel's cache entry. (Nothing happens in a read-only checkout.)
+    """
+    import hashlib
+    import os
+    import pathlib
+
+    here = pathlib.Path(__file__)
+    deps = ("estimator.py", "safety.py", "observers.py", "shaping.py", "csi.py")
+    digest = hashlib.sha256(b"".join((here.parent / d).read_bytes() for d in deps)).hexdigest()
+    stamp = here.parent / "__pycache__" / "core_kernel_blocks.sha256"
+    try:
+        if stamp.exists() and stamp.read_text() == digest:
+            return
+        stamp.parent.mkdir(exist_ok=True)
+        stamp.write_text(digest)
+        os.utime(here)
+    except OSError:
+        pass
+
+
+_refresh_kernel_cache()
+
+
 @numba.njit(cache=True)
 def _kernel(est, ctl, K, Phi, G0, G1, pi1, pi0, ss, gv, kind, timeout, offsets, f_in, i_in, inp, enc, nbx, nbv, nboff,
             nbw, dt):
