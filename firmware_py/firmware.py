@@ -35,7 +35,7 @@ from hal.car_io import CarIO, SensorSet
 from hal.frames import DriverState, FirmwareState, MotorCommand
 from sim_plant.params import load_car_params
 from tools.errors import BusOffError, DualbeaconError, LockstepTimeout
-from tools.scenario import Scenario, can_config, load_scenario
+from tools.scenario import Scenario, add_process_arguments, can_config, load_scenario
 
 HEARTBEAT_HZ = 10.0
 SENSOR_PHASE_S = 0.001   # timer mode: a cycle starts this long after its sensor set is due
@@ -45,23 +45,9 @@ NOT_CONTROLLING = (SafetyMode.STANDBY, SafetyMode.FAULT)
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", required=True, help="scenario YAML")
+    add_process_arguments(p, lockstep_timeout_s=5.0)
     p.add_argument("--robot", required=True, help="this car's id in the scenario")
-    p.add_argument("--lockstep", action="store_true", help="one step per sensor set (deterministic SITL)")
     p.add_argument("--arm", action="store_true", help="arm (BALANCING) at the first cycle; SIGUSR1 re-arms later")
-    p.add_argument("--bus", default=None, metavar="INTERFACE[:CHANNEL]", help="CAN bus (default: scenario's can block)")
-    p.add_argument("--duration", type=float, default=None, help="stop after this much control time [s]")
-    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
-    p.add_argument("--speed", type=float, default=1.0, help="timer mode: run this many times faster than real time")
-    p.add_argument("--lockstep-timeout", type=float, default=5.0, help="lockstep: longest wait for sensors/beacons [s]")
-    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
-    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
-    p.add_argument("--no-zenoh", action="store_true", help="no beacons: the car hears no one")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                   help="run under SCHED_FIFO priority N (1-99; needs root); 0: normal scheduling")
-    p.add_argument("--ready-timeout", type=float, default=60.0, help="wait this long for peers and the plant [s]")
-    p.add_argument("--wait-peer", action="append", default=None, metavar="NAME",
-                   help="also wait for this liveliness token (e.g. recorder) before starting")
 
 
 class CarShell:

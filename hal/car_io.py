@@ -36,6 +36,11 @@ from tools.errors import ProtocolError
 _SHIFT = codec.NODE_SHIFT
 
 
+def _remaining(deadline: float | None, clock: Callable[[], float]) -> float | None:
+    """Seconds left until ``deadline`` (never negative), or None for no deadline."""
+    return None if deadline is None else max(0.0, deadline - clock())
+
+
 @dataclass(slots=True)
 class SensorSet:
     """One fresh IMU and encoder sample of a car.
@@ -181,13 +186,7 @@ class CarIO:
         clock = self._clock
         deadline = None if timeout_s is None else clock() + timeout_s
         while self._imu is None or self._enc is None:
-            if deadline is None:
-                remaining = None
-            else:
-                remaining = deadline - clock()
-                if remaining < 0.0:
-                    remaining = 0.0
-            frame = bus_recv(remaining)
+            frame = bus_recv(_remaining(deadline, clock))
             if frame is None:
                 return None
             self._handle(frame)
@@ -352,13 +351,7 @@ class PlantBusIO:
         clock = self._clock
         deadline = None if timeout_s is None else clock() + timeout_s
         while True:
-            if deadline is None:
-                remaining = None
-            else:
-                remaining = deadline - clock()
-                if remaining < 0.0:
-                    remaining = 0.0
-            frame = bus_recv(remaining)
+            frame = bus_recv(_remaining(deadline, clock))
             if frame is None:
                 return got
             n = len(got)

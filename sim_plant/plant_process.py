@@ -29,7 +29,7 @@ from sim_plant.params import load_car_params
 from sim_plant.physics import rk4_advance
 from sim_plant.plant import Plant
 from tools.errors import LockstepTimeout
-from tools.scenario import Scenario, can_config, load_scenario
+from tools.scenario import Scenario, add_process_arguments, can_config, load_scenario
 
 HEARTBEAT_HZ = 10.0
 STATUS_HZ = 50.0
@@ -38,21 +38,7 @@ PLANT_TOKEN = "plant"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--scenario", required=True, help="scenario YAML")
-    p.add_argument("--lockstep", action="store_true", help="step once every car's command has arrived")
-    p.add_argument("--bus", default=None, metavar="INTERFACE[:CHANNEL]", help="CAN bus (default: scenario's can block)")
-    p.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
-    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
-    p.add_argument("--speed", type=float, default=1.0, help="real-time mode: run this many times faster than real time")
-    p.add_argument("--lockstep-timeout", type=float, default=2.0, help="lockstep: longest wait for a command [s]")
-    p.add_argument("--ready-timeout", type=float, default=60.0, help="wait this long for every firmware's heartbeat [s]")
-    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
-    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
-    p.add_argument("--no-zenoh", action="store_true", help="do not publish ground truth")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                   help="run under SCHED_FIFO priority N (1-99; needs root); 0: normal scheduling")
-    p.add_argument("--wait-peer", action="append", default=None, metavar="NAME",
-                   help="wait for this liveliness token (e.g. recorder) before starting")
+    add_process_arguments(p, lockstep_timeout_s=2.0)
 
 
 class PlantNodes:

@@ -413,6 +413,26 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
                     zenoh=dict(zenoh), source=path)
 
 
+def add_process_arguments(p: Any, *, lockstep_timeout_s: float) -> None:
+    """The command-line options every SITL process (``firmware``, ``plant``) takes, defined once."""
+    p.add_argument("--scenario", required=True, help="scenario YAML")
+    p.add_argument("--lockstep", action="store_true", help="lockstep: deterministic, the plant paces the run")
+    p.add_argument("--bus", default=None, metavar="INTERFACE[:CHANNEL]", help="CAN bus (default: scenario's can block)")
+    p.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
+    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
+    p.add_argument("--speed", type=float, default=1.0, help="real-time mode: run this many times faster than real time")
+    p.add_argument("--lockstep-timeout", type=float, default=lockstep_timeout_s,
+                   help="lockstep: longest wait for the other side [s]")
+    p.add_argument("--ready-timeout", type=float, default=60.0, help="start-up: longest wait for the peers [s]")
+    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
+    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
+    p.add_argument("--no-zenoh", action="store_true", help="no Zenoh (a firmware then hears no one)")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="run under SCHED_FIFO priority N (1-99; needs root); 0: normal scheduling")
+    p.add_argument("--wait-peer", action="append", default=None, metavar="NAME",
+                   help="also wait for this liveliness token (e.g. recorder) before starting")
+
+
 def can_config(sc: Scenario, bus_arg: str | None = None) -> Any:
     """The CAN bus config: ``--bus INTERFACE[:CHANNEL]`` when given, else the scenario's ``can:`` block.
 
