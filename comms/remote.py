@@ -276,18 +276,6 @@ def run_scripted(pub: _Publisher, script: ReferenceScript, duration_s: float, se
     return pub.sent
 
 
-def wait_for_token(session: Any, key: str, timeout_s: float = 120.0) -> None:
-    """Block until a liveliness token on ``key`` is visible (bounded; raises CommsError on timeout)."""
-    from tools.errors import CommsError
-
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
-            return
-        time.sleep(0.01)
-    raise CommsError(f"remote: {key} did not appear within {timeout_s:g} s")
-
-
 def lockstep_schedule(script: ReferenceScript, duration_s: float) -> list[tuple[float, float, float]]:
     """(t_s, x_r, v_r) at t = 0 and at every speed change up to ``duration_s``: the lockstep schedule."""
     times = sorted({0.0, *(t for t in script.change_times_s if 0.0 <= t <= duration_s)})
@@ -410,7 +398,9 @@ def main(args: argparse.Namespace) -> int:
     pub = _Publisher(cfg, fleet)
     try:
         if args.wait_peer and not args.lockstep:
-            wait_for_token(pub.session, msg.alive_key(fleet, args.wait_peer))
+            from comms.session import wait_for_token
+
+            wait_for_token(pub.session, msg.alive_key(fleet, args.wait_peer), 120.0)
         if args.start_delay > 0:
             time.sleep(args.start_delay)
         if args.lockstep:

@@ -173,3 +173,21 @@ def loopback_mesh(n: int, base_port: int | None = None, host: str = "127.0.0.1",
                 ports.append(p)
     eps = [f"tcp/{host}:{p}" for p in ports]
     return [ZenohConfig(mode="peer", listen=[eps[i]], connect=eps[:i], **kw) for i in range(n)]
+
+
+def wait_for_token(session: zenoh.Session, key: str, timeout_s: float) -> None:
+    """Block until a liveliness token on ``key`` is visible (polled, bounded).
+
+    Raises
+    ------
+    CommsError
+        When it has not appeared within ``timeout_s`` [s].
+    """
+    import time
+
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
+            return
+        time.sleep(0.02)
+    raise CommsError(f"{key} did not appear within {timeout_s:g} s")

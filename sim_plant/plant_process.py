@@ -190,11 +190,11 @@ def make_truth_publisher(sc: Scenario, args: argparse.Namespace) -> tuple[Any, A
         return None, None
     from comms import messages as m
     from comms.pubthread import QueuedPublisher
-    from comms.session import ZenohConfig
+    from comms.session import ZenohConfig, wait_for_token
 
     pub = QueuedPublisher(ZenohConfig.from_dict(sc.zenoh, listen=args.zenoh_listen, connect=args.zenoh_connect))
     for peer in args.wait_peer or []:
-        wait_token(pub.session, m.alive_key(sc.fleet, peer), args.ready_timeout)
+        wait_for_token(pub.session, m.alive_key(sc.fleet, peer), args.ready_timeout)
     ids = sc.robot_ids
     seq = [0]
 
@@ -206,16 +206,6 @@ def make_truth_publisher(sc: Scenario, args: argparse.Namespace) -> tuple[Any, A
         seq[0] += 1
 
     return publish, pub
-
-
-def wait_token(session: Any, key: str, timeout_s: float) -> None:
-    """Block until a liveliness token on ``key`` is visible (bounded)."""
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if any(r.ok is not None for r in session.liveliness().get(key, timeout=0.5)):
-            return
-        time.sleep(0.05)
-    raise LockstepTimeout(f"plant: {key} not present within {timeout_s:g} s")
 
 
 def main(args: argparse.Namespace) -> int:
