@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from comms.messages import SafetyMode
+from comms.messages import Beacon, SafetyMode, Telemetry
 from comms.remote import integrate_reference
 from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
@@ -190,8 +190,6 @@ class CarShell:
 
     # ---------------------------------------------------------------- outputs (queued, off this thread)
     def beacon_mode(self) -> Any:
-        from comms.messages import SafetyMode
-
         mode = int(self.state.mode[0])
         if mode == Mode.FAULT:
             return SafetyMode.FAULT
@@ -204,8 +202,6 @@ class CarShell:
     def publish_beacon(self, t_s: float, mode: Any = None) -> None:
         if self.link is None:
             return
-        from comms.messages import Beacon
-
         st = self.state
         self.link.publish_beacon(Beacon(t_s, self.robot_id, self.seq, float(st.est.x_m[0]), float(st.est.v_m_s[0]),
                                         float(st.obs_x_m[0]), float(st.obs_v_m_s[0]),
@@ -215,8 +211,6 @@ class CarShell:
     def publish_telemetry(self, t_s: float) -> None:
         if self.link is None or self.out is None:
             return
-        from comms.messages import Telemetry
-
         o = self.out
         fields = {"mode_code": float(o.mode[0]), "fault_cause": float(o.cause[0]),
                   "obs_x_m": float(o.obs_x_m[0]), "obs_v_m_s": float(o.obs_v_m_s[0]),
