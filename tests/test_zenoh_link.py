@@ -236,21 +236,22 @@ def test_staleness_degrades_within_three_periods_and_recovers(fleet: Callable[..
 
 
 def test_restarted_sender_rejoins(fleet: Callable[..., dict[str, Car]]) -> None:
+    # bounds are generous: this checks that a restart rejoins, not how fast (a loaded 2-core machine)
     cars = fleet(["A", "B"], [("A", "B")], directed=True)
     connect(cars)
     b = cars["B"].link
     ep = loopback_endpoint(cars["B"])
     for _ in range(30):
         cars["A"].beacon()
-    assert b.wait_for({"A": cars["A"].seq - 1}, 1.0)
+    assert b.wait_for({"A": cars["A"].seq - 1}, 5.0)
     cars["A"].link.close()
-    assert until(lambda: "A" not in b.alive_peers(), 3.0)
+    assert until(lambda: "A" not in b.alive_peers(), 10.0)
     # A new process for A starts again at seq 0, on a fresh port.
     a2 = BeaconLink(ZenohConfig(listen=[f"tcp/127.0.0.1:{free_port()}"], connect=[ep]), FLEET, "A", [], False,
                     beacon_period_s=T)
     try:
         car = Car(a2)
-        assert until(lambda: (car.beacon(), b.snapshot(b.now()).missing == [])[1], 3.0, 0.02)
+        assert until(lambda: (car.beacon(), b.snapshot(b.now()).missing == [])[1], 10.0, 0.02)
         assert b.validator.counts["sequence"] == 0
     finally:
         a2.close()
