@@ -8,7 +8,7 @@ STAMP   := $(VENV)/.installed
 SCENARIO ?= scenarios/paper/first_order_undirected.yaml
 OUT     ?= runs/latest
 
-.PHONY: venv run sim test bench test-vcan test-vcan-sitl clean
+.PHONY: venv run sim test bench test-vcan clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
@@ -33,15 +33,11 @@ bench: $(STAMP)
 	$(BIN)/python -m tools.bench
 
 # The QEMU guest runs under TCG (an emulated CPU, since KVM hangs on these machines). `make test-vcan`
-# (run by CI after `make test`) runs the bus back-to-back suite and the safety checks on the guest's real
-# vcan0 in about two minutes. The lockstep SITL on vcan0 is `make test-vcan-sitl`: under TCG the SITL's
-# processes take minutes just to start, far over CI's 5-minute budget for the VM stage (docs/vcan.md).
+# (run by CI after `make test`) runs, on the guest's real vcan0, the bus back-to-back suite, the safety
+# checks and a 3 s lockstep SITL of the default scenario (candump + cantools decode, bit-exact against
+# `dualbeacon sim`, the formation converging): about 3 minutes on a quiet 2-core machine (docs/vcan.md).
 test-vcan: $(STAMP)
-	$(BIN)/dualbeacon vcan test --only bus --only safety
-
-test-vcan-sitl: $(STAMP)
-	$(BIN)/dualbeacon vcan test --only sitl --timeout 1500 --scenario scenarios/paper/position_sync.yaml \
-	    --duration 1 --converge-ratio 0.6
+	$(BIN)/dualbeacon vcan test
 
 clean:
 	rm -rf $(VENV) runs .pytest_cache

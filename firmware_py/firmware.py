@@ -372,8 +372,9 @@ def main(args: argparse.Namespace) -> int:
     # lockstep: staleness on the simulated clock; timer mode: on the (scaled) wall clock
     clock = (lambda: shell.k * shell.dt if shell is not None else 0.0) if args.lockstep else (lambda: (time.monotonic() - t_ref) * args.speed)
     link = open_link(sc, args.robot, args, clock)
-    shell = CarShell(sc, args.robot, CarIO(bus, next(r.node_id for r in sc.robots if r.id == args.robot)), link,
-                     args.lockstep, args.lockstep_timeout)
+    io = CarIO(bus, next(r.node_id for r in sc.robots if r.id == args.robot))
+    io.filter_own_node()  # on socketcan in the kernel: other cars' frames never wake this process
+    shell = CarShell(sc, args.robot, io, link, args.lockstep, args.lockstep_timeout)
     shell.arm_request = bool(args.arm)
 
     def on_stop(signum: int, _frame: Any) -> None:
@@ -386,7 +387,8 @@ def main(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_stop)
     signal.signal(signal.SIGUSR1, on_rearm)
     steps = int(round(sc.duration_s * sc.rates.control_hz))
-    print(f"firmware {args.robot}: node {shell.node_id}, bus {bus.interface}:{bus.channel} ({bus.reason}), hears "
+    print(f"firmware {args.robot}: node {shell.node_id}, bus {bus.interface}:{bus.channel} ({bus.reason}; node filter "
+          f"{'in the kernel' if bus.kernel_filtered else 'in python-can'}), hears "
           f"{shell.hears or 'no one'}{' + reference' if shell.hears_ref else ''}, "
           f"{'lockstep' if args.lockstep else 'timer'}, {sched}", file=sys.stderr, flush=True)
     code = 0

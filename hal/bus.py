@@ -48,6 +48,7 @@ import shutil
 import socket
 import subprocess
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Iterator, Mapping
 
@@ -373,6 +374,32 @@ class CanBus:
             self._state = "bus_off"
             raise BusOffError(f"CAN {self.name}:{self.channel} went bus-off ({self._last_error})")
 
+    def set_filters(self, filters: Sequence[tuple[int, int]] | None) -> None:
+        """Receive only the standard-id frames matching one ``(can_id, can_mask)`` pair.
+
+        On ``socketcan`` the kernel applies them (``CAN_RAW_FILTER``): frames of other cars
+        never wake this process. Other backends filter inside python-can. Extended-id frames
+        (none are in the protocol: counted as foreign by the receivers) and error frames
+        always pass, so bus errors still reach :meth:`health`.
+
+        Parameters
+        ----------
+        filters : sequence of (int, int) or None
+            ``(can_id, can_mask)``: a frame passes when ``id & can_mask == can_id & can_mask``.
+            None (or empty) receives everything again.
+        """
+        if not filters:
+            self._bus.set_filters(None)
+            return
+        spec = [{"can_id": int(i), "can_mask": int(m), "extended": False} for i, m in filters]
+        spec.append({"can_id": 0, "can_mask": 0, "extended": True})
+        self._bus.set_filters(spec)
+
+    @property
+    def kernel_filtered(self) -> bool:
+        """True when :meth:`set_filters` filters are applied by the OS, not in Python."""
+        return bool(getattr(self._bus, "_is_filtered", False))
+
     def health(self) -> BusHealth:
         """A snapshot of the counters and the controller state."""
         return BusHealth("closed" if self._closed else self._state, self._error_frames, self._tx_errors,
@@ -422,24 +449,25 @@ class SocketcanBus(CanBus):
     def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
         if cfg.bitrate is not None:
             check_socketcan_bitrate(channel, cfg.bitrate)
-        return can.Bus(interface="socketcan", channel=channel, receive_own_messages=False, **cfg.options)
+        bus = can.Bus(interface="socketcan", channel=channel, receive_own_messages=False, **cfg.options)
+        _grow_receive_buffer(getattr(bus, "socket", None))
+        return bus
 
 
-#: Kernel receive buffer asked for on udp_multicast sockets [bytes]. The default (about 200 kB, a few
-#: hundred datagrams with their overhead) overflows when a busy reader (the recorder) falls behind a
-#: lockstep burst for a few milliseconds; the lost frames then show as counter gaps.
-UDP_RCVBUF_BYTES = 16 * 1024 * 1024
+#: Kernel receive buffer asked for on udp_multicast and socketcan sockets [bytes]. The default (about
+#: 200 kB: a few hundred frames with their kernel overhead) overflows when a busy reader (the
+#: recorder) falls behind a lockstep burst; the lost frames then show as counter gaps.
+RCVBUF_BYTES = 16 * 1024 * 1024
 
 
-def _grow_receive_buffer(bus: can.BusABC) -> None:
-    """Enlarge the socket's receive buffer (SO_RCVBUFFORCE as root, else SO_RCVBUF up to rmem_max)."""
-    sock = getattr(getattr(bus, "_multicast", None), "_socket", None)
+def _grow_receive_buffer(sock: socket.socket | None) -> None:
+    """Enlarge a socket's receive buffer (SO_RCVBUFFORCE as root, else SO_RCVBUF up to rmem_max)."""
     if sock is None:
         return
     force = getattr(socket, "SO_RCVBUFFORCE", 33)
     for opt in (force, socket.SO_RCVBUF):
         try:
-            sock.setsockopt(socket.SOL_SOCKET, opt, UDP_RCVBUF_BYTES)
+            sock.setsockopt(socket.SOL_SOCKET, opt, RCVBUF_BYTES)
             return
         except OSError:
             continue
@@ -461,7 +489,7 @@ class UdpMulticastBus(CanBus):
         # Every datagram carries this bus's tag in its channel field, so own frames can be dropped.
         self._tx_channel = f"{channel}#{os.getpid()}.{next(_TAGS)}"
         bus = can.Bus(interface="udp_multicast", channel=channel, receive_own_messages=False, **cfg.options)
-        _grow_receive_buffer(bus)
+        _grow_receive_buffer(getattr(getattr(bus, "_multicast", None), "_socket", None))
         return bus
 
     def _is_own(self, msg: can.Message) -> bool:

@@ -98,6 +98,11 @@ class BusMonitor(Protocol):
 
 
 # ------------------------------------------------------------------ firmware side
+def node_filters(node_ids: Iterable[int]) -> list[tuple[int, int]]:
+    """CAN acceptance filters ``(can_id, can_mask)`` passing every frame of these nodes (any command)."""
+    return [(n << _SHIFT, codec.MAX_STANDARD_ID & ~codec.COMMAND_MASK) for n in node_ids]
+
+
 class CarIO:
     """The firmware's view of its car on a CAN bus.
 
@@ -140,6 +145,10 @@ class CarIO:
         self.last_status_rx_s: float | None = None
         self.heartbeats: dict[NodeRole, Heartbeat] = {}
         self.foreign_frames = 0
+
+    def filter_own_node(self) -> None:
+        """Receive only this car's frames (in the kernel on socketcan); :attr:`foreign_frames` stays 0."""
+        self.bus.set_filters(node_filters([self.node_id]))
 
     @property
     def rejected(self) -> dict[str, int]:
@@ -271,6 +280,10 @@ class PlantBusIO:
         self.last_command_rx_s: dict[int, float] = {}
         self.firmware_heartbeats: dict[int, Heartbeat] = {}
         self.foreign_frames = 0
+
+    def filter_own_nodes(self) -> None:
+        """Receive only the frames of these cars' nodes (the firmware's); see :meth:`CanBus.set_filters`."""
+        self.bus.set_filters(node_filters(self.node_ids))
 
     @property
     def rejected(self) -> dict[str, int]:

@@ -227,6 +227,7 @@ def main(args: argparse.Namespace) -> int:
           f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}, {sched}", file=sys.stderr, flush=True)
     try:
         io = PlantBusIO(bus, [r.node_id for r in sc.robots])
+        io.filter_own_nodes()
         nodes = PlantNodes(sc, io, publish)
         wait_for_firmware(io, sc, args.ready_timeout)
         if pub is not None:

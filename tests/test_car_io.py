@@ -183,3 +183,34 @@ def test_bad_node_ids() -> None:
         plant = PlantBusIO(bus, [1])
         with pytest.raises(ProtocolError):
             plant.send_sensors(2, imu(2, 0), EncoderSample(2, 0, 0))
+
+
+def test_node_filters_pass_only_the_own_node(buses) -> None:
+    """With ``filter_own_node`` a car sees none of the other cars' frames; error frames still pass."""
+    from hal.bus import error_frame
+    from hal.car_io import node_filters
+
+    plant_bus, car_bus, *_ = buses
+    assert node_filters([3]) == [(3 << 5, 0x7E0)]
+    plant = PlantBusIO(plant_bus, [3, 4])
+    car = CarIO(car_bus, 4)
+    car.filter_own_node()
+    for k in range(20):
+        for node in (3, 4):
+            plant.send_sensors(node, imu(node, k), EncoderSample(node, k, -k))
+        s = car.read_sensors(2.0)
+        assert s is not None and s.imu.node_id == 4
+    assert car.foreign_frames == 0
+    assert car_bus.health().rx_frames == 40  # node 4's 20 IMU + 20 encoder frames, none of node 3's
+    car.bus.set_filters(None)
+    plant.send_sensors(3, imu(3, 99), EncoderSample(3, 0, 0))
+    plant.send_sensors(4, imu(4, 99), EncoderSample(4, 0, 0))
+    assert car.read_sensors(2.0) is not None
+    assert car.foreign_frames == 2
+    if plant_bus.interface == "virtual":  # error frames can be injected on the virtual bus only
+        car.filter_own_node()
+        plant_bus.send(error_frame(0x004, bytes([0, 0x04, 0, 0, 0, 0, 0, 0])))  # controller: rx warning
+        deadline = time.monotonic() + 2.0
+        while car_bus.health().error_frames == 0 and time.monotonic() < deadline:
+            car_bus.recv(0.05)
+        assert car_bus.health().error_frames == 1

@@ -4,8 +4,9 @@
     (``dualbeacon report DIR`` exits 0), checked on the run's ground truth too;
 (b) the same run (40 s >= the 30 s the issue asks for) loses nothing: the recorder's ``loss_summary``
     has zero CAN counter gaps and zero beacon gaps;
-(c) lockstep SITL twice with the same seed gives identical plant trajectories, and they match
-    ``dualbeacon sim`` of the same scenario within 1e-6 m over 10 s.
+(c) lockstep SITL twice with the same seed (once with exec'd processes, once with ``--spawn fork``)
+    gives identical plant trajectories, and they match ``dualbeacon sim`` of the same scenario within
+    1e-6 m over 10 s.
 """
 from __future__ import annotations
 
@@ -81,8 +82,9 @@ def lockstep_runs(tmp_path_factory):
     outs = []
     for i in range(2):
         out = base / f"sitl{i}"
+        # the second run forks its processes from the launcher (--spawn fork): the same trajectories
         r = cli("sitl", SCEN, "--out", out, "--lockstep", "--duration", "10", "--seed", "7", "--bus", bus_channel(),
-                "--no-figures", timeout=150)
+                "--no-figures", *(["--spawn", "fork"] if i else []), timeout=150)
         assert r.returncode == 0, r.stderr[-3000:]
         outs.append(out)
     sim = base / "sim"

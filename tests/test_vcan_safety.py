@@ -144,6 +144,29 @@ def test_bus_off_error_frame_reaches_the_hal(car) -> None:
     assert h.bus_off and h.state == "bus_off" and h.error_frames == 1, h
 
 
+def test_kernel_node_filter_drops_other_cars_frames_but_not_errors(car) -> None:
+    """``filter_own_node`` on socketcan is a kernel CAN_RAW_FILTER: other cars' frames never reach the
+    socket (not even counted as foreign), this car's bad frames still do (and are counted), and a
+    bus-off error frame still reaches the HAL."""
+    from hal import codec
+    from hal.frames import ImuSample
+    from tools.errors import BusOffError
+
+    car.filter_own_node()
+    assert car.bus.kernel_filtered
+    other = codec.encode_imu(ImuSample(9, 0.1, 0.0, 0.0, 9.8), counter=0)
+    _cansend(other.arbitration_id, other.data)                  # car 9's IMU frame: not for car 3
+    _cansend(3 << codec.NODE_SHIFT | 0x0F, bytes(8))              # car 3, unknown command: passes, rejected
+    _settle()
+    car.poll()
+    assert car.foreign_frames == 0
+    assert car.health().rx_frames == 1, car.health()
+    assert car.rejected["unknown_id"] == 1, car.rejected
+    _cansend(0x20000000 | 0x040, bytes(8), extended=True)
+    with pytest.raises(BusOffError):
+        car.read_sensors(timeout_s=5.0)
+
+
 def test_link_down_reaches_the_hal_on_send(car) -> None:
     """``ip link set vcan0 down`` under the HAL's open bus: writing the motor command raises, fast."""
     from hal.frames import MotorCommand

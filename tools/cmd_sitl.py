@@ -47,26 +47,109 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ready-timeout", type=float, default=60.0,
                    help="how long the plant and firmware wait for each other at start-up [s] (raise it on slow "
                         "machines, e.g. an emulated guest)")
+    p.add_argument("--spawn", choices=("exec", "fork"), default="exec",
+                   help="start each process as a fresh interpreter (exec, default) or fork it from this one "
+                        "after the imports (fork: saves each process's start-up, ~1 s here and about a "
+                        "minute in the emulated vcan guest; `ps` then shows the launcher's command line)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="real-time mode: run the firmware under SCHED_FIFO priority N and the plant at N+10 "
                         "(needs root; default 0 = normal scheduling). Mind the kernel's RT throttling: "
                         "real-time tasks using over 95 %% of a CPU are stopped for ~50 ms")
 
 
+class ForkedProcess:
+    """A child forked from this interpreter, running ``dualbeacon <argv>``: the part of Popen the supervisor uses.
+
+    The child skips the interpreter's start-up and imports (the launcher has done them, and loaded
+    the compiled kernels): ~1 s per process here, about a minute under the vcan guest's emulated CPU.
+    It is otherwise the process ``exec`` starts: own session, stdout and stderr to its log, stdin
+    from /dev/null, default signal handlers, ``env`` as its environment.
+    """
+
+    def __init__(self, argv: list[str], log: IO[bytes], env: dict[str, str]) -> None:
+        self.args = argv
+        self.returncode: int | None = None
+        sys.stdout.flush()
+        sys.stderr.flush()
+        self.pid = os.fork()
+        if self.pid == 0:
+            _forked_child(argv, log.fileno(), env)
+
+    def poll(self) -> int | None:
+        if self.returncode is None:
+            pid, status = os.waitpid(self.pid, os.WNOHANG)
+            if pid:
+                self.returncode = os.waitstatus_to_exitcode(status)
+        return self.returncode
+
+    def wait(self, timeout: float | None = None) -> int:
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while self.poll() is None:
+            if deadline is not None and time.monotonic() >= deadline:
+                raise subprocess.TimeoutExpired(self.args, timeout or 0.0)
+            time.sleep(0.005)
+        return self.returncode  # type: ignore[return-value]
+
+    def send_signal(self, sig: int) -> None:
+        if self.poll() is None:
+            os.kill(self.pid, sig)
+
+    def kill(self) -> None:
+        self.send_signal(signal.SIGKILL)
+
+
+def _forked_child(argv: list[str], log_fd: int, env: dict[str, str]) -> None:
+    """Body of a forked child: become ``dualbeacon <argv>`` and exit with its code (never returns)."""
+    code = 1
+    try:
+        os.setsid()
+        os.dup2(log_fd, 1)
+        os.dup2(log_fd, 2)
+        null = os.open(os.devnull, os.O_RDONLY)
+        os.dup2(null, 0)
+        os.close(null)
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        os.environ.clear()
+        os.environ.update(env)
+        # fresh text streams on the new fds (whatever sys.stdout was in the launcher, e.g. a test's capture)
+        sys.stdin = open(0, "r", closefd=False)  # noqa: SIM115
+        sys.stdout = open(1, "w", buffering=1, closefd=False)  # noqa: SIM115
+        sys.stderr = open(2, "w", buffering=1, closefd=False)  # noqa: SIM115
+        from tools import cli
+
+        code = cli.main(argv)
+    except SystemExit as exc:
+        code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    except BaseException:  # noqa: BLE001 - report like an interpreter would, then exit
+        import traceback
+
+        traceback.print_exc()
+    finally:
+        try:
+            sys.stdout.flush()
+            sys.stderr.flush()
+        finally:
+            os._exit(code)
+
+
 @dataclass
 class Child:
-    """A supervised child process."""
+    """A supervised child process (``argv`` runs ``python -m tools.cli <command> ...``)."""
 
     name: str
     argv: list[str]
     log_path: pathlib.Path
-    proc: subprocess.Popen | None = None
+    proc: subprocess.Popen | ForkedProcess | None = None
     log: IO[bytes] | None = field(default=None, repr=False)
 
-    def start(self, env: dict[str, str]) -> None:
+    def start(self, env: dict[str, str], fork: bool = False) -> None:
         self.log = self.log_path.open("wb")
-        self.proc = subprocess.Popen(self.argv, stdout=self.log, stderr=subprocess.STDOUT, env=env,
-                                     start_new_session=True)
+        if fork:
+            self.proc = ForkedProcess(self.argv[3:], self.log, env)
+        else:
+            self.proc = subprocess.Popen(self.argv, stdout=self.log, stderr=subprocess.STDOUT, env=env,
+                                         start_new_session=True)
 
     def tail(self, n: int = 15) -> str:
         try:
@@ -129,9 +212,9 @@ class Supervisor:
         self.children = children
         self.stopping = False
 
-    def start(self, env: dict[str, str]) -> None:
+    def start(self, env: dict[str, str], fork: bool = False) -> None:
         for c in self.children:
-            c.start(env)
+            c.start(env, fork)
 
     def failed(self, ignore: set[str]) -> Child | None:
         for c in self.children:
@@ -153,6 +236,12 @@ class Supervisor:
             if c.log:
                 c.log.close()
         return codes
+
+
+#: real-time mode: the recorder yields the CPU to the control processes (it has socket buffers and a
+#: write queue to catch up from); the loop's deadlines come first, as a flight stack's logger runs
+#: last. Lockstep has no deadlines, and a starved recorder would only fall behind the whole run.
+RECORDER_NICE = 10
 
 
 def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: argparse.Namespace, iface: str,
@@ -179,6 +268,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     if not args.no_record:
         kids.append(Child("recorder", [*py, "record", "--scenario", scenario_path, "--out", str(out / "run.mcap"),
                                        "--bus", bus, "--rt-priority", str(0 if args.lockstep else prio["recorder"]),
+                                       "--nice", str(0 if args.lockstep else RECORDER_NICE),
                                        "--run-duration", repr(sc.duration_s), "--run-seed",
                                        str(sc.seed), "--run-mode", "lockstep" if args.lockstep else "realtime",
                                        *zen["recorder"]], logs / "recorder.log"))
@@ -221,6 +311,19 @@ def warm_compiled_code(sc: Scenario) -> None:
     plant.advance(z, z)
 
 
+def preload_process_modules(no_record: bool) -> None:
+    """Import what the children import, before forking them (so none of them pays for it)."""
+    import importlib
+
+    from tools.cli import COMMANDS
+
+    names = ["firmware", "plant", "remote"] + ([] if no_record else ["record"])
+    for name in names:
+        importlib.import_module(COMMANDS[name][0])
+    for mod in ("comms.link", "comms.pubthread", "hal.car_io", "tools.mcaplog"):
+        importlib.import_module(mod)
+
+
 def main(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
     if len(sc.robots) > 63:
@@ -242,7 +345,9 @@ def main(args: argparse.Namespace) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     env = dict(os.environ, PYTHONUNBUFFERED="1")
     t0 = time.monotonic()
-    sup.start(env)
+    if args.spawn == "fork":
+        preload_process_modules(args.no_record)
+    sup.start(env, fork=args.spawn == "fork")
     plant = next(c for c in kids if c.name == "plant")
     print(f"dualbeacon sitl: {sc.name}: {len(sc.robots)} car(s), {'lockstep' if args.lockstep else f'real time x{args.speed:g}'}"
           f", bus {iface}:{chan}, logs in {out / 'logs'}", file=sys.stderr, flush=True)

@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import signal
 import sys
 import threading
@@ -602,6 +603,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
                         help="run under SCHED_FIFO priority N (needs root): below the control processes, above "
                              "everything else, so a busy machine does not make the recorder drop frames")
+    parser.add_argument("--nice", type=int, default=0, metavar="N",
+                        help="lower this process's CPU priority by N (os.nice): on a busy machine the control "
+                             "processes then run first, and the recorder catches up from its socket buffers")
     parser.add_argument("--run-duration", type=float, default=None, metavar="S",
                         help="the run's --duration override, kept in the log's scenario metadata")
     parser.add_argument("--run-seed", type=int, default=None, metavar="N",
@@ -636,6 +640,8 @@ def main(args: argparse.Namespace) -> int:
         stop["sig"] = signum
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
+    if args.nice > 0:
+        os.nice(args.nice)
     if args.rt_priority:
         from firmware_py.firmware import set_realtime_priority
 

@@ -41,7 +41,11 @@ GUEST_MODULES = ("virtio_pci", "9pnet_virtio", "9p", "overlay", "can", "can_raw"
 PACKAGES = "qemu-system-x86 linux-image-amd64 busybox-static can-utils"
 INSTALL_HINT = f"apt-get install {PACKAGES}; then run make test-vcan"
 ARPHRD_CAN = 280
-DEFAULT_TIMEOUT_S = 280.0
+#: the whole VM stage's budget in CI (issue 6): reported against, not enforced (a timing assertion
+#: on a shared machine would make CI flaky); a quiet 2-core machine here takes about 190 s.
+BUDGET_S = 300.0
+#: the guest is killed (and the run fails, saying so) after this long: a hang bound, not a budget
+DEFAULT_TIMEOUT_S = 480.0
 QEMU = "qemu-system-x86_64"
 
 
@@ -472,6 +476,9 @@ def report(run: GuestRun, where: str, expected: tuple[str, ...]) -> bool:
     timing = f"  total {run.wall_s:.1f}s"
     if run.boot_s is not None:
         timing += f"; boot to vcan0 up {run.boot_s:.1f}s"
+    if where.startswith("QEMU"):
+        timing += (f" (within the {BUDGET_S:.0f} s budget of the VM stage)" if run.wall_s <= BUDGET_S else
+                   f" - OVER the {BUDGET_S:.0f} s budget of the VM stage (a loaded machine? see docs/vcan.md)")
     print(timing)
     if not ok and run.serial:
         tail = [ln for ln in run.serial.splitlines() if ln.strip()][-15:]
@@ -494,7 +501,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     t.add_argument("--only", action="append", choices=STEPS, help="run only this step (repeatable)")
     t.add_argument("--scenario", default="scenarios/paper/first_order_undirected.yaml",
                    help="scenario of the sitl step, relative to the checkout")
-    t.add_argument("--duration", type=float, default=10.0, help="simulated seconds of the sitl step")
+    t.add_argument("--duration", type=float, default=3.0,
+                   help="simulated seconds of the sitl step (default %(default)s: the default scenario's "
+                        "formation spread shrinks from 3.5 m to 0.7 m in 3 s)")
     t.add_argument("--converge-ratio", type=float, default=0.5,
                    help="the sitl step's formation spread must shrink to this fraction (default %(default)s)")
     t.add_argument("--vm", action="store_true", help="use the QEMU guest even if this host has vcan0")

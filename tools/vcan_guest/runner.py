@@ -260,9 +260,6 @@ class Runner:
             self.record(name, ok, detail + shared, c.get("time_s", wall), counts=c)
 
     def step_sitl(self) -> tuple[bool, str, dict]:
-        rc, help_text = self.run(self.cmd("sitl", "--help"), "sitl-help.log", min(60.0, self.remaining("sitl")))
-        if rc != 0:
-            return False, f"sitl command not available yet (dualbeacon sitl --help: {_tail(help_text, 1)})", {}
         scenario = self.checkout / self.config.get("scenario", DEFAULT_SCENARIO)
         duration = float(self.config.get("duration_s", 10.0))
         if not scenario.exists():
@@ -282,15 +279,12 @@ class Runner:
         if dump.poll() is not None:
             return False, f"candump -L {CHANNEL} exited {dump.returncode}: {dump.stderr.read().decode()[-200:]}", extra
         t = time.monotonic()
-        argv = self.cmd("sitl", str(scenario), "--out", str(out), "--lockstep",
-                        "--bus", f"socketcan:{CHANNEL}", "--duration", f"{duration:g}")
-        if "--no-figures" in help_text:
-            argv.append("--no-figures")  # figures are not checked here and cost minutes under TCG
-        # Under TCG each process needs ~1 min to import its stack: wait for peers that long.
-        if "--ready-timeout" in help_text:
-            argv += ["--ready-timeout", "150"]
-        if "--lockstep-timeout" in help_text:
-            argv += ["--lockstep-timeout", "60"]
+        # --no-figures: not checked here, and minutes under TCG. --spawn fork: one interpreter start-up
+        # and import for all six processes (about a minute each under TCG). --ready-timeout: slack for
+        # the start-up handshake on the emulated CPU.
+        argv = self.cmd("sitl", str(scenario), "--out", str(out), "--lockstep", "--bus", f"socketcan:{CHANNEL}",
+                        "--duration", f"{duration:g}", "--no-figures", "--spawn", "fork", "--ready-timeout", "150",
+                        "--lockstep-timeout", "60")
         budget = self.remaining("sitl")
         rc, text = self.run(argv, "sitl.log", budget)
         extra["sitl_s"] = round(time.monotonic() - t, 2)
@@ -309,8 +303,11 @@ class Runner:
                 detail += f"; its partial capture: {detail_dec}"
             return False, detail, extra
 
+        t = time.monotonic()
         ok_dec, detail_dec, dec = self.decode_capture(capture, dbc)
         extra.update(dec)
+        extra["decode_s"] = round(time.monotonic() - t, 2)
+        t = time.monotonic()
 
         ref = self.config.get("sim_ref")
         if ref and (pathlib.Path(ref) / "run.mcap").exists():
@@ -332,6 +329,7 @@ class Runner:
         ok_conv, detail_conv, conv = formation_convergence(out / "run.mcap", scenario,
                                                            float(self.config.get("converge_ratio", 0.5)))
         extra.update(conv)
+        extra["compare_s"] = round(time.monotonic() - t, 2)
         return ok_dec and ok_cmp and ok_conv, f"{detail_dec}; {detail_cmp}; {detail_conv}", extra
 
     def decode_capture(self, capture: pathlib.Path, dbc: pathlib.Path) -> tuple[bool, str, dict]:

@@ -1,0 +1,67 @@
+"""tools.cmd_sitl.ForkedProcess: a child forked from the launcher behaves like the exec'd one.
+
+Real forks of this interpreter running real ``dualbeacon`` commands: exit codes, the log, signals,
+the wait timeout, and the child's own session and environment.
+"""
+from __future__ import annotations
+
+import os
+import pathlib
+import signal
+import subprocess
+import time
+
+import pytest
+
+from tools.cmd_sitl import Child, ForkedProcess
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+
+
+def _fork(tmp_path: pathlib.Path, argv: list[str], env: dict[str, str] | None = None) -> tuple[ForkedProcess, pathlib.Path]:
+    log_path = tmp_path / "child.log"
+    with log_path.open("wb") as log:
+        proc = ForkedProcess(argv, log, dict(os.environ, **(env or {})))
+    return proc, log_path
+
+
+def test_exit_code_and_log_of_a_failing_command(tmp_path: pathlib.Path) -> None:
+    """A command that fails with a config error exits 2 and says why in its log, as the exec'd one does."""
+    proc, log = _fork(tmp_path, ["firmware", "--scenario", str(tmp_path / "missing.yaml"), "--robot", "A"])
+    assert proc.wait(60) == 2
+    text = log.read_text()
+    assert "dualbeacon firmware: error" in text and "missing.yaml" in text, text
+    exec_ = subprocess.run([os.sys.executable, "-m", "tools.cli", "firmware", "--scenario",
+                            str(tmp_path / "missing.yaml"), "--robot", "A"], cwd=ROOT, capture_output=True, text=True)
+    assert exec_.returncode == proc.returncode
+
+
+def test_signal_wait_timeout_and_own_session(tmp_path: pathlib.Path) -> None:
+    """A long-running child (the remote, waiting for its lockstep schedule): own session, killable by
+    SIGTERM (default handler, not the launcher's), and ``wait`` times out like Popen's."""
+    sc = ROOT / "scenarios" / "paper" / "position_sync.yaml"
+    proc, _log = _fork(tmp_path, ["remote", "--scenario", str(sc), "--duration", "60", "--lockstep",
+                                  "--zenoh-listen", "tcp/127.0.0.1:0"])
+    try:
+        with pytest.raises(subprocess.TimeoutExpired):
+            proc.wait(0.3)
+        assert proc.poll() is None
+        assert os.getsid(proc.pid) == proc.pid != os.getsid(0)
+        proc.send_signal(signal.SIGTERM)
+        code = proc.wait(30)
+        assert code in (-signal.SIGTERM, 0, 130), code
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(10)
+
+
+def test_child_start_with_fork_keeps_the_environment(tmp_path: pathlib.Path) -> None:
+    """``Child.start(env, fork=True)`` hands the child exactly ``env`` (a report of a missing log names it)."""
+    c = Child("report", ["python", "-m", "tools.cli", "report", str(tmp_path / "nothing-here")], tmp_path / "r.log")
+    t = time.monotonic()
+    c.start(dict(os.environ, DUALBEACON_TEST_MARK="1"), fork=True)
+    code = c.proc.wait(60)
+    c.log.close()
+    assert code != 0 and "nothing-here" in c.log_path.read_text()
+    assert time.monotonic() - t < 30
