@@ -129,10 +129,14 @@ class CarShell:
             got = self.link.beacons_at(want)
         else:
             got = self.link.snapshot(self.link.now()).neighbours
+        now = None if self.lockstep else self.link.now()
         for i, j in enumerate(self.hears):
             b = got.get(j)
             if b is not None and b.mode not in NOT_CONTROLLING:
-                x[0, i], v[0, i], w[0, i] = b.obs_x_m, b.obs_v_m_s, 1.0
+                # real time: the beacon is as old as its receive time says (0-20 ms at 50 Hz, plus
+                # jitter); carried forward at its own speed. Lockstep uses step k-1's exactly, as sim.
+                age = 0.0 if now is None else (self.link.table.age_s(j, now) or 0.0)
+                x[0, i], v[0, i], w[0, i] = predict_position(b.obs_x_m, b.obs_v_m_s, age), b.obs_v_m_s, 1.0
         self.missing = [j for i, j in enumerate(self.hears) if w[0, i] == 0.0]
 
     def reference(self, t_s: float) -> tuple[float, float, float]:
@@ -242,6 +246,14 @@ class CarShell:
             self.io.write_motor(MotorCommand(self.node_id, 0.0, 0.0, False))
         except DualbeaconError:
             pass
+
+
+def predict_position(x_m: float, v_m_s: float, age_s: float) -> float:
+    """A neighbour's observer position carried forward ``age_s`` seconds at its speed [m].
+
+    Ages outside 0..0.2 s are clipped (a clock step, or a stale beacon the table will drop anyway).
+    """
+    return x_m + v_m_s * min(max(age_s, 0.0), 0.2)
 
 
 def latest_sensors(io: CarIO) -> SensorSet | None:

@@ -236,6 +236,7 @@ class CanBus:
         self._tec: int | None = None
         self._rec: int | None = None
         self._tx_channel: str | None = None
+        self._soft_filters: tuple[tuple[int, int], ...] = ()
         self._tx_msg: can.Message | None = None
         try:
             self._bus: can.BusABC = self._open(cfg, channel)
@@ -330,7 +331,8 @@ class CanBus:
         if self._closed:
             raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
         deadline = None
-        if self._drops_own and timeout_s is not None and timeout_s > 0:
+        skips = self._drops_own or bool(self._soft_filters)
+        if skips and timeout_s is not None and timeout_s > 0:
             deadline = time.monotonic() + timeout_s
         while True:
             try:
@@ -341,7 +343,7 @@ class CanBus:
                 raise BusError(f"CAN {self.name}:{self.channel} receive failed: {exc}") from exc
             if msg is None:
                 return None
-            if self._drops_own and self._is_own(msg):
+            if skips and ((self._drops_own and self._is_own(msg)) or (self._soft_filters and self._filtered_out(msg))):
                 if deadline is not None:
                     timeout_s = max(0.0, deadline - time.monotonic())
                 continue
@@ -388,17 +390,30 @@ class CanBus:
             ``(can_id, can_mask)``: a frame passes when ``id & can_mask == can_id & can_mask``.
             None (or empty) receives everything again.
         """
+        self._soft_filters = ()
         if not filters:
             self._bus.set_filters(None)
             return
-        spec = [{"can_id": int(i), "can_mask": int(m), "extended": False} for i, m in filters]
+        pairs = tuple((int(i) & int(m), int(m)) for i, m in filters)
+        spec = [{"can_id": i, "can_mask": m, "extended": False} for i, m in pairs]
         spec.append({"can_id": 0, "can_mask": 0, "extended": True})
         self._bus.set_filters(spec)
+        if not self.kernel_filtered:
+            # Filter here, not in python-can: its BusABC.recv(timeout=0) returns None at the first
+            # frame that fails a filter, even with more frames queued (a drain would stop early).
+            self._bus.set_filters(None)
+            self._soft_filters = pairs
 
     @property
     def kernel_filtered(self) -> bool:
         """True when :meth:`set_filters` filters are applied by the OS, not in Python."""
         return bool(getattr(self._bus, "_is_filtered", False))
+
+    def _filtered_out(self, msg: can.Message) -> bool:
+        if msg.is_extended_id or msg.is_error_frame:
+            return False
+        arb = msg.arbitration_id
+        return not any(arb & m == i for i, m in self._soft_filters)
 
     def health(self) -> BusHealth:
         """A snapshot of the counters and the controller state."""

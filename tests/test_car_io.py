@@ -202,6 +202,12 @@ def test_node_filters_pass_only_the_own_node(buses) -> None:
         assert s is not None and s.imu.node_id == 4
     assert car.foreign_frames == 0
     assert car_bus.health().rx_frames == 40  # node 4's 20 IMU + 20 encoder frames, none of node 3's
+    # a drain (timeout 0, as the real-time firmware reads) goes past the filtered frames to its own
+    for node in (3, 3, 4):
+        plant.send_sensors(node, imu(node, 50), EncoderSample(node, 50, 0))
+    time.sleep(0.1)
+    s = car.read_sensors(0.0)
+    assert s is not None and s.imu.node_id == 4, "read_sensors(0) stopped at another car's frame"
     car.bus.set_filters(None)
     plant.send_sensors(3, imu(3, 99), EncoderSample(3, 0, 0))
     plant.send_sensors(4, imu(4, 99), EncoderSample(4, 0, 0))

@@ -36,10 +36,10 @@ def rt_run(tmp_path_factory):
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="KNOWN GAP (issue 3): in real time on a shared 2-core machine, timing "
-                   "disturbances (a cycle late by more than a period, about 1 in 300 here) make single-sample speed "
-                   "blips of 0.03-0.1 m/s, over the 0.02 m/s speed claim; formation, pitch, falls and saturation "
-                   "hold (next test)")
+@pytest.mark.xfail(strict=False, reason="KNOWN GAP (issue 3): in real time on a shared 2-core machine the cars' speeds "
+                   "carry timing noise (late cycles, beacon and command delay jitter): the worst sample is "
+                   "0.05-0.09 m/s off the reference, over the 0.02 m/s speed claim (measured with beacons "
+                   "carried forward by their age); formation, pitch, falls and saturation hold (next test)")
 def test_realtime_meets_paper_claims(rt_run):
     r = cli("report", rt_run, timeout=120)
     print(r.stdout[-2500:])
