@@ -346,6 +346,19 @@ def run_lockstep(shell: CarShell, steps: int, timeout_s: float, stop: list[bool]
         shell.compute_s = time.monotonic() - start
 
 
+def freeze_heap() -> None:
+    """Collect once, then hide every start-up object from the garbage collector (``gc.freeze``).
+
+    A full collection otherwise walks the whole heap (numpy, numba, zenoh: ~120,000 objects, 36 ms
+    here on a quiet machine, ~100 ms on a busy one: enough for a sensor timeout). After the freeze it
+    walks only what the loop allocated since (microseconds). Call it once, before the loop.
+    """
+    import gc
+
+    gc.collect()
+    gc.freeze()
+
+
 def set_realtime_priority(priority: int) -> str:
     """Run this process under SCHED_FIFO at ``priority`` (needs root or CAP_SYS_NICE); say what happened."""
     if priority <= 0:
@@ -404,6 +417,7 @@ def main(args: argparse.Namespace) -> int:
           f"{shell.hears or 'no one'}{' + reference' if shell.hears_ref else ''}, "
           f"{'lockstep' if args.lockstep else 'timer'}, {sched}", file=sys.stderr, flush=True)
     code = 0
+    freeze_heap()
     try:
         first = start_up(shell, link, args.ready_timeout, set(args.wait_peer or []), stop)
         if args.lockstep:

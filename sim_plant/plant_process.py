@@ -217,7 +217,7 @@ def main(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    from firmware_py.firmware import set_realtime_priority
+    from firmware_py.firmware import freeze_heap, set_realtime_priority
 
     sched = set_realtime_priority(args.rt_priority)
     publish, pub = make_truth_publisher(sc, args)
@@ -236,6 +236,7 @@ def main(args: argparse.Namespace) -> int:
 
             token = pub.session.liveliness().declare_token(m.alive_key(sc.fleet, PLANT_TOKEN))
         steps = int(round(sc.duration_s * sc.rates.control_hz))
+        freeze_heap()
         if args.lockstep:
             run_lockstep(nodes, steps, args.lockstep_timeout, stop)
         else:

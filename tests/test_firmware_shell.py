@@ -15,3 +15,17 @@ from firmware_py.firmware import predict_position
 ])
 def test_predict_position(x: float, v: float, age: float, want: float) -> None:
     assert predict_position(x, v, age) == pytest.approx(want, abs=1e-12)
+
+
+def test_freeze_heap_makes_a_full_collection_cheap() -> None:
+    """After ``freeze_heap`` the start-up objects are in the permanent generation: not walked."""
+    import gc
+
+    from firmware_py.firmware import freeze_heap
+
+    before = gc.get_freeze_count()
+    try:
+        freeze_heap()
+        assert gc.get_freeze_count() > before + 10_000  # numpy, numba, ... are imported here
+    finally:
+        gc.unfreeze()
