@@ -48,11 +48,13 @@ RESTART_AFTER_S = 1.0
 
 
 class Snapshot(NamedTuple):
-    """What the control step reads: fresh neighbours, the reference, missing ids."""
+    """What the control step reads: fresh neighbours, the reference, missing ids, and the
+    fresh neighbours' beacon ages [s] (now minus receive time, same keys as ``neighbours``)."""
 
     neighbours: dict[str, Beacon]
     reference: Reference | None
     missing: list[str]
+    ages_s: dict[str, float]
 
 
 class BeaconLink:
@@ -330,7 +332,9 @@ class BeaconLink:
             ref = None
             if self._ref is not None and now_s - self._ref[1] <= self.reference_timeout_s:
                 ref = self._ref[0]
-            return Snapshot(self.table.fresh(now_s), ref, self.table.missing(now_s))
+            fresh = self.table.fresh(now_s)
+            ages = {r: self.table.age_s(r, now_s) or 0.0 for r in fresh}
+            return Snapshot(fresh, ref, self.table.missing(now_s), ages)
 
     def reference_received(self) -> tuple[Reference, float] | None:
         """The last accepted reference and its receive time [s], whatever its age."""

@@ -126,17 +126,16 @@ class CarShell:
             if not self.link.wait_for(want, self.timeout_s):
                 raise LockstepTimeout(f"{self.robot_id}: no beacon seq {want} from {self.hears} within "
                                       f"{self.timeout_s:g} s at step {self.k}")
-            got = self.link.beacons_at(want)
+            got, ages = self.link.beacons_at(want), {}
         else:
-            got = self.link.snapshot(self.link.now()).neighbours
-        now = None if self.lockstep else self.link.now()
+            snap = self.link.snapshot(self.link.now())
+            got, ages = snap.neighbours, snap.ages_s
         for i, j in enumerate(self.hears):
             b = got.get(j)
             if b is not None and b.mode not in NOT_CONTROLLING:
-                # real time: the beacon is as old as its receive time says (0-20 ms at 50 Hz, plus
-                # jitter); carried forward at its own speed. Lockstep uses step k-1's exactly, as sim.
-                age = 0.0 if now is None else (self.link.table.age_s(j, now) or 0.0)
-                x[0, i], v[0, i], w[0, i] = predict_position(b.obs_x_m, b.obs_v_m_s, age), b.obs_v_m_s, 1.0
+                # real time: a beacon is as old as its receive time says (0-20 ms at 50 Hz, plus
+                # jitter): carried forward at its own speed. Lockstep uses step k-1's as is, as sim.
+                x[0, i], v[0, i], w[0, i] = predict_position(b.obs_x_m, b.obs_v_m_s, ages.get(j, 0.0)), b.obs_v_m_s, 1.0
         self.missing = [j for i, j in enumerate(self.hears) if w[0, i] == 0.0]
 
     def reference(self, t_s: float) -> tuple[float, float, float]:
@@ -413,7 +412,7 @@ def main(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGUSR1, on_rearm)
     steps = int(round(sc.duration_s * sc.rates.control_hz))
     print(f"firmware {args.robot}: node {shell.node_id}, bus {bus.interface}:{bus.channel} ({bus.reason}; node filter "
-          f"{'in the kernel' if bus.kernel_filtered else 'in python-can'}), hears "
+          f"{'in the kernel' if bus.kernel_filtered else 'in the HAL'}), hears "
           f"{shell.hears or 'no one'}{' + reference' if shell.hears_ref else ''}, "
           f"{'lockstep' if args.lockstep else 'timer'}, {sched}", file=sys.stderr, flush=True)
     code = 0

@@ -343,7 +343,7 @@ class CanBus:
                 raise BusError(f"CAN {self.name}:{self.channel} receive failed: {exc}") from exc
             if msg is None:
                 return None
-            if skips and ((self._drops_own and self._is_own(msg)) or (self._soft_filters and self._filtered_out(msg))):
+            if (self._drops_own and self._is_own(msg)) or (self._soft_filters and self._filtered_out(msg)):
                 if deadline is not None:
                     timeout_s = max(0.0, deadline - time.monotonic())
                 continue
@@ -380,7 +380,7 @@ class CanBus:
         """Receive only the standard-id frames matching one ``(can_id, can_mask)`` pair.
 
         On ``socketcan`` the kernel applies them (``CAN_RAW_FILTER``): frames of other cars
-        never wake this process. Other backends filter inside python-can. Extended-id frames
+        never wake this process. Other backends filter in :meth:`recv`. Extended-id frames
         (none are in the protocol: counted as foreign by the receivers) and error frames
         always pass, so bus errors still reach :meth:`health`.
 

@@ -9,11 +9,11 @@ import os
 import pathlib
 import signal
 import subprocess
-import time
+import sys
 
 import pytest
 
-from tools.cmd_sitl import Child, ForkedProcess
+from tools.cmd_sitl import CLI, Child, ForkedProcess
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
@@ -31,7 +31,7 @@ def test_exit_code_and_log_of_a_failing_command(tmp_path: pathlib.Path) -> None:
     assert proc.wait(60) == 2
     text = log.read_text()
     assert "dualbeacon firmware: error" in text and "missing.yaml" in text, text
-    exec_ = subprocess.run([os.sys.executable, "-m", "tools.cli", "firmware", "--scenario",
+    exec_ = subprocess.run([sys.executable, "-m", "tools.cli", "firmware", "--scenario",
                             str(tmp_path / "missing.yaml"), "--robot", "A"], cwd=ROOT, capture_output=True, text=True)
     assert exec_.returncode == proc.returncode
 
@@ -56,12 +56,17 @@ def test_signal_wait_timeout_and_own_session(tmp_path: pathlib.Path) -> None:
             proc.wait(10)
 
 
-def test_child_start_with_fork_keeps_the_environment(tmp_path: pathlib.Path) -> None:
-    """``Child.start(env, fork=True)`` hands the child exactly ``env`` (a report of a missing log names it)."""
-    c = Child("report", ["python", "-m", "tools.cli", "report", str(tmp_path / "nothing-here")], tmp_path / "r.log")
-    t = time.monotonic()
-    c.start(dict(os.environ, DUALBEACON_TEST_MARK="1"), fork=True)
+def test_child_start_with_fork_runs_the_command_into_its_log(tmp_path: pathlib.Path) -> None:
+    """``Child.start(env, fork=True)`` forks the command after ``CLI`` and logs what it says."""
+    c = Child("report", [*CLI, "report", str(tmp_path / "nothing-here")], tmp_path / "r.log")
+    c.start(dict(os.environ), fork=True)
     code = c.proc.wait(60)
     c.log.close()
     assert code != 0 and "nothing-here" in c.log_path.read_text()
-    assert time.monotonic() - t < 30
+
+
+def test_fork_refuses_a_command_that_is_not_dualbeacon(tmp_path: pathlib.Path) -> None:
+    c = Child("ls", ["ls", "-l"], tmp_path / "ls.log")
+    with pytest.raises(ValueError, match="dualbeacon command"):
+        c.start(dict(os.environ), fork=True)
+    c.log.close()

@@ -147,7 +147,11 @@ def test_round_trip_two_sessions(fleet: Callable[..., dict[str, Car]]) -> None:
     a, b = cars["A"], cars["B"]
     s = a.beacon(x_m=1.25)
     assert b.link.wait_for({"A": s}, 2.0)
-    got = b.link.snapshot(b.link.now()).neighbours["A"]
+    now = b.link.now()
+    snap = b.link.snapshot(now)
+    got = snap.neighbours["A"]
+    assert set(snap.ages_s) == {"A"} and snap.ages_s["A"] == pytest.approx(b.link.table.age_s("A", now))
+    assert 0.0 <= snap.ages_s["A"] < 2.0
     assert (got.robot_id, got.seq, got.x_m, got.v_m_s, got.obs_x_m, got.mode) == ("A", s, 1.25, 0.5, 1.25,
                                                                                   SafetyMode.BALANCING)
     c = b.link.counters()

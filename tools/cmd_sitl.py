@@ -133,9 +133,13 @@ def _forked_child(argv: list[str], log_fd: int, env: dict[str, str]) -> None:
             os._exit(code)
 
 
+#: how a child runs the ``dualbeacon`` command line (exec); a forked child runs what follows it
+CLI = (sys.executable, "-m", "tools.cli")
+
+
 @dataclass
 class Child:
-    """A supervised child process (``argv`` runs ``python -m tools.cli <command> ...``)."""
+    """A supervised child process (``argv`` is :data:`CLI` + ``<command> ...``)."""
 
     name: str
     argv: list[str]
@@ -146,7 +150,9 @@ class Child:
     def start(self, env: dict[str, str], fork: bool = False) -> None:
         self.log = self.log_path.open("wb")
         if fork:
-            self.proc = ForkedProcess(self.argv[3:], self.log, env)
+            if tuple(self.argv[:len(CLI)]) != CLI:
+                raise ValueError(f"a forked child runs a dualbeacon command, not {self.argv!r}")
+            self.proc = ForkedProcess(self.argv[len(CLI):], self.log, env)
         else:
             self.proc = subprocess.Popen(self.argv, stdout=self.log, stderr=subprocess.STDOUT, env=env,
                                          start_new_session=True)
@@ -248,7 +254,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
                    chan: str) -> list[Child]:
     from comms.session import loopback_mesh
 
-    py = [sys.executable, "-m", "tools.cli"]
+    py = list(CLI)
     bus = f"{iface}:{chan}" if chan else iface
     logs = out / "logs"
     logs.mkdir(parents=True, exist_ok=True)
