@@ -98,9 +98,9 @@ def make_config(scenario: object, car: object, robot_ids: list[str] | None = Non
     lim = sc.limits  # type: ignore[attr-defined]
     return CoreConfig(
         model=m, K=K, k_i=k_i, k_u=k_u, integral_limit_m_s=ctl.integral_limit_m_s, csi=design_csi(m.D, m.G, g.csi_poles),
-        est=EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev, m.a1, m.b1),  # type: ignore[attr-defined]
+        est=EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev),  # type: ignore[attr-defined]
         observer=sc.observer,  # type: ignore[attr-defined]
-        gains=ObserverGains(g.k, g.k_bx, g.k_bv, g.k_b, g.gamma, g.k_B, g.k_BX, g.k_BV, 0.5 * lim.a_max_m_s2),
+        gains=ObserverGains.from_attrs(g, stop_decel_m_s2=0.5 * lim.a_max_m_s2),
         offsets_m=np.array([by_id[i].offset_m for i in ids]),
         torque_max_nm=car.torque_max_nm,  # type: ignore[attr-defined]
         v_max_m_s=lim.v_max_m_s, a_max_m_s2=lim.a_max_m_s2, j_max_m_s3=lim.j_max_m_s3, shaper_wn_rad_s=lim.shaper_wn_rad_s,

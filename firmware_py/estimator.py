@@ -30,8 +30,6 @@ class EstimatorParams:
     ----------
     wheel_radius_m, track_width_m : float
     counts_per_rev : int
-    a1, b1 : float
-        Linear model coefficients, x_ddot = a1 psi + b1 u.
     q_angle, q_bias, r_angle : float
         Kalman filter process noise densities [rad^2/s, rad^2/s^3] and accelerometer angle variance [rad^2].
         The accelerometer also feels the car's own acceleration, so it is trusted only slowly:
@@ -47,8 +45,6 @@ class EstimatorParams:
     wheel_radius_m: float
     track_width_m: float
     counts_per_rev: int
-    a1: float
-    b1: float
     q_angle: float = 1e-3
     q_bias: float = 1e-5
     r_angle: float = 1e-1

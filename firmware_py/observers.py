@@ -11,7 +11,7 @@ to zero at ``stop_decel_m_s2`` (a controlled stop) instead of holding a stale sp
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numba
 import numpy as np
@@ -22,7 +22,11 @@ POSITION_SYNC, SPEED_SYNC, FIRST_ORDER, SECOND_ORDER = range(4)   # codes of KIN
 
 @dataclass(frozen=True)
 class ObserverGains:
-    """Gains, named as in the paper (see :class:`tools.scenario.Gains`)."""
+    """Gains, named as in the paper (see :class:`tools.scenario.Gains`).
+
+    The core's own copy, so that it imports nothing of the config layer; build it from any
+    object with these attribute names with :meth:`from_attrs`.
+    """
 
     k: float = 1.0
     k_bx: float = 1.0
@@ -33,6 +37,12 @@ class ObserverGains:
     k_BX: float = 1.0
     k_BV: float = 1.0
     stop_decel_m_s2: float = 0.5
+
+    @classmethod
+    def from_attrs(cls, src: object, **overrides: float) -> "ObserverGains":
+        """The gains ``src`` has by these names (e.g. a scenario's ``gains``), then ``overrides``."""
+        vals = {f.name: float(getattr(src, f.name)) for f in fields(cls) if hasattr(src, f.name)}
+        return cls(**{**vals, **overrides})
 
 
 @dataclass(frozen=True)

@@ -5,7 +5,6 @@ import numpy as np
 import pytest
 
 from firmware_py.estimator import EstimatorParams, estimator_step, init_estimator
-from firmware_py.model import model_from_params
 from sim_plant.params import load_car_params
 
 DT = 0.005
@@ -15,8 +14,7 @@ G = 9.81
 @pytest.fixture(scope="module")
 def params():
     car = load_car_params()
-    m = model_from_params(car)
-    return car, EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev, m.a1, m.b1)
+    return car, EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev)
 
 
 def _wrap24(c):

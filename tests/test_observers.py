@@ -121,7 +121,7 @@ def _setup(name):
         if not sc.topology.directed:
             A[pos[a], pos[b]] = 1.0
     g = sc.gains
-    gains = ObserverGains(g.k, g.k_bx, g.k_bv, g.k_b, g.gamma, g.k_B, g.k_BX, g.k_BV)
+    gains = ObserverGains.from_attrs(g)
     off = np.array([r.offset_m for r in sc.robots])
     x0 = np.array([r.x0_m for r in sc.robots])
     hears = np.array([r in sc.topology.reference_to for r in ids], dtype=float)
@@ -204,3 +204,13 @@ def test_isolated_car_stops_at_stop_deceleration(kind):
     # and from a negative speed it brakes the other way
     x, v = observer_step(kind, g, np.zeros(1), np.array([-0.5]), np.zeros(1), nb, ref, DT)
     assert v[0] == pytest.approx(-0.5 + 0.5 * DT)
+
+
+def test_observer_gains_from_a_scenario_take_every_paper_gain_by_name() -> None:
+    from tools.scenario import Gains
+
+    g = Gains(k=2.0, k_bx=3.0, k_bv=4.0, k_b=5.0, gamma=6.0, k_B=7.0, k_BX=8.0, k_BV=9.0)
+    og = ObserverGains.from_attrs(g, stop_decel_m_s2=0.25)
+    assert (og.k, og.k_bx, og.k_bv, og.k_b, og.gamma, og.k_B, og.k_BX, og.k_BV) == (2, 3, 4, 5, 6, 7, 8, 9)
+    assert og.stop_decel_m_s2 == 0.25
+    assert ObserverGains.from_attrs(g).stop_decel_m_s2 == ObserverGains().stop_decel_m_s2
