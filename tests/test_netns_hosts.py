@@ -25,11 +25,12 @@ from collections.abc import Iterator
 
 import pytest
 
+from tests.netns_mesh import ThreeHostMesh
+
 pytestmark = [pytest.mark.netns, pytest.mark.timeout(60)]
 
 T = 0.05  # beacon period [s]: 20 Hz, so three loaded Python processes on 2 cores keep up
 PORT = 7447
-PAIRS = {(1, 2): 12, (2, 3): 23, (1, 3): 13}
 
 CAR = textwrap.dedent("""
     import json, sys, time
@@ -53,39 +54,11 @@ CAR = textwrap.dedent("""
 """ % {"T": T})
 
 
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True, text=True)
-
-
-class Hosts:
+class Hosts(ThreeHostMesh):
     def __init__(self) -> None:
-        self.tag = f"db{os.getpid() % 100000}"
-        self.ns = {i: f"{self.tag}h{i}" for i in (1, 2, 3)}
-        self.made: list[str] = []
-        self.procs: list[subprocess.Popen[str]] = []
+        super().__init__("h", "v", 231)
         self.state: dict[int, dict[str, list[str]]] = {}
         self.lock = threading.Lock()
-
-    def veth(self, i: int, j: int) -> str:
-        return f"{self.tag}v{i}{j}"
-
-    def addr(self, i: int, j: int, who: int) -> str:
-        return f"10.231.{PAIRS[(min(i, j), max(i, j))]}.{who}"
-
-    def build(self) -> None:
-        for n in self.ns.values():
-            _ip("netns", "add", n)
-            self.made.append(n)
-            _ip("-n", n, "link", "set", "lo", "up")
-        for (i, j) in PAIRS:
-            a, b = self.veth(i, j), self.veth(j, i)
-            _ip("link", "add", a, "type", "veth", "peer", "name", b)
-            _ip("link", "set", a, "netns", self.ns[i])
-            _ip("link", "set", b, "netns", self.ns[j])
-            _ip("-n", self.ns[i], "addr", "add", self.addr(i, j, i) + "/24", "dev", a)
-            _ip("-n", self.ns[j], "addr", "add", self.addr(i, j, j) + "/24", "dev", b)
-            _ip("-n", self.ns[i], "link", "set", a, "up")
-            _ip("-n", self.ns[j], "link", "set", b, "up")
 
     def start(self, root: str) -> None:
         env = dict(os.environ, PYTHONPATH=root)
@@ -124,18 +97,6 @@ class Hosts:
             time.sleep(0.005)
         return None
 
-    def close(self) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                p.kill()
-        for p in self.procs:
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
-        for n in self.made:  # deleting a namespace deletes its veth ends
-            subprocess.run(["ip", "netns", "del", n], capture_output=True)
-
 
 @pytest.fixture
 def hosts(repo_root: object) -> Iterator[Hosts]:
@@ -160,7 +121,7 @@ def test_cut_link_degrades_both_sides_and_recovers(hosts: Hosts) -> None:
     assert hosts.wait(ok, 15.0) is not None, hosts.missing()
 
     # Cut the 1-2 link on host 1's side.
-    _ip("-n", hosts.ns[1], "link", "set", hosts.veth(1, 2), "down")
+    hosts.link(1, 2, up=False)
     cut = {1: ["car2"], 2: ["car1"], 3: []}
     dt = hosts.wait(cut, 3.0)
     assert dt is not None, hosts.missing()
@@ -169,7 +130,7 @@ def test_cut_link_degrades_both_sides_and_recovers(hosts: Hosts) -> None:
     time.sleep(0.5)
     assert hosts.wait(cut, 2.0) is not None, hosts.missing()  # stays degraded; car 3 keeps both
 
-    _ip("-n", hosts.ns[1], "link", "set", hosts.veth(1, 2), "up")
+    hosts.link(1, 2, up=True)
     back = hosts.wait(ok, 10.0)
     assert back is not None, hosts.missing()
     print(f"degraded {dt * 1e3:.0f} ms after the cut, recovered {back * 1e3:.0f} ms after the restore")
@@ -178,7 +139,7 @@ def test_cut_link_degrades_both_sides_and_recovers(hosts: Hosts) -> None:
 def test_cut_longer_than_lease_drops_presence_and_reconnects(hosts: Hosts) -> None:
     ok = {1: [], 2: [], 3: []}
     assert hosts.wait(ok, 15.0) is not None, hosts.missing()
-    _ip("-n", hosts.ns[1], "link", "set", hosts.veth(1, 2), "down")
+    hosts.link(1, 2, up=False)
     assert hosts.wait({1: ["car2"], 2: ["car1"], 3: []}, 3.0) is not None, hosts.missing()
     # The lease (2 s here) expires: the session is closed and car 2's token goes from car 1's view.
     t0 = time.monotonic()
@@ -190,7 +151,7 @@ def test_cut_longer_than_lease_drops_presence_and_reconnects(hosts: Hosts) -> No
     lease_gone = time.monotonic() - t0
     with hosts.lock:
         assert "car2" not in hosts.state[1]["alive"] and "car3" in hosts.state[1]["alive"], hosts.state
-    _ip("-n", hosts.ns[1], "link", "set", hosts.veth(1, 2), "up")
+    hosts.link(1, 2, up=True)
     back = hosts.wait(ok, 15.0)
     assert back is not None, hosts.missing()
     print(f"presence dropped {lease_gone:.2f} s into the cut, recovered {back:.2f} s after the restore")

@@ -24,11 +24,11 @@ import time
 import pytest
 import yaml
 
+from tests.netns_mesh import ThreeHostMesh
 from tests.sitl_helpers import DUALBEACON, PAPER, mcap_messages
 
 pytestmark = [pytest.mark.netns, pytest.mark.timeout(200)]
 
-PAIRS = {(1, 2): 12, (2, 3): 23, (1, 3): 13}
 CARS = {1: "A", 2: "B", 3: "C"}
 PORT, LOCAL_PORT = 7447, 7448
 BUS = "udp_multicast:239.74.163.2"
@@ -37,43 +37,10 @@ BUS = "udp_multicast:239.74.163.2"
 RT = ["--rt-priority", "50"] if os.geteuid() == 0 else []
 
 
-def _ip(*args: str) -> None:
-    subprocess.run(["ip", *args], check=True, capture_output=True, text=True)
-
-
-class Hosts:
+class Hosts(ThreeHostMesh):
     def __init__(self, tmp) -> None:
+        super().__init__("s", "w", 232, lo_multicast=True)
         self.tmp = tmp
-        self.tag = f"db{os.getpid() % 100000}"
-        self.ns = {i: f"{self.tag}s{i}" for i in (1, 2, 3)}
-        self.made: list[str] = []
-        self.procs: list[subprocess.Popen] = []
-
-    def veth(self, i: int, j: int) -> str:
-        return f"{self.tag}w{i}{j}"
-
-    def addr(self, i: int, j: int, who: int) -> str:
-        return f"10.232.{PAIRS[(min(i, j), max(i, j))]}.{who}"
-
-    def build(self) -> None:
-        for n in self.ns.values():
-            _ip("netns", "add", n)
-            self.made.append(n)
-            _ip("-n", n, "link", "set", "lo", "up")
-            _ip("-n", n, "link", "set", "lo", "multicast", "on")
-            _ip("-n", n, "route", "add", "224.0.0.0/4", "dev", "lo")   # CAN multicast stays on this host
-        for (i, j) in PAIRS:
-            a, b = self.veth(i, j), self.veth(j, i)
-            _ip("link", "add", a, "type", "veth", "peer", "name", b)
-            _ip("link", "set", a, "netns", self.ns[i])
-            _ip("link", "set", b, "netns", self.ns[j])
-            _ip("-n", self.ns[i], "addr", "add", self.addr(i, j, i) + "/24", "dev", a)
-            _ip("-n", self.ns[j], "addr", "add", self.addr(i, j, j) + "/24", "dev", b)
-            _ip("-n", self.ns[i], "link", "set", a, "up")
-            _ip("-n", self.ns[j], "link", "set", b, "up")
-
-    def link(self, i: int, j: int, up: bool) -> None:
-        _ip("-n", self.ns[i], "link", "set", self.veth(i, j), "up" if up else "down")
 
     def run(self, i: int, name: str, argv: list[str]) -> subprocess.Popen:
         from hal.netns import ENV_MARKER
@@ -88,21 +55,6 @@ class Hosts:
                              start_new_session=True, env=env)
         self.procs.append(p)
         return p
-
-    def close(self) -> None:
-        for p in self.procs:
-            if p.poll() is None:
-                try:
-                    os.killpg(p.pid, signal.SIGKILL)
-                except ProcessLookupError:
-                    pass
-        for p in self.procs:
-            try:
-                p.wait(5)
-            except subprocess.TimeoutExpired:
-                pass
-        for n in self.made:
-            subprocess.run(["ip", "netns", "del", n], capture_output=True)
 
 
 def _scenarios(tmp):
