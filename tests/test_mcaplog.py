@@ -241,3 +241,20 @@ def test_uncaught_exception_still_finishes_the_file(tmp_path):
     assert proc.returncode == 1 and "boom" in proc.stderr
     summary, msgs, _, _ = _read(path)
     assert summary.statistics.message_count == 100
+
+
+def test_formation_gaps_message_is_consecutive_cars_with_their_errors() -> None:
+    """One builder for sim and the recorder: consecutive cars in scenario order (the layout's plot
+    paths), a car without a position leaves its pairs out, a pair without offsets has no error,
+    and the message validates against the channel's schema."""
+    import jsonschema
+
+    from tools.schemas import formation_gaps, formation_gaps_message
+
+    m = formation_gaps_message(2.5, ["A", "B", "C"], {"A": 3.0, "B": 1.0, "C": 0.5}, {"A": 2.0, "B": 0.0, "C": 0.0})
+    assert m == {"timestamp_s": 2.5, "gap_A_B_m": 2.0, "error_A_B_m": 0.0, "gap_B_C_m": 0.5, "error_B_C_m": 0.5}
+    jsonschema.validate(m, formation_gaps()[1])
+    m = formation_gaps_message(1.0, ["A", "B", "C"], {"A": 3.0, "B": None, "C": 0.5}, {"A": 2.0})
+    assert m == {"timestamp_s": 1.0}
+    m = formation_gaps_message(1.0, ["A", "B"], {"A": 3.0, "B": 1.0}, {"A": 2.0})
+    assert m == {"timestamp_s": 1.0, "gap_A_B_m": 2.0}

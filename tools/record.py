@@ -411,16 +411,9 @@ class Recorder:
         self.log.write("/viz/scene", t, fx.scene_update(t, cars))
         self.log.write("/tf", t, fx.frame_transforms(t, cars))
         if len(cars) > 1:
-            gaps: dict[str, Any] = {"timestamp_s": t / 1e9}
-            for a, b in zip(cars, cars[1:]):
-                if a["x_m"] is None or b["x_m"] is None:
-                    continue
-                g = float(a["x_m"]) - float(b["x_m"])
-                gaps[f"gap_{a['id']}_{b['id']}_m"] = g
-                if a["id"] in self.offsets_m and b["id"] in self.offsets_m:
-                    gaps[f"error_{a['id']}_{b['id']}_m"] = g - (self.offsets_m[a["id"]] - self.offsets_m[b["id"]])
             self._channel("/formation/gaps", schemas.formation_gaps)
-            self.log.write("/formation/gaps", t, gaps)
+            self.log.write("/formation/gaps", t, schemas.formation_gaps_message(
+                t / 1e9, [c["id"] for c in cars], {c["id"]: c["x_m"] for c in cars}, self.offsets_m))
 
     # -- end ---------------------------------------------------------------------------
     def finish(self) -> dict[str, Any]:

@@ -4,7 +4,7 @@ Topics written here (the SITL recorder writes the same ones, and more):
 
 - ``/plant/<id>/state``: ground truth at control rate (``dualbeacon.PlantState``);
 - ``/robot/<id>/telemetry``: observer, CSI, desired state, torque, mode at telemetry rate;
-- ``/formation/gaps``: x_i - x_j and its error for each graph edge;
+- ``/formation/gaps``: x_A - x_B and its error for consecutive cars in scenario order (as the recorder);
 - ``/viz/scene`` and ``/tf``: ``foxglove.SceneUpdate`` / ``foxglove.FrameTransforms`` at 20 Hz;
 - ``/events``: ``foxglove.Log`` on every mode change and fall;
 - metadata ``scenario``: the scenario file's text and the overrides, so a log explains itself.
@@ -27,6 +27,7 @@ from tools import foxglove
 from tools.claims import Series
 from tools.errors import LogError
 from tools.mcaplog import McapLog
+from tools.schemas import formation_gaps_message
 from tools.scenario import Scenario, parse_scenario
 
 SCENE_HZ = 20.0
@@ -68,7 +69,7 @@ class RunLogWriter:
         self.sc = scenario
         self.ids = scenario.robot_ids
         self.offsets = {r.id: r.offset_m for r in scenario.robots}
-        self.edges = [(a, b) for a, b in scenario.topology.edges] if len(self.ids) <= 20 else []
+        self.gaps = 1 < len(self.ids) <= 20   # /formation/gaps: consecutive cars, as the recorder writes it
         self.last_mode: dict[str, int] = {}
         self.fallen: set[str] = set()
         self.next_scene_s = 0.0
@@ -84,14 +85,9 @@ class RunLogWriter:
             if msg["fallen"] and rid not in self.fallen:
                 self.fallen.add(rid)
                 self.event(t_s, "ERROR", f"car {rid} has fallen (pitch {msg['pitch_rad']:+.2f} rad)", rid)
-        if self.edges:
-            x = dict(zip(self.ids, cols["x_m"]))
-            gaps: dict[str, Any] = {"timestamp_s": t_s}
-            for a, b in self.edges:
-                g = x[a] - x[b]
-                gaps[f"gap_{a}_{b}_m"] = g
-                gaps[f"error_{a}_{b}_m"] = g - (self.offsets[a] - self.offsets[b])
-            self.log.write("/formation/gaps", t_ns, gaps)
+        if self.gaps:
+            self.log.write("/formation/gaps", t_ns,
+                           formation_gaps_message(t_s, self.ids, dict(zip(self.ids, cols["x_m"])), self.offsets))
         if t_s + 1e-9 >= self.next_scene_s:
             self.next_scene_s = t_s + 1.0 / SCENE_HZ
             cars = [{"id": rid, "x_m": cols["x_m"][i], "pitch_rad": cols["pitch_rad"][i],

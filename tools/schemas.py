@@ -39,6 +39,7 @@ import functools
 import os
 import pathlib
 import re
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 from tools.errors import LogError
@@ -289,6 +290,38 @@ def formation_gaps() -> tuple[str, dict[str, Any]]:
              {}, [], additional=False)
     s["patternProperties"] = {r"^(gap|error)_[A-Za-z0-9_]+_m$": _NULLNUM}  # ids may contain _
     return "dualbeacon.FormationGaps", s
+
+
+def formation_gaps_message(t_s: float, ids: Sequence[str], x_m: Mapping[str, float | None],
+                           offsets_m: Mapping[str, float]) -> dict[str, Any]:
+    """A ``/formation/gaps`` message: consecutive cars in scenario order (the shipped layout's plots).
+
+    Parameters
+    ----------
+    t_s : float
+        Message time, s.
+    ids : sequence of str
+        Car ids in scenario order.
+    x_m : mapping
+        Position of each car, m (None or absent: its pairs are left out).
+    offsets_m : mapping
+        Formation offsets, m (a pair without both offsets has a gap but no error).
+
+    Returns
+    -------
+    dict
+        ``timestamp_s``, ``gap_<A>_<B>_m`` = x_A - x_B and ``error_<A>_<B>_m`` = gap - (offset_A - offset_B).
+    """
+    out: dict[str, Any] = {"timestamp_s": t_s}
+    for a, b in zip(ids, ids[1:]):
+        xa, xb = x_m.get(a), x_m.get(b)
+        if xa is None or xb is None:
+            continue
+        g = float(xa) - float(xb)
+        out[f"gap_{a}_{b}_m"] = g
+        if a in offsets_m and b in offsets_m:
+            out[f"error_{a}_{b}_m"] = g - (offsets_m[a] - offsets_m[b])
+    return out
 
 
 # --------------------------------------------------------------------------- foxglove.*
