@@ -270,6 +270,16 @@ def test_replay_errors(tmp_path, capsys):
     assert cli_main(["replay", str(tmp_path / "missing.mcap"), "--bus", "virtual:x"]) == 1
     assert "no such file" in capsys.readouterr().err
 
+
+@pytest.mark.parametrize("value", ["-3", "20", "low"])
+def test_record_refuses_a_bad_niceness(tmp_path, capsys, value):
+    with pytest.raises(SystemExit) as exc:
+        cli_main(["record", "--out", str(tmp_path / "r.mcap"), "--nice", value])
+    assert exc.value.code == 2
+    assert "--nice: expected an integer 0..19" in capsys.readouterr().err
+    assert not (tmp_path / "r.mcap").exists()
+
+
 def _read_all(path):
     with open(path, "rb") as f:
         r = make_reader(f)

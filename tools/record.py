@@ -596,7 +596,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
                         help="run under SCHED_FIFO priority N (needs root): below the control processes, above "
                              "everything else, so a busy machine does not make the recorder drop frames")
-    parser.add_argument("--nice", type=int, default=0, metavar="N",
+    parser.add_argument("--nice", type=_niceness, default=0, metavar="N",
                         help="lower this process's CPU priority by N (os.nice): on a busy machine the control "
                              "processes then run first, and the recorder catches up from its socket buffers")
     parser.add_argument("--run-duration", type=float, default=None, metavar="S",
@@ -607,6 +607,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="how the run was stepped, kept in the log's recording metadata")
     parser.add_argument("--foxglove-ws", type=int, default=None, metavar="PORT",
                         help="also serve the messages live to Foxglove on ws://127.0.0.1:PORT (needs foxglove-sdk)")
+
+
+def _niceness(text: str) -> int:
+    """``--nice``: 0..19 (a process may lower its own priority, not raise it)."""
+    try:
+        n = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer 0..19, got {text!r}") from None
+    if not 0 <= n <= 19:
+        raise argparse.ArgumentTypeError(f"expected an integer 0..19, got {n}")
+    return n
 
 
 def main(args: argparse.Namespace) -> int:
@@ -633,7 +644,7 @@ def main(args: argparse.Namespace) -> int:
         stop["sig"] = signum
 
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
-    if args.nice > 0:
+    if args.nice:
         os.nice(args.nice)
     if args.rt_priority:
         from firmware_py.firmware import set_realtime_priority
