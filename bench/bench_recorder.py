@@ -14,7 +14,14 @@ Figures (all measured in this run):
   baseline: a bare ``mcap.writer.Writer`` writing the same pre-encoded
   messages (what MCAP itself costs in Python).
 - ``recorder CPU at 3-car SITL load``: process CPU time / wall time while the
-  same mix is fed paced in real time (includes the pacing loop itself).
+  same mix is fed paced in real time, one 5 ms batch per control step (as the
+  taps hand over what their 5 ms polls found); includes the pacing loop itself.
+
+What this leaves out: receiving. The taps' own cost (python-can's
+``udp_multicast`` receive of each frame, Zenoh's threads, the wake-ups) comes on
+top in the real process, about as much again. The issue 5 target (< 25 % of a
+core) is for the whole ``dualbeacon record`` process in a real-time 3-car SITL:
+``bench_sitl``'s ``RT SITL CPU record`` row (docs/benchmarks.md, "Recorder").
 """
 from __future__ import annotations
 
@@ -156,8 +163,9 @@ def run() -> list[Figure]:
     return [
         Figure(f"recorder sustained, 3-car SITL mix ({n} msgs, {dropped} dropped)", rate, "msg/s",
                "bare mcap Writer, same pre-encoded msgs", bare, ">= 20000", rate >= 20_000 and dropped == 0),
-        Figure(f"recorder CPU at 3-car SITL load ({load_rate:.0f} msg/s, {dropped_paced} dropped)", 100 * share,
-               "% of one core", "", None, "< 25", share < 0.25 and dropped_paced == 0),
+        Figure(f"recorder CPU at 3-car SITL load, Recorder + log only, no receive ({load_rate:.0f} msg/s, "
+               f"{dropped_paced} dropped)", 100 * share, "% of one core", "", None, "< 25",
+               share < 0.25 and dropped_paced == 0),
     ]
 
 

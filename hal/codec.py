@@ -683,6 +683,96 @@ def decode(frame: Frame) -> Message:
     return _decode(frame)[0]
 
 
+# ------------------------------------------------------------- signal dicts
+# What a logger wants from a frame: every DBC signal by name, with cantools' own values. The function
+# per message is generated from the cantools message (signal order, bit layout, conversion), so the
+# dict is the one ``DB.decode_message(..., decode_choices=False)`` returns, key order and int/float
+# types included (tests/test_codec.py checks it on golden and random frames).
+
+
+def _gen_signal_dict(m: Any) -> Callable[[int], dict[str, Any]]:
+    conv_factory = cantools.database.conversion.BaseConversion.factory
+    identity = cantools.database.conversion.IdentityConversion
+    ns: dict[str, Any] = {}
+    lines = ["def signal_dict(w):"]
+    items = []
+    for i, s in enumerate(m.signals):
+        sig = MESSAGES[m.name].signals[s.name]  # compiled: little-endian, integer, not multiplexed
+        lines.append(f"    r{i} = (w >> {sig.start}) & {sig.mask}")
+        if sig.signed:
+            lines.append(f"    if r{i} >= {1 << (sig.length - 1)}:\n        r{i} -= {1 << sig.length}")
+        # decode_choices=False: a signal with a VAL_ table decodes through its numeric conversion
+        c = s.conversion
+        conv = conv_factory(scale=c.scale, offset=c.offset, choices=None, is_float=c.is_float)
+        if isinstance(conv, identity):
+            items.append(f"{s.name!r}: r{i}")
+        else:  # cantools' raw_to_scaled: raw * scale + offset, with its scale and offset objects
+            ns[f"SC{i}"], ns[f"OF{i}"] = conv.scale, conv.offset
+            items.append(f"{s.name!r}: r{i} * SC{i} + OF{i}")
+    lines.append("    return {" + ", ".join(items) + "}")
+    exec("\n".join(lines), ns)  # noqa: S102 - source built above from the DBC only
+    return ns["signal_dict"]
+
+
+def _state_values(m: Any) -> frozenset[int] | None:
+    """The DBC VAL_ table of a message's ``state`` signal (checked against the enums by _check_enums)."""
+    try:
+        choices = m.get_signal_by_name("state").choices
+    except KeyError:
+        return None
+    return frozenset(int(k) for k in choices) if choices else None
+
+
+# command -> (MessageInfo, length, safety, signal_dict(payload int), valid state values or None)
+_SIGNAL_DECODERS: dict[int, tuple[MessageInfo, int, bool, Callable[[int], dict[str, Any]], frozenset[int] | None]] = {
+    m.frame_id: (MESSAGES[m.name], MESSAGES[m.name].length, MESSAGES[m.name].safety, _gen_signal_dict(m),
+                 _state_values(m))
+    for m in DB.messages
+}
+
+
+def decode_signals(frame: Frame) -> tuple[MessageInfo, dict[str, Any]]:
+    """Check one frame as :func:`decode` does and return all of its DBC signals by name.
+
+    For a logger: the values are those of cantools'
+    ``DB.decode_message(frame_id, data, decode_choices=False)`` (same keys in
+    the same order, ints for unscaled signals, floats for scaled ones), which
+    costs about a tenth of cantools' decode. A frame :func:`decode` rejects
+    is rejected with the same exception (it is raised by :func:`decode`
+    itself).
+
+    Parameters
+    ----------
+    frame : Frame
+        A received frame.
+
+    Returns
+    -------
+    tuple of (MessageInfo, dict)
+        The message and ``{signal name: physical value}`` (``crc`` and
+        ``counter`` included for safety frames).
+
+    Raises
+    ------
+    FrameRejected
+        As :func:`decode`: id, flags, length, CRC, or a ``state`` outside the
+        DBC's VAL_ table (``bad_value``).
+    """
+    arb = frame.arbitration_id
+    data = frame.data
+    entry = _SIGNAL_DECODERS.get(arb & COMMAND_MASK)
+    if (entry is None or frame.is_error_frame or frame.is_remote_frame or frame.is_extended_id
+            or not MIN_NODE_ID <= arb >> NODE_SHIFT <= MAX_NODE_ID or len(data) != entry[1]
+            or (frame.dlc is not None and frame.dlc != len(data))
+            or (entry[2] and data[0] != _crc_tail(_CRC_PREFIX[arb], data))):
+        _decode(frame)  # the reference check raises the FrameRejected with its reason and detail
+    info, _length, _safety, signal_dict, states = entry  # type: ignore[misc]
+    sig = signal_dict(int.from_bytes(data, "little"))
+    if states is not None and sig["state"] not in states:
+        _decode(frame)  # bad_value, raised by the reference decoder
+    return info, sig
+
+
 def frame_counter(frame: Frame) -> int:
     """The 4-bit rolling counter of a safety frame (low nibble of byte 1)."""
     return frame.data[1] & _COUNTER_MASK
@@ -832,6 +922,6 @@ __all__ = [
     "MOTOR_COMMAND", "IMU", "ENCODERS", "MOTOR_STATUS",
     "crc8_j1850", "e2e_crc", "data_id_bytes", "SignalInfo", "MessageInfo", "message_info", "signal_info",
     "arbitration_id", "split_id", "encode", "encode_motor_command", "encode_imu", "encode_encoders",
-    "encode_motor_status", "encode_heartbeat", "decode", "frame_counter", "message_name", "E2EReceiver",
+    "encode_motor_status", "encode_heartbeat", "decode", "decode_signals", "frame_counter", "message_name", "E2EReceiver",
     "wrap_counts", "unwrap_counts", "EncoderUnwrapper", "FirmwareState", "SensorNodeState",
 ]

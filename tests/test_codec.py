@@ -334,3 +334,68 @@ def test_docs_protocol_table_matches_dbc(repo_root) -> None:
     rows = {m.group(2): (int(m.group(1)), int(m.group(3)))
             for m in re.finditer(r"^\| (\d+) \| `(\w+)` \| [^|]* \| (\d+) \|", text, re.M)}
     assert rows == {m.name: (m.command, m.length) for m in codec.MESSAGES.values()}
+
+
+# --------------------------------------------------------------- decode_signals (the recorder's decoder)
+def _same_signals(got: dict, ref: dict) -> None:
+    """Same keys in the same order, same values and the same Python types (JSON output depends on all three)."""
+    assert list(got) == list(ref)
+    assert [(v, type(v)) for v in got.values()] == [(v, type(v)) for v in ref.values()]
+
+
+def _outcome(fn, frame: Frame):
+    try:
+        return "ok", fn(frame)
+    except FrameRejected as exc:
+        return "rejected", (exc.reason, str(exc))
+
+
+@pytest.mark.parametrize("name,msg,counter,arb,payload", GOLDEN, ids=[g[0] for g in GOLDEN])
+def test_decode_signals_golden_equals_cantools(name: str, msg, counter, arb: int, payload: str) -> None:
+    data = bytes.fromhex(payload)
+    info, sig = codec.decode_signals(Frame(arb, data))
+    assert info.name == codec.DB.get_message_by_frame_id(arb).name
+    _same_signals(sig, codec.DB.decode_message(arb & codec.COMMAND_MASK, data, decode_choices=False))
+
+
+@given(node=st.one_of(st.integers(1, 63), st.integers(0, 64)),
+       cmd=st.one_of(st.sampled_from(sorted(codec.MESSAGES_BY_COMMAND)), st.integers(0, 31)),
+       raw=st.binary(min_size=9, max_size=9), cut=st.integers(0, 9), clean=st.booleans(),
+       dlc=st.one_of(st.none(), st.integers(0, 9)), ext=st.booleans(), remote=st.booleans(), error=st.booleans())
+@settings(max_examples=2000, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+def test_decode_signals_equals_decode_then_cantools(node: int, cmd: int, raw: bytes, cut: int, clean: bool, dlc,
+                                                    ext: bool, remote: bool, error: bool) -> None:
+    """On any frame: rejected exactly when decode() rejects it (same reason and text), else cantools' values."""
+    arb = node << 5 | cmd
+    info = codec.MESSAGES_BY_COMMAND.get(cmd)
+    if clean and info is not None:  # the message's length, a valid CRC, no flags: mostly accepted frames
+        data = raw[:info.length]
+        if info.safety:
+            data = bytes((codec.e2e_crc(arb, data),)) + data[1:]
+        frame = Frame(arb, data)
+    else:
+        data = raw[:cut]
+        frame = Frame(arb, data, dlc=dlc, is_extended_id=ext, is_remote_frame=remote, is_error_frame=error)
+    want = _outcome(codec.decode, frame)
+    got = _outcome(codec.decode_signals, frame)
+    assert got[0] == want[0]
+    if want[0] == "rejected":
+        assert got[1] == want[1]
+    else:
+        m, sig = got[1]
+        assert m.command == cmd
+        _same_signals(sig, codec.DB.decode_message(cmd, data, decode_choices=False))
+
+
+def test_decode_signals_every_state_value() -> None:
+    """Each state of the DBC's VAL_ tables decodes, and one outside is bad_value (as decode())."""
+    for name in (codec.MOTOR_STATUS, *codec.HEARTBEAT_BY_ROLE.values()):
+        m = codec.DB.get_message_by_name(name)
+        states = sorted(m.get_signal_by_name("state").choices)
+        length = m.signals[0].length
+        for value in [*states, max(states) + 1, (1 << length) - 1]:
+            data = bytes((value,)) + bytes(m.length - 1)
+            frame = Frame(1 << 5 | m.frame_id, data)
+            assert _outcome(codec.decode_signals, frame)[0] == _outcome(codec.decode, frame)[0]
+            if value in states:
+                _same_signals(codec.decode_signals(frame)[1], m.decode(data, decode_choices=False))

@@ -384,6 +384,95 @@ def test_recorder_logs_decodes_and_counts_losses(tmp_path):
         validators[sc.name].validate(m)
 
 
+@pytest.mark.parametrize("poll_s", [0.0, 0.005])
+def test_recorder_decoded_frames_are_cantools_values(tmp_path, poll_s):
+    """Every /robot/<id>/<kind> message is the header plus cantools' own decode of its raw frame, in order."""
+    from hal import codec
+    from hal.bus import CanConfig, open_bus
+    from hal.frames import DriverState, EncoderSample, FaultFlags, Heartbeat, ImuSample, MotorCommand, MotorStatus, NodeRole
+    from tools.mcaplog import AsyncMcapLog
+    from tools.record import CanTap, Recorder
+
+    path = tmp_path / "dec.mcap"
+    log = AsyncMcapLog(path)
+    rec = Recorder(log, robots={1: "A", 7: "B"})
+    chan = f"rec_dec_{int(poll_s * 1e3)}"
+    tx = open_bus(CanConfig(interface="virtual", channel=chan))
+    tap = CanTap(open_bus(CanConfig(interface="virtual", channel=chan)), rec, poll_s=poll_s)
+    tap.start()
+    sent = []
+    for k in range(60):
+        for node in (1, 7, 9):
+            sent.append(codec.encode(ImuSample(node, 0.013 * k - 0.4, -0.002 * k, 9.81 - 0.1 * k, -k * 0.3), k))
+            sent.append(codec.encode(MotorCommand(node, 0.25 * k - 7, 3.1 - 0.11 * k, k % 3 == 0), k))
+            sent.append(codec.encode(EncoderSample(node, 12345 * k - 2**23, -999 * k), k))
+            sent.append(codec.encode(MotorStatus(node, DriverState(k % 4), FaultFlags(k % 64), 0.01 * k, -0.3, 12.6)))
+            sent.append(codec.encode(Heartbeat(node, NodeRole(k % 4), 1, 1000 * k)))
+    for f in sent:
+        tx.send(f)
+    deadline = time.monotonic() + 10
+    while tap.frames < len(sent) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    tap.stop()
+    tx.close()
+    rec.finish()
+    log.close()
+    assert tap.frames == len(sent)
+    with open(path, "rb") as f:
+        msgs = [(c.topic, json.loads(m.data)) for _s, c, m in make_reader(f).iter_messages(log_time_order=False)]
+    raw = [m for t, m in msgs if t == f"/can/{chan}"]
+    decoded = [m for t, m in msgs if t.startswith("/robot/")]
+    assert len(raw) == len(decoded) == len(sent)
+    for r, d in zip(raw, decoded):
+        dbm = codec.DB.get_message_by_frame_id(r["arbitration_id"] & codec.COMMAND_MASK)
+        want = {"timestamp_s": r["timestamp_s"], "arbitration_id": r["arbitration_id"], "message": dbm.name,
+                **dbm.decode(bytes(r["data"]), decode_choices=False)}
+        if dbm.name.startswith("Heartbeat"):
+            want["node"] = schemas.HEARTBEAT_NODE[dbm.name]
+        assert list(d.items()) == list(json.loads(json.dumps(want)).items())  # same keys, order and values
+
+
+@pytest.mark.parametrize("poll_s", [0.0, 0.005])
+def test_zenoh_tap_takes_every_sample(poll_s):
+    """ZenohTap, batched (FIFO + its own thread) or in Zenoh's callback: every sample, in order, nothing lost."""
+    from comms import messages as zm
+    from comms.session import ZenohConfig, free_port, open_session
+    from tools.record import Recorder, ZenohTap
+
+    class _Log:  # the recorder's log API, keeping the messages
+        dropped = 0
+
+        def __init__(self):
+            self.msgs = []
+
+        def add_channel(self, *_a, **_k):
+            return 0
+
+        def write(self, topic, t_ns, message, publish_time_ns=None):
+            self.msgs.append((topic, dict(message)))
+            return True
+
+        def metadata(self, *_a):
+            pass
+
+    log = _Log()
+    rec = Recorder(log)
+    sess = open_session(ZenohConfig(listen=[f"tcp/127.0.0.1:{free_port()}"]))
+    tap = ZenohTap(sess, "ftap", rec, poll_s=poll_s)
+    pub = sess.declare_publisher(zm.beacon_key("ftap", "A"))
+    n = 500
+    for seq in range(n):
+        pub.put(zm.encode_beacon(zm.Beacon(time.time(), "A", seq, 0.01 * seq, 0.5, 0.0, 0.5)))
+    deadline = time.monotonic() + 10
+    while tap.samples < n and time.monotonic() < deadline:
+        time.sleep(0.01)
+    tap.stop()
+    assert tap.samples == n
+    assert [m["seq"] for t, m in log.msgs if t == "/robot/A/beacon"] == list(range(n))
+    tr = rec.loss.zenoh["beacon/A"]
+    assert (tr.received, tr.gaps, tr.repeats) == (n, 0, 0)
+
+
 def _wait_matched(pub, timeout_s=20.0):
     """Wait until the recorder's subscription has reached this publisher."""
     deadline = time.monotonic() + timeout_s

@@ -16,6 +16,12 @@ Foxglove's. A reader that needs to tell "missing" from "NaN" must not rely on
 the log for that distinction. numpy scalars and arrays are encoded as numbers
 and lists.
 
+Speed
+-----
+Messages go into the file through :mod:`tools.mcapfast` (the mcap writer's
+own bookkeeping, without most of its per-message Python cost; the same bytes),
+and fall back to ``Writer.add_message`` when that does not apply.
+
 Crash safety
 ------------
 - The file is written through an unbuffered wrapper: every record the mcap
@@ -48,6 +54,7 @@ from typing import Any, Callable, Iterable, Mapping
 from mcap.writer import CompressionType, Writer
 
 from tools.errors import LogError
+from tools.mcapfast import fast_add
 
 try:  # orjson: ~0.5 us per telemetry message instead of ~6 us with json
     import orjson as _orjson
@@ -214,6 +221,8 @@ class McapLog:
             raise LogError(f"cannot create MCAP log {self.path}: {exc.strerror or exc}") from exc
         self._writer = Writer(self._file, chunk_size=int(chunk_size), compression=_COMPRESSION[compression])
         self._writer.start(profile=profile, library=LIBRARY)
+        fast = fast_add(self._writer)  # same bytes as Writer.add_message, a fraction of its cost
+        self._add: Callable[[int, int, bytes, int], None] = fast.add if fast is not None else self._add_message
         self._schemas: dict[str, tuple[int, bytes]] = {}
         self._channels: dict[str, int] = {}
         self._closed = False
@@ -333,13 +342,22 @@ class McapLog:
             if cid is None:
                 cid = self._auto_channel(topic)
             t = int(log_time_ns)
-            self._writer.add_message(channel_id=cid, log_time=t, data=data,
-                                     publish_time=t if publish_time_ns is None else int(publish_time_ns))
+            self._add(cid, t, data, t if publish_time_ns is None else int(publish_time_ns))
             self.message_count += 1
         finally:
             self._busy = False
         if self._pending_signal is not None:
             _close_and_exit(self._pending_logs or self, self._pending_signal)
+
+    def _add_message(self, channel_id: int, log_time_ns: int, data: bytes, publish_time_ns: int) -> None:
+        """``Writer.add_message``: the path when :func:`tools.mcapfast.fast_add` does not apply."""
+        self._writer.add_message(channel_id=channel_id, log_time=log_time_ns, data=data, publish_time=publish_time_ns)
+
+    def _write_queued(self, channel_id: int, log_time_ns: int, data: bytes, publish_time_ns: int | None) -> None:
+        """Write one message to a registered channel id (:class:`AsyncMcapLog`'s writer thread only)."""
+        t = int(log_time_ns)
+        self._add(channel_id, t, data, t if publish_time_ns is None else int(publish_time_ns))
+        self.message_count += 1
 
     def metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Write a metadata record; values that are not strings are JSON-encoded.
@@ -404,6 +422,11 @@ class McapLog:
 
 # --------------------------------------------------------------------------- async log
 _MSG, _CHANNEL, _META, _ATTACH, _FLUSH = range(5)
+#: How long :class:`AsyncMcapLog`'s writer thread sleeps when its queue is empty, s. Each wake-up
+#: drains everything queued, so a longer sleep means fewer wake-ups (and GIL hand-overs): 20 ms
+#: (50 a second, ~130 messages each at the 3-car SITL rate) took ~0.8 % of a core off the recorder
+#: against 5 ms. It only delays writes: the chunk flush (``flush_interval_s``) bounds what a crash loses.
+IDLE_POLL_S = 0.02
 
 
 class AsyncMcapLog:
@@ -505,10 +528,11 @@ class AsyncMcapLog:
         """Queue one already-encoded JSON message (see :meth:`write`)."""
         if self._closed:
             raise LogError(f"{self.path}: the MCAP log is closed")
-        if topic not in self._channels:
+        cid = self._channels.get(topic)
+        if cid is None:
             from tools.schemas import schema_for_topic
 
-            self.add_channel(topic, *schema_for_topic(topic))
+            cid = self.add_channel(topic, *schema_for_topic(topic))
         q = self._q
         n = len(q)
         if n >= self.max_queue:
@@ -517,7 +541,7 @@ class AsyncMcapLog:
             return False
         if n > self.max_depth:
             self.max_depth = n
-        q.append((_MSG, topic, log_time_ns, data, publish_time_ns))
+        q.append((_MSG, cid, log_time_ns, data, publish_time_ns))
         self.enqueued += 1
         return True
 
@@ -577,7 +601,7 @@ class AsyncMcapLog:
         log = self._log
         kind = item[0]
         if kind == _MSG:
-            log.write_encoded(item[1], item[2], item[3], item[4])
+            log._write_queued(item[1], item[2], item[3], item[4])
         elif kind == _CHANNEL:
             _, topic, schema_name, data, meta, cid = item
             got = log.add_channel(topic, schema_name, data, meta)
@@ -594,6 +618,7 @@ class AsyncMcapLog:
         q = self._q
         log = self._log
         pop = q.popleft
+        write = log._write_queued
         try:
             while True:
                 if q:
@@ -601,13 +626,13 @@ class AsyncMcapLog:
                     for _ in range(min(len(q), 4096)):
                         item = pop()
                         if item[0] == _MSG:
-                            log.write_encoded(item[1], item[2], item[3], item[4])
+                            write(item[1], item[2], item[3], item[4])
                         else:
                             self._handle(item)
                 elif self._stop:
                     break
                 else:
-                    time.sleep(0.005)  # idle poll: ~0.4 % of a core; no lock shared with write()
+                    time.sleep(IDLE_POLL_S)  # no lock shared with write(); see IDLE_POLL_S
                 if (self.flush_interval_s > 0 and log.message_count
                         and time.monotonic() - log.last_chunk_time > self.flush_interval_s):
                     log.flush()

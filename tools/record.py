@@ -10,7 +10,12 @@ Structure
   (:func:`hal.bus.open_bus`) and hands it to :meth:`Recorder.on_can_frame`.
 - :class:`ZenohTap` subscribes to ``dualbeacon/<fleet>/**``
   (:func:`comms.messages.fleet_wildcard`) and hands each sample to
-  :meth:`Recorder.on_zenoh`, on Zenoh's callback thread.
+  :meth:`Recorder.on_zenoh`, on a thread of its own.
+- Both taps work in batches: they take everything queued (socket buffer,
+  Zenoh FIFO), then sleep 5 ms. A thread wake-up per frame cost more CPU than
+  the frame itself. A CAN frame's log time is its interface receive time all
+  the same; a Zenoh sample's is when the tap took it, up to 5 ms after it
+  arrived (``--can-poll-ms`` / ``--zenoh-poll-ms`` 0: one wake-up per message).
 - :class:`VizTimer` (a thread) calls :meth:`Recorder.tick` at ~20 Hz: the 3D
   scene (``/viz/scene``, ``/tf``) and ``/formation/gaps``.
 
@@ -51,11 +56,12 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
+from comms import messages as zm
 from hal import codec
 from hal.frames import Frame
 from tools import foxglove as fx
 from tools import schemas
-from tools.errors import DualbeaconError, EnvironmentUnavailable, FrameRejected
+from tools.errors import BeaconRejected, DualbeaconError, EnvironmentUnavailable, FrameRejected, ProtocolError
 from tools.mcaplog import AsyncMcapLog
 
 KIND_BY_MESSAGE = schemas.KIND_BY_MESSAGE
@@ -63,6 +69,14 @@ KIND_BY_MESSAGE = schemas.KIND_BY_MESSAGE
 RECORDER_TOKEN = "recorder"
 HEARTBEAT_NODE = schemas.HEARTBEAT_NODE
 VIZ_HZ = 20.0
+_MODE_NAMES = {m: m.name.lower() for m in zm.SafetyMode}  # as written in beacon and telemetry messages
+_MAX_CACHED_KEYS = 4096  # Zenoh keys whose parse is cached (a flood of distinct keys is not cached)
+#: CanTap's default receive batching: sleep this long when the socket is empty, s.
+CAN_POLL_S = 0.005
+#: ZenohTap's default: sleep this long when its FIFO is empty, s; and the FIFO's size, samples
+#: (~45 s of the 3-car SITL's ~1400 samples/s).
+ZENOH_POLL_S = 0.005
+ZENOH_FIFO = 1 << 16
 
 
 # --------------------------------------------------------------------------- accounting
@@ -197,7 +211,10 @@ class Recorder:
         self._missing: dict[str, tuple[str, ...]] = {}
         self._driver_state: dict[tuple[str, str], tuple] = {}
         self._registered: set[str] = set()
-        self._db_by_command = {m.frame_id: m for m in codec.DB.messages}
+        self._raw_topics: dict[str, str] = {}  # channel -> /can/<channel>
+        self._key_kinds: dict[str, str] = {}  # Zenoh key -> its kind (comms.messages.parse_key)
+        self._topics: dict[tuple[str, str], str] = {}  # (beacon | telemetry, robot) -> topic
+        self._routes: dict[int, tuple] = {}  # arbitration id -> Recorder._route(...)
         self._decoded_schema: dict[str, tuple[str, dict]] = {}
         for m in codec.DB.messages:
             kind = KIND_BY_MESSAGE.get(m.name, m.name)
@@ -228,62 +245,84 @@ class Recorder:
         recv_ns : int, optional
             Log time, ns (default: the frame's timestamp, else now).
         """
-        t_ns = recv_ns if recv_ns is not None else (int(frame.timestamp_s * 1e9) if frame.timestamp_s
-                                                    else self.clock_ns())
+        ts = frame.timestamp_s
+        t_ns = recv_ns if recv_ns is not None else (int(ts * 1e9) if ts else self.clock_ns())
         chan = frame.channel or "can"
         data = bytes(frame.data)
         arb = frame.arbitration_id
-        raw_topic = f"/can/{chan}"
-        if raw_topic not in self._registered:
+        raw_topic = self._raw_topics.get(chan)
+        if raw_topic is None:
+            raw_topic = self._raw_topics[chan] = f"/can/{chan}"
             self._channel(raw_topic, schemas.can_frame)
-        self.log.write(raw_topic, t_ns, {
-            "timestamp_s": frame.timestamp_s, "channel": chan, "arbitration_id": arb,
+        write = self.log.write
+        data_hex = data.hex()
+        write(raw_topic, t_ns, {
+            "timestamp_s": ts, "channel": chan, "arbitration_id": arb,
             "is_extended_id": frame.is_extended_id, "is_error_frame": frame.is_error_frame,
-            "is_remote_frame": frame.is_remote_frame, "dlc": frame.length, "data_hex": data.hex(),
+            "is_remote_frame": frame.is_remote_frame, "dlc": frame.length, "data_hex": data_hex,
             "data": list(data)})
         if frame.is_error_frame:
             self.loss.error_frames += 1
-            self.event(t_ns, fx.ERROR, f"CAN error frame on {chan}: class 0x{arb:x} data {data.hex()}", "can")
+            self.event(t_ns, fx.ERROR, f"CAN error frame on {chan}: class 0x{arb:x} data {data_hex}", "can")
             return
         node = arb >> codec.NODE_SHIFT if not frame.is_extended_id else 0
         counts = self.loss.can_frames
         counts[node] = counts.get(node, 0) + 1
         try:
-            codec.decode(frame)  # id, flags, length and E2E CRC checks
-            dbm = self._db_by_command[arb & codec.COMMAND_MASK]
-            sig = dbm.decode(data, decode_choices=False)
+            info, sig = codec.decode_signals(frame)  # id, flags, length and E2E CRC checks; cantools' values
         except (FrameRejected, KeyError, ValueError) as exc:
             reason = getattr(exc, "reason", type(exc).__name__)
             self.loss.decode_errors[reason] = self.loss.decode_errors.get(reason, 0) + 1
             total = sum(self.loss.decode_errors.values())
             self._channel("/can/decode_errors", schemas.decode_error)
-            self.log.write("/can/decode_errors", t_ns, {
-                "timestamp_s": frame.timestamp_s, "channel": chan, "arbitration_id": arb, "data_hex": data.hex(),
+            write("/can/decode_errors", t_ns, {
+                "timestamp_s": ts, "channel": chan, "arbitration_id": arb, "data_hex": data_hex,
                 "reason": reason, "detail": str(exc), "errors_total": total})
             return
-        robot = self.robot_name(node)
-        kind = KIND_BY_MESSAGE.get(dbm.name, dbm.name)
-        topic = f"/robot/{robot}/{kind}"
-        if topic not in self._registered:
-            self._channel(topic, lambda: self._decoded_schema[kind])
-        msg = {"timestamp_s": frame.timestamp_s, "arbitration_id": arb, "message": dbm.name, **sig}
-        if kind == "heartbeat":
-            msg["node"] = HEARTBEAT_NODE[dbm.name]
-        self.log.write(topic, t_ns, msg)
-        if "counter" in sig:
+        route = self._routes.get(arb)
+        if route is None:
+            route = self._route(arb, node, info.name)
+        topic, robot, name, hb_node, faults = route
+        msg = {"timestamp_s": ts, "arbitration_id": arb, "message": name, **sig}
+        if hb_node is not None:
+            msg["node"] = hb_node
+        write(topic, t_ns, msg)
+        if "counter" in sig:  # E2E rolling counter: 4 bits, per arbitration id
             tr = self.loss.can_counters.get(arb)
             if tr is None:
                 tr = self.loss.can_counters[arb] = _SeqTrack()
-            missing = tr.see(sig["counter"], modulo=16)
+            counter = sig["counter"]
+            missing = tr.see(counter, modulo=16)
             if missing:
-                self.event(t_ns, fx.WARNING, f"{robot} {dbm.name}: {missing} frame(s) missing before counter "
-                           f"{sig['counter']}", "recorder")
-        if kind in ("motor_status", "heartbeat"):
-            self._state_events(t_ns, robot, dbm.name, sig)
+                self.event(t_ns, fx.WARNING, f"{robot} {name}: {missing} frame(s) missing before counter "
+                           f"{counter}", "recorder")
+        if faults is not None:
+            self._state_events(t_ns, robot, name, sig, faults)
 
-    def _state_events(self, t_ns: int, robot: str, name: str, sig: Mapping[str, Any]) -> None:
+    def _route(self, arb: int, node: int, name: str) -> tuple[str, str, str, str | None, tuple[str, ...] | None]:
+        """Where the decoded frames of one arbitration id go (worked out once, then cached).
+
+        Returns
+        -------
+        tuple
+            ``(topic, robot, message name, heartbeat node or None, fault signal names or None)``;
+            the last is None for messages that raise no state events.
+        """
+        robot = self.robot_name(node)
+        kind = KIND_BY_MESSAGE.get(name, name)
+        topic = f"/robot/{robot}/{kind}"
+        self._channel(topic, lambda: self._decoded_schema[kind])
+        faults = None
+        if kind in ("motor_status", "heartbeat"):
+            faults = tuple(s for s in codec.MESSAGES[name].signals if s.startswith("fault_"))
+        route = (topic, robot, name, HEARTBEAT_NODE[name] if kind == "heartbeat" else None, faults)
+        self._routes[arb] = route
+        return route
+
+    def _state_events(self, t_ns: int, robot: str, name: str, sig: Mapping[str, Any],
+                      fault_names: tuple[str, ...]) -> None:
         key = (robot, name)
-        faults = tuple(k for k, v in sig.items() if k.startswith("fault_") and v)
+        faults = tuple(k for k in fault_names if sig[k])
         now = (sig.get("state"), faults)
         before = self._driver_state.get(key)
         self._driver_state[key] = now
@@ -296,47 +335,52 @@ class Recorder:
     # -- Zenoh ----------------------------------------------------------------------
     def on_zenoh(self, key: str, payload: bytes, recv_ns: int | None = None) -> None:
         """Decode and log one Zenoh sample (beacon, reference, telemetry) and account for it."""
-        from comms import messages as m
-        from tools.errors import BeaconRejected, ProtocolError
-
         t_ns = recv_ns if recv_ns is not None else self.clock_ns()
+        kind = self._key_kinds.get(key)
+        if kind is None:
+            try:
+                kind = zm.parse_key(key)[1]
+            except ProtocolError:
+                with self._zen_lock:
+                    self.loss.zenoh_unknown_keys += 1
+                return
+            if len(self._key_kinds) < _MAX_CACHED_KEYS:
+                self._key_kinds[key] = kind
         try:
-            _fleet, kind, robot = m.parse_key(key)
-        except ProtocolError:
-            with self._zen_lock:
-                self.loss.zenoh_unknown_keys += 1
-            return
-        try:
-            if kind == "beacon":
-                b = m.decode_beacon(payload, key)
-                d = {"timestamp_s": b.timestamp_s, "sender": b.robot_id, "seq": b.seq, "x_m": b.x_m,
+            if kind == "telemetry":
+                t = zm.decode_telemetry(payload, key)
+                rid = t.robot_id
+                mode = _MODE_NAMES.get(t.mode) or t.mode.name.lower()
+                missing = t.missing_ids
+                d = {"timestamp_s": t.timestamp_s, "mode": mode, **t.fields, "seq": t.seq,
+                     "missing_neighbours": list(missing),
+                     "degraded": t.mode == zm.SafetyMode.DEGRADED or bool(missing), "version": zm.VERSION}
+                self._seq(t_ns, f"telemetry/{rid}", t.seq)
+                topic = self._topics.get(("telemetry", rid)) or self._zenoh_topic("telemetry", rid)
+                self.log.write(topic, t_ns, d, _publish_ns(t.timestamp_s))
+                self._telemetry[rid] = d
+                self._mode_events(t_ns, rid, mode, tuple(missing))
+            elif kind == "beacon":
+                b = zm.decode_beacon(payload, key)
+                rid = b.robot_id
+                mode = _MODE_NAMES.get(b.mode) or b.mode.name.lower()
+                d = {"timestamp_s": b.timestamp_s, "sender": rid, "seq": b.seq, "x_m": b.x_m,
                      "v_m_s": b.v_m_s, "obs_x_m": b.obs_x_m, "obs_v_m_s": b.obs_v_m_s,
-                     "mode": b.mode.name.lower(), "version": m.VERSION}
-                self._seq(t_ns, f"beacon/{b.robot_id}", b.seq)
-                self._channel(f"/robot/{b.robot_id}/beacon", schemas.beacon)
-                self.log.write(f"/robot/{b.robot_id}/beacon", t_ns, d, _publish_ns(b.timestamp_s))
-                self._beacon[b.robot_id] = d
-                self._mode_events(t_ns, b.robot_id, b.mode.name.lower(), None)
+                     "mode": mode, "version": zm.VERSION}
+                self._seq(t_ns, f"beacon/{rid}", b.seq)
+                topic = self._topics.get(("beacon", rid)) or self._zenoh_topic("beacon", rid)
+                self.log.write(topic, t_ns, d, _publish_ns(b.timestamp_s))
+                self._beacon[rid] = d
+                self._mode_events(t_ns, rid, mode, None)
             elif kind == "reference":
-                r = m.decode_reference(payload, key)
+                r = zm.decode_reference(payload, key)
                 self._seq(t_ns, "reference", r.seq)
                 self._channel("/reference", schemas.reference)
                 self.log.write("/reference", t_ns, {"timestamp_s": r.timestamp_s, "seq": r.seq, "x_m": r.x_m,
-                                                    "v_m_s": r.v_m_s, "a_m_s2": r.a_m_s2, "version": m.VERSION},
+                                                    "v_m_s": r.v_m_s, "a_m_s2": r.a_m_s2, "version": zm.VERSION},
                                _publish_ns(r.timestamp_s))
-            elif kind == "telemetry":
-                t = m.decode_telemetry(payload, key)
-                mode = t.mode.name.lower()
-                d = {"timestamp_s": t.timestamp_s, "mode": mode, **t.fields, "seq": t.seq,
-                     "missing_neighbours": list(t.missing_ids),
-                     "degraded": t.mode == m.SafetyMode.DEGRADED or bool(t.missing_ids), "version": m.VERSION}
-                self._seq(t_ns, f"telemetry/{t.robot_id}", t.seq)
-                self._channel(f"/robot/{t.robot_id}/telemetry", schemas.telemetry)
-                self.log.write(f"/robot/{t.robot_id}/telemetry", t_ns, d, _publish_ns(t.timestamp_s))
-                self._telemetry[t.robot_id] = d
-                self._mode_events(t_ns, t.robot_id, mode, tuple(t.missing_ids))
             elif kind == "plant":  # the plant's ground truth (a Telemetry payload, SITL only)
-                t = m.decode_telemetry(payload, key, kind="plant")
+                t = zm.decode_telemetry(payload, key, kind="plant")
                 self._seq(t_ns, f"plant/{t.robot_id}", t.seq)
                 st: dict[str, Any] = {"timestamp_s": t.timestamp_s, **t.fields}
                 st["fallen"] = bool(st.get("fallen", 0.0))
@@ -347,6 +391,13 @@ class Recorder:
             with self._zen_lock:
                 self.loss.zenoh_rejected[exc.reason] = self.loss.zenoh_rejected.get(exc.reason, 0) + 1
             self.event(t_ns, fx.WARNING, f"rejected {key}: {exc}", "recorder")
+
+    def _zenoh_topic(self, kind: str, robot: str) -> str:
+        """``/robot/<robot>/<kind>`` for beacons and telemetry, registered once and cached."""
+        topic = f"/robot/{robot}/{kind}"
+        self._channel(topic, schemas.beacon if kind == "beacon" else schemas.telemetry)
+        self._topics[(kind, robot)] = topic
+        return topic
 
     def _seq(self, t_ns: int, key: str, seq: int) -> None:
         with self._zen_lock:
@@ -411,9 +462,10 @@ class Recorder:
         self.log.write("/viz/scene", t, fx.scene_update(t, cars))
         self.log.write("/tf", t, fx.frame_transforms(t, cars))
         if len(cars) > 1:
-            self._channel("/formation/gaps", schemas.formation_gaps)
+            ids = [c["id"] for c in cars]
+            self._channel("/formation/gaps", lambda: schemas.formation_gaps(ids))
             self.log.write("/formation/gaps", t, schemas.formation_gaps_message(
-                t / 1e9, [c["id"] for c in cars], {c["id"]: c["x_m"] for c in cars}, self.offsets_m))
+                t / 1e9, ids, {c["id"]: c["x_m"] for c in cars}, self.offsets_m))
 
     # -- end ---------------------------------------------------------------------------
     def finish(self) -> dict[str, Any]:
@@ -479,26 +531,39 @@ class CanTap(threading.Thread):
         An open bus (the tap closes it when it stops).
     recorder : Recorder
         Where frames go.
+    poll_s : float, optional
+        Batch the receive (default :data:`CAN_POLL_S`, 5 ms): take every frame
+        the socket holds, then sleep ``poll_s``. The socket buffer keeps what
+        arrives meanwhile, so nothing is lost, and the thread wakes ~200 times
+        a second instead of once per frame (a 3-car SITL sends ~2500 frames/s;
+        each wake-up cost more CPU than the frame). Batching does not move a
+        frame in time: its log time and ``timestamp_s`` are both the
+        interface's receive time (SO_TIMESTAMP on socketcan and udp_multicast).
+        0 waits for each frame.
     """
 
-    def __init__(self, bus: Any, recorder: Recorder) -> None:
+    def __init__(self, bus: Any, recorder: Recorder, poll_s: float = CAN_POLL_S) -> None:
         super().__init__(name=f"can-tap:{getattr(bus, 'channel', '?')}", daemon=True)
         self.bus = bus
         self.recorder = recorder
+        self.poll_s = float(poll_s)
         self.frames = 0
         self.error: BaseException | None = None
         self._stopping = False
 
     def run(self) -> None:
-        rec, recv = self.recorder, self.bus.recv
+        rec, recv, poll_s = self.recorder, self.bus.recv, self.poll_s
+        timeout_s = 0.0 if poll_s > 0 else 0.05
         try:
             while not self._stopping:
-                f = recv(0.05)
+                f = recv(timeout_s)
                 if f is None:
+                    if poll_s > 0:
+                        time.sleep(poll_s)  # the socket is empty: let frames gather
                     continue
                 if f.channel is None:
                     f.channel = self.bus.channel
-                rec.on_can_frame(f, time.time_ns())
+                rec.on_can_frame(f)  # log time: the interface's receive time (kernel timestamp), not now
                 self.frames += 1
         except DualbeaconError as exc:  # BusOffError / BusError: note it, stop tapping
             self.error = exc
@@ -517,7 +582,7 @@ class CanTap(threading.Thread):
 
 
 class ZenohTap:
-    """Subscribe to ``dualbeacon/<fleet>/**`` and feed the recorder (Zenoh's callback thread).
+    """Subscribe to ``dualbeacon/<fleet>/**`` and feed the recorder.
 
     Parameters
     ----------
@@ -527,16 +592,37 @@ class ZenohTap:
         Fleet name.
     recorder : Recorder
         Where samples go.
+    poll_s : float, optional
+        Batch the samples (default :data:`ZENOH_POLL_S`, 5 ms): Zenoh queues
+        them in a FIFO channel of ``capacity`` samples, and a thread of the
+        tap's own takes all it holds, then sleeps ``poll_s``; as for
+        :class:`CanTap`, that is ~200 wake-ups a second instead of one per
+        sample, and log times come up to ``poll_s`` after the receive. 0
+        handles each sample in Zenoh's callback instead.
+    capacity : int, optional
+        FIFO size, samples (default :data:`ZENOH_FIFO`). When it is full,
+        Zenoh holds back the session's receive, so nothing is dropped here.
     """
 
-    def __init__(self, session: Any, fleet: str, recorder: Recorder) -> None:
+    def __init__(self, session: Any, fleet: str, recorder: Recorder, poll_s: float = ZENOH_POLL_S,
+                 capacity: int = ZENOH_FIFO) -> None:
         from comms.messages import alive_key, fleet_wildcard
 
         self.session = session
         self.recorder = recorder
+        self.poll_s = float(poll_s)
         self.samples = 0
         self.key = fleet_wildcard(fleet)
-        self._sub = session.declare_subscriber(self.key, self._on_sample)
+        self._stopping = False
+        self._thread: threading.Thread | None = None
+        if self.poll_s > 0:
+            import zenoh
+
+            self._sub = session.declare_subscriber(self.key, zenoh.handlers.FifoChannel(int(capacity)))
+            self._thread = threading.Thread(target=self._poll, name="zenoh-tap", daemon=True)
+            self._thread.start()
+        else:
+            self._sub = session.declare_subscriber(self.key, self._on_sample)
         # Declared after the subscriber: a peer that sees this token already knows the subscription
         # (the SITL's firmware and plant wait for it, so nothing is published before the recorder listens).
         self._token = session.liveliness().declare_token(alive_key(fleet, RECORDER_TOKEN))
@@ -545,10 +631,25 @@ class ZenohTap:
         self.samples += 1
         try:
             self.recorder.on_zenoh(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
-        except Exception as exc:  # never kill Zenoh's thread
+        except Exception as exc:  # never kill Zenoh's thread (or the tap's)
             self.recorder.event(time.time_ns(), fx.ERROR, f"recorder failed on {sample.key_expr}: {exc}", "recorder")
 
-    def stop(self) -> None:
+    def _poll(self) -> None:
+        try_recv, on_sample, poll_s = self._sub.try_recv, self._on_sample, self.poll_s
+        while True:
+            stopping = self._stopping  # read before draining: what was queued before stop() is logged
+            sample = try_recv()
+            if sample is not None:
+                on_sample(sample)
+            elif stopping:
+                return
+            else:
+                time.sleep(poll_s)
+
+    def stop(self, timeout_s: float = 2.0) -> None:
+        self._stopping = True
+        if self._thread is not None and self._thread.is_alive():
+            self._thread.join(timeout_s)
         for ent in (self._token, self._sub):
             try:
                 ent.undeclare()
@@ -587,10 +688,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, metavar="run.mcap")
     parser.add_argument("--bus", metavar="INTERFACE[:CHANNEL]", help="CAN bus to tap (default: the scenario's can block)")
     parser.add_argument("--no-can", action="store_true", help="do not tap CAN")
+    parser.add_argument("--can-poll-ms", type=float, default=CAN_POLL_S * 1e3, metavar="MS",
+                        help="batch CAN receive: drain the socket, then sleep MS (default %(default)g; a frame's "
+                             "log time stays the interface's receive time); 0 wakes per frame")
     parser.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
                         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7501 (repeatable)")
     parser.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
     parser.add_argument("--no-zenoh", action="store_true", help="do not subscribe to Zenoh")
+    parser.add_argument("--zenoh-poll-ms", type=float, default=ZENOH_POLL_S * 1e3, metavar="MS",
+                        help="batch Zenoh samples the same way (default %(default)g; their log times come up to MS "
+                             "after the receive); 0 handles each in Zenoh's callback")
     parser.add_argument("--fleet", help="fleet name (default: the scenario's, else fleet0)")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
@@ -686,13 +793,13 @@ def main(args: argparse.Namespace) -> int:
                 cfg = CanConfig(interface=iface, channel=chan or None)
             else:
                 cfg = CanConfig.from_mapping(can_block or None, args.scenario or "<record>")
-            can_tap = CanTap(open_bus(cfg), rec)
+            can_tap = CanTap(open_bus(cfg), rec, poll_s=max(0.0, args.can_poll_ms) / 1e3)
             can_tap.start()
         if not args.no_zenoh:
             from comms.session import ZenohConfig, open_session
 
             zcfg = ZenohConfig.from_dict(zenoh_block, connect=args.zenoh_connect, listen=args.zenoh_listen)
-            zen_tap = ZenohTap(open_session(zcfg), fleet, rec)
+            zen_tap = ZenohTap(open_session(zcfg), fleet, rec, poll_s=max(0.0, args.zenoh_poll_ms) / 1e3)
         viz.start()
         where = []
         if can_tap:
