@@ -63,7 +63,12 @@ def test_frame_transforms_validates():
     v = _validator("foxglove.FrameTransforms")
     msg = fx.frame_transforms(2_000_000_000, CARS)
     v.validate(msg)
-    assert [t["child_frame_id"] for t in msg["transforms"]] == ["car_A", "car_B", "car_C", "car_D"]
+    assert [t["child_frame_id"] for t in msg["transforms"]] == ["car_A", "car_B", "car_C", "car_D", "fleet"]
+    # the fleet frame sits at the mean of the finite positions (C's NaN is left out), unrotated
+    fleet = msg["transforms"][-1]
+    assert fleet["translation"] == {"x": pytest.approx((0.0 - 1.2 + 5) / 3), "y": 0.0, "z": 0.0}
+    assert fleet["rotation"] == {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+    assert fx.frame_transforms(0, [{"id": "A", "x_m": float("nan")}])["transforms"][-1]["translation"]["x"] == 0.0
     for t in msg["transforms"]:
         q = t["rotation"]
         assert math.isclose(q["x"] ** 2 + q["y"] ** 2 + q["z"] ** 2 + q["w"] ** 2, 1.0, rel_tol=1e-12)
@@ -131,6 +136,49 @@ def test_layout_file_is_generated_and_names_real_topics():
         assert field in s["properties"] or any(re.match(p, field) for p in s.get("patternProperties", {})), path
     pytest.importorskip("foxglove.layouts", reason="foxglove-sdk (the 'live' extra) is not installed")
     assert json.loads(fx.fleet_layout(("A", "B", "C"))) == committed
+
+
+def _mosaic_leaves(tree, share=1.0, direction=None):
+    """(panel id, share of the window along each direction) for a react-mosaic tree."""
+    if isinstance(tree, str):
+        return [(tree, share)]
+    p = tree["splitPercentage"] / 100.0
+    return _mosaic_leaves(tree["first"], share * p) + _mosaic_leaves(tree["second"], share * (1 - p))
+
+
+def test_studio1_layout_is_the_same_panels_in_the_old_format():
+    import pathlib
+
+    from tools.layout_studio1 import studio1_layout
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    sdk = json.loads((root / "docs" / "foxglove_layout.json").read_text())
+    committed = json.loads((root / "docs" / "foxglove_layout_studio1.json").read_text())
+    assert studio1_layout(sdk) == committed
+    leaves = _mosaic_leaves(committed["layout"])
+    assert sorted(pid for pid, _ in leaves) == sorted(committed["configById"])
+    titles = [committed["configById"][pid]["foxglovePanelTitle"] for pid, _ in leaves]
+    assert titles == ["fleet", "events", "formation gaps [m]", "speed [m/s]", "pitch [rad]", "wheel torque [N m]",
+                      "firmware mode"]
+    assert [pid.split("!")[0] for pid, _ in leaves] == ["3D", "RosOut", "Plot", "Plot", "Plot", "Plot",
+                                                        "StateTransitions"]
+    # a three-way split keeps its proportions: the right column is (1, 1, 1, 1, 0.9) of 1/2.2 of the width
+    shares = dict(leaves)
+    assert shares["3D!0"] == pytest.approx(1.2 / 2.2 * 2 / 3)
+    assert shares["StateTransitions!6"] == pytest.approx(1.0 / 2.2 * 0.9 / 4.9)
+    three_d = committed["configById"]["3D!0"]
+    assert three_d["followTf"] == fx.FLEET_FRAME and three_d["followMode"] == "follow-position"
+    assert fx.FLEET_FRAME in [t["child_frame_id"] for t in fx.frame_transforms(0, CARS)["transforms"]]
+
+
+def test_studio1_layout_rejects_an_unknown_panel():
+    from tools.errors import LogError
+    from tools.layout_studio1 import studio1_layout
+
+    with pytest.raises(LogError, match="'Teleop' has no Studio 1.x equivalent"):
+        studio1_layout({"content": {"type": "panel", "panelType": "Teleop"}})
+    with pytest.raises(LogError, match="no items"):
+        studio1_layout({"content": {"type": "split", "direction": "row", "items": []}})
 
 
 # ----------------------------------------------------------------- live view (foxglove-sdk WebSocket server)

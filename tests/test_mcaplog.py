@@ -75,6 +75,56 @@ def test_round_trip(tmp_path, cls):
         assert meta["mcaplog"]["messages_dropped"] == "0"
 
 
+def _write_mix(path, fast: bool, chunk_size: int, compression: str = "zstd") -> None:
+    """The same messages, through tools.mcapfast or through mcap's own Writer.add_message."""
+    with McapLog(path, chunk_size=chunk_size, compression=compression) as log:
+        if not fast:
+            log._add = log._add_message
+        for i in range(4):
+            log.add_channel(f"/t{i}", "dualbeacon.PlantState", schemas.plant_state()[1])
+        for k in range(3000):
+            # log times out of order, repeated, and 0; publish time given or not; empty and large payloads
+            t = 0 if k == 5 else 10_000 + 37 * k - (k % 7) * 50
+            data = b"" if k % 500 == 3 else (b"x" * 70_000 if k % 997 == 1 else None)
+            if data is None:
+                log.write(f"/t{k % 4}", t, _state(k), None if k % 3 else t + 11)
+            else:
+                log.write_encoded(f"/t{(k * 7) % 4}", t, data, 2**64 - 1 if k % 2 else None)
+            if k % 1000 == 999:
+                log.flush()
+        log.metadata("m", {"a": "1"})
+
+
+@pytest.mark.parametrize("chunk_size,compression", [(512 * 1024, "zstd"), (4096, "zstd"), (1, "none"), (2000, "none")])
+def test_fast_add_writes_the_same_bytes_as_mcap(tmp_path, chunk_size, compression):
+    """tools.mcapfast reaches into mcap's Writer: the file must be byte for byte the one Writer.add_message makes."""
+    from tools.mcapfast import FastAdd
+
+    probe = McapLog(tmp_path / "probe.mcap")
+    assert isinstance(getattr(probe._add, "__self__", None), FastAdd)  # the fast path is in use with this mcap
+    probe.close()
+    _write_mix(tmp_path / "fast.mcap", True, chunk_size, compression)
+    _write_mix(tmp_path / "slow.mcap", False, chunk_size, compression)
+    assert (tmp_path / "fast.mcap").read_bytes() == (tmp_path / "slow.mcap").read_bytes()
+    with open(tmp_path / "fast.mcap", "rb") as f:
+        reader = make_reader(f)
+        n = sum(1 for _ in reader.iter_messages(log_time_order=False))
+        stats = reader.get_summary().statistics
+    assert n == stats.message_count == 3000 and stats.message_start_time == 0
+
+
+def test_fast_add_declines_a_writer_it_does_not_know(tmp_path):
+    from mcap.writer import Writer
+
+    from tools.mcapfast import fast_add
+
+    with open(tmp_path / "plain.mcap", "wb") as f:
+        w = Writer(f, use_chunking=False)
+        w.start()
+        assert fast_add(w) is None  # no chunk builder: McapLog then keeps Writer.add_message
+        w.finish()
+
+
 def test_nan_becomes_null_and_numpy_encodes():
     out = json.loads(encode_json({"a": float("nan"), "b": float("-inf"), "c": np.float64(1.5), "d": np.int64(3),
                                   "e": np.array([1.0, np.nan]), "f": [float("inf")]}))
@@ -254,6 +304,13 @@ def test_formation_gaps_message_is_consecutive_cars_with_their_errors() -> None:
     m = formation_gaps_message(2.5, ["A", "B", "C"], {"A": 3.0, "B": 1.0, "C": 0.5}, {"A": 2.0, "B": 0.0, "C": 0.0})
     assert m == {"timestamp_s": 2.5, "gap_A_B_m": 2.0, "error_A_B_m": 0.0, "gap_B_C_m": 0.5, "error_B_C_m": 0.5}
     jsonschema.validate(m, formation_gaps()[1])
+    # with the ids, the schema names those four fields (what Foxglove lists for the topic) and still validates
+    named = formation_gaps(["A", "B", "C"])[1]
+    fields = sorted(k for k in named["properties"] if k not in ("timestamp_s", "version"))
+    assert fields == sorted(k for k in m if k != "timestamp_s")
+    jsonschema.validate(m, named)
+    with pytest.raises(jsonschema.ValidationError):
+        jsonschema.validate({**m, "gap_A_B_m": "far"}, named)
     m = formation_gaps_message(1.0, ["A", "B", "C"], {"A": 3.0, "B": None, "C": 0.5}, {"A": 2.0})
     assert m == {"timestamp_s": 1.0}
     m = formation_gaps_message(1.0, ["A", "B"], {"A": 3.0, "B": 1.0}, {"A": 2.0})

@@ -22,7 +22,7 @@ __all__ = [
     "LOG_LEVELS",
     "UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL",
     "scene_update", "frame_transforms", "log_event", "timestamp", "quaternion",
-    "WHEEL_RADIUS_M", "BODY_SIZE_M",
+    "WHEEL_RADIUS_M", "BODY_SIZE_M", "FLEET_FRAME",
 ]
 
 #: foxglove.LogLevel values.
@@ -38,14 +38,22 @@ BODY_SIZE_M = (0.10, 0.16, 0.36)  # depth (x), width (y), height (z)
 _PALETTE = [(0.12, 0.47, 0.71), (1.00, 0.50, 0.05), (0.17, 0.63, 0.17), (0.58, 0.40, 0.74),
             (0.55, 0.34, 0.29), (0.89, 0.47, 0.76), (0.50, 0.50, 0.50), (0.74, 0.74, 0.13)]
 _RED = (0.84, 0.15, 0.16)
+#: The frame at the fleet's centre that the layout's 3D panel follows (see :func:`frame_transforms`).
+FLEET_FRAME = "fleet"
 
 
 def _f(v: Any) -> float:
+    x = _finite(v)
+    return 0.0 if x is None else x
+
+
+def _finite(v: Any) -> float | None:
+    """``v`` as a finite float, or None."""
     try:
         x = float(v)
     except (TypeError, ValueError):
-        return 0.0
-    return x if math.isfinite(x) else 0.0
+        return None
+    return x if math.isfinite(x) else None
 
 
 def timestamp(t_ns: int) -> dict[str, int]:
@@ -160,7 +168,7 @@ def _quat_mul(a: Mapping[str, float], b: Mapping[str, float]) -> dict[str, float
 
 
 def frame_transforms(t_ns: int, cars: Iterable[Mapping[str, Any]]) -> dict[str, Any]:
-    """A ``foxglove.FrameTransforms``: ``world`` -> ``car_<id>`` for every car.
+    """A ``foxglove.FrameTransforms``: ``world`` -> ``car_<id>`` for every car, and ``world`` -> ``fleet``.
 
     Parameters
     ----------
@@ -172,16 +180,24 @@ def frame_transforms(t_ns: int, cars: Iterable[Mapping[str, Any]]) -> dict[str, 
     Returns
     -------
     dict
-        The child frame's origin is the wheel axle centre, ``(x_m, 0, WHEEL_RADIUS_M)``,
-        rotated by ``Rz(yaw) Ry(pitch)``.
+        A car frame's origin is its wheel axle centre, ``(x_m, 0, WHEEL_RADIUS_M)``,
+        rotated by ``Rz(yaw) Ry(pitch)``. ``fleet`` (last) is unrotated, at the mean
+        ``x_m`` of the cars with a finite position (0 when none): the 3D panel of
+        ``docs/foxglove_layout.json`` follows it, so the whole fleet stays in view.
     """
     ts = timestamp(t_ns)
-    return {"transforms": [
+    cars = list(cars)
+    transforms = [
         {"timestamp": ts, "parent_frame_id": "world", "child_frame_id": f"car_{car['id']}",
          "translation": _vec(_f(car.get("x_m")), 0.0, WHEEL_RADIUS_M),
          "rotation": quaternion(car.get("yaw_rad", 0.0), car.get("pitch_rad", 0.0))}
         for car in cars
-    ]}
+    ]
+    xs = [x for x in (_finite(c.get("x_m")) for c in cars) if x is not None]
+    transforms.append({"timestamp": ts, "parent_frame_id": "world", "child_frame_id": FLEET_FRAME,
+                       "translation": _vec(sum(xs) / len(xs) if xs else 0.0, 0.0, 0.0),
+                       "rotation": quaternion()})
+    return {"transforms": transforms}
 
 
 def log_event(t_ns: int, level: int | str, message: str, name: str, file: str = "", line: int = 0) -> dict[str, Any]:
@@ -211,7 +227,7 @@ def log_event(t_ns: int, level: int | str, message: str, name: str, file: str = 
 def fleet_layout(cars: Iterable[str] = ("A", "B", "C")) -> str:
     """The Foxglove layout of ``docs/foxglove_layout.json``, built with foxglove-sdk's layout API.
 
-    3D view of the fleet (``/viz/scene`` + ``/tf``, following ``world``) with
+    3D view of the fleet (``/viz/scene`` + ``/tf``, following the ``fleet`` frame) with
     the ``/events`` log under it; plots of formation gaps and gap errors
     (``/formation/gaps``), speeds, pitch and wheel torques (``/plant/<id>/state``)
     and the firmware modes (``/robot/<id>/telemetry.mode``).
@@ -252,10 +268,13 @@ def fleet_layout(cars: Iterable[str] = ("A", "B", "C")) -> str:
     modes = fl.StateTransitionsPanel(title="firmware mode", config=fl.StateTransitionsConfig(
         paths=[fl.StateTransitionsSeries(value=f"/robot/{c}/telemetry.mode", label=c, timestamp_method="receiveTime")
                for c in ids], is_synced=True))
+    # Side view along -y (x to the right), following the fleet's centre frame; frame labels off
+    # (each car carries its own id label).
     three_d = fl.ThreeDeePanel(title="fleet", config=fl.ThreeDeeConfig(
-        follow_tf="world", follow_mode="follow-none",
-        camera_state=fl.ThreeDeeCameraState(distance=6.0, perspective=True, phi=60.0, theta_offset=-90.0,
+        follow_tf=FLEET_FRAME, follow_mode="follow-position",
+        camera_state=fl.ThreeDeeCameraState(distance=7.0, perspective=True, phi=70.0, theta_offset=0.0,
                                             target_offset=(0.0, 0.0, 0.0), fovy=45.0, near=0.01, far=5000.0),
+        scene=fl.BaseRendererSceneSettings(transforms=fl.BaseRendererTransforms(show_label=False)),
         topics={"/viz/scene": fl.BaseRendererSceneUpdateTopicSettings(visible=True)}))
     log_panel = fl.LogPanel(title="events", config=fl.LogConfig(topic_to_render="/events", min_log_level=1))
     col = lambda *items: fl.SplitContainer(direction="column",  # noqa: E731
@@ -263,7 +282,7 @@ def fleet_layout(cars: Iterable[str] = ("A", "B", "C")) -> str:
     layout = fl.Layout(content=fl.SplitContainer(direction="row", items=[
         fl.SplitItem(proportion=1.2, content=col((2.0, three_d), (1.0, log_panel))),
         fl.SplitItem(proportion=1.0, content=col((1.0, gaps), (1.0, speeds), (1.0, pitch), (1.0, torque),
-                                                 (0.6, modes))),
+                                                 (0.9, modes))),
     ]))
     return layout.to_json()
 
@@ -343,8 +362,16 @@ if __name__ == "__main__":
     import json as _json
     import sys as _sys
 
-    if _sys.argv[1:2] == ["layout"]:
-        print(_json.dumps(_json.loads(fleet_layout(_sys.argv[2:] or ("A", "B", "C"))), indent=2))
+    _args = _sys.argv[1:]
+    if _args[:1] == ["layout"]:
+        _studio1 = "--studio1" in _args
+        _ids = [a for a in _args[1:] if a != "--studio1"] or ["A", "B", "C"]
+        _layout = _json.loads(fleet_layout(_ids))
+        if _studio1:
+            from tools.layout_studio1 import studio1_layout
+            _layout = studio1_layout(_layout)
+        print(_json.dumps(_layout, indent=2))
     else:
-        print("usage: python -m tools.foxglove layout [ID ...]  > docs/foxglove_layout.json", file=_sys.stderr)
+        print("usage: python -m tools.foxglove layout [--studio1] [ID ...]  > docs/foxglove_layout.json\n"
+              "       (--studio1: the format of Foxglove Studio 1.x and Lichtblick)", file=_sys.stderr)
         _sys.exit(2)

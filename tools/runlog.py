@@ -27,7 +27,7 @@ from tools import foxglove
 from tools.claims import Series
 from tools.errors import LogError
 from tools.mcaplog import McapLog
-from tools.schemas import formation_gaps_message
+from tools.schemas import formation_gaps, formation_gaps_message
 from tools.scenario import Scenario, parse_scenario
 
 SCENE_HZ = 20.0
@@ -74,6 +74,8 @@ class RunLogWriter:
         self.fallen: set[str] = set()
         self.next_scene_s = 0.0
         log.metadata("scenario", scenario_metadata(scenario))
+        if self.gaps:
+            log.add_channel("/formation/gaps", *formation_gaps(self.ids))
 
     def plant(self, t_s: float, truth: dict[str, np.ndarray]) -> None:
         """Ground truth of every car (the dict of :meth:`sim_plant.plant.Plant.truth`)."""

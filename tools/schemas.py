@@ -23,8 +23,12 @@ topic                          schema name                 what
 ``/formation/gaps``            ``dualbeacon.FormationGaps``  ``gap_<A>_<B>_m`` fields
 ``/events``                    ``foxglove.Log``            mode changes, faults, degraded neighbours
 ``/viz/scene``                 ``foxglove.SceneUpdate``    3D view of the fleet
-``/tf``                        ``foxglove.FrameTransforms``  world -> car_<id>
+``/tf``                        ``foxglove.FrameTransforms``  world -> car_<id>, world -> fleet
 =============================  ==========================  =============================================
+
+Every field has exactly one JSON type name, as Foxglove's JSON Schema reader
+needs (``tests/test_foxglove_studio.py`` opens a log in Foxglove Studio to
+check it). A float that is NaN is written as ``null`` all the same.
 
 Raw CAN data is written twice: ``data_hex`` (readable: ``"0a1b..."``) and
 ``data`` (array of byte values 0..255, so Foxglove can plot ``.data[3]``).
@@ -54,11 +58,14 @@ _NUM = {"type": "number"}
 _INT = {"type": "integer"}
 _BOOL = {"type": "boolean"}
 _STR = {"type": "string"}
-_NULLNUM = {"type": ["number", "null"]}  # NaN is written as null
+#: A float field. A NaN is written as JSON null (JSON has no NaN), so a NaN value is outside the
+#: schema's type on purpose: Foxglove's JSON Schema reader (parseJsonSchema) takes one type name per
+#: field and rejects the whole channel on a type list such as ["number", "null"].
+_NULLNUM = {"type": "number", "description": "null when NaN"}
 
 
 def _num(desc: str) -> dict[str, Any]:
-    return {"type": ["number", "null"], "description": desc}
+    return {"type": "number", "description": f"{desc} (null when NaN)"}
 
 
 def _obj(title: str, description: str, props: dict[str, Any], required: list[str],
@@ -224,7 +231,7 @@ def decoded_frame(db_message: Any) -> tuple[str, dict[str, Any]]:
             parts.append(f"range [{sig.minimum}, {sig.maximum}]")
         if sig.comment:
             parts.append(str(sig.comment))
-        props[sig.name] = {"type": ["number", "null"], "description": "; ".join(parts)}
+        props[sig.name] = {"type": "number", "description": "; ".join(parts)}
     name = f"dualbeacon.can.{db_message.name}"
     return name, _obj(name, f"CAN message {db_message.name} (0x{db_message.frame_id:x}) decoded through the DBC.",
                       props, [], additional={"type": ["number", "integer", "string", "boolean", "null"]})
@@ -283,11 +290,28 @@ def decoded_kind(kind: str, dbc_path: str | None = None) -> tuple[str, dict[str,
     return heartbeat(msg) if kind == "heartbeat" else decoded_frame(msg)
 
 
-def formation_gaps() -> tuple[str, dict[str, Any]]:
-    """``dualbeacon.FormationGaps``: ``gap_<A>_<B>_m`` = x_A - x_B for each neighbour pair, m."""
+def formation_gaps(ids: Sequence[str] = ()) -> tuple[str, dict[str, Any]]:
+    """``dualbeacon.FormationGaps``: ``gap_<A>_<B>_m`` = x_A - x_B for consecutive cars, m.
+
+    Parameters
+    ----------
+    ids : sequence of str, optional
+        Car ids in scenario order. Each consecutive pair gets its two fields named in
+        ``properties`` (Foxglove lists and completes only those); any other pair still
+        validates through ``patternProperties``.
+
+    Returns
+    -------
+    (str, dict)
+        The schema name and schema.
+    """
+    props = {}
+    for a, b in zip(ids, ids[1:]):
+        props[f"gap_{a}_{b}_m"] = _num(f"x_{a} - x_{b}, m")
+        props[f"error_{a}_{b}_m"] = _num(f"gap_{a}_{b}_m minus its desired value (offset_{a} - offset_{b}), m")
     s = _obj("dualbeacon.FormationGaps",
              "Formation gaps: gap_<A>_<B>_m = x_A - x_B, m; error_<A>_<B>_m = gap - desired gap, m.",
-             {}, [], additional=False)
+             props, [], additional=False)
     s["patternProperties"] = {r"^(gap|error)_[A-Za-z0-9_]+_m$": _NULLNUM}  # ids may contain _
     return "dualbeacon.FormationGaps", s
 

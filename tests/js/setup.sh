@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Install the node test's packages (@mcap/core, @mcap/support, @foxglove/schemas, ajv) into
+# Install the node tests' packages (@mcap/core, @mcap/support, @foxglove/schemas, ajv; Foxglove Studio
+# 1.48 = @foxglove/studio-base + react 17 + playwright-core, for tests/test_foxglove_studio.py) into
 # tests/js/node_modules. Needs the npm registry, so run it outside the test session's private
 # network namespace (the CI script calls it before `make test`). Skips quietly without npm.
 set -euo pipefail
