@@ -29,7 +29,7 @@ from comms.messages import Beacon, SafetyMode, Telemetry
 from comms.remote import integrate_reference
 from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
-from firmware_py.safety import Mode
+from firmware_py.safety import Mode, describe_causes
 from hal.bus import open_bus
 from hal.car_io import CarIO, SensorSet
 from hal.frames import DriverState, FirmwareState, MotorCommand
@@ -432,6 +432,8 @@ def main(args: argparse.Namespace) -> int:
     finally:
         shell.stop_motors()
         mode = Mode(int(shell.state.mode[0])).name
+        if mode == "FAULT" and shell.out is not None:
+            mode += f" (cause: {describe_causes(int(shell.out.cause[0]))})"
         counters = link.counters() if link is not None else {}
         print(f"firmware {args.robot}: stopped at step {shell.k} in {mode}; overruns {shell.overruns}; rejected CAN "
               f"{ {k: v for k, v in shell.io.rejected.items() if v} or 'none'}; beacons "

@@ -31,6 +31,12 @@ class FaultCause(IntEnum):
     DRIVER_FAULT = 8
 
 
+def describe_causes(cause: int) -> str:
+    """The set :class:`FaultCause` flags of ``cause``, e.g. ``"pitch_limit+sensor_timeout"`` (``"none"`` for 0)."""
+    names = [c.name.lower() for c in FaultCause if c and int(cause) & c]
+    return "+".join(names) or "none"
+
+
 # plain ints: enum attribute access costs microseconds per use on the control path
 _STANDBY, _BALANCING, _FAULT = int(Mode.STANDBY), int(Mode.BALANCING), int(Mode.FAULT)
 _PITCH, _TIMEOUT = int(FaultCause.PITCH_LIMIT), int(FaultCause.SENSOR_TIMEOUT)

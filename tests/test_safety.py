@@ -159,3 +159,11 @@ def test_core_torque_exactly_zero_unless_balancing():
 def replace_arm(inp):
     from dataclasses import replace
     return replace(inp, arm=np.zeros_like(inp.arm))
+
+
+def test_describe_causes_names_every_set_flag():
+    from firmware_py.safety import FaultCause, describe_causes
+
+    assert describe_causes(0) == "none"
+    assert describe_causes(int(FaultCause.SENSOR_TIMEOUT)) == "sensor_timeout"
+    assert describe_causes(int(FaultCause.PITCH_LIMIT | FaultCause.BUS_OFF)) == "pitch_limit+bus_off"

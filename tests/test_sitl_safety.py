@@ -280,3 +280,7 @@ def test_pitch_beyond_limit_faults(tmp_path):
         assert late and all(abs(tl) < 1e-3 and abs(tr) < 1e-3 for tl, tr in late), late[:3]
     print(f"pitch limit 0.05 rad: FAULT in {faulted}")
     assert faulted, "no car reached FAULT although the start transient exceeds 0.05 rad"
+    # each faulted firmware's exit line says why
+    for rid in faulted:
+        log = (out / "logs" / f"firmware-{rid}.log").read_text()
+        assert "in FAULT (cause: pitch_limit" in log, log[-500:]
