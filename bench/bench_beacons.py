@@ -13,7 +13,63 @@ Latency: the sender is a child process (as each car's firmware is its own
 process), the receiver is this one; both read CLOCK_MONOTONIC, which all
 processes of a host share, so no clock sync is involved. Messages are spaced
 (``GAP_S``) so the figure is latency, not queueing. Bare and BeaconLink blocks
-alternate, so machine load hits both alike.
+alternate, so machine load hits both alike. Both ends open their sessions with
+:func:`comms.session.open_session`, so the bare baseline gets the same session
+settings (the 16-batch REAL_TIME queue) but otherwise is a plain ``put`` and a
+plain (zenoh-python default, indirect) subscriber callback.
+
+Lost messages are counted per method: sent, but not received within 0.5 s of
+the sender's exit.
+
+Measured (issue 4), 2026-12-13 05:46-05:48 UTC, ``uptime`` load 3.8 -> 0.9 on
+the 2-core development VM (other sessions' browser and recorder jobs running):
+six runs of this module alternating with six of the previous revision (``git
+archive HEAD``, the same bench code), medians of the six runs [us]:
+
+======================================  ==========  =========
+figure                                  before      after
+======================================  ==========  =========
+bare Zenoh p50 / p99                    247 / 839   235 / 839
+BeaconLink p50 / p99                    331 / 1257  322 / 1071
+p50 overhead over bare (runs)           34.5 %      36.3 %
+                                        (24-45)     (29-46)
+p99 overhead over bare (runs)           42.6 %      21.7 %
+                                        (30-72)     (12-47)
+p50 added by BeaconLink                 84          89
+``publisher_thread=False`` p50          290         295
+beacons lost (of 6 x 5,400)             12          0
+======================================  ==========  =========
+
+So: the p99 overhead target (<= 30 %) is met in the median, p99 <= 1 ms is not
+(bare Zenoh's own p99 is 0.84 ms here), and the p50 overhead is unchanged at
+about +85 us (35 %): the target of 30 % is missed.
+
+Where the +85 us go (per-stage ``perf_counter`` stamps, both processes on
+CLOCK_MONOTONIC, 4 x 300 beacons per method, p50): sender ``publish_beacon``
+call to publisher thread awake ~40 (of which the ``Beacon`` construction ~13,
+encode ~10, the eventfd write that wakes the thread ~13), the thread's ``put``
+~50 against ~35 for the same put on the caller's thread, receiver
+validate (decode + sequence) ~25, table + history ~6. The bare path has the
+same Zenoh hops and its one ``to_bytes`` + unpack (~10). Warm, these steps cost
+0.3-1.4 us each (encode 0.33, decode 1.1, validate 1.4); the first run after
+an idle 0.8 ms costs 10-20x that (a lone ``struct.unpack`` 7 us, decode 20 us,
+measured in one process with a sleep between calls), on this VM whose two
+cores are shared. So the overhead is one thread hop (the hard requirement that
+Zenoh I/O never runs on the control thread) plus a handful of cold Python
+steps, each already one or two calls deep; no single step is left to remove.
+
+The lost beacons (5 of 5,400 in the issue's run; 0-40 per run before, bursts
+of 2-15 consecutive seqs in any of the three methods, bare Zenoh included)
+were Zenoh's congestion control DROP at the sender: an ``express`` message is
+a batch of its own and the REAL_TIME queue held only 2 batches, so when the
+sender's TX thread was descheduled the next ``put`` waited
+``wait_before_drop`` (measured: puts of 1.08-1.12 ms) and the message was dropped.
+Not the bench's counting (the missing seqs were never delivered, and no late
+arrivals), not the link's queue (``queue_drops`` 0), not a validation
+rejection (``rejected`` all 0). With 16 batches
+(:data:`comms.session.REAL_TIME_QUEUE_BATCHES`), and with BLOCK, 10 x 300
+messages while two busy-loop processes kept both cores loaded lost none,
+against 36 with the default queue in the same interleaved run.
 """
 from __future__ import annotations
 
@@ -111,7 +167,7 @@ def _block(mode: str, ep: str, rx: list[float], n: int) -> list[float]:
     return list(rx)
 
 
-def latency() -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
+def latency() -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
     """Interleaved blocks, sender in a child process (as a car's firmware is), receiver here.
 
     Both ends read CLOCK_MONOTONIC (``time.perf_counter`` on Linux), which is
@@ -121,7 +177,9 @@ def latency() -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     -------
     (bare_s, link_s, inline_s, lost)
         Latencies [s] of bare Zenoh, BeaconLink (publisher thread) and
-        BeaconLink with ``publisher_thread=False``; messages lost.
+        BeaconLink with ``publisher_thread=False``; messages lost per method
+        (``bare``, ``link``, ``inline``: sent but not received within 0.5 s
+        of the sender's exit).
     """
     # Two separate, unconnected receivers with distinct keys: a message must reach
     # exactly one subscriber, or the two would compete for the same delivery.
@@ -141,7 +199,7 @@ def latency() -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
     bare: list[float] = []
     link: list[float] = []
     inline: list[float] = []
-    lost = 0
+    lost = {"bare": 0, "link": 0, "inline": 0}
     try:
         t_end = time.monotonic() + TIME_LIMIT_S / 2
         for _ in range(N_BLOCKS):
@@ -149,12 +207,12 @@ def latency() -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:
                 break
             got = _block("bare", cfg_bare.listen[0], bare_rx, PER_BLOCK)
             bare.extend(got)
-            lost += PER_BLOCK - len(got)
+            lost["bare"] += PER_BLOCK - len(got)
             for mode, out in (("link", link), ("inline", inline)):
                 b.validator.forget("A")  # each block is a new sender process starting at seq 0
                 got = _block(mode, cfg_link.listen[0], link_rx, PER_BLOCK)
                 out.extend(got)
-                lost += PER_BLOCK - len(got)
+                lost[mode] += PER_BLOCK - len(got)
         return np.array(bare), np.array(link), np.array(inline), lost
     finally:
         sub.undeclare()
@@ -231,7 +289,9 @@ def run() -> list[Figure]:
         Figure("beacon latency p50, BeaconLink publisher_thread=False", ip50, "us", "bare zenoh put/sub, 65 B", bp50),
         Figure("beacon latency p99, BeaconLink publisher_thread=False", ip99, "us", "bare zenoh put/sub, 65 B", bp99,
                "<= 1000 us", bool(ip99 <= 1000.0)),
-        Figure(f"beacons lost in latency run (of {len(bare) + len(link) + len(inline) + lost})", float(lost), "msgs"),
+        Figure(f"beacons lost in latency run (of {len(bare) + len(link) + len(inline) + sum(lost.values())}; "
+               f"bare {lost['bare']}, link {lost['link']}, inline {lost['inline']})",
+               float(sum(lost.values())), "msgs"),
         Figure(f"publish+decode+validate rate, {N_CARS} cars, one process", rate, "msg/s", "", None,
                f">= {N_CARS * 50} (100 cars x 50 Hz)", bool(rate >= N_CARS * 50 and frac == 1.0)),
         Figure(f"delivered fraction, {N_CARS} cars", frac, "", "", None, "1.0", bool(frac == 1.0)),

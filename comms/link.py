@@ -3,9 +3,11 @@
 Nothing here runs on the control thread except cheap, lock-protected
 copies:
 
-- :meth:`BeaconLink.publish_beacon` / :meth:`BeaconLink.publish_telemetry`
-  append to bounded queues (drop-oldest, counted) and return at once; a
-  publisher thread encodes and sends.
+- :meth:`BeaconLink.publish_beacon` encodes the beacon (one ``struct`` pack,
+  ~0.3 us) and :meth:`BeaconLink.publish_telemetry` takes the telemetry
+  object; both append to bounded queues (drop-oldest, counted), wake the
+  publisher thread and return at once. That thread encodes the telemetry and
+  ``put``s everything.
 - Received samples are handled by Zenoh's callback threads: validate
   (:class:`comms.neighbours.BeaconValidator`), store
   (:class:`comms.neighbours.NeighbourTable`), notify :meth:`wait_for`.
@@ -23,9 +25,9 @@ mistake. The reference is subscribed to only when the car is in
 """
 from __future__ import annotations
 
-import queue
 import threading
 import time
+import weakref
 from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any, NamedTuple
@@ -35,6 +37,7 @@ import zenoh
 from comms import messages as msg
 from comms.messages import Beacon, Reference, Telemetry
 from comms.neighbours import BeaconValidator, NeighbourTable
+from comms.pubthread import Wakeup
 from comms.session import ZenohConfig, open_session
 from tools.errors import BeaconRejected, CommsError
 
@@ -96,14 +99,16 @@ class BeaconLink:
         thread hop (the handlers are short and never block); the price is
         that Zenoh's thread waits for the GIL while another thread holds it.
         Default False: no latency gain was measurable on the loaded 2-core
-        development machine, so Zenoh's safer default stays.
+        development machine (issue 4, interleaved: p50 0-30 us lower, p99
+        higher), so Zenoh's safer default stays.
     publisher_thread : bool, optional
         True (default): beacons go through the bounded queue and this link's
         publisher thread, so the caller never enters Zenoh. False: the
-        caller's thread encodes and ``put``s itself (Zenoh's own TX queue,
-        congestion control DROP, so still non-blocking), saving the thread
-        hand-off (about 50 us at p50, see ``bench/bench_beacons.py``).
-        Telemetry always goes through the thread.
+        caller's thread ``put``s itself, saving the thread hand-off (see
+        ``bench/bench_beacons.py``). That ``put`` only queues the message in
+        Zenoh's own TX queue (congestion control DROP), but when that queue
+        is full it waits up to Zenoh's ``wait_before_drop`` (1 ms) before
+        dropping. Telemetry always goes through the thread.
     """
 
     def __init__(self, session_cfg: ZenohConfig, fleet: str, robot_id: str, hears: Iterable[str],
@@ -139,15 +144,23 @@ class BeaconLink:
         self.telemetry_published = 0
         self.queue_drops = 0
         self.publish_errors = 0
-        # Outgoing: bounded deques (drop-oldest) + a C-level SimpleQueue of wake-up
-        # tokens (waking the publisher through it is faster than a Condition).
-        self._out_beacons: deque[Beacon] = deque(maxlen=queue_len)
+        # Outgoing: bounded deques (drop-oldest): beacons already encoded, telemetry
+        # as objects (its JSON is encoded on the publisher thread). The publisher
+        # thread sleeps in an eventfd read (comms.pubthread.Wakeup: the waker's
+        # write releases the GIL, so the woken thread gets it at once); a publish
+        # signals it only while it sleeps (_armed), so a burst costs one wake-up.
+        self._out_beacons: deque[bytes] = deque(maxlen=queue_len)
         self._out_telemetry: deque[Telemetry] = deque(maxlen=queue_len)
         self._out_lock = threading.Lock()
-        self._wake: queue.SimpleQueue[bool] = queue.SimpleQueue()
+        self._wakeup = Wakeup()
+        # The fd lives as long as this object (not closed by close()): a publish racing
+        # close() from another thread can then never write to a closed or reused fd.
+        weakref.finalize(self, self._wakeup.close)
+        self._armed = True
         self._sending = False
         self._stop = False
         self._closed = False
+        self._waiting = 0  # threads in wait_for / wait_reference (notify only when someone waits)
 
         # Keys are checked (ProtocolError) before anything is opened.
         self._beacon_key = msg.beacon_key(fleet, robot_id)
@@ -190,19 +203,30 @@ class BeaconLink:
     # ----------------------------------------------------------------- outgoing
 
     def publish_beacon(self, beacon: Beacon) -> None:
-        """Queue a beacon for sending (non-blocking; drops the oldest when full)."""
+        """Encode a beacon and queue it for sending (non-blocking; drops the oldest when full).
+
+        Never raises: a beacon that cannot be encoded is counted in ``publish_errors``.
+        """
+        try:
+            payload = msg.encode_beacon(beacon)
+        except Exception:  # noqa: BLE001 - a bad beacon must not reach the control loop
+            self.publish_errors += 1
+            return
         if not self.publisher_thread:
             try:
-                self._pub.put(msg.encode_beacon(beacon))
+                self._pub.put(payload)
                 self.published += 1
-            except Exception:  # noqa: BLE001 - a bad beacon or a closed session must not reach the control loop
+            except Exception:  # noqa: BLE001 - a closed session must not reach the control loop
                 self.publish_errors += 1
             return
         with self._out_lock:
-            if len(self._out_beacons) == self._out_beacons.maxlen:
+            out = self._out_beacons
+            if len(out) == out.maxlen:
                 self.queue_drops += 1
-            self._out_beacons.append(beacon)
-        self._wake.put(True)
+            out.append(payload)
+            wake, self._armed = self._armed, False
+        if wake:  # outside the lock: the woken thread takes it at once
+            self._wakeup.set()
 
     def publish_telemetry(self, telemetry: Telemetry) -> None:
         """Queue telemetry for sending (non-blocking; drops the oldest when full)."""
@@ -210,33 +234,42 @@ class BeaconLink:
             if len(self._out_telemetry) == self._out_telemetry.maxlen:
                 self.queue_drops += 1
             self._out_telemetry.append(telemetry)
-        self._wake.put(True)
+            wake, self._armed = self._armed, False
+        if wake:
+            self._wakeup.set()
 
     def _publisher(self) -> None:
+        # One item per turn, beacons first (a beacon queued while telemetry is being sent
+        # goes next), and as little Python as possible between the wake-up and the put:
+        # on the beacon path every step runs cold, at ~1-10 us each (bench/bench_beacons.py).
+        beacons, tele, lock = self._out_beacons, self._out_telemetry, self._out_lock
         while True:
-            self._wake.get()
-            with self._out_lock:
-                beacons = list(self._out_beacons)
-                self._out_beacons.clear()
-                tele = list(self._out_telemetry)
-                self._out_telemetry.clear()
-                stop = self._stop
-                self._sending = bool(beacons or tele)
-            for b in beacons:
-                try:
-                    self._pub.put(msg.encode_beacon(b))
-                    self.published += 1
-                except Exception:  # noqa: BLE001 - a bad beacon or a closing session must not kill the thread
-                    self.publish_errors += 1
-            for t in tele:
-                try:
-                    self._tpub.put(msg.encode_telemetry(t))
-                    self.telemetry_published += 1
-                except Exception:  # noqa: BLE001
-                    self.publish_errors += 1
-            self._sending = False
-            if stop:
-                return
+            self._wakeup.wait()
+            while True:  # until both queues are empty, then sleep again
+                with lock:
+                    if beacons:
+                        payload, t = beacons.popleft(), None
+                    elif tele:
+                        payload, t = None, tele.popleft()
+                    else:
+                        self._sending = False
+                        if self._stop:
+                            return
+                        self._armed = True
+                        break
+                    self._sending = True
+                if payload is not None:
+                    try:
+                        self._pub.put(payload)
+                        self.published += 1
+                    except Exception:  # noqa: BLE001 - a closing session must not kill the thread
+                        self.publish_errors += 1
+                else:
+                    try:
+                        self._tpub.put(msg.encode_telemetry(t))
+                        self.telemetry_published += 1
+                    except Exception:  # noqa: BLE001
+                        self.publish_errors += 1
 
     def flush(self, timeout_s: float = 1.0) -> bool:
         """Wait until the outgoing queues are empty (tests, shutdown). Returns False on timeout."""
@@ -258,7 +291,7 @@ class BeaconLink:
             with self._lock:
                 self.validator.counts["internal"] += 1
             return
-        with self._arrived:
+        with self._lock:  # the Condition's own lock: a C-level enter/exit, not Condition's Python methods
             now = self._clock()
             self.received += 1
             b = self.validator.accept(key, payload, now)
@@ -266,7 +299,8 @@ class BeaconLink:
                 return
             self.table.update(b, now)
             self._history[b.robot_id].append(b)
-            self._arrived.notify_all()
+            if self._waiting:
+                self._arrived.notify_all()
         if self._on_beacon_cb is not None:
             try:
                 self._on_beacon_cb(b, now)
@@ -299,7 +333,8 @@ class BeaconLink:
                     self._ref_history = deque((r for r in self._ref_history if r.timestamp_s != ref.timestamp_s),
                                               maxlen=REF_HISTORY)
                 self._ref_history.append(ref)
-            self._arrived.notify_all()
+            if self._waiting:
+                self._arrived.notify_all()
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
@@ -358,12 +393,16 @@ class BeaconLink:
         """Block until some reference has arrived (bounded, wall clock). Returns False on timeout."""
         end = time.monotonic() + max(0.0, timeout_s)
         with self._arrived:
-            while self._ref is None:
-                left = end - time.monotonic()
-                if left <= 0:
-                    return False
-                self._arrived.wait(left)
-            return True
+            self._waiting += 1
+            try:
+                while self._ref is None:
+                    left = end - time.monotonic()
+                    if left <= 0:
+                        return False
+                    self._arrived.wait(left)
+                return True
+            finally:
+                self._waiting -= 1
 
     def wait_for(self, seq_by_robot: dict[str, int], timeout_s: float) -> bool:
         """Block until each listed neighbour's beacon with ``seq >= `` the given one has arrived.
@@ -393,12 +432,16 @@ class BeaconLink:
             return True
 
         with self._arrived:
-            while not done():
-                left = end - time.monotonic()
-                if left <= 0:
-                    return False
-                self._arrived.wait(left)
-            return True
+            self._waiting += 1
+            try:
+                while not done():
+                    left = end - time.monotonic()
+                    if left <= 0:
+                        return False
+                    self._arrived.wait(left)
+                return True
+            finally:
+                self._waiting -= 1
 
     def beacons_at(self, seq_by_robot: dict[str, int]) -> dict[str, Beacon]:
         """The exact beacons with the given sequence numbers, where still held (lockstep).
@@ -437,7 +480,8 @@ class BeaconLink:
         self._closed = True
         with self._out_lock:
             self._stop = True
-        self._wake.put(True)
+            self._armed = False  # publishes after this never signal (the thread is ending)
+        self._wakeup.set()
         self._thread.join(timeout=2.0)
         for ent in [self._token, self._alive_sub, *self._subs, self._pub, self._tpub]:
             try:

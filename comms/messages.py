@@ -260,8 +260,16 @@ class Telemetry:
 
 # --------------------------------------------------------------------------- encode
 
+#: Checked robot ids -> their ASCII bytes (encode fast path); bounded like the decode caches.
+_ID_BYTES_CACHE: dict[str, bytes] = {}
+_BEACON_PACK = BEACON_STRUCT.pack
+
+
 def _id_bytes(robot_id: str) -> bytes:
-    return _check_id(robot_id, "robot id").encode("ascii")
+    raw = _check_id(robot_id, "robot id").encode("ascii")
+    if type(robot_id) is str and len(_ID_BYTES_CACHE) < _CACHE_MAX:
+        _ID_BYTES_CACHE[robot_id] = raw
+    return raw
 
 
 def _check_seq(seq: int) -> int:
@@ -278,6 +286,17 @@ def encode_beacon(b: Beacon) -> bytes:
     ProtocolError
         Bad robot id, sequence out of u32 range, or unknown mode.
     """
+    # Fast path (the firmware's beacons): an id already checked once, a SafetyMode, a plain int seq
+    # in range. The bytes are the same as the checked path's; anything else takes that path.
+    rid = _ID_BYTES_CACHE.get(b.robot_id)
+    seq, mode = b.seq, b.mode
+    if rid is not None and type(mode) is SafetyMode and type(seq) is int and 0 <= seq <= SEQ_MAX:
+        try:
+            # 'd' converts exactly as float() does (anything pack refuses takes the checked path)
+            return _BEACON_PACK(MAGIC, VERSION, 1, b.timestamp_s, seq, rid, b.x_m, b.v_m_s, b.obs_x_m,
+                                b.obs_v_m_s, mode)
+        except (struct.error, ValueError, TypeError):
+            pass
     try:
         return BEACON_STRUCT.pack(MAGIC, VERSION, MsgType.BEACON, float(b.timestamp_s), _check_seq(b.seq),
                                   _id_bytes(b.robot_id), float(b.x_m), float(b.v_m_s), float(b.obs_x_m),
@@ -341,6 +360,8 @@ def _header(payload: bytes, expected: MsgType, size: int, exact: bool = True) ->
 
 _ID_CACHE: dict[bytes, str] = {}
 _KEY_CACHE: dict[tuple[str, str], str | None] = {}
+#: Beacon keys already parsed -> their robot id (the decode fast path's one lookup).
+_BEACON_KEY_CACHE: dict[str, str | None] = {}
 _MODES = tuple(SafetyMode)
 _N_MODES = len(_MODES)
 _BEACON_UNPACK = BEACON_STRUCT.unpack
@@ -431,12 +452,24 @@ def decode_beacon(payload: bytes, key: str | None = None) -> Beacon:
     except (struct.error, TypeError):
         return _decode_beacon_checked(payload, key)
     robot = _ID_CACHE.get(rid)
-    isf = math.isfinite
+    # 0 * sum is 0 only when every value is finite (NaN or inf make it NaN); a sum that merely
+    # overflows takes the checked path, which tests each value. One expression instead of five
+    # isfinite calls: what costs here is each step run cold, ~1 us apiece after an idle period.
     if (magic != MAGIC or version != VERSION or mtype != 1 or robot is None or mode >= _N_MODES
-            or not (isf(ts) and isf(x) and isf(v) and isf(ox) and isf(ov))
-            or (key is not None and _KEY_CACHE.get((key, "beacon")) != robot)):
+            or 0.0 * (ts + x + v + ox + ov) != 0.0
+            or (key is not None and _BEACON_KEY_CACHE.get(key) != robot)):
         return _decode_beacon_checked(payload, key)
-    return Beacon(ts, robot, seq, x, v, ox, ov, _MODES[mode])
+    # Beacon(...) without the frozen dataclass's __init__, which sets each of the 8 fields through
+    # object.__setattr__ (1.1 us warm, more cold): the instance dict is set at once. The result is an
+    # ordinary, equal, hashable, still frozen Beacon (test_fast_decode_builds_an_ordinary_beacon).
+    b = _object_new(Beacon)
+    _object_setattr(b, "__dict__", {"timestamp_s": ts, "robot_id": robot, "seq": seq, "x_m": x, "v_m_s": v,
+                                    "obs_x_m": ox, "obs_v_m_s": ov, "mode": _MODES[mode]})
+    return b
+
+
+_object_new = object.__new__
+_object_setattr = object.__setattr__
 
 
 def _decode_beacon_checked(payload: bytes, key: str | None) -> Beacon:
@@ -452,6 +485,8 @@ def _decode_beacon_checked(payload: bytes, key: str | None) -> Beacon:
         key_robot = _key_robot(key, "beacon")
         if key_robot != robot:
             raise BeaconRejected("sender_mismatch", f"beacon from {robot!r} on key {key!r}")
+        if type(key) is str and len(_BEACON_KEY_CACHE) < _CACHE_MAX:
+            _BEACON_KEY_CACHE[key] = key_robot
     return Beacon(ts, robot, seq, x, v, ox, ov, m)
 
 

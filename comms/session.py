@@ -7,6 +7,9 @@ interfaces). Gossip scouting stays at Zenoh's default (on): it only spreads
 the locators peers already listen on, over links they already have, and it
 turns a star of peers (all connecting to one) into the full mesh that peer
 mode needs (Zenoh peers do not forward for each other).
+
+Every session also gets a deeper transmit queue for ``Priority.REAL_TIME``
+(:data:`REAL_TIME_QUEUE_BATCHES`), the priority of beacons and the reference.
 """
 from __future__ import annotations
 
@@ -20,6 +23,16 @@ import zenoh
 from tools.errors import CommsError
 
 MODES = ("peer", "client", "router")
+
+#: Batches in each link's transmit queue for ``Priority.REAL_TIME`` (Zenoh's default: 2, its maximum: 16).
+#: An ``express`` message is a batch of its own, so Zenoh's default holds only 2 beacons: when the
+#: sender's TX thread is descheduled long enough for 2 to queue up, the next ``put`` waits
+#: ``wait_before_drop`` (1 ms) and congestion control DROP then discards it. Those were the bench's "lost"
+#: beacons: bursts of 2-15 consecutive seqs on a busy machine, bare Zenoh alike, each after a ``put`` of
+#: ~1.1 ms; 16 batches lost none under the same load (see ``bench/bench_beacons.py``). Memory: up to
+#: 16 x ``batch_size`` (64 KiB) per link, allocated lazily. Only REAL_TIME traffic (beacons, the
+#: reference) uses this queue.
+REAL_TIME_QUEUE_BATCHES = 16
 
 
 @dataclass(frozen=True)
@@ -92,6 +105,7 @@ class ZenohConfig:
             ("scouting/multicast/enabled", bool(self.multicast_scouting)),
             ("listen/endpoints", list(self.listen)),
             ("connect/endpoints", list(self.connect)),
+            ("transport/link/tx/queue/size/real_time", REAL_TIME_QUEUE_BATCHES),
         ]
         if self.lease_ms is not None:
             settings.append(("transport/link/tx/lease", int(self.lease_ms)))

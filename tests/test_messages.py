@@ -176,3 +176,48 @@ def test_struct_layouts_have_no_padding() -> None:
     assert m.REFERENCE_STRUCT.size == 4 + 8 + 4 + 3 * 8
     assert m.TELEMETRY_HEAD_STRUCT.size == 4 + 8 + 4 + 16 + 1 + 4
     assert struct.calcsize("<d") == 8
+
+
+# ---------------------------------------------------------------------------- fast paths (bench_beacons)
+
+def test_fast_decode_builds_an_ordinary_beacon() -> None:
+    import dataclasses
+
+    raw = m.encode_beacon(BEACON)
+    for _ in range(3):  # first call: checked path (fills the caches); then the fast path
+        got = m.decode_beacon(raw, KEY_A)
+        assert type(got) is Beacon and got == BEACON and hash(got) == hash(BEACON) and repr(got) == repr(BEACON)
+        assert type(got.mode) is SafetyMode and dataclasses.asdict(got) == dataclasses.asdict(BEACON)
+        with pytest.raises(dataclasses.FrozenInstanceError):
+            got.x_m = 0.0  # type: ignore[misc]
+
+
+def test_fast_paths_keep_every_check_once_the_caches_are_warm() -> None:
+    raw = m.encode_beacon(BEACON)
+    m.decode_beacon(raw, KEY_A)
+    m.decode_beacon(raw, KEY_A)
+    # finite values whose sum overflows: the one-expression finite test defers to the checked path
+    big = Beacon(1.0, "A", 1, 1e308, 1e308, 1e308, 1e308)
+    assert m.decode_beacon(m.encode_beacon(big), KEY_A) == big
+    for value in (math.nan, math.inf, -math.inf):
+        assert _reason(m.BEACON_STRUCT.pack(m.MAGIC, 1, 1, 1.0, 1, b"A", 0.0, value, 0.0, 0.0, 1)) == "non_finite"
+    assert _reason(raw, "dualbeacon/fleet0/beacon/B") == "sender_mismatch"  # a cached key of another car
+    m.decode_beacon(m.encode_beacon(Beacon(0.0, "B", 0, 0, 0, 0, 0)), "dualbeacon/fleet0/beacon/B")
+    assert _reason(raw, "dualbeacon/fleet0/beacon/B") == "sender_mismatch"
+
+
+def test_fast_encode_gives_the_checked_bytes() -> None:
+    import numpy as np
+
+    m.encode_beacon(BEACON)  # the id is cached from here on
+    cases = [BEACON, Beacon(np.float64(1.5), "A", 7, np.float32(1.25), -0.5, 2, True, SafetyMode.DEGRADED),
+             Beacon(1.5, "A", 7, 1.25, -0.5, 2.0, 0.25, 2)]  # type: ignore[arg-type]  # a plain int mode
+    for b in cases:
+        assert m.encode_beacon(b) == m.BEACON_STRUCT.pack(
+            m.MAGIC, 1, 1, float(b.timestamp_s), int(b.seq), b"A", float(b.x_m), float(b.v_m_s), float(b.obs_x_m),
+            float(b.obs_v_m_s), int(b.mode))
+    assert m.encode_beacon(BEACON).hex() == BEACON_HEX
+    for bad in (Beacon(0.0, "A", -1, 0, 0, 0, 0), Beacon(0.0, "A", 2**32, 0, 0, 0, 0),
+                Beacon(0.0, "A", 0, "x", 0, 0, 0), Beacon(0.0, "A", 0, 0, 0, 0, 0, mode=17)):  # type: ignore[arg-type]
+        with pytest.raises(ProtocolError):
+            m.encode_beacon(bad)

@@ -109,6 +109,70 @@ def test_session_defaults_are_network_safe() -> None:
     assert json.loads(ZenohConfig(multicast_scouting=True).to_zenoh().get_json("scouting/multicast/enabled")) is True
 
 
+def test_real_time_queue_is_deep_enough_for_beacon_bursts() -> None:
+    # Zenoh's default of 2 batches lost bursts of express beacons (congestion control DROP) whenever
+    # the sender's TX thread was descheduled for ~3 ms; see comms.session.REAL_TIME_QUEUE_BATCHES.
+    from comms.session import REAL_TIME_QUEUE_BATCHES
+
+    conf = ZenohConfig(listen=["tcp/127.0.0.1:1"]).to_zenoh()
+    assert json.loads(conf.get_json("transport/link/tx/queue/size/real_time")) == REAL_TIME_QUEUE_BATCHES == 16
+    assert json.loads(conf.get_json("transport/link/tx/queue/size/data")) == 2  # the other priorities: untouched
+    extra = {"transport/link/tx/queue/size/real_time": 4}
+    assert json.loads(ZenohConfig(extra=extra).to_zenoh().get_json("transport/link/tx/queue/size/real_time")) == 4
+
+
+def test_wakeup_coalesces_and_never_loses_a_wake() -> None:
+    import threading
+
+    from comms.pubthread import Wakeup
+
+    w = Wakeup()
+    w.set()
+    w.set()
+    w.wait()  # returns at once: set before wait
+    woke: list[float] = []
+    th = threading.Thread(target=lambda: (w.wait(), woke.append(time.monotonic())), daemon=True)
+    th.start()
+    time.sleep(0.05)
+    assert not woke  # the two sets above were one wake-up
+    w.set()
+    th.join(2.0)
+    assert woke
+    w.close()
+    w.close()
+    assert w.closed
+
+
+def test_publisher_thread_wakes_for_every_beacon(fleet: Callable[..., dict[str, Car]]) -> None:
+    """Single beacons with pauses (the thread sleeps in between), bursts, and telemetry mixed in:
+    none waits for a later publish to be sent (the armed wake-up protocol loses no wake-up)."""
+    cars = fleet(["A", "B"], [("A", "B")], directed=True)
+    connect(cars)
+    a, b = cars["A"].link, cars["B"].link
+    rng = random.Random(4)
+    for i in range(60):
+        if i % 7 == 0:
+            a.publish_telemetry(Telemetry(0.0, "A", i))
+        burst = rng.choice((1, 1, 1, 3))
+        for _ in range(burst):
+            s = cars["A"].beacon()
+        assert b.wait_for({"A": s}, 2.0), (i, a.counters())  # no later publish needed to flush it
+        time.sleep(rng.choice((0.0, 0.001, 0.005)))
+    assert a.flush(2.0)
+    c = a.counters()
+    assert c["publish_errors"] == 0 and c["queue_drops"] == 0 and c["telemetry_published"] == 9
+
+
+def test_beacon_that_cannot_be_encoded_is_counted_not_raised(fleet: Callable[..., dict[str, Car]]) -> None:
+    cars = fleet(["A", "B"], [("A", "B")], directed=True)
+    a = cars["A"].link
+    a.publish_beacon(Beacon(0.0, "A", -1, 0, 0, 0, 0))  # seq out of u32 range: caught on the caller's thread
+    a.publish_beacon(Beacon(0.0, "A", 0, "x", 0, 0, 0))  # type: ignore[arg-type]
+    assert a.flush(1.0)
+    c = a.counters()
+    assert c["publish_errors"] == 2 and c["published"] == 0 and c["queue_drops"] == 0
+
+
 def test_session_errors_name_the_endpoint() -> None:
     port = free_port()
     first = open_session(ZenohConfig(listen=[f"tcp/127.0.0.1:{port}"]))
