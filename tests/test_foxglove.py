@@ -162,10 +162,10 @@ def test_studio1_layout_is_the_same_panels_in_the_old_format():
                       "firmware mode"]
     assert [pid.split("!")[0] for pid, _ in leaves] == ["3D", "RosOut", "Plot", "Plot", "Plot", "Plot",
                                                         "StateTransitions"]
-    # a three-way split keeps its proportions: the right column is (1, 1, 1, 1, 0.9) of 1/2.2 of the width
+    # an n-way split keeps its proportions: the right column is (1, 1, 1, 1, 1.2) of 1/2.2 of the width
     shares = dict(leaves)
     assert shares["3D!0"] == pytest.approx(1.2 / 2.2 * 2 / 3)
-    assert shares["StateTransitions!6"] == pytest.approx(1.0 / 2.2 * 0.9 / 4.9)
+    assert shares["StateTransitions!6"] == pytest.approx(1.0 / 2.2 * 1.2 / 5.2)
     three_d = committed["configById"]["3D!0"]
     assert three_d["followTf"] == fx.FLEET_FRAME and three_d["followMode"] == "follow-position"
     assert fx.FLEET_FRAME in [t["child_frame_id"] for t in fx.frame_transforms(0, CARS)["transforms"]]

@@ -268,13 +268,15 @@ def fleet_layout(cars: Iterable[str] = ("A", "B", "C")) -> str:
     modes = fl.StateTransitionsPanel(title="firmware mode", config=fl.StateTransitionsConfig(
         paths=[fl.StateTransitionsSeries(value=f"/robot/{c}/telemetry.mode", label=c, timestamp_method="receiveTime")
                for c in ids], is_synced=True))
-    # Side view along -y (x to the right), following the fleet's centre frame; frame labels off
+    # Side view along +y (x to the right), following the fleet's centre frame; frame labels off
     # (each car carries its own id label).
     three_d = fl.ThreeDeePanel(title="fleet", config=fl.ThreeDeeConfig(
         follow_tf=FLEET_FRAME, follow_mode="follow-position",
-        camera_state=fl.ThreeDeeCameraState(distance=7.0, perspective=True, phi=70.0, theta_offset=0.0,
+        camera_state=fl.ThreeDeeCameraState(distance=5.0, perspective=True, phi=70.0, theta_offset=0.0,
                                             target_offset=(0.0, 0.0, 0.0), fovy=45.0, near=0.01, far=5000.0),
         scene=fl.BaseRendererSceneSettings(transforms=fl.BaseRendererTransforms(show_label=False)),
+        # no axes or parent lines for world and fleet (the lines from world's origin look like a track)
+        transforms={f"frame:{f}": fl.BaseRendererLayerSettingsTransform(visible=False) for f in ("world", FLEET_FRAME)},
         topics={"/viz/scene": fl.BaseRendererSceneUpdateTopicSettings(visible=True)}))
     log_panel = fl.LogPanel(title="events", config=fl.LogConfig(topic_to_render="/events", min_log_level=1))
     col = lambda *items: fl.SplitContainer(direction="column",  # noqa: E731
@@ -282,7 +284,7 @@ def fleet_layout(cars: Iterable[str] = ("A", "B", "C")) -> str:
     layout = fl.Layout(content=fl.SplitContainer(direction="row", items=[
         fl.SplitItem(proportion=1.2, content=col((2.0, three_d), (1.0, log_panel))),
         fl.SplitItem(proportion=1.0, content=col((1.0, gaps), (1.0, speeds), (1.0, pitch), (1.0, torque),
-                                                 (0.9, modes))),
+                                                 (1.2, modes))),
     ]))
     return layout.to_json()
 

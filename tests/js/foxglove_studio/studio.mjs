@@ -2,7 +2,10 @@
 // MPL-2.0) in headless Chromium, with a Studio-1.x layout, and reports what Studio says about it.
 //
 //   node tests/js/foxglove_studio/studio.mjs FILE.mcap LAYOUT.json [--shot OUT.png] [--seek F]
-//       [--load-ms MS] [--settle-ms MS]
+//       [--play-ms MS] [--load-ms MS] [--settle-ms MS]
+//
+// With --shot: waits --load-ms for the file to load, seeks to fraction F of the recording, plays
+// for --play-ms (0: stays there), waits --settle-ms and takes a 1600x900 screenshot.
 //
 // LAYOUT.json is a Studio-1.x layout (`python -m tools.foxglove layout --studio1 ...`).
 // Everything is served from 127.0.0.1 by this script; Chromium is started with its background
@@ -30,6 +33,7 @@ const shot = opt("--shot", null);
 const seek = Number(opt("--seek", "0.5"));
 const loadMs = Number(opt("--load-ms", "4000"));
 const settleMs = Number(opt("--settle-ms", "6000"));
+const playMs = Number(opt("--play-ms", "0"));  // with --shot: play this long from --seek, then pause
 
 const routes = {
   "/": path.join(here, "index.html"),
@@ -106,6 +110,11 @@ try {
     const box = await page.locator('div[class*="Slider-root"]').first().boundingBox({ timeout: 5000 });
     if (box) await page.mouse.click(box.x + seek * box.width, box.y + box.height / 2);
     await page.mouse.move(0, 450);
+    if (playMs > 0) {
+      await page.keyboard.press("Space");  // Studio's play/pause key
+      await page.waitForTimeout(playMs);
+      await page.keyboard.press("Space");
+    }
     await page.waitForTimeout(settleMs);
     await page.screenshot({ path: shot });
   }
