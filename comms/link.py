@@ -391,11 +391,15 @@ class BeaconLink:
 
     def wait_reference(self, timeout_s: float) -> bool:
         """Block until some reference has arrived (bounded, wall clock). Returns False on timeout."""
+        return self._wait_until(lambda: self._ref is not None, timeout_s)
+
+    def _wait_until(self, done: Callable[[], bool], timeout_s: float) -> bool:
+        """Block until ``done()`` (checked under the arrival lock, on every arrival); False on timeout [s]."""
         end = time.monotonic() + max(0.0, timeout_s)
         with self._arrived:
             self._waiting += 1
             try:
-                while self._ref is None:
+                while not done():
                     left = end - time.monotonic()
                     if left <= 0:
                         return False
@@ -422,7 +426,6 @@ class BeaconLink:
         unknown = set(seq_by_robot) - set(self.hears)
         if unknown:
             raise ValueError(f"{self.robot_id} does not hear {sorted(unknown)}")
-        end = time.monotonic() + max(0.0, timeout_s)
 
         def done() -> bool:
             for r, s in seq_by_robot.items():
@@ -431,17 +434,7 @@ class BeaconLink:
                     return False
             return True
 
-        with self._arrived:
-            self._waiting += 1
-            try:
-                while not done():
-                    left = end - time.monotonic()
-                    if left <= 0:
-                        return False
-                    self._arrived.wait(left)
-                return True
-            finally:
-                self._waiting -= 1
+        return self._wait_until(done, timeout_s)
 
     def beacons_at(self, seq_by_robot: dict[str, int]) -> dict[str, Beacon]:
         """The exact beacons with the given sequence numbers, where still held (lockstep).

@@ -35,6 +35,7 @@ from typing import Any
 
 import pytest
 
+from tests.node_helpers import need_node
 from tests.sitl_helpers import PAPER, bus_channel, cli
 from tools import schemas
 from tools.mcaplog import McapLog
@@ -109,12 +110,7 @@ def test_rules_port_catches_a_type_list():
 
 # --------------------------------------------------------------------------- the real Studio (browser)
 def _need_studio() -> tuple[str, str]:
-    node = shutil.which("node")
-    if node is None:
-        pytest.skip("node is not installed (CI installs nodejs; run tests/js/setup.sh)")
-    for pkg in ("@foxglove/studio-base", "react", "react-dom", "playwright-core"):
-        if not (JS / "node_modules" / pkg).is_dir():
-            pytest.skip(f"tests/js/node_modules/{pkg} is missing: run tests/js/setup.sh (needs the npm registry)")
+    node = need_node("@foxglove/studio-base", "react", "react-dom", "playwright-core")
     chromium = os.environ.get("CHROMIUM") or shutil.which("chromium") or "/usr/bin/chromium"
     if not pathlib.Path(chromium).exists():
         pytest.skip("Chromium is not installed (CI installs Debian's chromium; or set $CHROMIUM)")

@@ -91,6 +91,17 @@ KILLED = textwrap.dedent("""
 """)
 
 
+def _send_through_tap(tx, tap, frames, timeout_s: float = 10.0) -> None:
+    """Send ``frames`` on ``tx``, wait (bounded) until the recorder's CAN tap has taken them all, stop both."""
+    for f in frames:
+        tx.send(f)
+    deadline = time.monotonic() + timeout_s
+    while tap.frames < len(frames) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    tap.stop()
+    tx.close()
+
+
 @pytest.mark.parametrize("mode", ["sync", "async"])
 def test_recover_after_sigkill(tmp_path, mode):
     broken, fixed = tmp_path / "broken.mcap", tmp_path / "fixed.mcap"
@@ -321,13 +332,7 @@ def test_recorder_logs_decodes_and_counts_losses(tmp_path):
     bad = codec.encode(ImuSample(1, 0.0, 0.0, 0.0, 9.8), 0)
     sent.append(type(bad)(bad.arbitration_id, bytes([bad.data[0] ^ 0xFF]) + bad.data[1:]))  # bad CRC
     sent.append(type(bad)(0x7E0 | 0x1B, b"\x00"))  # unknown command
-    for f in sent:
-        tx.send(f)
-    deadline = time.monotonic() + 10
-    while tap.frames < len(sent) and time.monotonic() < deadline:
-        time.sleep(0.01)
-    tap.stop()
-    tx.close()
+    _send_through_tap(tx, tap, sent)
     # Zenoh side, fed directly with real payloads
     now = time.time()
     for seq in [0, 1, 2, 4, 5]:  # A's beacon 3 is lost
@@ -408,13 +413,7 @@ def test_recorder_decoded_frames_are_cantools_values(tmp_path, poll_s):
             sent.append(codec.encode(EncoderSample(node, 12345 * k - 2**23, -999 * k), k))
             sent.append(codec.encode(MotorStatus(node, DriverState(k % 4), FaultFlags(k % 64), 0.01 * k, -0.3, 12.6)))
             sent.append(codec.encode(Heartbeat(node, NodeRole(k % 4), 1, 1000 * k)))
-    for f in sent:
-        tx.send(f)
-    deadline = time.monotonic() + 10
-    while tap.frames < len(sent) and time.monotonic() < deadline:
-        time.sleep(0.01)
-    tap.stop()
-    tx.close()
+    _send_through_tap(tx, tap, sent)
     rec.finish()
     log.close()
     assert tap.frames == len(sent)

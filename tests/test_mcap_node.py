@@ -8,12 +8,12 @@ from __future__ import annotations
 import json
 import math
 import pathlib
-import shutil
 import subprocess
 
 import pytest
 from mcap.reader import make_reader
 
+from tests.node_helpers import need_node
 from tools import cmd_log, schemas
 from tools import foxglove as fx
 from tools.mcaplog import AsyncMcapLog, McapLog
@@ -25,13 +25,7 @@ pytestmark = pytest.mark.node
 
 
 def _need_node() -> str:
-    node = shutil.which("node")
-    if node is None:
-        pytest.skip("node is not installed (CI installs nodejs; run tests/js/setup.sh)")
-    for pkg in ("@mcap/core", "@mcap/support", "@foxglove/schemas", "ajv"):
-        if not (JS / "node_modules" / pkg).is_dir():
-            pytest.skip(f"tests/js/node_modules/{pkg} is missing: run tests/js/setup.sh (needs the npm registry)")
-    return node
+    return need_node("@mcap/core", "@mcap/support", "@foxglove/schemas", "ajv")
 
 
 def _node_read(path: pathlib.Path, *extra: str) -> tuple[int, dict, str]:
