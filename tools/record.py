@@ -12,10 +12,11 @@ Structure
   (:func:`comms.messages.fleet_wildcard`) and hands each sample to
   :meth:`Recorder.on_zenoh`, on a thread of its own.
 - Both taps work in batches: they take everything queued (socket buffer,
-  Zenoh FIFO), then sleep 5 ms. A thread wake-up per frame cost more CPU than
-  the frame itself. A CAN frame's log time is its interface receive time all
-  the same; a Zenoh sample's is when the tap took it, up to 5 ms after it
-  arrived (``--can-poll-ms`` / ``--zenoh-poll-ms`` 0: one wake-up per message).
+  Zenoh FIFO), then sleep (CAN 20 ms, Zenoh 5 ms). A thread wake-up per frame
+  cost more CPU than the frame itself. A CAN frame's log time is its interface
+  receive time all the same; a Zenoh sample's is when the tap took it, up to
+  5 ms after it arrived (``--can-poll-ms`` / ``--zenoh-poll-ms`` 0: one wake-up
+  per message).
 - :class:`VizTimer` (a thread) calls :meth:`Recorder.tick` at ~20 Hz: the 3D
   scene (``/viz/scene``, ``/tf``) and ``/formation/gaps``.
 
@@ -71,8 +72,9 @@ HEARTBEAT_NODE = schemas.HEARTBEAT_NODE
 VIZ_HZ = 20.0
 _MODE_NAMES = {m: m.name.lower() for m in zm.SafetyMode}  # as written in beacon and telemetry messages
 _MAX_CACHED_KEYS = 4096  # Zenoh keys whose parse is cached (a flood of distinct keys is not cached)
-#: CanTap's default receive batching: sleep this long when the socket is empty, s.
-CAN_POLL_S = 0.005
+#: CanTap's default receive batching: sleep this long when the socket is empty, s (20 ms: 2.5 points of
+#: a core less than 5 ms at the 3-car SITL load, and a frame's log time is its kernel timestamp anyway).
+CAN_POLL_S = 0.02
 #: ZenohTap's default: sleep this long when its FIFO is empty, s; and the FIFO's size, samples
 #: (~45 s of the 3-car SITL's ~1400 samples/s).
 ZENOH_POLL_S = 0.005
@@ -532,9 +534,9 @@ class CanTap(threading.Thread):
     recorder : Recorder
         Where frames go.
     poll_s : float, optional
-        Batch the receive (default :data:`CAN_POLL_S`, 5 ms): take every frame
-        the socket holds, then sleep ``poll_s``. The socket buffer keeps what
-        arrives meanwhile, so nothing is lost, and the thread wakes ~200 times
+        Batch the receive (default :data:`CAN_POLL_S`, 20 ms): take every frame
+        the socket holds, then sleep ``poll_s``. The socket buffer (16 MB) keeps
+        what arrives meanwhile, so nothing is lost, and the thread wakes ~50 times
         a second instead of once per frame (a 3-car SITL sends ~2500 frames/s;
         each wake-up cost more CPU than the frame). Batching does not move a
         frame in time: its log time and ``timestamp_s`` are both the
