@@ -266,12 +266,17 @@ def latest_sensors(io: CarIO) -> SensorSet | None:
 
 
 def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first: SensorSet | None = None,
-              first_rx_s: float | None = None) -> None:
+              first_rx_s: float | None = None, end_step: int | None = None, end_after_missing: int = 2) -> bool:
     """Fixed-rate loop on absolute deadlines; overruns are counted and missed cycles skipped.
 
     The deadlines are phased ``SENSOR_PHASE_S`` after the sensor stream (the first set's arrival), so
     each cycle reads a set sampled just before it and its command reaches the driver before the next
     period: the one-sample delay the controller is designed for.
+
+    From ``end_step`` on (the scenario's duration; the steps after it are the grace period in which the
+    plant, which ends the run, finishes), ``end_after_missing`` periods in a row without sensors end
+    the loop: the plant has stopped. The caller passes one period fewer than the sensor timeout, so a
+    normal end is not reported as a FAULT. Returns True when the loop ended that way.
     """
     period = shell.dt / speed
     now = time.monotonic()
@@ -279,6 +284,7 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
     while next_t <= now:          # the first set may have waited in the queue: keep its phase, skip its time
         next_t += period
     last_start = None
+    missing = 0
     while shell.k < steps and not stop[0]:
         wait = next_t - time.monotonic()
         if wait > 0:
@@ -288,6 +294,9 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
         last_start = start
         sensors = latest_sensors(shell.io) or first
         first = None
+        missing = 0 if sensors is not None else missing + 1
+        if end_step is not None and shell.k >= end_step and missing >= end_after_missing:
+            return True
         shell.cycle(sensors)
         shell.compute_s = time.monotonic() - start
         next_t += period
@@ -297,6 +306,7 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
             shell.overruns += missed
             shell.k += missed                                  # the skipped cycles' time still passes
             next_t += missed * period
+    return False
 
 
 def start_up(shell: CarShell, link: Any, timeout_s: float, wait_peers: set[str], stop: list[bool]) -> SensorSet | None:
@@ -416,6 +426,7 @@ def main(args: argparse.Namespace) -> int:
           f"{shell.hears or 'no one'}{' + reference' if shell.hears_ref else ''}, "
           f"{'lockstep' if args.lockstep else 'timer'}, {sched}", file=sys.stderr, flush=True)
     code = 0
+    plant_ended = False
     freeze_heap()
     try:
         first = start_up(shell, link, args.ready_timeout, set(args.wait_peer or []), stop)
@@ -425,7 +436,9 @@ def main(args: argparse.Namespace) -> int:
             # the plant ends the run: keep controlling a little past it rather than stop the motors first
             # phase the deadlines on the first set's receive time (bus clock: time.time())
             rx_mono = time.monotonic() - (time.time() - first.timestamp_s) if first is not None else None
-            run_timer(shell, steps + int(TIMER_GRACE_S * sc.rates.control_hz), args.speed, stop, first, rx_mono)
+            plant_ended = run_timer(shell, steps + int(TIMER_GRACE_S * sc.rates.control_hz), args.speed, stop, first,
+                                    rx_mono, end_step=steps,
+                                    end_after_missing=max(1, sc.limits.sensor_timeout_periods - 1))
     except BusOffError as exc:
         print(f"firmware {args.robot}: bus-off: {exc}; torque cut", file=sys.stderr)
         code = 1
@@ -435,7 +448,9 @@ def main(args: argparse.Namespace) -> int:
         if mode == "FAULT" and shell.out is not None:
             mode += f" (cause: {describe_causes(int(shell.out.cause[0]))})"
         counters = link.counters() if link is not None else {}
-        print(f"firmware {args.robot}: stopped at step {shell.k} in {mode}; overruns {shell.overruns}; rejected CAN "
+        why = "; the plant ended the run" if plant_ended else ""
+        print(f"firmware {args.robot}: stopped at step {shell.k} in {mode}{why}; overruns {shell.overruns}; "
+              f"rejected CAN "
               f"{ {k: v for k, v in shell.io.rejected.items() if v} or 'none'}; beacons "
               f"{ {k: v for k, v in counters.get('rejected', {}).items() if v} or 'none rejected'}",
               file=sys.stderr, flush=True)

@@ -4,7 +4,8 @@
     (``dualbeacon report DIR`` exits 0), checked on the run's ground truth too;
 (b) the same run (40 s >= the 30 s the issue asks for) loses nothing: the recorder's ``loss_summary``
     has zero CAN counter gaps and zero beacon gaps;
-(c) lockstep SITL twice with the same seed (once with exec'd processes, once with ``--spawn fork``)
+(c) each firmware stops when the plant ends the run, not on a sensor-timeout FAULT;
+(d) lockstep SITL twice with the same seed (once with exec'd processes, once with ``--spawn fork``)
     gives identical plant trajectories, and they match ``dualbeacon sim`` of the same scenario within
     1e-6 m over 10 s.
 """
@@ -70,6 +71,15 @@ def test_realtime_run_loses_nothing(rt_run):
     assert d["zenoh_received_total"] > 3 * 40 * 50
     assert d["beacon_gaps_total"] == 0
     assert d["can_counter_gaps_total"] == 0, {n: v["counter_gaps"] for n, v in d["can_per_node"].items()}
+
+
+@pytest.mark.slow
+def test_realtime_firmware_ends_with_the_plant(rt_run):
+    """The plant ends a real-time run; each firmware notices (no sensors past the duration) and stops
+    there, before its sensor timeout, instead of running out its grace period and faulting on it."""
+    for rid in "ABC":
+        last = (rt_run / "logs" / f"firmware-{rid}.log").read_text().strip().splitlines()[-1]
+        assert "the plant ended the run" in last, last  # (a FAULT mid-run, on a loaded machine, still ends so)
 
 
 @pytest.fixture(scope="module")
