@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import threading
+import weakref
 from collections import deque
 from typing import Any
 
@@ -88,7 +89,12 @@ class QueuedPublisher:
         self.session = open_session(cfg)
         self._pubs: dict[str, Any] = {}
         self._q: deque[tuple[str, bytes]] = deque(maxlen=queue_len)
-        self._cv = threading.Condition()
+        # A plain lock for the queue and a Wakeup (eventfd) for the thread, signalled only while it
+        # sleeps (_armed): a Condition's hand-off cost 45-100 us per wake here (see Wakeup).
+        self._lock = threading.Lock()
+        self._wakeup = Wakeup()
+        weakref.finalize(self, self._wakeup.close)  # not in close(): a racing put must never hit a reused fd
+        self._armed = True
         self._stop = False
         self.published = 0
         self.drops = 0
@@ -98,38 +104,43 @@ class QueuedPublisher:
 
     def put(self, key: str, payload: bytes) -> None:
         """Queue one sample (non-blocking)."""
-        with self._cv:
+        with self._lock:
             if len(self._q) == self._q.maxlen:
                 self.drops += 1
             self._q.append((key, payload))
-            self._cv.notify()
+            wake, self._armed = self._armed, False
+        if wake:  # outside the lock: the woken thread takes it at once
+            self._wakeup.set()
 
     def _run(self) -> None:
         while True:
-            with self._cv:
-                while not self._q and not self._stop:
-                    self._cv.wait()
-                items = list(self._q)
-                self._q.clear()
-                stop = self._stop
-            for key, payload in items:
-                try:
-                    pub = self._pubs.get(key)
-                    if pub is None:
-                        pub = self._pubs[key] = self.session.declare_publisher(
-                            key, congestion_control=zenoh.CongestionControl.BLOCK)
-                    pub.put(payload)
-                    self.published += 1
-                except Exception:  # noqa: BLE001 - a closing session must not kill the thread
-                    self.errors += 1
-            if stop and not items:
-                return
+            self._wakeup.wait()
+            while True:  # until the queue is empty, then sleep again
+                with self._lock:
+                    items = list(self._q)
+                    self._q.clear()
+                    if not items:
+                        if self._stop:
+                            return
+                        self._armed = True
+                        break
+                for key, payload in items:
+                    try:
+                        pub = self._pubs.get(key)
+                        if pub is None:
+                            pub = self._pubs[key] = self.session.declare_publisher(
+                                key, congestion_control=zenoh.CongestionControl.BLOCK)
+                        pub.put(payload)
+                        self.published += 1
+                    except Exception:  # noqa: BLE001 - a closing session must not kill the thread
+                        self.errors += 1
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Send what is queued, then close the session."""
-        with self._cv:
+        with self._lock:
             self._stop = True
-            self._cv.notify()
+            self._armed = False  # puts after this never signal (the thread is ending)
+        self._wakeup.set()
         self._thread.join(timeout=timeout_s)
         for p in self._pubs.values():
             try:

@@ -584,3 +584,54 @@ def test_close_is_idempotent_and_publish_after_close_is_harmless(fleet: Callable
     inline.close()
     inline.publish_beacon(Beacon(0.0, "Q", 0, 0, 0, 0, 0))
     assert inline.counters()["publish_errors"] == 1
+
+
+def test_queued_publisher_delivers_bursts_in_order_and_sends_the_queue_on_close():
+    """comms.pubthread.QueuedPublisher (the plant's ground truth and lockstep clock): a burst, paced
+    singles and what is still queued at close() all arrive, in order, over a real loopback session."""
+    import threading
+
+    from comms.pubthread import QueuedPublisher
+
+    sub_cfg, pub_cfg = loopback_mesh(2)
+    got: list[bytes] = []   # the numbered samples
+    probed = threading.Event()
+    done = threading.Event()
+
+    def on_sample(sample) -> None:
+        data = sample.payload.to_bytes()
+        if data == b"probe":
+            probed.set()
+            return
+        got.append(data)
+        if len(got) == 401:
+            done.set()
+
+    sub_session = open_session(sub_cfg)
+    try:
+        sub = sub_session.declare_subscriber("dualbeacon/qp/**", on_sample)
+        pub = QueuedPublisher(pub_cfg)
+        deadline = time.monotonic() + 5
+        while not probed.is_set() and time.monotonic() < deadline:  # until the mesh is up
+            pub.put("dualbeacon/qp/probe", b"probe")
+            time.sleep(0.05)
+        assert probed.is_set(), "the two loopback sessions did not connect"
+        for i in range(200):                       # a burst: one wake-up carries many
+            pub.put("dualbeacon/qp/a", b"%d" % i)
+        for i in range(200, 300):                  # paced: every put wakes the thread
+            pub.put("dualbeacon/qp/b", b"%d" % i)
+            time.sleep(0.0005)
+        deadline = time.monotonic() + 3            # sent without close(): the thread woke for them
+        while len(got) < 300 and time.monotonic() < deadline:
+            time.sleep(0.005)
+        assert len(got) == 300, f"only {len(got)} of the first 300 arrived before close()"
+        for i in range(300, 401):                  # queued right before close(): still sent
+            pub.put("dualbeacon/qp/a", b"%d" % i)
+        pub.close()
+        assert done.wait(5), f"{len(got)} of 401 arrived"
+        assert [int(x) for x in got] == list(range(401))
+        assert pub.drops == 0 and pub.errors == 0
+        pub.put("dualbeacon/qp/a", b"late")        # after close: no error, no hang
+        sub.undeclare()
+    finally:
+        sub_session.close()
