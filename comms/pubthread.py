@@ -31,8 +31,8 @@ class Wakeup:
     Wake-ups do not queue up: any number of :meth:`set` calls before a :meth:`wait` end that
     one wait. Call :meth:`set` outside any lock the woken thread takes next, or it wakes only
     to block on that lock. The fd is closed by :meth:`close`, which must not race a
-    :meth:`set` or :meth:`wait` (the fd number could be reused): ``BeaconLink`` closes it only
-    when the link is garbage (``weakref.finalize``).
+    :meth:`set` or :meth:`wait` (the fd number could be reused): ``BeaconLink`` and
+    :class:`QueuedPublisher` close it only when they are garbage (``weakref.finalize``).
     """
 
     def __init__(self) -> None:

@@ -135,7 +135,8 @@ class CarShell:
             if b is not None and b.mode not in NOT_CONTROLLING:
                 # real time: a beacon is as old as its receive time says (0-20 ms at 50 Hz, plus
                 # jitter): carried forward at its own speed. Lockstep uses step k-1's as is, as sim.
-                x[0, i], v[0, i], w[0, i] = predict_position(b.obs_x_m, b.obs_v_m_s, ages.get(j, 0.0)), b.obs_v_m_s, 1.0
+                x[0, i] = predict_position(b.obs_x_m, b.obs_v_m_s, ages.get(j, 0.0))
+                v[0, i], w[0, i] = b.obs_v_m_s, 1.0
         self.missing = [j for i, j in enumerate(self.hears) if w[0, i] == 0.0]
 
     def reference(self, t_s: float) -> tuple[float, float, float]:

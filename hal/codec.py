@@ -922,6 +922,7 @@ __all__ = [
     "MOTOR_COMMAND", "IMU", "ENCODERS", "MOTOR_STATUS",
     "crc8_j1850", "e2e_crc", "data_id_bytes", "SignalInfo", "MessageInfo", "message_info", "signal_info",
     "arbitration_id", "split_id", "encode", "encode_motor_command", "encode_imu", "encode_encoders",
-    "encode_motor_status", "encode_heartbeat", "decode", "decode_signals", "frame_counter", "message_name", "E2EReceiver",
+    "encode_motor_status", "encode_heartbeat", "decode", "decode_signals", "frame_counter", "message_name",
+    "E2EReceiver",
     "wrap_counts", "unwrap_counts", "EncoderUnwrapper", "FirmwareState", "SensorNodeState",
 ]
