@@ -118,8 +118,8 @@ NF = 24
 I_CNT_L, I_CNT_R, I_RAW_L, I_RAW_R, I_MODE, I_CAUSE, I_MISSED, I_ENC_SEEN = range(8)
 NI = 8
 # float input columns
-(N_GP, N_GY, N_AX, N_AZ, N_VALID, N_BUS_OFF, N_DRV, N_ARM, N_DISARM, N_REF_X, N_REF_V, N_REF_W) = range(12)
-NIN = 12
+(N_GP, N_GY, N_AX, N_AZ, N_VALID, N_BUS_OFF, N_DRV, N_ARM, N_DISARM, N_REF_X, N_REF_V, N_REF_W, N_AGE) = range(13)
+NIN = 13
 # output columns
 (O_TL, O_TR, O_ENABLE, O_SAT, O_MODE, O_CAUSE, O_XD, O_VD, O_PSID, O_PSIDOTD, O_UD, O_EST_X, O_EST_V, O_EST_PITCH,
  O_EST_YAW, O_OBS_X, O_OBS_V, O_ETA1, O_ETA2, O_ISOLATED) = range(20)
@@ -188,6 +188,8 @@ class CoreInputs:
     reference : RefInput
     bus_off, driver_fault, arm, disarm : ndarray
         (N,) bool events.
+    sensor_age_s : ndarray or None
+        (N,) how long before the step's time the sensors were sampled [s]; None: 0 (lockstep, sim).
     """
 
     gyro_pitch_rad_s: np.ndarray
@@ -202,12 +204,15 @@ class CoreInputs:
     driver_fault: np.ndarray
     arm: np.ndarray
     disarm: np.ndarray
+    sensor_age_s: np.ndarray | None = None
 
     def packed(self) -> np.ndarray:
         """The (N, NIN) float array the kernel reads."""
+        age = np.zeros(len(self.gyro_pitch_rad_s)) if self.sensor_age_s is None else self.sensor_age_s
         return np.stack([self.gyro_pitch_rad_s, self.gyro_yaw_rad_s, self.accel_x_m_s2, self.accel_z_m_s2,
                          self.sensors_valid, self.bus_off, self.driver_fault, self.arm, self.disarm,
-                         self.reference.x_m, self.reference.v_m_s, self.reference.weight], axis=1).astype(np.float64)
+                         self.reference.x_m, self.reference.v_m_s, self.reference.weight, age],
+                        axis=1).astype(np.float64)
 
 
 class CoreOutputs:
@@ -303,7 +308,7 @@ def _kernel(est, ctl, K, Phi, G0, G1, pi1, pi0, ss, gv, kind, timeout, offsets, 
             est[0], est[1], est[2], est[3], est[4], est[5], est[6], est[7], est[8], est[9], r[F_PITCH], r[F_BIAS],
             r[F_P00], r[F_P01], r[F_P10], r[F_P11], ri[I_CNT_L], ri[I_CNT_R], ri[I_RAW_L], ri[I_RAW_R], r[F_X],
             r[F_V], r[F_A], r[F_YAW], r[F_X0], gp, gy, inp[c, N_AX], inp[c, N_AZ], enc[c, 0], enc[c, 1], ri[I_ENC_SEEN], valid,
-            dt)
+            dt, inp[c, N_AGE])
         # 2. safety
         old_mode = ri[I_MODE]
         ri[I_MODE], ri[I_CAUSE], ri[I_MISSED] = safety_car(
@@ -374,7 +379,9 @@ def step(cfg: CoreConfig, s: CoreState, inp: CoreInputs, dt: float) -> tuple[Cor
     s : CoreState
     inp : CoreInputs
     dt : float
-        Control period [s]; must equal ``cfg.dt_s`` (the CSI is discretised for it).
+        Time since the previous step [s]: the control period, or a multiple of it after skipped
+        cycles. The CSI is discretised for ``cfg.dt_s``; for another ``dt`` a configuration is made
+        (pass one made for it, ``replace(cfg, dt_s=dt)``, to save that work every step).
 
     Returns
     -------

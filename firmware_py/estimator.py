@@ -90,8 +90,13 @@ def estimate_car(wheel_radius_m: float, track_width_m: float, rad_per_count: flo
                  pitch: float, bias: float, P00: float, P01: float, P10: float, P11: float,
                  cnt_l: int, cnt_r: int, raw_l: int, raw_r: int, x: float, v: float, a: float, yaw: float,
                  x0_m: float, gyro_pitch: float, gyro_yaw: float, accel_x: float, accel_z: float,
-                 enc_l: int, enc_r: int, enc_seen: int, valid: bool, dt: float) -> tuple:
+                 enc_l: int, enc_r: int, enc_seen: int, valid: bool, dt: float, age_s: float = 0.0) -> tuple:
     """One car's estimation step on scalars (compiled; called by :func:`estimator_step` and the core kernel).
+
+    ``age_s`` is how long before this step's time the sensors were sampled, s (0 in lockstep and
+    ``sim``; in real time a set can be a period old, or a period new when a late cycle reads the next
+    one). The encoders' position is carried forward by it at the predicted speed before it corrects
+    the prediction, so a stale or early set does not read as a speed change.
 
     Returns
     -------
@@ -134,7 +139,7 @@ def estimate_car(wheel_radius_m: float, track_width_m: float, rad_per_count: flo
     # --- alpha-beta filter, predicting with the filtered acceleration
     x_pred = x + v * dt + 0.5 * a * dt * dt
     v_pred = v + a * dt
-    resid = x_meas - x_pred if valid else 0.0
+    resid = x_meas + v_pred * age_s - x_pred if valid else 0.0
     x_new = x_pred + alpha * resid
     v_new = v_pred + (beta / dt) * resid
     a_new = a + accel_blend * ((v_new - v) / dt - a)
@@ -147,7 +152,7 @@ def estimate_car(wheel_radius_m: float, track_width_m: float, rad_per_count: flo
 
 @numba.njit(cache=True)
 def _estimator_loop(wr, tw, rpc, qa, qb, ra, al, be, yb, ab, pitch, bias, P00, P01, P10, P11, counts, raw, x, v, a,
-                    yaw, seen, x0, gp, gy, ax, az, enc, valid, dt):
+                    yaw, seen, x0, gp, gy, ax, az, enc, valid, dt, age):
     n = pitch.shape[0]
     out = np.empty((10, n))
     s_out = np.empty(n, np.int64)
@@ -158,13 +163,13 @@ def _estimator_loop(wr, tw, rpc, qa, qb, ra, al, be, yb, ab, pitch, bias, P00, P
          r_out[i, 1], out[6, i], out[7, i], out[8, i], out[9, i], s_out[i]) = estimate_car(
             wr, tw, rpc, qa, qb, ra, al, be, yb, ab, pitch[i], bias[i], P00[i], P01[i], P10[i], P11[i],
             counts[i, 0], counts[i, 1], raw[i, 0], raw[i, 1], x[i], v[i], a[i], yaw[i], x0[i], gp[i],
-            gy[i], ax[i], az[i], enc[i, 0], enc[i, 1], seen[i], valid[i], dt)
+            gy[i], ax[i], az[i], enc[i, 0], enc[i, 1], seen[i], valid[i], dt, age[i])
     return out, c_out, r_out, s_out
 
 
 def estimator_step(p: EstimatorParams, s: EstimatorState, x0_m: np.ndarray, gyro_pitch: np.ndarray,
                    gyro_yaw: np.ndarray, accel_x: np.ndarray, accel_z: np.ndarray, enc_raw: np.ndarray,
-                   valid: np.ndarray, dt: float) -> EstimatorState:
+                   valid: np.ndarray, dt: float, sensor_age_s: np.ndarray | None = None) -> EstimatorState:
     """One estimation step for N cars (see :func:`estimate_car`).
 
     Parameters
@@ -183,6 +188,9 @@ def estimator_step(p: EstimatorParams, s: EstimatorState, x0_m: np.ndarray, gyro
         Bool (N,): sensors arrived this period. Invalid cars only predict.
     dt : float
         Step [s].
+    sensor_age_s : ndarray, optional
+        (N,) how long before the step's time the sensors were sampled [s] (see :func:`estimate_car`);
+        default 0.
 
     Returns
     -------
@@ -195,6 +203,7 @@ def estimator_step(p: EstimatorParams, s: EstimatorState, x0_m: np.ndarray, gyro
         p.beta, p.yaw_blend, p.accel_blend, f(s.pitch_rad), f(s.gyro_bias_rad_s), *(f(x) for x in s.P),
         np.ascontiguousarray(s.counts, np.int64), np.ascontiguousarray(s.raw_counts, np.int64), f(s.x_m), f(s.v_m_s),
         f(s.a_m_s2), f(s.yaw_rad), seen, f(x0_m), f(gyro_pitch), f(gyro_yaw), f(accel_x), f(accel_z),
-        np.ascontiguousarray(enc_raw, np.int64), np.ascontiguousarray(valid, np.bool_), float(dt))
+        np.ascontiguousarray(enc_raw, np.int64), np.ascontiguousarray(valid, np.bool_), float(dt),
+        np.zeros(len(s.x_m)) if sensor_age_s is None else f(sensor_age_s))
     return EstimatorState(out[0].copy(), out[1].copy(), (out[2].copy(), out[3].copy(), out[4].copy(), out[5].copy()),
                           counts, raw, out[6].copy(), out[7].copy(), out[8].copy(), out[9].copy(), seen)

@@ -40,6 +40,14 @@ from tools.scenario import Scenario, add_process_arguments, can_config, load_sce
 HEARTBEAT_HZ = 10.0
 SENSOR_PHASE_S = 0.001   # timer mode: a cycle starts this long after its sensor set is due
 TIMER_GRACE_S = 2.0      # timer mode: run this long past --duration (the plant, not the firmware, ends a run)
+#: Longest time one step integrates, in control periods (100 ms at 200 Hz): twice the driver's 50 ms
+#: watchdog, which has cut the torque (and so faulted the car) long before. A shorter bound would step
+#: less time than the wheels' travel in the newest sensor set: a speed error the size of the stall.
+MAX_STEP_PERIODS = 20
+#: Timer mode: each due sensor set's arrival moves the deadlines by this share of its phase error (as a
+#: phase-locked loop), the error clipped to PHASE_CLIP_S: it follows a drift of up to 1000 ppm.
+PHASE_GAIN = 0.01
+PHASE_CLIP_S = 0.0005
 #: A neighbour in these modes is not steering (torque off): it leaves the consensus, as a stale one does.
 NOT_CONTROLLING = (SafetyMode.STANDBY, SafetyMode.FAULT)
 
@@ -88,6 +96,11 @@ class CarShell:
         self.enc = np.zeros((1, 2), dtype=np.int64)
         self.hears_ref = robot_id in sc.topology.reference_to
         self.k = 0
+        self.k_end = 0            # self.k after the previous cycle (before any skipped cycles)
+        # a step after skipped cycles integrates their time: its configuration (the CSI discretised for
+        # it) is made here, as making one in the loop stalls it for ~80 ms (scipy's first expm)
+        self.step_configs = [self.cfg] + [core.replace(self.cfg, dt_s=n * self.dt)
+                                          for n in range(2, MAX_STEP_PERIODS + 1)]
         self.last_step = int(round(sc.duration_s * sc.rates.control_hz))   # telemetry on the last step too
         self.arm_request = False
         self.sensors_last: SensorSet | None = None
@@ -102,7 +115,7 @@ class CarShell:
         self.warm_up()
 
     def warm_up(self) -> None:
-        """Run the compiled core once on a throw-away state, so the first real cycle is not the one that
+        """Run the compiled core once per step length on a throw-away state, so no cycle is the one that
         loads (or compiles) it: that takes longer than the driver watchdog allows."""
         m = len(self.hears)
         z = np.zeros(1)
@@ -110,7 +123,8 @@ class CarShell:
         inp = core.CoreInputs(z, z, z, np.full(1, 9.81), np.zeros((1, 2), np.int64), np.ones(1, bool), nb,
                               RefInput(z, z, z), np.zeros(1, bool), np.zeros(1, bool), np.ones(1, bool),
                               np.zeros(1, bool))
-        core.step(self.cfg, core.init_state(np.zeros(1)), inp, self.dt)
+        for n, cfg in enumerate(self.step_configs, 1):
+            core.step(cfg, core.init_state(np.zeros(1)), inp, n * self.dt)
 
     # ---------------------------------------------------------------- inputs
     def neighbours(self, t_s: float) -> None:
@@ -158,9 +172,17 @@ class CarShell:
         return xr, vr, 1.0
 
     # ---------------------------------------------------------------- one cycle
-    def cycle(self, sensors: SensorSet | None) -> core.CoreOutputs:
-        """Step the core on this period's sensors (None: none arrived) and send the command."""
+    def cycle(self, sensors: SensorSet | None, sensor_age_s: float = 0.0) -> core.CoreOutputs:
+        """Step the core on this period's sensors (None: none arrived) and send the command.
+
+        The step integrates the time that really passed since the previous cycle: more than one
+        period after an overrun skipped cycles. (Stepping one period there made the estimator read two
+        periods of wheel travel as one: a speed spike, then a torque kick.) ``sensor_age_s`` is how
+        long before this cycle's time the set was sampled, s (:func:`sensor_lag` periods in real time).
+        """
         t_s = self.k * self.dt
+        periods = min(self.k - self.k_end + 1, MAX_STEP_PERIODS)
+        k_before = self.k_end
         if sensors is not None:
             self.sensors_last = sensors
         s, inp = self.sensors_last, self.inp
@@ -171,24 +193,28 @@ class CarShell:
             self.enc[0, 0], self.enc[0, 1] = enc.left_counts, enc.right_counts
         status = self.io.last_status
         inp[0, core.N_VALID] = sensors is not None
+        inp[0, core.N_AGE] = sensor_age_s
         inp[0, core.N_BUS_OFF] = bool(self.io.health().bus_off)
         inp[0, core.N_DRV] = (status is not None and status.state in (DriverState.FAULT, DriverState.WATCHDOG_TRIPPED)
                               and self.state.mode[0] == Mode.BALANCING)
         inp[0, core.N_ARM], self.arm_request = self.arm_request, False
         self.neighbours(t_s)
         inp[0, core.N_REF_X], inp[0, core.N_REF_V], inp[0, core.N_REF_W] = self.reference(t_s)
-        self.state, out = core.step_packed(self.cfg, self.state, inp, self.enc, self.nb_x, self.nb_v,
-                                           self.nb_offsets, self.nb_w, self.dt)
+        self.state, out = core.step_packed(self.step_configs[periods - 1], self.state, inp, self.enc, self.nb_x,
+                                           self.nb_v, self.nb_offsets, self.nb_w, periods * self.dt)
         self.io.write_motor(MotorCommand(self.node_id, float(out.torque_left_nm[0]), float(out.torque_right_nm[0]),
                                          bool(out.enable[0])))
         self.out = out
         self.sat_steps += int(out.saturated[0])
         self.k += 1
-        if self.k % self.beacon_div == 0:
+        self.k_end = k = self.k
+        # a beacon when k reaches a multiple of beacon_div, telemetry and heartbeat when k - 1 does; after
+        # skipped cycles, when it passed one since the previous cycle
+        if k // self.beacon_div > k_before // self.beacon_div:
             self.publish_beacon(t_s)
-        if (self.k - 1) % self.telemetry_div == 0 or self.k == self.last_step:
+        if (k - 1) // self.telemetry_div > (k_before - 1) // self.telemetry_div or k == self.last_step:
             self.publish_telemetry(t_s)
-        if (self.k - 1) % self.hb_div == 0:
+        if (k - 1) // self.hb_div > (k_before - 1) // self.hb_div:
             self.io.send_heartbeat(FirmwareState(int(out.mode[0])))
         return out
 
@@ -257,13 +283,39 @@ def predict_position(x_m: float, v_m_s: float, age_s: float) -> float:
 
 
 def latest_sensors(io: CarIO) -> SensorSet | None:
-    """The newest complete sensor set already queued (older ones are dropped)."""
-    last = None
+    """The newest complete sensor set already queued (older ones are dropped); its ``periods`` adds
+    those of the dropped sets, so it counts the sample periods since the set the caller used last."""
+    last, periods = None, 0
     while True:
         s = io.read_sensors(0.0)
         if s is None:
+            if last is not None:
+                last.periods = periods
             return last
-        last = s
+        last, periods = s, periods + s.periods
+
+
+def sensor_lag(lag: int, cycles: int, sensors: SensorSet | None) -> int:
+    """How many periods older than its cycle's due set the set in use is, after one more cycle.
+
+    Parameters
+    ----------
+    lag : int
+        The lag at the previous cycle, periods.
+    cycles : int
+        Periods since the previous cycle (1, or more after skipped cycles).
+    sensors : SensorSet or None
+        This cycle's set (``periods`` samples after the previous one), or None when none arrived.
+
+    Returns
+    -------
+    int
+        ``lag + cycles - periods``, clipped to -2..MAX_STEP_PERIODS. 0 normally; 1 when this period's
+        set is late and the previous one is used again (or is still the newest); -1 when a cycle that
+        started late read the next period's set.
+    """
+    lag += cycles - (0 if sensors is None else sensors.periods)
+    return min(max(lag, -2), MAX_STEP_PERIODS)
 
 
 def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first: SensorSet | None = None,
@@ -273,6 +325,12 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
     The deadlines are phased ``SENSOR_PHASE_S`` after the sensor stream (the first set's arrival), so
     each cycle reads a set sampled just before it and its command reaches the driver before the next
     period: the one-sample delay the controller is designed for.
+
+    Each cycle tells the core how many periods older than due its sensor set is (:func:`sensor_lag`,
+    from the sets' rolling counters), so a stale or early set is not read as a speed change; a cycle
+    after skipped ones steps the time they took. The deadlines follow the sensor stream: each due set's
+    arrival pulls them by ``PHASE_GAIN`` of its phase error, so a sensor clock that drifts from ours
+    (a real car's IMU node) never slips a period.
 
     From ``end_step`` on (the scenario's duration; the steps after it are the grace period in which the
     plant, which ends the run, finishes), ``end_after_missing`` periods in a row without sensors end
@@ -286,6 +344,7 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
         next_t += period
     last_start = None
     missing = 0
+    lag, cycles = 0, 1
     while shell.k < steps and not stop[0]:
         wait = next_t - time.monotonic()
         if wait > 0:
@@ -294,19 +353,25 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
         shell.loop_period_s = 0.0 if last_start is None else start - last_start
         last_start = start
         sensors = latest_sensors(shell.io) or first
+        lag = 0 if first is not None else sensor_lag(lag, cycles, sensors)   # the first set sets the phase
         first = None
         missing = 0 if sensors is not None else missing + 1
         if end_step is not None and shell.k >= end_step and missing >= end_after_missing:
             return True
-        shell.cycle(sensors)
+        if sensors is not None and lag == 0:       # this period's set: keep the deadlines phased on it
+            err = sensors.timestamp_s - (time.time() - start) - (next_t - SENSOR_PHASE_S)
+            next_t += PHASE_GAIN * min(max(err, -PHASE_CLIP_S), PHASE_CLIP_S)
+        shell.cycle(sensors, lag * shell.dt)
         shell.compute_s = time.monotonic() - start
         next_t += period
+        cycles = 1
         late = time.monotonic() - next_t
         if late > 0:                                           # overrun: skip, don't burst
             missed = int(late // period) + 1
             shell.overruns += missed
             shell.k += missed                                  # the skipped cycles' time still passes
             next_t += missed * period
+            cycles += missed
     return False
 
 

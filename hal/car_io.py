@@ -54,11 +54,16 @@ class SensorSet:
         first frame) by :class:`CarIO`.
     timestamp_s : float
         Receive timestamp of the later of the two frames, s (interface clock, epoch based).
+    periods : int
+        Sample periods since the previous set this reader returned, from the IMU frames' rolling
+        counters (1..16; 1 for the first set): 2 when a frame was lost on the bus in between.
+        ``firmware_py.firmware.latest_sensors`` adds those of the sets it drops.
     """
 
     imu: ImuSample
     encoders: EncoderSample
     timestamp_s: float
+    periods: int = 1
 
 
 # ------------------------------------------------------------------ interfaces
@@ -140,6 +145,8 @@ class CarIO:
         self._enc: EncoderSample | None = None
         self._imu_ts = 0.0
         self._enc_ts = 0.0
+        self._imu_ctr = 0                  # rolling counter of the newest IMU frame
+        self._set_ctr: int | None = None   # ... of the IMU frame in the last set returned
         self._cmd_counter = 0
         self.last_status: MotorStatus | None = None
         self.last_status_rx_s: float | None = None
@@ -166,6 +173,7 @@ class CarIO:
             return
         if isinstance(msg, ImuSample):
             self._imu, self._imu_ts = msg, frame.timestamp_s
+            self._imu_ctr = self.receiver.last_counter(frame.arbitration_id) or 0
         elif isinstance(msg, EncoderSample):
             self._enc, self._enc_ts = self._unwrap(msg), frame.timestamp_s
         elif isinstance(msg, MotorStatus):
@@ -199,7 +207,10 @@ class CarIO:
             if frame is None:
                 return None
             self._handle(frame)
-        out = SensorSet(self._imu, self._enc, max(self._imu_ts, self._enc_ts))
+        ctr, last = self._imu_ctr, self._set_ctr
+        self._set_ctr = ctr
+        out = SensorSet(self._imu, self._enc, max(self._imu_ts, self._enc_ts),
+                        1 if last is None else ((ctr - last) & 15) or 16)
         self._imu = self._enc = None
         return out
 

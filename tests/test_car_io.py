@@ -220,3 +220,35 @@ def test_node_filters_pass_only_the_own_node(buses) -> None:
         while car_bus.health().error_frames == 0 and time.monotonic() < deadline:
             car_bus.recv(0.05)
         assert car_bus.health().error_frames == 1
+
+
+def test_sensor_set_periods_count_lost_and_unread_samples(buses) -> None:
+    """``SensorSet.periods`` counts sample periods from the IMU counters: 1 per set, 3 after a lost IMU
+    frame (the next one is dropped as a skipped counter, the one after resynchronises), and
+    ``latest_sensors`` adds the periods of the sets it drops."""
+    from firmware_py.firmware import latest_sensors
+
+    plant_bus, car_bus, *_ = buses
+    car = CarIO(car_bus, 5)
+
+    def send(k: int, with_imu: bool = True) -> None:
+        if with_imu:
+            plant_bus.send(codec.encode_imu(imu(5, k), k & 15))
+        plant_bus.send(codec.encode_encoders(EncoderSample(5, 10 * k, 0), k & 15))
+
+    send(0)
+    send(1)
+    assert [car.read_sensors(2.0).periods for _ in range(2)] == [1, 1]
+    send(2, with_imu=False)        # IMU frame 2 lost on the bus
+    send(3)                        # IMU 3: a skipped counter, dropped (the receiver resynchronises on it)
+    send(4)
+    s = car.read_sensors(2.0)
+    # (the set completes at IMU 4, with encoder 3: the newest of each that had arrived)
+    assert s is not None and s.imu.gyro_pitch_rad_s == pytest.approx(0.04) and s.periods == 3, s
+    assert car.rejected["skipped_counter"] == 1
+    for k in range(5, 8):          # three sets queued before the firmware reads
+        send(k)
+    time.sleep(0.2)                # (udp_multicast: let the kernel deliver them)
+    s = latest_sensors(car)
+    assert s is not None and s.imu.gyro_pitch_rad_s == pytest.approx(0.07) and s.periods == 3, s
+    assert latest_sensors(car) is None

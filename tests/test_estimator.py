@@ -138,3 +138,60 @@ def test_core_first_encoder_reading_is_the_zero():
     for _ in range(10):
         st, out = core.step(cfg, st, inp, 0.005)
     assert out.est_x_m[0] == pytest.approx(2.0, abs=1e-3)
+
+
+def _ramp_run(params, events: dict[int, tuple[str, int]], v: float = 0.5, steps: int = 800):
+    """Speed estimates [m/s] of a car at constant speed v, one sample per step of DT, with events:
+    ``{i: ("skip", n)}`` steps n + 1 periods at once with sample i + n (cycles skipped), ``{i: ("stale", 0)}``
+    uses sample i - 1 again at step i (this period's set is late: age one period), ``{i: ("early", 0)}``
+    uses sample i + 1 at step i (a late cycle read the next set: age minus one period). Returns
+    (estimates after each step, whether each step told the estimator the sample's age)."""
+    car, p = params
+    k = car.counts_per_rev / (2 * np.pi) / car.wheel_radius_m
+    s = init_estimator(1, np.zeros(1))
+    count = lambda i: int(np.floor(v * i * DT * k))  # noqa: E731
+    out, i = [], 0
+    z, g = np.zeros(1), np.full(1, G)
+    while i < steps:
+        kind, n = events.get(i, ("", 0))
+        periods, sample, age = 1, i, 0.0
+        if kind == "skip":
+            periods, sample = n + 1, i + n
+        elif kind == "stale":
+            sample, age = i - 1, DT
+        elif kind == "early":
+            sample, age = i + 1, -DT
+        c = count(sample)
+        s = estimator_step(p, s, z, z, z, z, g, np.array([[c, c]]), np.ones(1, bool), periods * DT,
+                           sensor_age_s=np.array([age]))
+        i += periods
+        out.append(float(s.v_m_s[0]))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("kind, n", [("skip", 1), ("skip", 3), ("skip", 13), ("stale", 0), ("early", 0)])
+def test_a_skipped_cycle_or_a_stale_or_early_set_is_not_a_speed_change(params, kind, n):
+    """Real time: after an overrun the next step integrates the skipped periods (dt = (n + 1) DT, the
+    newest set); a set a period old or new comes with its age. The speed estimate stays at the car's
+    speed. The same events stepped as one plain period (the firmware before this fix) jump it by
+    ~0.03 m/s per period of travel read wrongly: that was a torque kick and a 0.05 m/s speed error."""
+    v = 0.5
+    at = 600                                          # after the filter has settled
+    base = _ramp_run(params, {})
+    ok = _ramp_run(params, {at: (kind, n)})
+    settled = np.abs(base[at - 100:at] - v).max()     # encoder quantisation alone
+    dev = np.abs(ok[at - 5:at + 60] - v).max()
+    assert dev <= settled + 2e-3, (dev, settled)
+    # the negative control: the same events without their time (dt = DT, age 0) do disturb the estimate
+    car, p = params
+    k = car.counts_per_rev / (2 * np.pi) / car.wheel_radius_m
+    s = init_estimator(1, np.zeros(1))
+    z, g, worst = np.zeros(1), np.full(1, G), 0.0
+    shift = {"skip": n, "stale": -1, "early": 1}[kind]
+    for i in range(at + 60):
+        sample = i + (shift if i == at else 0) + (n if kind == "skip" and i > at else 0)
+        c = int(np.floor(v * sample * DT * k))
+        s = estimator_step(p, s, z, z, z, z, g, np.array([[c, c]]), np.ones(1, bool), DT)
+        if i >= at:
+            worst = max(worst, abs(float(s.v_m_s[0]) - v))
+    assert worst >= 0.02 * max(1, n), worst

@@ -1,9 +1,14 @@
 """firmware_py.firmware: the shell's small pure helpers."""
 from __future__ import annotations
 
+import time
+
 import pytest
 
 from firmware_py.firmware import predict_position
+from hal import codec
+from hal.car_io import CarIO, SensorSet
+from hal.frames import EncoderSample, ImuSample
 
 
 @pytest.mark.parametrize("x, v, age, want", [
@@ -37,11 +42,11 @@ class _StandInIO:
     def __init__(self, n_sets: int) -> None:
         self.n_sets, self.given_for, self.shell = n_sets, -1, None
 
-    def read_sensors(self, timeout_s: float) -> object | None:
+    def read_sensors(self, timeout_s: float) -> SensorSet | None:
         k = self.shell.k
         if k < self.n_sets and self.given_for != k:
             self.given_for = k
-            return object()
+            return SensorSet(ImuSample(1, 0.0, 0.0, 0.0, 9.81), EncoderSample(1, 0, 0), time.time())
         return None
 
 
@@ -56,7 +61,7 @@ class _StandInShell:
         self.loop_period_s = self.compute_s = 0.0
         self.got: list[bool] = []
 
-    def cycle(self, sensors: object | None) -> None:
+    def cycle(self, sensors: object | None, sensor_age_s: float = 0.0) -> None:
         self.got.append(sensors is not None)
         self.k += 1
 
@@ -74,3 +79,68 @@ def test_timer_loop_ends_when_the_plant_stops_after_the_duration() -> None:
     early = _StandInShell(_StandInIO(n_sets=5))  # sensors stop before end_step: the core gets every miss
     assert run_timer(early, steps=15, speed=1.0, stop=[False], end_step=20, end_after_missing=2) is False
     assert early.got.count(False) >= 3
+
+
+@pytest.mark.parametrize("lag, cycles, periods, want", [
+    (0, 1, 1, 0),       # this period's set, as due
+    (0, 1, None, 1),    # none arrived: the set in use is now one period old
+    (1, 1, 1, 1),       # the plant stays a period late: the newest set is still one old
+    (1, 1, 2, 0),       # ... and catches up
+    (0, 1, 2, -1),      # a cycle that started late read the next period's set
+    (0, 2, 2, 0),       # an overrun skipped a cycle: the step after it reads the newest set
+    (0, 3, 1, 2),       # a long stall without sensors
+    (0, 1, 12, -2),     # clipped
+    (17, 5, None, 20),  # clipped
+])
+def test_sensor_lag(lag: int, cycles: int, periods: int | None, want: int) -> None:
+    from firmware_py.firmware import sensor_lag
+
+    s = None if periods is None else SensorSet(ImuSample(1, 0.0, 0.0, 0.0, 9.81), EncoderSample(1, 0, 0), 0.0, periods)
+    assert sensor_lag(lag, cycles, s) == want
+
+
+def test_a_cycle_after_skipped_ones_steps_their_time_and_keeps_the_heartbeat(tmp_path, monkeypatch) -> None:
+    """A real CarShell on a virtual bus: after an overrun skipped cycles (``run_timer`` adds them to ``k``),
+    the next cycle steps the core over all of them (dt and the CSI's configuration for it), and the
+    10 Hz heartbeat due in the skipped cycles still goes out."""
+    from firmware_py import core
+    from firmware_py.firmware import MAX_STEP_PERIODS, CarShell
+    from hal.bus import CanConfig, open_bus
+    from hal.frames import Heartbeat
+    from tests.sitl_helpers import one_car
+    from tools.scenario import load_scenario
+
+    sc = load_scenario(one_car(tmp_path, "skips"))
+    cfg = CanConfig("virtual", f"skips-{id(tmp_path)}")
+    car_bus, tap = open_bus(cfg), open_bus(cfg)
+    steps: list[tuple[float, float]] = []
+    real = core.step_packed
+
+    def spy(cfg_, s, inp, enc, nb_x, nb_v, nb_off, nb_w, dt):  # records, then runs the real core
+        steps.append((dt, cfg_.dt_s))
+        return real(cfg_, s, inp, enc, nb_x, nb_v, nb_off, nb_w, dt)
+
+    try:
+        shell = CarShell(sc, "A", CarIO(car_bus, 1), None, lockstep=False)
+        monkeypatch.setattr(core, "step_packed", spy)
+        s = SensorSet(ImuSample(1, 0.0, 0.0, 0.0, 9.81), EncoderSample(1, 0, 0), 0.0)
+        for _ in range(18):
+            shell.cycle(s)
+        shell.k += 4                                   # an overrun skipped the cycles k = 18..21
+        shell.cycle(s)
+        shell.k += 200                                 # a stall: integrated as MAX_STEP_PERIODS at most
+        shell.cycle(s)
+        dt = shell.dt
+        assert steps[:18] == [(dt, dt)] * 18
+        assert steps[18] == (5 * dt, 5 * dt)
+        assert steps[19] == (MAX_STEP_PERIODS * dt, MAX_STEP_PERIODS * dt)
+        beats = []
+        while (f := tap.recv(0.2)) is not None:
+            m = codec.decode(f)
+            if isinstance(m, Heartbeat):
+                beats.append(m)
+        # due at k = 0, 20 (skipped: sent by the cycle after) and 40..220 (one for the stall's cycle)
+        assert len(beats) == 3, beats
+    finally:
+        car_bus.close()
+        tap.close()

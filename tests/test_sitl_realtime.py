@@ -1,7 +1,8 @@
-"""Whole-run SITL properties (issues 3 and 5), with the real launcher ``dualbeacon sitl``.
+"""Whole-run SITL properties (issues 3, 4 and 5), with the real launcher ``dualbeacon sitl``.
 
-(a) real-time SITL of the 3-car first-order undirected scenario, its full 40 s, meets the paper's claims
-    (``dualbeacon report DIR`` exits 0), checked on the run's ground truth too;
+(a) real-time SITL of the 3-car first-order scenarios, undirected and directed, their full 40 s, over
+    Zenoh beacons, meets the paper's claims (``dualbeacon report DIR`` exits 0), checked on the run's
+    ground truth too;
 (b) the same run (40 s >= the 30 s the issue asks for) loses nothing: the recorder's ``loss_summary``
     has zero CAN counter gaps and zero beacon gaps;
 (c) each firmware stops when the plant ends the run, not on a sensor-timeout FAULT;
@@ -24,38 +25,46 @@ pytestmark = [pytest.mark.netns, pytest.mark.timeout(240)]
 SCEN = PAPER / "first_order_undirected.yaml"
 
 
-@pytest.fixture(scope="module")
-def rt_run(tmp_path_factory):
+FLAKY_UNDER_LOAD = pytest.mark.xfail(
+    strict=False, reason="FLAKY ON SHARED MACHINES (issue 3/4): real time on 2 cores shared with other work; "
+    "a stall longer than the 50 ms driver watchdog or 3 sensor periods faults a car, and the run then fails "
+    "this check; it passes in most runs on a quiet machine")
+
+
+@pytest.fixture(scope="module", params=["first_order_undirected", "first_order_directed"])
+def rt_run(request, tmp_path_factory):
     from tests.conftest import NETNS_ERROR, PRIVATE_NETNS
 
     if not PRIVATE_NETNS:
         pytest.skip(f"needs a private network namespace: {NETNS_ERROR}")
     out = tmp_path_factory.mktemp("rt") / "run"
-    r = cli("sitl", SCEN, "--out", out, "--bus", bus_channel(), "--no-figures", timeout=200)
+    r = cli("sitl", PAPER / f"{request.param}.yaml", "--out", out, "--bus", bus_channel(), "--no-figures",
+            timeout=200)
     assert r.returncode == 0, r.stderr[-3000:]
     return out
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="KNOWN GAP (issue 3): in real time on a shared 2-core machine the cars' speeds "
-                   "carry timing noise (late cycles, beacon and command delay jitter): the worst sample is "
-                   "0.05-0.09 m/s off the reference, over the 0.02 m/s speed claim (measured with beacons "
-                   "carried forward by their age); formation, pitch, falls and saturation hold (next test)")
+@FLAKY_UNDER_LOAD
 def test_realtime_meets_paper_claims(rt_run):
+    """Every claim, the speeds' 0.02 m/s included. (Before the firmware stepped skipped cycles' time and
+    told the estimator a stale set's age, each overrun kicked a car's speed by ~0.05 m/s.)"""
     r = cli("report", rt_run, timeout=120)
     print(r.stdout[-2500:])
     assert r.returncode == 0, r.stdout[-2500:]
 
 
 @pytest.mark.slow
-@pytest.mark.xfail(strict=False, reason="FLAKY ON SHARED MACHINES (issue 3/4): real time on 2 cores shared with other work; a cycle late by more than a period can fault a car (sensor timeout, driver watchdog) and the run then fails this check; it passes in most runs on a quiet machine")
+@FLAKY_UNDER_LOAD
 def test_realtime_formation_pitch_and_falls_hold(rt_run):
-    """The claims the reference timing does not touch: formation, pitch, falls, saturation."""
+    """The claims the reference timing does not touch: formation (claimed for the undirected graph only),
+    pitch, falls, saturation."""
     run = read_run(rt_run)
     assert run.series.t_s[-1] >= 39.9
     claims = {c.key: c for c in evaluate(run.scenario, run.series)}
-    for key in ("formation_error_before_t=20_s", "formation_error_last_1_s", "max_pitch", "fallen_cars",
-                "torque_saturated_share"):
+    formation = ("formation_error_before_t=20_s", "formation_error_last_1_s") if not run.scenario.topology.directed \
+        else ()
+    for key in (*formation, "max_pitch", "fallen_cars", "torque_saturated_share"):
         c = claims[key]
         print(f"{key}: {c.measured:.4g} (limit {c.limit})")
         assert c.ok, c
