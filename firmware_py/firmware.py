@@ -38,7 +38,7 @@ from tools.errors import BusOffError, DualbeaconError, LockstepTimeout
 from tools.scenario import Scenario, add_process_arguments, can_config, load_scenario
 
 HEARTBEAT_HZ = 10.0
-SENSOR_PHASE_S = 0.001   # timer mode: a cycle starts this long after its sensor set is due
+SENSOR_PHASE_S = 0.001   # timer mode: a cycle starts this long after its sensor set is due (default)
 TIMER_GRACE_S = 2.0      # timer mode: run this long past --duration (the plant, not the firmware, ends a run)
 #: Longest time one step integrates, in control periods (100 ms at 200 Hz): twice the driver's 50 ms
 #: watchdog, which has cut the torque (and so faulted the car) long before. A shorter bound would step
@@ -56,6 +56,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_process_arguments(p, lockstep_timeout_s=5.0)
     p.add_argument("--robot", required=True, help="this car's id in the scenario")
     p.add_argument("--arm", action="store_true", help="arm (BALANCING) at the first cycle; SIGUSR1 re-arms later")
+    p.add_argument("--sensor-phase-ms", type=float, default=1e3 * SENSOR_PHASE_S, metavar="MS",
+                   help="real time: start each cycle this long after its sensor set is due [ms of scenario time], "
+                        "within the first 80 %% of the control period (the launcher staggers the cars of one "
+                        "machine, so they do not all wake at once)")
 
 
 class CarShell:
@@ -319,12 +323,13 @@ def sensor_lag(lag: int, cycles: int, sensors: SensorSet | None) -> int:
 
 
 def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first: SensorSet | None = None,
-              first_rx_s: float | None = None, end_step: int | None = None, end_after_missing: int = 2) -> bool:
+              first_rx_s: float | None = None, end_step: int | None = None, end_after_missing: int = 2,
+              phase_s: float = SENSOR_PHASE_S) -> bool:
     """Fixed-rate loop on absolute deadlines; overruns are counted and missed cycles skipped.
 
-    The deadlines are phased ``SENSOR_PHASE_S`` after the sensor stream (the first set's arrival), so
-    each cycle reads a set sampled just before it and its command reaches the driver before the next
-    period: the one-sample delay the controller is designed for.
+    The deadlines are phased ``phase_s`` (scenario time) after the sensor stream (the first set's
+    arrival), so each cycle reads a set sampled just before it and its command reaches the driver
+    before the next period: the one-sample delay the controller is designed for.
 
     Each cycle tells the core how many periods older than due its sensor set is (:func:`sensor_lag`,
     from the sets' rolling counters), so a stale or early set is not read as a speed change; a cycle
@@ -338,8 +343,9 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
     normal end is not reported as a FAULT. Returns True when the loop ended that way.
     """
     period = shell.dt / speed
+    phase = phase_s / speed
     now = time.monotonic()
-    next_t = (now if first_rx_s is None else first_rx_s) + SENSOR_PHASE_S
+    next_t = (now if first_rx_s is None else first_rx_s) + phase
     while next_t <= now:          # the first set may have waited in the queue: keep its phase, skip its time
         next_t += period
     last_start = None
@@ -359,7 +365,7 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
         if end_step is not None and shell.k >= end_step and missing >= end_after_missing:
             return True
         if sensors is not None and lag == 0:       # this period's set: keep the deadlines phased on it
-            err = sensors.timestamp_s - (time.time() - start) - (next_t - SENSOR_PHASE_S)
+            err = sensors.timestamp_s - (time.time() - start) - (next_t - phase)
             next_t += PHASE_GAIN * min(max(err, -PHASE_CLIP_S), PHASE_CLIP_S)
         shell.cycle(sensors, lag * shell.dt)
         shell.compute_s = time.monotonic() - start
@@ -464,6 +470,12 @@ def main(args: argparse.Namespace) -> int:
         from tools.errors import ConfigError
 
         raise ConfigError(sc.source, "robots", f"a robot with id {args.robot!r}", sc.robot_ids)
+    period_ms = 1e3 / sc.rates.control_hz
+    if not 0.0 <= args.sensor_phase_ms <= 0.8 * period_ms:
+        from tools.errors import ConfigError
+
+        raise ConfigError("command line", "--sensor-phase-ms", f"0 to {0.8 * period_ms:g} ms (80 % of the "
+                          f"{period_ms:g} ms control period)", args.sensor_phase_ms)
     stop = [False]
     sched = set_realtime_priority(args.rt_priority)
     bus = open_bus(can_config(sc, args.bus))
@@ -504,7 +516,8 @@ def main(args: argparse.Namespace) -> int:
             rx_mono = time.monotonic() - (time.time() - first.timestamp_s) if first is not None else None
             plant_ended = run_timer(shell, steps + int(TIMER_GRACE_S * sc.rates.control_hz), args.speed, stop, first,
                                     rx_mono, end_step=steps,
-                                    end_after_missing=max(1, sc.limits.sensor_timeout_periods - 1))
+                                    end_after_missing=max(1, sc.limits.sensor_timeout_periods - 1),
+                                    phase_s=1e-3 * args.sensor_phase_ms)
     except BusOffError as exc:
         print(f"firmware {args.robot}: bus-off: {exc}; torque cut", file=sys.stderr)
         code = 1

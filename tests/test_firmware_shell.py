@@ -144,3 +144,23 @@ def test_a_cycle_after_skipped_ones_steps_their_time_and_keeps_the_heartbeat(tmp
     finally:
         car_bus.close()
         tap.close()
+
+
+@pytest.mark.parametrize("n, want", [
+    (1, [1.0]),
+    (3, [1.0, 2.2, 3.4]),                 # the 3-car SITL: 1.2 ms apart
+    (6, [1.0, 1.5, 2.0, 2.5, 3.0, 3.5]),  # squeezed to end by 70 % of the 5 ms period
+])
+def test_the_launcher_staggers_the_cars_sensor_phases(n: int, want: list[float]) -> None:
+    from tools.cmd_sitl import staggered_phases_ms
+
+    assert staggered_phases_ms(n, 5.0) == pytest.approx(want)
+
+
+def test_firmware_rejects_a_sensor_phase_outside_the_period(tmp_path) -> None:
+    from tests.sitl_helpers import cli, one_car
+
+    r = cli("firmware", "--scenario", one_car(tmp_path, "phase"), "--robot", "A", "--no-zenoh", "--bus", "virtual:x",
+            "--sensor-phase-ms", "4.5", timeout=60)
+    assert r.returncode == 2, (r.returncode, r.stderr[-500:])
+    assert "--sensor-phase-ms" in r.stderr and "0 to 4 ms" in r.stderr, r.stderr[-500:]

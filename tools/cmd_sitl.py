@@ -250,6 +250,20 @@ class Supervisor:
 RECORDER_NICE = 10
 
 
+def staggered_phases_ms(n: int, period_ms: float, first_ms: float = 1.0,
+                        step_ms: float = 1.2) -> list[float]:
+    """Sensor phases [ms] for ``n`` firmwares that share one machine: ``first_ms``, then ``step_ms`` apart,
+    squeezed to end by 70 % of the period (each cycle's command must still reach its driver within it).
+
+    On one machine, cars phased alike all wake at the same instant, with the plant's sensor burst, and
+    queue for the cores; staggered, they take turns (overruns went from 0.2-0.4 % to 0.13 % on 2 cores).
+    """
+    if n <= 1:
+        return [first_ms] * n
+    step = min(step_ms, (0.7 * period_ms - first_ms) / (n - 1))
+    return [round(first_ms + i * step, 3) for i in range(n)]
+
+
 def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: argparse.Namespace, iface: str,
                    chan: str) -> list[Child]:
     from comms.session import loopback_mesh
@@ -280,10 +294,12 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
                                        *zen["recorder"]], logs / "recorder.log"))
     mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
         ["--speed", repr(args.speed), "--rt-priority", str(prio["firmware"])]
-    for r in sc.robot_ids:
+    phases = staggered_phases_ms(len(sc.robot_ids), 1e3 / sc.rates.control_hz)
+    for r, phase in zip(sc.robot_ids, phases):
         n = f"firmware-{r}"
+        stagger = [] if args.lockstep else ["--sensor-phase-ms", repr(phase)]
         kids.append(Child(n, [*py, "firmware", "--scenario", scenario_path, "--robot", r, "--arm", "--bus", bus,
-                              *common, *mode, *wait, *zen[n]], logs / f"{n}.log"))
+                              *common, *mode, *stagger, *wait, *zen[n]], logs / f"{n}.log"))
     remote_mode = ["--lockstep"] if args.lockstep else ["--wait-peer", "plant"]
     kids.append(Child("remote", [*py, "remote", "--scenario", scenario_path, "--duration", repr(sc.duration_s + 5.0),
                                  *remote_mode, *zen["remote"]], logs / "remote.log"))
