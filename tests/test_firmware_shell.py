@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import time
 
+import numpy as np
 import pytest
 
 from firmware_py.firmware import predict_position
@@ -164,3 +165,83 @@ def test_firmware_rejects_a_sensor_phase_outside_the_period(tmp_path) -> None:
             "--sensor-phase-ms", "4.5", timeout=60)
     assert r.returncode == 2, (r.returncode, r.stderr[-500:])
     assert "--sensor-phase-ms" in r.stderr and "0 to 4 ms" in r.stderr, r.stderr[-500:]
+
+
+class _FakeClockTime:
+    """FAKE CLOCK standing in for the ``time`` module inside ``firmware_py.firmware``: ``sleep`` advances a
+    virtual clock at once, so a drifting sensor stream can run for minutes of virtual time in milliseconds
+    (a real sensor node with its own crystal is out of reach here)."""
+
+    EPOCH = 1.8e9
+
+    def __init__(self) -> None:
+        self.now = 100.0
+
+    def monotonic(self) -> float:
+        return self.now
+
+    def time(self) -> float:
+        return self.now + self.EPOCH
+
+    def sleep(self, s: float) -> None:
+        self.now += max(0.0, s)
+
+
+class _DriftingSensorIO:
+    """Sensor sets arriving every ``period * (1 + drift)`` of the fake clock (a sensor clock off by ``drift``)."""
+
+    def __init__(self, clock: _FakeClockTime, period: float, drift: float, t0: float) -> None:
+        self.clock, self.step, self.t0, self.n = clock, period * (1.0 + drift), t0, 0
+
+    def arrival(self, n: int) -> float:
+        return self.t0 + n * self.step
+
+    def read_sensors(self, timeout_s: float) -> SensorSet | None:
+        if self.arrival(self.n) > self.clock.now:
+            return None
+        s = SensorSet(ImuSample(1, 0.0, 0.0, 0.0, 9.81), EncoderSample(1, 0, 0),
+                      self.arrival(self.n) + _FakeClockTime.EPOCH)
+        self.n += 1
+        return s
+
+
+class _RecordingShell(_StandInShell):
+    """The stand-in shell, recording each cycle's start, the newest set's arrival and the sensor age."""
+
+    dt = 0.005
+
+    def __init__(self, io, clock) -> None:
+        super().__init__(io)
+        self.clock, self.rows = clock, []
+
+    def cycle(self, sensors, sensor_age_s: float = 0.0) -> None:
+        self.rows.append((self.clock.now, self.io.arrival(self.io.n - 1), sensors is not None, sensor_age_s))
+        self.clock.now += 0.0004                      # compute
+        self.k += 1
+
+
+@pytest.mark.parametrize("drift", [+8e-4, -8e-4])
+def test_timer_deadlines_follow_a_drifting_sensor_clock(monkeypatch, drift: float) -> None:
+    """A sensor clock 800 ppm off (16 ms over 20 s: three periods): the deadlines follow the stream, so
+    every cycle reads its own set, fresh (age 0), within 0.5 ms of the phase after it arrived. The negative control
+    (no phase correction) slips: cycles without a set, and sets read as a period old or new."""
+    import firmware_py.firmware as fw
+
+    def run(gain: float):
+        clock = _FakeClockTime()
+        monkeypatch.setattr(fw, "time", clock)
+        monkeypatch.setattr(fw, "PHASE_GAIN", gain)
+        io = _DriftingSensorIO(clock, 0.005, drift, t0=clock.now)
+        shell = _RecordingShell(io, clock)
+        first = io.read_sensors(0.0)
+        fw.run_timer(shell, steps=4000, speed=1.0, stop=[False], first=first, first_rx_s=clock.now)
+        return shell.rows[200:]
+
+    rows = run(fw.PHASE_GAIN)
+    assert all(got for _, _, got, _ in rows)
+    assert all(age == 0.0 for *_, age in rows)
+    phase = np.array([start - rx for start, rx, _, _ in rows])
+    # (a proportional loop lags a drift: 1 ms + drift * period / PHASE_GAIN = 1 +- 0.4 ms here)
+    assert phase.min() > 0.00055 and phase.max() < 0.00145, (phase.min(), phase.max())
+    slipped = run(0.0)
+    assert any(not got for _, _, got, _ in slipped) or any(age != 0.0 for *_, age in slipped)
