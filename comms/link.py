@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import threading
 import time
-import weakref
 from collections import deque
 from collections.abc import Callable, Iterable
 from typing import Any, NamedTuple
@@ -37,7 +36,7 @@ import zenoh
 from comms import messages as msg
 from comms.messages import Beacon, Reference, Telemetry
 from comms.neighbours import BeaconValidator, NeighbourTable
-from comms.pubthread import Wakeup
+from comms.pubthread import Doorbell
 from comms.session import ZenohConfig, open_session
 from tools.errors import BeaconRejected, CommsError
 
@@ -146,19 +145,12 @@ class BeaconLink:
         self.publish_errors = 0
         # Outgoing: bounded deques (drop-oldest): beacons already encoded, telemetry
         # as objects (its JSON is encoded on the publisher thread). The publisher
-        # thread sleeps in an eventfd read (comms.pubthread.Wakeup: the waker's
-        # write releases the GIL, so the woken thread gets it at once); a publish
-        # signals it only while it sleeps (_armed), so a burst costs one wake-up.
+        # thread sleeps on a comms.pubthread.Doorbell (an eventfd: the waker's write
+        # releases the GIL, so the woken thread gets it at once); a burst costs one wake-up.
         self._out_beacons: deque[bytes] = deque(maxlen=queue_len)
         self._out_telemetry: deque[Telemetry] = deque(maxlen=queue_len)
-        self._out_lock = threading.Lock()
-        self._wakeup = Wakeup()
-        # The fd lives as long as this object (not closed by close()): a publish racing
-        # close() from another thread can then never write to a closed or reused fd.
-        weakref.finalize(self, self._wakeup.close)
-        self._armed = True
+        self._bell = Doorbell()
         self._sending = False
-        self._stop = False
         self._closed = False
         self._waiting = 0  # threads in wait_for / wait_reference (notify only when someone waits)
 
@@ -219,32 +211,35 @@ class BeaconLink:
             except Exception:  # noqa: BLE001 - a closed session must not reach the control loop
                 self.publish_errors += 1
             return
-        with self._out_lock:
+        bell = self._bell
+        with bell.lock:
             out = self._out_beacons
             if len(out) == out.maxlen:
                 self.queue_drops += 1
             out.append(payload)
-            wake, self._armed = self._armed, False
-        if wake:  # outside the lock: the woken thread takes it at once
-            self._wakeup.set()
+            wake = bell.disarm()
+        if wake:
+            bell.ring()
 
     def publish_telemetry(self, telemetry: Telemetry) -> None:
         """Queue telemetry for sending (non-blocking; drops the oldest when full)."""
-        with self._out_lock:
+        bell = self._bell
+        with bell.lock:
             if len(self._out_telemetry) == self._out_telemetry.maxlen:
                 self.queue_drops += 1
             self._out_telemetry.append(telemetry)
-            wake, self._armed = self._armed, False
+            wake = bell.disarm()
         if wake:
-            self._wakeup.set()
+            bell.ring()
 
     def _publisher(self) -> None:
         # One item per turn, beacons first (a beacon queued while telemetry is being sent
         # goes next), and as little Python as possible between the wake-up and the put:
         # on the beacon path every step runs cold, at ~1-10 us each (bench/bench_beacons.py).
-        beacons, tele, lock = self._out_beacons, self._out_telemetry, self._out_lock
+        beacons, tele, bell = self._out_beacons, self._out_telemetry, self._bell
+        lock = bell.lock
         while True:
-            self._wakeup.wait()
+            bell.wait()
             while True:  # until both queues are empty, then sleep again
                 with lock:
                     if beacons:
@@ -253,9 +248,9 @@ class BeaconLink:
                         payload, t = None, tele.popleft()
                     else:
                         self._sending = False
-                        if self._stop:
+                        if bell.stopping:
                             return
-                        self._armed = True
+                        bell.arm()
                         break
                     self._sending = True
                 if payload is not None:
@@ -275,7 +270,7 @@ class BeaconLink:
         """Wait until the outgoing queues are empty (tests, shutdown). Returns False on timeout."""
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
-            with self._out_lock:
+            with self._bell.lock:
                 if not (self._out_beacons or self._out_telemetry or self._sending):
                     return True
             time.sleep(0.001)
@@ -471,10 +466,7 @@ class BeaconLink:
         if self._closed:
             return
         self._closed = True
-        with self._out_lock:
-            self._stop = True
-            self._armed = False  # publishes after this never signal (the thread is ending)
-        self._wakeup.set()
+        self._bell.stop()  # publishes after this never ring (the thread is ending)
         self._thread.join(timeout=2.0)
         for ent in [self._token, self._alive_sub, *self._subs, self._pub, self._tpub]:
             try:

@@ -31,8 +31,8 @@ class Wakeup:
     Wake-ups do not queue up: any number of :meth:`set` calls before a :meth:`wait` end that
     one wait. Call :meth:`set` outside any lock the woken thread takes next, or it wakes only
     to block on that lock. The fd is closed by :meth:`close`, which must not race a
-    :meth:`set` or :meth:`wait` (the fd number could be reused): ``BeaconLink`` and
-    :class:`QueuedPublisher` close it only when they are garbage (``weakref.finalize``).
+    :meth:`set` or :meth:`wait` (the fd number could be reused): :class:`Doorbell` closes it
+    only when it is garbage (``weakref.finalize``).
     """
 
     def __init__(self) -> None:
@@ -74,6 +74,54 @@ class Wakeup:
                 pass
 
 
+class Doorbell:
+    """The hand-off between producer threads and one consumer thread that sleeps on a :class:`Wakeup`.
+
+    A producer appends to its queue under :attr:`lock`, takes :meth:`disarm`'s answer there, and
+    calls :meth:`ring` after the lock when it says so. The consumer drains under the lock and, finding
+    nothing, calls :meth:`arm` (still under the lock) and :meth:`wait`. Only the first append after
+    the consumer armed writes the eventfd, so a burst costs one wake-up, and none is lost: an append
+    after the consumer's last look always finds it armed. :meth:`stop` wakes it for the last time.
+
+    The fd lives as long as this object (``weakref.finalize``), not until :meth:`stop`: a producer
+    racing the stop from another thread can never write to a closed or reused fd.
+    """
+
+    __slots__ = ("lock", "_wakeup", "_armed", "stopping", "__weakref__")
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self._wakeup = Wakeup()
+        weakref.finalize(self, self._wakeup.close)
+        self._armed = True
+        self.stopping = False
+
+    def disarm(self) -> bool:
+        """Under :attr:`lock`, after appending: True when the caller must :meth:`ring` (after the lock)."""
+        wake, self._armed = self._armed, False
+        return wake
+
+    def ring(self) -> None:
+        """Wake the consumer (outside :attr:`lock`: the woken thread takes it at once)."""
+        self._wakeup.set()
+
+    def arm(self) -> None:
+        """Under :attr:`lock`, with nothing left: the next append rings."""
+        self._armed = True
+
+    def wait(self) -> None:
+        """The consumer sleeps until rung (GIL released)."""
+        self._wakeup.wait()
+
+    def stop(self) -> None:
+        """Tell the consumer to finish (it checks :attr:`stopping` when it finds nothing) and wake it;
+        appends after this never ring."""
+        with self.lock:
+            self.stopping = True
+            self._armed = False
+        self._wakeup.set()
+
+
 class QueuedPublisher:
     """Publish ``(key, payload)`` pairs from a background thread.
 
@@ -89,13 +137,8 @@ class QueuedPublisher:
         self.session = open_session(cfg)
         self._pubs: dict[str, Any] = {}
         self._q: deque[tuple[str, bytes]] = deque(maxlen=queue_len)
-        # A plain lock for the queue and a Wakeup (eventfd) for the thread, signalled only while it
-        # sleeps (_armed): a Condition's hand-off cost 45-100 us per wake here (see Wakeup).
-        self._lock = threading.Lock()
-        self._wakeup = Wakeup()
-        weakref.finalize(self, self._wakeup.close)  # not in close(): a racing put must never hit a reused fd
-        self._armed = True
-        self._stop = False
+        # a Doorbell, not a Condition: a Condition's hand-off cost 45-100 us per wake here (see Wakeup)
+        self._bell = Doorbell()
         self.published = 0
         self.drops = 0
         self.errors = 0
@@ -104,25 +147,27 @@ class QueuedPublisher:
 
     def put(self, key: str, payload: bytes) -> None:
         """Queue one sample (non-blocking)."""
-        with self._lock:
+        bell = self._bell
+        with bell.lock:
             if len(self._q) == self._q.maxlen:
                 self.drops += 1
             self._q.append((key, payload))
-            wake, self._armed = self._armed, False
-        if wake:  # outside the lock: the woken thread takes it at once
-            self._wakeup.set()
+            wake = bell.disarm()
+        if wake:
+            bell.ring()
 
     def _run(self) -> None:
+        bell = self._bell
         while True:
-            self._wakeup.wait()
+            bell.wait()
             while True:  # until the queue is empty, then sleep again
-                with self._lock:
+                with bell.lock:
                     items = list(self._q)
                     self._q.clear()
                     if not items:
-                        if self._stop:
+                        if bell.stopping:
                             return
-                        self._armed = True
+                        bell.arm()
                         break
                 for key, payload in items:
                     try:
@@ -137,10 +182,7 @@ class QueuedPublisher:
 
     def close(self, timeout_s: float = 2.0) -> None:
         """Send what is queued, then close the session."""
-        with self._lock:
-            self._stop = True
-            self._armed = False  # puts after this never signal (the thread is ending)
-        self._wakeup.set()
+        self._bell.stop()
         self._thread.join(timeout=timeout_s)
         for p in self._pubs.values():
             try:
