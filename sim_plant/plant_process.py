@@ -219,7 +219,7 @@ def main(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_signal)
     from firmware_py.firmware import freeze_heap, set_realtime_priority
 
-    sched = set_realtime_priority(args.rt_priority)
+    sched = set_realtime_priority(args.rt_priority, args.nice)
     publish, pub = make_truth_publisher(sc, args)
     bus = open_bus(can_config(sc, args.bus))
     token = None

@@ -245,3 +245,38 @@ def test_timer_deadlines_follow_a_drifting_sensor_clock(monkeypatch, drift: floa
     assert phase.min() > 0.00055 and phase.max() < 0.00145, (phase.min(), phase.max())
     slipped = run(0.0)
     assert any(not got for _, _, got, _ in slipped) or any(age != 0.0 for *_, age in slipped)
+
+
+def test_set_realtime_priority_sets_the_nice_value_and_says_so() -> None:
+    """In a child process (nice is per thread on Linux and would stay with the test run): a nice value
+    is applied and reported; one the process may not take is refused, said, and it runs on."""
+    import subprocess
+    import sys
+
+    code = ("import os; from firmware_py.firmware import set_realtime_priority as s; "
+            "print(s(0, 7)); print(os.getpriority(os.PRIO_PROCESS, 0)); print(s(0, 0))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.split("\n")[:3] == ["normal scheduling, nice 7", "7", "normal scheduling"], out.stdout
+    lower = ("import os; os.setpriority(os.PRIO_PROCESS, 0, 5); from firmware_py.firmware import "
+             "set_realtime_priority as s; os.setuid(65534) if os.geteuid() == 0 else None; print(s(0, -5))")
+    out = subprocess.run([sys.executable, "-c", lower], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.startswith("normal scheduling (nice -5 refused"), out.stdout
+
+
+def test_the_launcher_runs_the_plant_and_firmwares_at_higher_priority_in_real_time(tmp_path) -> None:
+    from tests.sitl_helpers import one_car, sitl_args
+    from tools.cmd_sitl import CONTROL_NICE, build_children
+    from tools.scenario import load_scenario
+
+    scen = one_car(tmp_path, "nice")
+    sc = load_scenario(scen)
+
+    def nices(*extra: str) -> dict[str, str | None]:
+        kids = build_children(sc, str(scen), tmp_path / "out", sitl_args(scen, tmp_path / "out", *extra),
+                              "virtual", "x")
+        return {k.name: (k.argv[k.argv.index("--nice") + 1] if "--nice" in k.argv else None) for k in kids
+                if k.name in ("plant", "firmware-A", "recorder")}
+
+    assert nices() == {"plant": str(2 * CONTROL_NICE), "firmware-A": str(CONTROL_NICE), "recorder": "10"}
+    assert nices("--control-nice", "0") == {"plant": "0", "firmware-A": "0", "recorder": "10"}
+    assert nices("--lockstep") == {"plant": None, "firmware-A": None, "recorder": "0"}

@@ -51,6 +51,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="start each process as a fresh interpreter (exec, default) or fork it from this one "
                         "after the imports (fork: saves each process's start-up, ~1 s here and about a "
                         "minute in the emulated vcan guest; `ps` then shows the launcher's command line)")
+    p.add_argument("--control-nice", type=int, default=CONTROL_NICE, metavar="N",
+                   help="real-time mode, normal scheduling: the firmwares at nice N, the plant (the cars' "
+                        f"hardware) at 2N (default {CONTROL_NICE}; below 0 needs root, else they run at 0); "
+                        "the recorder runs at +10")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="real-time mode: run the firmware under SCHED_FIFO priority N and the plant at N+10 "
                         "(needs root; default 0 = normal scheduling). Mind the kernel's RT throttling: "
@@ -248,6 +252,8 @@ class Supervisor:
 #: write queue to catch up from); the loop's deadlines come first, as a flight stack's logger runs
 #: last. Lockstep has no deadlines, and a starved recorder would only fall behind the whole run.
 RECORDER_NICE = 10
+#: Real time: the firmwares' nice value; the plant's is twice it (see --control-nice).
+CONTROL_NICE = -5
 
 
 def staggered_phases_ms(n: int, period_ms: float, first_ms: float = 1.0,
@@ -284,6 +290,8 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     # one of them stalled for ~50 ms, long enough for the driver watchdog. So it is opt-in.
     rt = args.rt_priority
     prio = {"plant": rt + 10 if rt else 0, "firmware": rt, "recorder": 0}
+    cn = 0 if args.lockstep or rt else args.control_nice
+    nice = {"plant": max(-20, min(19, 2 * cn)), "firmware": max(-20, min(19, cn))}
     kids = []
     if not args.no_record:
         kids.append(Child("recorder", [*py, "record", "--scenario", scenario_path, "--out", str(out / "run.mcap"),
@@ -293,7 +301,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
                                        str(sc.seed), "--run-mode", "lockstep" if args.lockstep else "realtime",
                                        *zen["recorder"]], logs / "recorder.log"))
     mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
-        ["--speed", repr(args.speed), "--rt-priority", str(prio["firmware"])]
+        ["--speed", repr(args.speed), "--rt-priority", str(prio["firmware"]), "--nice", str(nice["firmware"])]
     phases = staggered_phases_ms(len(sc.robot_ids), 1e3 / sc.rates.control_hz)
     for r, phase in zip(sc.robot_ids, phases):
         n = f"firmware-{r}"
@@ -304,7 +312,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     kids.append(Child("remote", [*py, "remote", "--scenario", scenario_path, "--duration", repr(sc.duration_s + 5.0),
                                  *remote_mode, *zen["remote"]], logs / "remote.log"))
     plant_mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
-        ["--speed", repr(args.speed), "--rt-priority", str(prio["plant"])]
+        ["--speed", repr(args.speed), "--rt-priority", str(prio["plant"]), "--nice", str(nice["plant"])]
     kids.append(Child("plant", [*py, "plant", "--scenario", scenario_path, "--bus", bus, *common, *plant_mode,
                                 *wait, *zen["plant"]], logs / "plant.log"))
     return kids

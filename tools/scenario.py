@@ -413,6 +413,19 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
                     zenoh=dict(zenoh), source=path)
 
 
+def _nice_value(text: str) -> int:
+    """``--nice``: an int in -20..19."""
+    import argparse
+
+    try:
+        n = int(text)
+    except ValueError:
+        n = None
+    if n is None or not -20 <= n <= 19:
+        raise argparse.ArgumentTypeError(f"expected an integer nice value in -20..19, got {text!r}")
+    return n
+
+
 def add_process_arguments(p: Any, *, lockstep_timeout_s: float) -> None:
     """The command-line options every SITL process (``firmware``, ``plant``) takes, defined once."""
     p.add_argument("--scenario", required=True, help="scenario YAML")
@@ -429,6 +442,9 @@ def add_process_arguments(p: Any, *, lockstep_timeout_s: float) -> None:
     p.add_argument("--no-zenoh", action="store_true", help="no Zenoh (a firmware then hears no one)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="run under SCHED_FIFO priority N (1-99; needs root); 0: normal scheduling")
+    p.add_argument("--nice", type=_nice_value, default=0, metavar="N",
+                   help="normal scheduling: run at this nice value, -20..19 (below 0 needs root; refused, "
+                        "the process says so and runs at 0)")
     p.add_argument("--wait-peer", action="append", default=None, metavar="NAME",
                    help="also wait for this liveliness token (e.g. recorder) before starting")
 
