@@ -217,7 +217,7 @@ class BeaconLink:
             if len(out) == out.maxlen:
                 self.queue_drops += 1
             out.append(payload)
-            wake = bell.disarm()
+            wake, bell.armed = bell.armed, False
         if wake:
             bell.ring()
 
@@ -228,7 +228,7 @@ class BeaconLink:
             if len(self._out_telemetry) == self._out_telemetry.maxlen:
                 self.queue_drops += 1
             self._out_telemetry.append(telemetry)
-            wake = bell.disarm()
+            wake, bell.armed = bell.armed, False
         if wake:
             bell.ring()
 
@@ -250,7 +250,7 @@ class BeaconLink:
                         self._sending = False
                         if bell.stopping:
                             return
-                        bell.arm()
+                        bell.armed = True
                         break
                     self._sending = True
                 if payload is not None:

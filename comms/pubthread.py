@@ -5,6 +5,7 @@ truth, the lockstep clock). ``put`` never blocks and never enters Zenoh.
 """
 from __future__ import annotations
 
+import functools
 import os
 import threading
 import weakref
@@ -77,49 +78,49 @@ class Wakeup:
 class Doorbell:
     """The hand-off between producer threads and one consumer thread that sleeps on a :class:`Wakeup`.
 
-    A producer appends to its queue under :attr:`lock`, takes :meth:`disarm`'s answer there, and
-    calls :meth:`ring` after the lock when it says so. The consumer drains under the lock and, finding
-    nothing, calls :meth:`arm` (still under the lock) and :meth:`wait`. Only the first append after
-    the consumer armed writes the eventfd, so a burst costs one wake-up, and none is lost: an append
-    after the consumer's last look always finds it armed. :meth:`stop` wakes it for the last time.
+    A producer appends to its queue under :attr:`lock` and there takes the bell's state,
+    ``wake, bell.armed = bell.armed, False``; after the lock, ``if wake: bell.ring()``. The consumer
+    drains under the lock and, finding nothing, sets ``bell.armed = True`` (still under the lock) and
+    calls :meth:`wait`. Only the first append after the consumer armed writes the eventfd, so a burst
+    costs one wake-up, and none is lost: an append after the consumer's last look finds it armed.
+    :meth:`stop` wakes it for the last time (it checks :attr:`stopping` when it finds nothing).
 
-    The fd lives as long as this object (``weakref.finalize``), not until :meth:`stop`: a producer
-    racing the stop from another thread can never write to a closed or reused fd.
+    :attr:`ring` and :attr:`wait` are the eventfd system calls themselves (``functools.partial`` of
+    ``os.eventfd_write`` / ``os.eventfd_read``), not Python methods: on the beacon path every Python
+    frame runs cold, at several us each, and a method layer here cost ~20 us of p50 latency
+    (bench/bench_beacons.py). The fd lives as long as this object (``weakref.finalize``), not until
+    :meth:`stop`: a producer racing the stop can never write to a closed or reused fd.
+
+    Attributes
+    ----------
+    lock : threading.Lock
+    armed : bool
+        The consumer sleeps (or is about to): the next append must ring.
+    stopping : bool
+    ring, wait : callable
+        Wake the consumer (outside :attr:`lock`); the consumer sleeps until rung (GIL released).
     """
 
-    __slots__ = ("lock", "_wakeup", "_armed", "stopping", "__weakref__")
+    __slots__ = ("lock", "armed", "stopping", "ring", "wait", "_wakeup", "__weakref__")
 
     def __init__(self) -> None:
         self.lock = threading.Lock()
-        self._wakeup = Wakeup()
-        weakref.finalize(self, self._wakeup.close)
-        self._armed = True
+        self._wakeup = w = Wakeup()
+        weakref.finalize(self, w.close)
+        self.armed = True
         self.stopping = False
-
-    def disarm(self) -> bool:
-        """Under :attr:`lock`, after appending: True when the caller must :meth:`ring` (after the lock)."""
-        wake, self._armed = self._armed, False
-        return wake
-
-    def ring(self) -> None:
-        """Wake the consumer (outside :attr:`lock`: the woken thread takes it at once)."""
-        self._wakeup.set()
-
-    def arm(self) -> None:
-        """Under :attr:`lock`, with nothing left: the next append rings."""
-        self._armed = True
-
-    def wait(self) -> None:
-        """The consumer sleeps until rung (GIL released)."""
-        self._wakeup.wait()
+        if w._eventfd:
+            self.ring = functools.partial(os.eventfd_write, w._w, 1)
+            self.wait = functools.partial(os.eventfd_read, w._r)
+        else:  # pragma: no cover - Linux has eventfd
+            self.ring, self.wait = w.set, w.wait
 
     def stop(self) -> None:
-        """Tell the consumer to finish (it checks :attr:`stopping` when it finds nothing) and wake it;
-        appends after this never ring."""
+        """Tell the consumer to finish and wake it; appends after this never ring."""
         with self.lock:
             self.stopping = True
-            self._armed = False
-        self._wakeup.set()
+            self.armed = False
+        self.ring()
 
 
 class QueuedPublisher:
@@ -152,7 +153,7 @@ class QueuedPublisher:
             if len(self._q) == self._q.maxlen:
                 self.drops += 1
             self._q.append((key, payload))
-            wake = bell.disarm()
+            wake, bell.armed = bell.armed, False
         if wake:
             bell.ring()
 
@@ -167,7 +168,7 @@ class QueuedPublisher:
                     if not items:
                         if bell.stopping:
                             return
-                        bell.arm()
+                        bell.armed = True
                         break
                 for key, payload in items:
                     try:
