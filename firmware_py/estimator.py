@@ -96,7 +96,10 @@ def estimate_car(wheel_radius_m: float, track_width_m: float, rad_per_count: flo
     ``age_s`` is how long before this step's time the sensors were sampled, s (0 in lockstep and
     ``sim``; in real time a set can be a period old, or a period new when a late cycle reads the next
     one). The encoders' position is carried forward by it at the predicted speed before it corrects
-    the prediction, so a stale or early set does not read as a speed change.
+    the prediction, so a stale or early set does not read as a speed change. It is clipped to
+    +-2 ``dt``: the carry-forward feeds the estimate's own speed back into its correction, and from
+    about 3 ``dt`` on that loop grows faster than the filter damps it (a stuck age of 8 periods
+    diverged a car's estimate to inf in 12 s).
 
     Returns
     -------
@@ -139,7 +142,8 @@ def estimate_car(wheel_radius_m: float, track_width_m: float, rad_per_count: flo
     # --- alpha-beta filter, predicting with the filtered acceleration
     x_pred = x + v * dt + 0.5 * a * dt * dt
     v_pred = v + a * dt
-    resid = x_meas + v_pred * age_s - x_pred if valid else 0.0
+    age = min(max(age_s, -2.0 * dt), 2.0 * dt)    # (unstable from about 3 dt: see the docstring)
+    resid = x_meas + v_pred * age - x_pred if valid else 0.0
     x_new = x_pred + alpha * resid
     v_new = v_pred + (beta / dt) * resid
     a_new = a + accel_blend * ((v_new - v) / dt - a)

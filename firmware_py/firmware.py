@@ -48,6 +48,10 @@ MAX_STEP_PERIODS = 20
 #: phase-locked loop), the error clipped to PHASE_CLIP_S: it follows a drift of up to 1000 ppm.
 PHASE_GAIN = 0.01
 PHASE_CLIP_S = 0.0005
+#: Timer mode: a sensor lag that is not 0 for this many cycles in a row is reset to 0. A late set is a
+#: one- or two-cycle event; a lag that stays says the count went wrong (16 frames lost in a row look
+#: like none to a 4-bit counter), and the stream is taken as it now is.
+LAG_RESYNC_CYCLES = 8
 #: A neighbour in these modes is not steering (torque off): it leaves the consensus, as a stale one does.
 NOT_CONTROLLING = (SafetyMode.STANDBY, SafetyMode.FAULT)
 
@@ -108,6 +112,7 @@ class CarShell:
         self.last_step = int(round(sc.duration_s * sc.rates.control_hz))   # telemetry on the last step too
         self.arm_request = False
         self.sensors_last: SensorSet | None = None
+        self.sensor_age_s = 0.0
         self.overruns = 0
         self.loop_period_s = 0.0
         self.compute_s = 0.0
@@ -197,7 +202,7 @@ class CarShell:
             self.enc[0, 0], self.enc[0, 1] = enc.left_counts, enc.right_counts
         status = self.io.last_status
         inp[0, core.N_VALID] = sensors is not None
-        inp[0, core.N_AGE] = sensor_age_s
+        inp[0, core.N_AGE] = self.sensor_age_s = sensor_age_s
         inp[0, core.N_BUS_OFF] = bool(self.io.health().bus_off)
         inp[0, core.N_DRV] = (status is not None and status.state in (DriverState.FAULT, DriverState.WATCHDOG_TRIPPED)
                               and self.state.mode[0] == Mode.BALANCING)
@@ -256,7 +261,8 @@ class CarShell:
                   "torque_left_nm": float(o.torque_left_nm[0]), "torque_right_nm": float(o.torque_right_nm[0]),
                   "saturated_steps": float(self.sat_steps),
                   "steps": float(self.k), "loop_period_s": self.loop_period_s, "compute_s": self.compute_s,
-                  "overruns": float(self.overruns), "degraded": float(bool(self.missing))}
+                  "overruns": float(self.overruns), "degraded": float(bool(self.missing)),
+                  "sensor_age_s": self.sensor_age_s}
         self.link.publish_telemetry(Telemetry(t_s, self.robot_id, self.telemetry_seq, self.beacon_mode(),
                                               tuple(self.missing), fields))
         self.telemetry_seq += 1
@@ -350,7 +356,7 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
         next_t += period
     last_start = None
     missing = 0
-    lag, cycles = 0, 1
+    lag, cycles, lagging = 0, 1, 0
     while shell.k < steps and not stop[0]:
         wait = next_t - time.monotonic()
         if wait > 0:
@@ -360,6 +366,9 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
         last_start = start
         sensors = latest_sensors(shell.io) or first
         lag = 0 if first is not None else sensor_lag(lag, cycles, sensors)   # the first set sets the phase
+        lagging = lagging + 1 if lag else 0
+        if lagging >= LAG_RESYNC_CYCLES:
+            lag = lagging = 0
         first = None
         missing = 0 if sensors is not None else missing + 1
         if end_step is not None and shell.k >= end_step and missing >= end_after_missing:

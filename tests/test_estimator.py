@@ -195,3 +195,19 @@ def test_a_skipped_cycle_or_a_stale_or_early_set_is_not_a_speed_change(params, k
         if i >= at:
             worst = max(worst, abs(float(s.v_m_s[0]) - v))
     assert worst >= 0.02 * max(1, n), worst
+
+
+@pytest.mark.parametrize("age_periods", [3, 8, 20])
+def test_a_large_sensor_age_cannot_destabilise_the_estimate(params, age_periods):
+    """A car at rest, the sensor age stuck at several periods (a lag count gone wrong): the speed estimate
+    stays near 0. The age is clipped to 2 steps; unclipped, 8 periods grew it 1.3x per step (to inf in a
+    real-time run)."""
+    car, p = params
+    s = init_estimator(1, np.zeros(1), raw_counts=np.zeros((1, 2), np.int64))
+    s = type(s)(s.pitch_rad, s.gyro_bias_rad_s, s.P, s.counts, s.raw_counts, s.x_m, np.array([0.1]), s.a_m_s2,
+                s.yaw_rad, s.enc_seen)                    # kicked: 0.1 m/s while the wheels stand still
+    z, g = np.zeros(1), np.full(1, G)
+    for _ in range(400):
+        s = estimator_step(p, s, z, z, z, z, g, np.zeros((1, 2), np.int64), np.ones(1, bool), DT,
+                           sensor_age_s=np.array([age_periods * DT]))
+    assert np.isfinite(s.v_m_s[0]) and abs(s.v_m_s[0]) < 0.01, s.v_m_s[0]

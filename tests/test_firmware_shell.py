@@ -280,3 +280,41 @@ def test_the_launcher_runs_the_plant_and_firmwares_at_higher_priority_in_real_ti
     assert nices() == {"plant": str(2 * CONTROL_NICE), "firmware-A": str(CONTROL_NICE), "recorder": "10"}
     assert nices("--control-nice", "0") == {"plant": "0", "firmware-A": "0", "recorder": "10"}
     assert nices("--lockstep") == {"plant": None, "firmware-A": None, "recorder": "0"}
+
+
+class _AliasingSensorIO(_DriftingSensorIO):
+    """Sets every period, but 16 in a row are lost at ``lose_from`` and the next says ``periods == 1``:
+    what a 4-bit rolling counter reports after 16 lost frames."""
+
+    def __init__(self, clock: _FakeClockTime, period: float, t0: float, lose_from: int) -> None:
+        super().__init__(clock, period, 0.0, t0)
+        self.lose_from = lose_from
+
+    def read_sensors(self, timeout_s: float) -> SensorSet | None:
+        if self.lose_from <= self.n < self.lose_from + 16 and self.arrival(self.n) <= self.clock.now:
+            self.n += 1                                   # lost on the bus
+            return None
+        return super().read_sensors(timeout_s)
+
+
+def test_a_lag_count_gone_wrong_is_resynchronised(monkeypatch) -> None:
+    """16 frames lost in a row look like none to the counter, so the count says the newest set is 16
+    periods old for ever. The timer takes the stream as it is after LAG_RESYNC_CYCLES cycles; the
+    negative control (no resync) keeps the wrong age to the end."""
+    import firmware_py.firmware as fw
+
+    def ages(resync: int) -> list[float]:
+        clock = _FakeClockTime()
+        monkeypatch.setattr(fw, "time", clock)
+        monkeypatch.setattr(fw, "LAG_RESYNC_CYCLES", resync)
+        io = _AliasingSensorIO(clock, 0.005, clock.now, lose_from=100)
+        shell = _RecordingShell(io, clock)
+        first = io.read_sensors(0.0)
+        fw.run_timer(shell, steps=300, speed=1.0, stop=[False], first=first, first_rx_s=clock.now)
+        return [age for *_, age in shell.rows]
+
+    back = 116 + fw.LAG_RESYNC_CYCLES                  # sets again from cycle 116 on
+    a = ages(fw.LAG_RESYNC_CYCLES)
+    assert all(age == 0.0 for age in a[back:]), [(i, age) for i, age in enumerate(a) if age and i >= back][:5]
+    b = ages(10 ** 6)
+    assert all(age == 16 * 0.005 for age in b[back:]), b[back:back + 5]   # 16 periods "old" to the end

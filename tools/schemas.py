@@ -129,6 +129,8 @@ def telemetry() -> tuple[str, dict[str, Any]]:
             "loop_period_s": _num("measured control period, s"),
             "compute_s": _num("compute time of the step, s"),
             "overruns": {"type": "integer", "description": "deadline overruns so far"},
+            "sensor_age_s": _num("how much older than due the sensor set of the step was, s (real time: "
+                                 "whole periods, from the IMU counters; 0 in lockstep)"),
         },
         ["mode"],
         additional=True,
