@@ -173,7 +173,7 @@ class CarIO:
             return
         if isinstance(msg, ImuSample):
             self._imu, self._imu_ts = msg, frame.timestamp_s
-            self._imu_ctr = self.receiver.last_counter(frame.arbitration_id) or 0
+            self._imu_ctr = codec.frame_counter(frame)
         elif isinstance(msg, EncoderSample):
             self._enc, self._enc_ts = self._unwrap(msg), frame.timestamp_s
         elif isinstance(msg, MotorStatus):

@@ -834,10 +834,6 @@ class E2EReceiver:
         else:
             self._last.pop(arbitration_id, None)
 
-    def last_counter(self, arbitration_id: int) -> int | None:
-        """The last accepted (or resynchronised) rolling counter of an id, 0..15; None before its first frame."""
-        return self._last.get(arbitration_id)
-
     def accept(self, frame: Frame) -> Message | None:
         """Check one frame.
 
