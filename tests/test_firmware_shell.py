@@ -318,3 +318,17 @@ def test_a_lag_count_gone_wrong_is_resynchronised(monkeypatch) -> None:
     assert all(age == 0.0 for age in a[back:]), [(i, age) for i, age in enumerate(a) if age and i >= back][:5]
     b = ages(10 ** 6)
     assert all(age == 16 * 0.005 for age in b[back:]), b[back:back + 5]   # 16 periods "old" to the end
+
+
+@pytest.mark.parametrize("argv", [["firmware", "--robot", "A", "--nice", "25"],
+                                  ["plant", "--nice", "-21"],
+                                  ["plant", "--nice", "low"],
+                                  ["sitl", "--out", "x", "--control-nice", "20"]])
+def test_a_nice_value_outside_minus_20_to_19_is_a_usage_error(tmp_path, argv: list[str]) -> None:
+    from tests.sitl_helpers import cli, one_car
+
+    scen = str(one_car(tmp_path, "nice"))
+    args = [*argv[:1], scen, *argv[1:]] if argv[0] == "sitl" else [*argv, "--scenario", scen]
+    r = cli(*args, timeout=60)
+    assert r.returncode == 2, (r.returncode, r.stderr[-500:])
+    assert "nice value in -20..19" in r.stderr, r.stderr[-500:]

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from typing import IO
 
 from tools.errors import ChildProcessFailed, EnvironmentUnavailable
-from tools.scenario import Scenario, load_scenario
+from tools.scenario import Scenario, load_scenario, nice_value
 
 POLL_S = 0.1
 STOP_GRACE_S = 10.0
@@ -51,7 +51,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="start each process as a fresh interpreter (exec, default) or fork it from this one "
                         "after the imports (fork: saves each process's start-up, ~1 s here and about a "
                         "minute in the emulated vcan guest; `ps` then shows the launcher's command line)")
-    p.add_argument("--control-nice", type=int, default=CONTROL_NICE, metavar="N",
+    p.add_argument("--control-nice", type=nice_value, default=CONTROL_NICE, metavar="N",
                    help="real-time mode, normal scheduling: the firmwares at nice N, the plant (the cars' "
                         f"hardware) at 2N (default {CONTROL_NICE}; below 0 needs root, else they run at 0); "
                         "the recorder runs at +10")

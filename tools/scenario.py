@@ -413,7 +413,7 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
                     zenoh=dict(zenoh), source=path)
 
 
-def _nice_value(text: str) -> int:
+def nice_value(text: str) -> int:
     """``--nice``: an int in -20..19."""
     import argparse
 
@@ -442,7 +442,7 @@ def add_process_arguments(p: Any, *, lockstep_timeout_s: float) -> None:
     p.add_argument("--no-zenoh", action="store_true", help="no Zenoh (a firmware then hears no one)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="run under SCHED_FIFO priority N (1-99; needs root); 0: normal scheduling")
-    p.add_argument("--nice", type=_nice_value, default=0, metavar="N",
+    p.add_argument("--nice", type=nice_value, default=0, metavar="N",
                    help="normal scheduling: run at this nice value, -20..19 (below 0 needs root; refused, "
                         "the process says so and runs at 0)")
     p.add_argument("--wait-peer", action="append", default=None, metavar="NAME",
