@@ -53,7 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "minute in the emulated vcan guest; `ps` then shows the launcher's command line)")
     p.add_argument("--control-nice", type=nice_value, default=CONTROL_NICE, metavar="N",
                    help="real-time mode, normal scheduling: the firmwares at nice N, the plant (the cars' "
-                        f"hardware) at 2N (default {CONTROL_NICE}; below 0 needs root, else they run at 0); "
+                        f"hardware) at 2N, at least -20 (default {CONTROL_NICE}; below 0 needs root, else they run at 0); "
                         "the recorder runs at +10")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="real-time mode: run the firmware under SCHED_FIFO priority N and the plant at N+10 "
