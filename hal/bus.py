@@ -30,7 +30,13 @@ Backends
         python-can's UDP multicast bus, between processes on one machine.
         Opens **only** inside a private network namespace
         (:func:`hal.netns.in_private_netns`), so nothing leaves the machine.
-        Default group ``239.74.163.2``.
+        Default group ``239.74.163.2``. The adapter emulates a CAN controller's
+        acceptance filters in the kernel, as SocketCAN's ``CAN_RAW_FILTER``
+        does: each standard-id frame travels on its own group, ``channel + 1 + id``
+        (:func:`id_group`), and a socket joins only the groups its filters pass
+        (all 2048 when unfiltered). Extended-id and error frames travel on
+        ``channel`` itself, which every socket joins. A plain python-can
+        ``udp_multicast`` listener on ``channel`` therefore sees only those.
     ``virtual``
         python-can's in-process virtual bus (all nodes in one process).
     any other python-can interface name
@@ -39,6 +45,7 @@ Backends
 from __future__ import annotations
 
 import errno
+import ipaddress
 import itertools
 import json
 import logging
@@ -219,6 +226,7 @@ class CanBus:
     # True when the python-can backend copies (virtual) or serialises (socketcan, udp_multicast) a
     # message inside send(), so one can.Message object can be reused for every data frame.
     _reuse_tx_message: ClassVar[bool] = False
+    # Hooks besides _open: _transmit (send one can.Message), _apply_filters (filters in the OS?), _is_own.
 
     def __init__(self, cfg: CanConfig, channel: str, reason: str = "configured") -> None:
         self.config = cfg
@@ -237,6 +245,7 @@ class CanBus:
         self._rec: int | None = None
         self._tx_channel: str | None = None
         self._soft_filters: tuple[tuple[int, int], ...] = ()
+        self._os_filtered = False
         self._tx_msg: can.Message | None = None
         try:
             self._bus: can.BusABC = self._open(cfg, channel)
@@ -258,6 +267,28 @@ class CanBus:
 
     def _is_own(self, msg: can.Message) -> bool:
         """True for a received frame this bus sent itself (only udp_multicast needs it)."""
+        return False
+
+    def _transmit(self, msg: can.Message) -> None:
+        """Hand one message to the interface. Override where the backend routes frames itself."""
+        self._bus.send(msg)
+
+    def _apply_filters(self, pairs: tuple[tuple[int, int], ...]) -> bool:
+        """Give the filters to the interface; True when the OS applies them, False to filter in :meth:`recv`.
+
+        ``pairs`` are ``(can_id & can_mask, can_mask)`` for standard ids; empty receives everything.
+        """
+        if not pairs:
+            self._bus.set_filters(None)
+            return True
+        spec = [{"can_id": i, "can_mask": m, "extended": False} for i, m in pairs]
+        spec.append({"can_id": 0, "can_mask": 0, "extended": True})
+        self._bus.set_filters(spec)
+        if getattr(self._bus, "_is_filtered", False):
+            return True
+        # Filter here, not in python-can: its BusABC.recv(timeout=0) returns None at the first
+        # frame that fails a filter, even with more frames queued (a drain would stop early).
+        self._bus.set_filters(None)
         return False
 
     # -- I/O ------------------------------------------------------------------
@@ -296,7 +327,7 @@ class CanBus:
                               is_extended_id=frame.is_extended_id, is_error_frame=frame.is_error_frame,
                               is_remote_frame=frame.is_remote_frame, dlc=frame.dlc, channel=self._tx_channel)
         try:
-            self._bus.send(msg)
+            self._transmit(msg)
         except (can.CanError, OSError, ValueError) as exc:
             self._tx_errors += 1
             self._last_error = f"send: {exc}"
@@ -379,10 +410,11 @@ class CanBus:
     def set_filters(self, filters: Sequence[tuple[int, int]] | None) -> None:
         """Receive only the standard-id frames matching one ``(can_id, can_mask)`` pair.
 
-        On ``socketcan`` the kernel applies them (``CAN_RAW_FILTER``): frames of other cars
-        never wake this process. Other backends filter in :meth:`recv`. Extended-id frames
-        (none are in the protocol: counted as foreign by the receivers) and error frames
-        always pass, so bus errors still reach :meth:`health`.
+        On ``socketcan`` the kernel applies them (``CAN_RAW_FILTER``), and on ``udp_multicast``
+        the kernel's group memberships do (one group per id): frames of other cars never wake this
+        process. Other backends filter in :meth:`recv`. Extended-id frames (none are in the
+        protocol: counted as foreign by the receivers) and error frames always pass, so bus
+        errors still reach :meth:`health`.
 
         Parameters
         ----------
@@ -390,24 +422,16 @@ class CanBus:
             ``(can_id, can_mask)``: a frame passes when ``id & can_mask == can_id & can_mask``.
             None (or empty) receives everything again.
         """
+        pairs = tuple((int(i) & int(m), int(m)) for i, m in filters or ())
         self._soft_filters = ()
-        if not filters:
-            self._bus.set_filters(None)
-            return
-        pairs = tuple((int(i) & int(m), int(m)) for i, m in filters)
-        spec = [{"can_id": i, "can_mask": m, "extended": False} for i, m in pairs]
-        spec.append({"can_id": 0, "can_mask": 0, "extended": True})
-        self._bus.set_filters(spec)
-        if not self.kernel_filtered:
-            # Filter here, not in python-can: its BusABC.recv(timeout=0) returns None at the first
-            # frame that fails a filter, even with more frames queued (a drain would stop early).
-            self._bus.set_filters(None)
+        self._os_filtered = self._apply_filters(pairs) and bool(pairs)
+        if pairs and not self._os_filtered:
             self._soft_filters = pairs
 
     @property
     def kernel_filtered(self) -> bool:
-        """True when :meth:`set_filters` filters are applied by the OS, not in Python."""
-        return bool(getattr(self._bus, "_is_filtered", False))
+        """True when :meth:`set_filters` filters are set and applied by the OS, not in Python."""
+        return self._os_filtered
 
     def _filtered_out(self, msg: can.Message) -> bool:
         if msg.is_extended_id or msg.is_error_frame:
@@ -488,8 +512,39 @@ def _grow_receive_buffer(sock: socket.socket | None) -> None:
             continue
 
 
+#: Standard (11-bit) CAN ids; on ``udp_multicast`` each has its own group (:func:`id_group`).
+STANDARD_IDS = 0x800
+IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)  # Linux; Python < 3.12 lacks the name
+
+def _group_base(channel: str) -> int:
+    try:
+        base = ipaddress.IPv4Address(channel)
+    except ValueError as exc:
+        raise BusError(f"udp_multicast channel {channel!r} is not an IPv4 multicast group") from exc
+    if not base.is_multicast or int(base) + STANDARD_IDS > int(ipaddress.IPv4Address("239.255.255.255")):
+        raise BusError(f"udp_multicast channel {channel}: the {STANDARD_IDS} groups after it (one per CAN id) "
+                       "must be multicast too; use a group in 224.0.0.0 .. 239.255.247.255, e.g. 239.74.163.2")
+    return int(base)
+
+
+def id_group(channel: str, arbitration_id: int) -> str:
+    """The multicast group a standard-id frame travels on over ``udp_multicast``: ``channel + 1 + id``.
+
+    Raises
+    ------
+    BusError
+        ``channel`` is not an IPv4 multicast group with room for 2048 groups after it.
+    """
+    return str(ipaddress.IPv4Address(_group_base(channel) + 1 + arbitration_id))
+
+
 class UdpMulticastBus(CanBus):
-    """python-can ``udp_multicast``, refused outside a private network namespace."""
+    """python-can ``udp_multicast``, refused outside a private network namespace.
+
+    Acceptance filters are group memberships: a standard-id frame is sent to :func:`id_group` of its
+    id, and the socket joins the groups of the ids its filters pass. The socket is python-can's own
+    (python-can receives and unpacks every datagram); only the destination of a send differs.
+    """
 
     interface = "udp_multicast"
     _reuse_tx_message = True
@@ -501,11 +556,69 @@ class UdpMulticastBus(CanBus):
                 f"refusing udp_multicast on {channel}: this process is in the host network namespace, "
                 "so multicast would reach the real network; enter a private one first "
                 "(hal.netns.enter_private_netns(), as root) or use the virtual interface")
+        base = _group_base(channel)  # a clear error for a channel with no room for the id groups
+        from can.interfaces.udp_multicast.utils import pack_message
+
         # Every datagram carries this bus's tag in its channel field, so own frames can be dropped.
         self._tx_channel = f"{channel}#{os.getpid()}.{next(_TAGS)}"
         bus = can.Bus(interface="udp_multicast", channel=channel, receive_own_messages=False, **cfg.options)
-        _grow_receive_buffer(getattr(getattr(bus, "_multicast", None), "_socket", None))
+        mc = getattr(bus, "_multicast", None)
+        sock: socket.socket | None = getattr(mc, "_socket", None)
+        if sock is None or sock.family != socket.AF_INET:
+            bus.shutdown()
+            raise BusError(f"python-can {can.__version__}: its udp_multicast bus has no IPv4 socket "
+                           "(python-can.interfaces.udp_multicast changed?); dualbeacon needs one to filter by group")
+        _grow_receive_buffer(sock)
+        # Receive only the groups this socket joined (Linux's default also delivers any group another
+        # socket of the namespace joined on the same port, which would undo the filtering).
+        sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
+        self._sock = sock
+        self._pack = pack_message
+        port = int(mc.port)  # type: ignore[union-attr]
+        self._dest = [(str(ipaddress.IPv4Address(base + 1 + i)), port) for i in range(STANDARD_IDS)]
+        self._mreq = [socket.inet_aton(g) + bytes(4) for g, _ in self._dest]  # ip_mreq, INADDR_ANY
+        self._joined: set[int] = set()
+        try:
+            self._join(range(STANDARD_IDS))
+        except BusError:
+            bus.shutdown()
+            raise
         return bus
+
+    def _join(self, ids: Iterator[int] | range | Sequence[int]) -> None:
+        """Make the socket's memberships exactly the groups of ``ids``."""
+        want = set(ids)
+        for i in sorted(self._joined - want):
+            self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_DROP_MEMBERSHIP, self._mreq[i])
+            self._joined.discard(i)
+        # For each datagram the kernel walks a socket's memberships newest first (a list): join the
+        # highest ids first, so the low ones (cars 1..9 are 0x020..0x13f) are found in a few steps.
+        for i in sorted(want - self._joined, reverse=True):
+            try:
+                self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, self._mreq[i])
+            except OSError as exc:
+                if exc.errno != errno.ENOBUFS or not netns.raise_membership_limit():
+                    raise BusError(
+                        f"udp_multicast {self.channel}: cannot join group {self._dest[i][0]} (CAN id 0x{i:03x}), "
+                        f"membership {len(self._joined) + 1} of {len(want)}: {exc}. A socket receiving all ids "
+                        f"joins {STANDARD_IDS} groups: as root in this namespace run "
+                        f"'sysctl -w net.ipv4.igmp_max_memberships={netns.MEMBERSHIPS_WANTED}'") from exc
+                self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, self._mreq[i])
+            self._joined.add(i)
+
+    def _transmit(self, msg: can.Message) -> None:
+        if msg.is_extended_id or msg.is_error_frame or msg.is_fd:
+            self._bus.send(msg)  # python-can's own path, to the channel's group
+        else:
+            self._sock.sendto(self._pack(msg), self._dest[msg.arbitration_id])
+
+    def _apply_filters(self, pairs: tuple[tuple[int, int], ...]) -> bool:
+        self._bus.set_filters(None)
+        if not pairs:
+            self._join(range(STANDARD_IDS))
+        else:
+            self._join([a for a in range(STANDARD_IDS) if any(a & m == i for i, m in pairs)])
+        return True
 
     def _is_own(self, msg: can.Message) -> bool:
         return msg.channel == self._tx_channel

@@ -103,9 +103,23 @@ class BusMonitor(Protocol):
 
 
 # ------------------------------------------------------------------ firmware side
-def node_filters(node_ids: Iterable[int]) -> list[tuple[int, int]]:
-    """CAN acceptance filters ``(can_id, can_mask)`` passing every frame of these nodes (any command)."""
-    return [(n << _SHIFT, codec.MAX_STANDARD_ID & ~codec.COMMAND_MASK) for n in node_ids]
+def node_filters(node_ids: Iterable[int], except_commands: Iterable[int] = ()) -> list[tuple[int, int]]:
+    """CAN acceptance filters ``(can_id, can_mask)`` passing every frame of these nodes.
+
+    Parameters
+    ----------
+    node_ids : iterable of int
+        Car node ids, 1..63.
+    except_commands : iterable of int
+        Command numbers (the low 5 bits) left out: the frames this process sends itself, which a
+        CAN controller never receives back but a ``udp_multicast`` socket would. With any, the
+        filters are exact ids (up to 32 per node); without, one mask per node.
+    """
+    skip = frozenset(except_commands)
+    if not skip:
+        return [(n << _SHIFT, codec.MAX_STANDARD_ID & ~codec.COMMAND_MASK) for n in node_ids]
+    return [(n << _SHIFT | c, codec.MAX_STANDARD_ID) for n in node_ids for c in range(codec.COMMAND_MASK + 1)
+            if c not in skip]
 
 
 class CarIO:
@@ -154,8 +168,9 @@ class CarIO:
         self.foreign_frames = 0
 
     def filter_own_node(self) -> None:
-        """Receive only this car's frames (in the kernel on socketcan); :attr:`foreign_frames` stays 0."""
-        self.bus.set_filters(node_filters([self.node_id]))
+        """Receive only this car's frames, less the firmware's own (in the kernel on socketcan and
+        udp_multicast); :attr:`foreign_frames` stays 0."""
+        self.bus.set_filters(node_filters([self.node_id], codec.commands_sent_by("Firmware")))
 
     @property
     def rejected(self) -> dict[str, int]:
@@ -293,8 +308,10 @@ class PlantBusIO:
         self.foreign_frames = 0
 
     def filter_own_nodes(self) -> None:
-        """Receive only the frames of these cars' nodes (the firmware's); see :meth:`CanBus.set_filters`."""
-        self.bus.set_filters(node_filters(self.node_ids))
+        """Receive only the frames of these cars' nodes, less the emulated nodes' own (so: the firmware's
+        and any unknown command); see :meth:`CanBus.set_filters`."""
+        self.bus.set_filters(node_filters(self.node_ids, codec.commands_sent_by("MotorDriver", "ImuNode",
+                                                                                 "EncoderNode")))
 
     @property
     def rejected(self) -> dict[str, int]:

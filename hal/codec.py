@@ -234,6 +234,8 @@ class MessageInfo:
         Every signal by name.
     cycle_time_s : float or None
         DBC ``GenMsgCycleTime``, s.
+    senders : tuple of str
+        The DBC nodes (``BU_``) that send it: ``Firmware``, ``MotorDriver``, ``ImuNode``, ``EncoderNode``.
     """
 
     name: str
@@ -242,6 +244,7 @@ class MessageInfo:
     safety: bool
     signals: dict[str, SignalInfo]
     cycle_time_s: float | None
+    senders: tuple[str, ...] = ()
 
     def arbitration_id(self, node_id: int) -> int:
         """``node_id << 5 | command``; raises ProtocolError for a node id outside 1..63."""
@@ -288,7 +291,7 @@ def _compile() -> tuple[dict[str, MessageInfo], dict[int, MessageInfo]]:
             if (crc.start, crc.length, ctr.start, ctr.length, m.length) != (0, 8, 8, 4, 8):
                 raise ProtocolError(f"{m.name}: E2E profile 1 needs crc at bit 0 (8), counter at bit 8 (4), 8 bytes")
         cycle = m.cycle_time / 1000.0 if m.cycle_time else None
-        info = MessageInfo(m.name, m.frame_id, m.length, safety, sigs, cycle)
+        info = MessageInfo(m.name, m.frame_id, m.length, safety, sigs, cycle, tuple(m.senders))
         by_name[m.name] = info
         by_command[m.frame_id] = info
     return by_name, by_command
@@ -296,6 +299,8 @@ def _compile() -> tuple[dict[str, MessageInfo], dict[int, MessageInfo]]:
 
 MESSAGES, MESSAGES_BY_COMMAND = _compile()
 """Compiled messages by DBC name and by command number."""
+DB_NODES: tuple[str, ...] = tuple(n.name for n in DB.nodes)
+"""The DBC's nodes (``BU_``), one set per car."""
 
 
 def _check_enums() -> None:
@@ -331,6 +336,14 @@ if len(_hb_cycles) != 1 or None in _hb_cycles:
     raise ProtocolError(f"every heartbeat needs the same GenMsgCycleTime in the DBC, got {_hb_cycles}")
 HEARTBEAT_PERIOD_S: float = _hb_cycles.pop()  # type: ignore[assignment]
 """Heartbeat period, s (the DBC's ``GenMsgCycleTime`` of the heartbeats: 0.1 s, i.e. 10 Hz)."""
+
+
+def commands_sent_by(*dbc_nodes: str) -> frozenset[int]:
+    """Command numbers of the messages any of these DBC nodes sends (e.g. ``"Firmware"``)."""
+    unknown = set(dbc_nodes) - set(DB_NODES)
+    if unknown:
+        raise ProtocolError(f"no DBC node {sorted(unknown)[0]!r}; the DBC has {', '.join(DB_NODES)}")
+    return frozenset(m.command for m in MESSAGES.values() if set(m.senders) & set(dbc_nodes))
 
 
 def message_info(name: str) -> MessageInfo:

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import pathlib
 import shutil
 import subprocess
 
@@ -102,8 +103,29 @@ def enter_private_netns() -> None:
     setup_loopback_multicast()
 
 
+IGMP_MAX_MEMBERSHIPS = pathlib.Path("/proc/sys/net/ipv4/igmp_max_memberships")
+#: Multicast memberships per socket asked for in a private namespace (the kernel's default is 20;
+#: a ``udp_multicast`` socket receiving every CAN id joins 2049 groups, see :mod:`hal.bus`).
+MEMBERSHIPS_WANTED = 4096
+
+
+def raise_membership_limit(wanted: int = MEMBERSHIPS_WANTED) -> bool:
+    """Raise this network namespace's ``net.ipv4.igmp_max_memberships`` to ``wanted``; True when it is there.
+
+    The sysctl is per namespace; root in a private one may write it. Call it only there.
+    """
+    try:
+        if int(IGMP_MAX_MEMBERSHIPS.read_text()) >= wanted:
+            return True
+        IGMP_MAX_MEMBERSHIPS.write_text(str(wanted))
+        return True
+    except (OSError, ValueError):
+        return False
+
+
 def setup_loopback_multicast() -> None:
-    """Bring ``lo`` up and route multicast to it (idempotent)."""
+    """Bring ``lo`` up, route multicast to it and allow a socket enough memberships (idempotent)."""
+    raise_membership_limit()
     subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
     routes = subprocess.run(["ip", "route", "show", MULTICAST_ROUTE], capture_output=True, text=True).stdout
     if not routes.strip():

@@ -241,6 +241,49 @@ def test_close_and_reopen(interface: str) -> None:
     tx.close()
 
 
+def test_unfiltered_receiver_gets_every_id(pair) -> None:
+    """With no filters every standard id arrives, the edges and ids outside the protocol included
+    (on udp_multicast each id has its own group, and an unfiltered socket is in all 2048)."""
+    tx, rx = pair
+    ids = [0x000, 0x001, 0x3FF, 0x400, 0x7FE, 0x7FF, 9 << 5 | 9]
+    for arb in ids:
+        tx.send(Frame(arb, bytes([arb & 0xFF])))
+    tx.send(Frame(0x1ABCDE, bytes(2), is_extended_id=True))
+    got = recv_frames(rx, len(ids) + 1)
+    assert [(f.arbitration_id, f.is_extended_id) for f in got] == [(a, False) for a in ids] + [(0x1ABCDE, True)]
+
+
+def test_filters_act_below_python_where_the_os_can(pair) -> None:
+    """Filtered frames never reach python-can on socketcan (CAN_RAW_FILTER) and udp_multicast (group
+    memberships): the interface's own ``recv``, under the HAL, sees only the passing frame. Extended-id
+    frames still pass, and ``set_filters(None)`` receives everything again."""
+    tx, rx = pair
+    rx.set_filters([(0x0A2, 0x7FF), (0x040, 0x7F0)])
+    assert rx.kernel_filtered == (rx.interface != "virtual")
+    for k in range(30):
+        tx.send(Frame(0x0A3, bytes([k])))            # filtered out
+        tx.send(Frame(0x050, bytes([k])))            # filtered out (0x050 & 0x7F0 != 0x040)
+    tx.send(Frame(0x04C, b"\x01"))                   # passes the mask pair
+    tx.send(Frame(0x0A2, b"\x02"))                   # passes the exact pair
+    tx.send(Frame(0x1ABCDE, b"\x03", is_extended_id=True))
+    if rx.kernel_filtered:
+        raw = []
+        deadline = time.monotonic() + 5.0
+        while len(raw) < 3 and time.monotonic() < deadline:
+            m = rx._bus.recv(0.2)  # white box: python-can's bus, below the HAL's own checks
+            if m is not None:
+                raw.append(m.arbitration_id)
+        assert raw == [0x04C, 0x0A2, 0x1ABCDE], [hex(a) for a in raw]
+    else:
+        got = recv_frames(rx, 3)
+        assert [f.arbitration_id for f in got] == [0x04C, 0x0A2, 0x1ABCDE]
+    assert rx.recv(0.1) is None
+    rx.set_filters(None)
+    assert not rx.kernel_filtered
+    tx.send(Frame(0x0A3, b"\x04"))
+    assert [f.arbitration_id for f in recv_frames(rx, 1)] == [0x0A3]
+
+
 def test_recv_timeout_is_honoured(pair) -> None:
     _, rx = pair
     t0 = time.monotonic()
@@ -274,6 +317,37 @@ def test_udp_multicast_refused_on_host_network(monkeypatch: pytest.MonkeyPatch) 
     monkeypatch.setattr(hal_bus.netns, "in_private_netns", lambda: False)
     with pytest.raises(UnsafeNetworkError, match="host network namespace"):
         open_bus({"interface": "udp_multicast"})
+
+
+def test_udp_multicast_channel_needs_room_for_the_id_groups(private_netns) -> None:
+    from hal.bus import id_group
+
+    assert id_group("239.74.163.2", 0) == "239.74.163.3" and id_group("239.74.163.2", 0x7FF) == "239.74.171.2"
+    for channel, why in (("239.255.255.250", "groups after it"), ("10.0.0.1", "groups after it"),
+                         ("ff02::1", "not an IPv4 multicast group"), ("can0", "not an IPv4 multicast group")):
+        with pytest.raises(BusError, match=why):
+            open_bus(CanConfig("udp_multicast", channel, options={"port": 43113}))
+
+
+def test_udp_multicast_raises_the_membership_limit_or_says_how(private_netns, monkeypatch: pytest.MonkeyPatch) -> None:
+    """An unfiltered udp_multicast socket joins 2049 groups. In a namespace still at the kernel's default
+    of 20 the adapter raises ``net.ipv4.igmp_max_memberships`` (root in a private namespace may); where
+    it cannot, opening fails with the sysctl to run."""
+    from hal import netns
+
+    limit = netns.IGMP_MAX_MEMBERSHIPS
+    before = limit.read_text()
+    try:
+        limit.write_text("20")
+        with open_bus(bus_config("udp_multicast")) as bus:
+            assert int(limit.read_text()) == netns.MEMBERSHIPS_WANTED
+            bus.set_filters([(0x20, 0x7E0)])  # 32 groups
+        limit.write_text("20")
+        monkeypatch.setattr(netns, "raise_membership_limit", lambda wanted=0: False)  # as a non-root namespace
+        with pytest.raises(BusError, match="igmp_max_memberships=4096"):
+            open_bus(bus_config("udp_multicast"))
+    finally:
+        limit.write_text(before)
 
 
 def test_unknown_interface_and_bad_config() -> None:

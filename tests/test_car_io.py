@@ -192,6 +192,13 @@ def test_node_filters_pass_only_the_own_node(buses) -> None:
 
     plant_bus, car_bus, *_ = buses
     assert node_filters([3]) == [(3 << 5, 0x7E0)]
+    # less the firmware's own commands (MotorCommand 1, HeartbeatFirmware 28): 30 exact ids
+    own = codec.commands_sent_by("Firmware")
+    assert own == {1, 28}
+    assert node_filters([3], own) == [(3 << 5 | c, 0x7FF) for c in range(32) if c not in (1, 28)]
+    assert codec.commands_sent_by("MotorDriver", "ImuNode", "EncoderNode") == {2, 3, 4, 29, 30, 31}
+    with pytest.raises(ProtocolError, match="no DBC node"):
+        codec.commands_sent_by("Firmwre")
     plant = PlantBusIO(plant_bus, [3, 4])
     car = CarIO(car_bus, 4)
     car.filter_own_node()
