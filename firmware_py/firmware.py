@@ -503,7 +503,10 @@ def main(args: argparse.Namespace) -> int:
     # lockstep: staleness on the simulated clock; timer mode: on the (scaled) wall clock
     clock = (lambda: shell.k * shell.dt if shell is not None else 0.0) if args.lockstep else (lambda: (time.monotonic() - t_ref) * args.speed)
     link = open_link(sc, args.robot, args, clock)
-    io = CarIO(bus, next(r.node_id for r in sc.robots if r.id == args.robot))
+    # The sensor nodes send once a control period (of wall time: / speed). Lockstep pairs by
+    # construction, and there a plant descheduled between a car's two frames must not split the pair.
+    io = CarIO(bus, next(r.node_id for r in sc.robots if r.id == args.robot),
+               sample_period_s=None if args.lockstep else 1.0 / (sc.rates.control_hz * args.speed))
     io.filter_own_node()  # on socketcan in the kernel: other cars' frames never wake this process
     shell = CarShell(sc, args.robot, io, link, args.lockstep, args.lockstep_timeout)
     shell.arm_request = bool(args.arm)
@@ -549,7 +552,8 @@ def main(args: argparse.Namespace) -> int:
         why = "; the plant ended the run" if plant_ended else ""
         print(f"firmware {args.robot}: stopped at step {shell.k} in {mode}{why}; overruns {shell.overruns}; "
               f"rejected CAN "
-              f"{ {k: v for k, v in shell.io.rejected.items() if v} or 'none'}; beacons "
+              f"{ {k: v for k, v in shell.io.rejected.items() if v} or 'none'}; unpaired sensor samples "
+              f"{shell.io.unpaired_samples}; beacons "
               f"{ {k: v for k, v in counters.get('rejected', {}).items() if v} or 'none rejected'}",
               file=sys.stderr, flush=True)
         if link is not None:

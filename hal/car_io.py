@@ -122,6 +122,11 @@ def node_filters(node_ids: Iterable[int], except_commands: Iterable[int] = ()) -
             if c not in skip]
 
 
+#: :class:`CarIO` pairs an IMU and an encoder sample received less than this many sample periods
+#: apart (more than 1/2, so nodes at any phase pair; less than 1, so a lost frame is seen).
+PAIR_WINDOW = 0.75
+
+
 class CarIO:
     """The firmware's view of its car on a CAN bus.
 
@@ -133,9 +138,15 @@ class CarIO:
         This car's node id, 1..63.
     clock : callable, optional
         Monotonic clock, s (for deadlines and heartbeat uptime).
+    sample_period_s : float, optional
+        The IMU's and encoders' sample period, s. When given, a set pairs only samples received
+        less than :data:`PAIR_WINDOW` periods apart (see :meth:`read_sensors`); None pairs the
+        newest of each, however far apart.
 
     Attributes
     ----------
+    unpaired_samples : int
+        Samples :meth:`read_sensors` set aside because their partner was a period older.
     last_status : MotorStatus or None
         The newest motor-driver status.
     last_status_rx_s : float or None
@@ -146,11 +157,16 @@ class CarIO:
         Frames of other nodes, ignored.
     """
 
-    def __init__(self, bus: CanBus, node_id: int, clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, bus: CanBus, node_id: int, clock: Callable[[], float] = time.monotonic,
+                 sample_period_s: float | None = None) -> None:
         if not (isinstance(node_id, int) and codec.MIN_NODE_ID <= node_id <= codec.MAX_NODE_ID):
             raise ProtocolError(f"node_id must be an int in 1..63, got {node_id!r}")
+        if sample_period_s is not None and not sample_period_s > 0.0:
+            raise ProtocolError(f"sample_period_s must be > 0 s, got {sample_period_s!r}")
         self.bus = bus
         self.node_id = node_id
+        self._pair_window_s = None if sample_period_s is None else PAIR_WINDOW * sample_period_s
+        self.unpaired_samples = 0
         self._clock = clock
         self._t0 = clock()
         self.receiver = codec.E2EReceiver()
@@ -213,15 +229,34 @@ class CarIO:
         ------
         BusOffError, BusError
             From the bus.
+
+        Notes
+        -----
+        With ``sample_period_s``, two samples received a period or more apart are from different
+        sample instants: the frame of the other stream in between was lost (or rejected). Paired
+        anyway, every later set would pair the IMU of one instant with the encoders of the one
+        before (the set completes at the first frame of each instant). The older sample is set
+        aside instead and the set waits for the newer one's partner. Independent nodes at any
+        phase to each other still pair: the newest samples of the two are at most half a period
+        apart one way round, and the window is :data:`PAIR_WINDOW` periods.
         """
         bus_recv = self.bus.recv
         clock = self._clock
         deadline = None if timeout_s is None else clock() + timeout_s
-        while self._imu is None or self._enc is None:
-            frame = bus_recv(_remaining(deadline, clock))
-            if frame is None:
-                return None
-            self._handle(frame)
+        window = self._pair_window_s
+        while True:
+            while self._imu is None or self._enc is None:
+                frame = bus_recv(_remaining(deadline, clock))
+                if frame is None:
+                    return None
+                self._handle(frame)
+            if window is None or abs(self._imu_ts - self._enc_ts) < window:
+                break
+            if self._imu_ts < self._enc_ts:
+                self._imu = None
+            else:
+                self._enc = None
+            self.unpaired_samples += 1
         ctr, last = self._imu_ctr, self._set_ctr
         self._set_ctr = ctr
         out = SensorSet(self._imu, self._enc, max(self._imu_ts, self._enc_ts),

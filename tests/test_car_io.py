@@ -259,3 +259,51 @@ def test_sensor_set_periods_count_lost_and_unread_samples(buses) -> None:
     s = latest_sensors(car)
     assert s is not None and s.imu.gyro_pitch_rad_s == pytest.approx(0.07) and s.periods == 3, s
     assert latest_sensors(car) is None
+
+
+def test_a_lost_imu_frame_does_not_skew_the_pairing(buses) -> None:
+    """Sample instants 5 ms apart, IMU frame 4 lost (and IMU 5 dropped as a skipped counter). Pairing
+    the newest of each, every later set takes the IMU of one instant and the encoders of the one
+    before, since a set completes at the IMU frame (the negative control, ``sample_period_s=None``).
+    With the sample period the pairs stay aligned: the encoder sample a period older is set aside."""
+    plant_bus, old_bus, new_bus, _ = buses
+    period = 0.005
+    old, new = CarIO(old_bus, 5), CarIO(new_bus, 5, sample_period_s=period)
+    for k in range(12):
+        if k != 4:
+            plant_bus.send(codec.encode_imu(imu(5, k), k & 15))
+        plant_bus.send(codec.encode_encoders(EncoderSample(5, 10 * k, 0), k & 15))
+        time.sleep(period)
+
+    def pairs(car: CarIO) -> list[tuple[int, int]]:
+        out = []
+        while (s := car.read_sensors(0.5)) is not None:
+            out.append((round(s.imu.gyro_pitch_rad_s / 0.01), s.encoders.left_counts // 10))
+        return out
+
+    assert pairs(old) == [(0, 0), (1, 1), (2, 2), (3, 3), (6, 5), (7, 6), (8, 7), (9, 8), (10, 9), (11, 10)]
+    assert pairs(new) == [(0, 0), (1, 1), (2, 2), (3, 3), (6, 6), (7, 7), (8, 8), (9, 9), (10, 10), (11, 11)]
+    assert (old.unpaired_samples, new.unpaired_samples) == (0, 1)
+    with pytest.raises(ProtocolError, match="sample_period_s"):
+        CarIO(new_bus, 5, sample_period_s=0.0)
+
+
+@pytest.mark.parametrize("phase", [0.3, 0.6, 0.9])
+def test_nodes_at_any_phase_still_pair(buses, phase: float) -> None:
+    """The IMU and encoder nodes of a real car run on their own clocks: the encoders may lag the IMU
+    by any part of a period. With the sample period given, sets still come every period (a window
+    under half a period would pair none at a phase near one half)."""
+    plant_bus, car_bus, _, _ = buses
+    period = 0.005
+    car = CarIO(car_bus, 5, sample_period_s=period)
+    n = 12
+    for k in range(n):
+        plant_bus.send(codec.encode_imu(imu(5, k), k & 15))
+        time.sleep(phase * period)
+        plant_bus.send(codec.encode_encoders(EncoderSample(5, 10 * k, 0), k & 15))
+        time.sleep((1.0 - phase) * period)
+    got = []
+    while (s := car.read_sensors(0.5)) is not None:
+        got.append((round(s.imu.gyro_pitch_rad_s / 0.01), s.encoders.left_counts // 10))
+    assert len(got) >= n - 3, got
+    assert all(0 <= a - b <= 1 for a, b in got), got  # the newest of each, at most one instant apart
