@@ -126,3 +126,49 @@ def test_report_saturation_share_matches_summary(tmp_path):
     rep = {c["key"]: c for c in json.loads(rj.stdout)[str(out)]}
     assert rep["torque_saturated_share"]["measured"] == pytest.approx(s["torque_saturated_share"]["measured"],
                                                                       rel=1e-9)
+
+
+def test_report_says_what_happened_faults_and_falls(tmp_path):
+    """A fault limit of 1 mrad: a car that tilts past it faults on its pitch and, with no torque, falls.
+    The report lists each such car's first FAULT with its cause and the time it fell, after the claims."""
+    import yaml
+    doc = yaml.safe_load(SCEN.read_text())
+    doc.update(duration=3.0, limits={"fault_pitch_rad": 0.001})
+    p = tmp_path / "touchy.yaml"
+    p.write_text(yaml.safe_dump(doc))
+    out = tmp_path / "run"
+    assert _cli("sim", p, "--out", out, "--quiet", "--no-figures").returncode == 0
+    r = _cli("report", out)
+    assert r.returncode == 1 and "what happened:" in r.stdout, r.stdout
+    text = r.stdout.split("what happened:")[1]
+    faulted = [rid for rid in ("A", "B", "C") if f"{rid}: FAULT (PITCH_LIMIT) at t = " in text]
+    assert faulted and all(f"{rid}: fell at t = " in text for rid in faulted), text
+    assert "paused" not in text  # a sim run has no wall clock to pause
+    rj = json.loads(_cli("report", out, "--json").stdout)
+    assert len(rj[f"{out}: what happened"]) == 2 * len(faulted)
+    fallen = next(c for c in rj[str(out)] if c["key"] == "fallen_cars")
+    assert fallen["measured"] == len(faulted)  # the claims table agrees with the incidents
+
+
+def test_report_names_a_pause_of_the_plant_in_real_time():
+    """``what_happened`` on a real-time run whose IMU frames stopped for 30 ms (6 periods) once and
+    20 ms once: both are counted, the longest is named, and a lockstep run says nothing of pauses."""
+    import dataclasses
+
+    import numpy as np
+
+    from tools.claims import Series
+    from tools.report import what_happened
+    from tools.runlog import RunData
+    from tools.scenario import load_scenario
+
+    sc = load_scenario(str(SCEN))
+    rx = np.concatenate([np.arange(0, 1.0, 0.005), 1.03 + np.arange(0, 1.0, 0.005), 2.05 + np.arange(0, 1.0, 0.005)])
+    t = np.arange(3) * 1.0
+    z = np.zeros((3, 3))
+    data = RunData(sc, Series(t, z, z, z, np.zeros(3, bool), np.zeros(3)), {}, "realtime", {}, 1.7e9 + rx)
+    lines = what_happened(data)
+    assert len(lines) == 1 and "paused 2 time(s) for more than 15 ms" in lines[0], lines
+    assert "the longest, 35 ms, ended 1.03 s into the run" in lines[0], lines
+    assert what_happened(dataclasses.replace(data, mode="lockstep")) == []
+    assert what_happened(dataclasses.replace(data, imu_rx_s=1.7e9 + np.arange(0, 3.0, 0.005))) == []

@@ -10,9 +10,12 @@ import argparse
 import json
 import pathlib
 import sys
+import textwrap
+
+import numpy as np
 
 from tools.claims import Claim, compare, evaluate
-from tools.runlog import read_run
+from tools.runlog import RunData, read_run
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -38,6 +41,44 @@ def print_claims(title: str, claims: list[Claim], file=sys.stdout) -> None:
             print("  ".join("-" * x for x in w), file=file)
 
 
+#: A pause of the plant's ground truth longer than this many control periods is reported (a car
+#: faults when its sensor frames stop for 3).
+PAUSE_PERIODS = 3
+
+
+def what_happened(data: RunData) -> list[str]:
+    """One line per incident of a run: each car's first FAULT (with its cause) and its fall, and for a
+    real-time SITL run the pauses of the plant (gaps in its IMU frames' receive times)."""
+    from firmware_py.safety import Mode
+    from tools.runlog import cause_names
+
+    lines = []
+    for rid in data.scenario.robot_ids:
+        tel = data.telemetry.get(rid, {})
+        mode, t = tel.get("mode_code"), tel.get("timestamp_s")
+        if mode is not None and t is not None and len(mode) == len(t) and (mode == Mode.FAULT).any():
+            i = int(np.argmax(mode == Mode.FAULT))
+            cause = tel.get("fault_cause")
+            why = f" ({cause_names(int(cause[i]))})" if cause is not None and len(cause) == len(mode) else ""
+            lines.append(f"{rid}: FAULT{why} at t = {t[i]:.2f} s")
+        if rid in data.fell_at_s:
+            lines.append(f"{rid}: fell at t = {data.fell_at_s[rid]:.2f} s")
+    rx = data.imu_rx_s
+    if data.mode == "realtime" and len(rx) > 1:
+        limit = PAUSE_PERIODS / data.scenario.rates.control_hz
+        gap = np.diff(rx)
+        late = np.flatnonzero(gap > limit)
+        if len(late):
+            k = int(late[np.argmax(gap[late])])
+            lines.append(f"the plant's IMU frames of {data.scenario.robot_ids[0]} paused {len(late)} time(s) for more "
+                         f"than {limit * 1e3:g} ms ({PAUSE_PERIODS} control periods); the longest, "
+                         f"{gap[k] * 1e3:.0f} ms, ended {rx[k + 1] - rx[0]:.2f} s into the run. In real time a car "
+                         f"faults when its sensor frames stop for {PAUSE_PERIODS} periods, and a pause of the plant "
+                         "process or of the whole machine (shared or virtual CPUs) is enough: rerun on a quieter "
+                         "machine, or use --lockstep.")
+    return lines
+
+
 def main(args: argparse.Namespace) -> int:
     runs = {}
     failed = 0
@@ -48,10 +89,17 @@ def main(args: argparse.Namespace) -> int:
         runs[data.scenario.name] = (data.scenario, data.series)
         failed += sum(c.ok is False for c in claims)
         out[str(d)] = [c.as_dict() for c in claims]
+        incidents = what_happened(data)
+        if incidents:
+            out[f"{d}: what happened"] = [{"incident": line} for line in incidents]
         if not args.json:
             print_claims(f"== {d}: {data.scenario.name} ({data.scenario.observer}, "
                          f"{'directed' if data.scenario.topology.directed else 'undirected'}, "
                          f"{len(data.scenario.robots)} cars, {data.scenario.duration_s:g} s)", claims)
+            if incidents:
+                print("\nwhat happened:")
+                for line in incidents:
+                    print(textwrap.fill(line, 110, initial_indent="  ", subsequent_indent="    "))
         if args.figures:
             from tools.figures import draw_figures
 

@@ -15,7 +15,7 @@ every message's ``timestamp_s`` is the plant's (simulated) time, and the reader 
 from __future__ import annotations
 
 import pathlib
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -116,11 +116,26 @@ class RunLogWriter:
 
 @dataclass(frozen=True)
 class RunData:
-    """A run read back from its MCAP: the scenario it came from and its ground truth."""
+    """A run read back from its MCAP: the scenario it came from and its ground truth.
+
+    Attributes
+    ----------
+    mode : str
+        How it was stepped: ``sim``, or the SITL recorder's ``realtime`` / ``lockstep`` (``unknown``).
+    fell_at_s : dict of str to float
+        Plant time at which each car that fell first lay fallen, s.
+    imu_rx_s : numpy.ndarray
+        Receive timestamps of the first car's IMU frames, s (the CAN interface's clock, epoch based;
+        SITL only, empty for ``sim``). The plant sends them every control period, so in real time
+        a gap here is a pause of the plant process (or of the machine).
+    """
 
     scenario: Scenario
     series: Series
     telemetry: dict[str, dict[str, np.ndarray]]
+    mode: str = "sim"
+    fell_at_s: dict[str, float] = field(default_factory=dict)
+    imu_rx_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
 def read_run(path: str | pathlib.Path) -> RunData:
@@ -143,10 +158,13 @@ def read_run(path: str | pathlib.Path) -> RunData:
     with f:
         reader = make_reader(f)
         meta = None
+        mode = "sim"
         try:
             for m in reader.iter_metadata():
                 if m.name == "scenario":
                     meta = dict(m.metadata)
+                elif m.name == "recording":
+                    mode = dict(m.metadata).get("mode", "unknown")
         except Exception as exc:
             raise LogError(f"{p}: cannot read MCAP metadata ({exc}); try `dualbeacon log recover`") from None
         if not meta or not meta.get("yaml"):
@@ -157,6 +175,8 @@ def read_run(path: str | pathlib.Path) -> RunData:
         pos = {r: i for i, r in enumerate(ids)}
         rows: dict[int, dict[str, list[float]]] = {}
         telem: dict[str, dict[str, list[Any]]] = {r: {} for r in ids}
+        imu_topic = f"/robot/{ids[0]}/imu" if ids else ""
+        imu_rx: list[float] = []
         try:
             for _schema, channel, message in reader.iter_messages(topics=None):
                 topic = channel.topic
@@ -169,6 +189,8 @@ def read_run(path: str | pathlib.Path) -> RunData:
                     row = rows.setdefault(int(round(float(d.get("timestamp_s", message.log_time * 1e-9)) * 1e9)), {})
                     for k in ("x_m", "v_m_s", "pitch_rad", "fallen"):
                         row.setdefault(k, [np.nan] * len(ids))[pos[rid]] = float(d[k])
+                elif topic == imu_topic:  # decoded CAN (SITL): timestamp_s is the receive time
+                    imu_rx.append(float(json.loads(message.data)["timestamp_s"]))
                 elif topic.startswith("/robot/") and topic.endswith("/telemetry"):
                     rid = topic.split("/")[2]
                     if rid in telem:
@@ -188,4 +210,6 @@ def read_run(path: str | pathlib.Path) -> RunData:
                     if "saturated_steps" in tel[r] and len(tel[r]["saturated_steps"]) else 0.0 for r in ids])
     series = Series(np.array(full) * 1e-9, arr["x_m"], arr["v_m_s"], arr["pitch_rad"],
                     arr["fallen"].max(axis=0) > 0, sat)
-    return RunData(sc, series, tel)
+    fell = {r: float(series.t_s[int(np.argmax(arr["fallen"][:, i] > 0))])
+            for i, r in enumerate(ids) if series.fallen[i]}
+    return RunData(sc, series, tel, mode, fell, np.sort(np.array(imu_rx, dtype=float)))
