@@ -20,6 +20,7 @@ Key expressions::
     dualbeacon/<fleet>/beacon/<robot>      Beacon, one key per car
     dualbeacon/<fleet>/reference           Reference, from ``dualbeacon remote``
     dualbeacon/<fleet>/telemetry/<robot>   Telemetry, for logging only
+    dualbeacon/<fleet>/plant               PlantTruth, the SITL plant's ground truth of every car
     dualbeacon/<fleet>/alive/<robot>       liveliness token of a car's session
 
 Decoders are pure and raise :class:`tools.errors.BeaconRejected` with a
@@ -60,6 +61,14 @@ REFERENCE_STRUCT = struct.Struct("<2sBBdIddd")
 #: body_len u32; then ``body_len`` bytes of UTF-8 JSON
 #: ``{"fields": {name: float}, "missing_ids": [id, ...]}``. 37 bytes + body.
 TELEMETRY_HEAD_STRUCT = struct.Struct("<2sBBdI16sBI")
+#: PlantTruth head: header, timestamp_s f64 (the plant's simulated time), seq u32, n_cars u8;
+#: then ``n_cars`` of :data:`CAR_TRUTH_STRUCT`. 17 bytes + 81 a car.
+PLANT_TRUTH_HEAD_STRUCT = struct.Struct("<2sBBdIB")
+#: One car in a PlantTruth: robot_id 16s, then the :data:`TRUTH_FIELDS` f64 in order, fallen u8. 81 bytes.
+CAR_TRUTH_STRUCT = struct.Struct("<16s8dB")
+#: The float fields of a car's ground truth, in wire order (``dualbeacon.PlantState`` in the log).
+TRUTH_FIELDS = ("x_m", "v_m_s", "pitch_rad", "pitch_rate_rad_s", "yaw_rad", "yaw_rate_rad_s",
+                "torque_left_nm", "torque_right_nm")
 
 SEQ_MAX = 2**32 - 1
 
@@ -70,6 +79,7 @@ class MsgType(enum.IntEnum):
     BEACON = 1
     REFERENCE = 2
     TELEMETRY = 3
+    PLANT_TRUTH = 4
 
 
 class SafetyMode(enum.IntEnum):
@@ -121,9 +131,9 @@ def telemetry_key(fleet: str, robot: str) -> str:
     return f"{ROOT}/{_check_id(fleet, 'fleet')}/telemetry/{_check_id(robot, 'robot id')}"
 
 
-def plant_key(fleet: str, robot: str) -> str:
-    """``dualbeacon/<fleet>/plant/<robot>``: the plant's ground truth of a car (SITL only; a Telemetry payload)."""
-    return f"{ROOT}/{_check_id(fleet, 'fleet')}/plant/{_check_id(robot, 'robot id')}"
+def plant_key(fleet: str) -> str:
+    """``dualbeacon/<fleet>/plant``: the SITL plant's ground truth of every car, one :class:`PlantTruth` a step."""
+    return f"{ROOT}/{_check_id(fleet, 'fleet')}/plant"
 
 
 def alive_key(fleet: str, robot: str) -> str:
@@ -148,7 +158,7 @@ def parse_key(key: str) -> tuple[str, str, str | None]:
     -------
     tuple of (str, str, str or None)
         fleet, kind (``beacon``, ``reference``, ``telemetry``, ``alive``, ``plant``) and
-        robot id (None for ``reference``).
+        robot id (None for ``reference`` and ``plant``).
 
     Raises
     ------
@@ -156,9 +166,9 @@ def parse_key(key: str) -> tuple[str, str, str | None]:
         When the key is not one of this module's keys.
     """
     parts = str(key).split("/")
-    if len(parts) == 3 and parts[0] == ROOT and parts[2] == "reference" and ID_RE.match(parts[1]):
-        return parts[1], "reference", None
-    if (len(parts) == 4 and parts[0] == ROOT and parts[2] in ("beacon", "telemetry", "alive", "plant")
+    if len(parts) == 3 and parts[0] == ROOT and parts[2] in ("reference", "plant") and ID_RE.match(parts[1]):
+        return parts[1], parts[2], None
+    if (len(parts) == 4 and parts[0] == ROOT and parts[2] in ("beacon", "telemetry", "alive")
             and ID_RE.match(parts[1]) and ID_RE.match(parts[3])):
         return parts[1], parts[2], parts[3]
     raise ProtocolError(f"not a dualbeacon key: {key!r}")
@@ -258,6 +268,60 @@ class Telemetry:
     fields: dict[str, float] = field(default_factory=dict)
 
 
+@dataclass(frozen=True)
+class CarTruth:
+    """One car's ground truth in a :class:`PlantTruth` (SI units; the fields of ``dualbeacon.PlantState``).
+
+    Parameters
+    ----------
+    robot_id : str
+    x_m, v_m_s : float
+        Wheel-axle position along the track [m] and speed [m/s].
+    pitch_rad, pitch_rate_rad_s : float
+        Body pitch [rad] (0 upright, + leaning forward) and its rate [rad/s].
+    yaw_rad, yaw_rate_rad_s : float
+        Heading [rad] and its rate [rad/s].
+    torque_left_nm, torque_right_nm : float
+        Wheel torques applied [N m].
+    fallen : bool
+        The car lies on the ground.
+    """
+
+    robot_id: str
+    x_m: float
+    v_m_s: float
+    pitch_rad: float
+    pitch_rate_rad_s: float
+    yaw_rad: float
+    yaw_rate_rad_s: float
+    torque_left_nm: float
+    torque_right_nm: float
+    fallen: bool = False
+
+    def fields(self) -> dict[str, float | bool]:
+        """The ``dualbeacon.PlantState`` fields, without the timestamp."""
+        return {k: getattr(self, k) for k in (*TRUTH_FIELDS, "fallen")}
+
+
+@dataclass(frozen=True)
+class PlantTruth:
+    """The SITL plant's ground truth of every car at one step (for the log, never for control).
+
+    Parameters
+    ----------
+    timestamp_s : float
+        The plant's simulated time [s].
+    seq : int
+        Step number (u32), one message a control period.
+    cars : tuple of CarTruth
+        Every car, in scenario order (at most 255).
+    """
+
+    timestamp_s: float
+    seq: int
+    cars: tuple[CarTruth, ...]
+
+
 # --------------------------------------------------------------------------- encode
 
 #: Checked robot ids -> their ASCII bytes (encode fast path); bounded like the decode caches.
@@ -338,6 +402,25 @@ def encode_telemetry(t: Telemetry) -> bytes:
     except (struct.error, ValueError, TypeError) as exc:
         raise ProtocolError(f"cannot encode telemetry: {exc}") from exc
     return head + body
+
+
+def encode_plant_truth(t: PlantTruth) -> bytes:
+    """Encode a :class:`PlantTruth` (17 bytes + 81 a car). Non-finite values travel as they are.
+
+    Raises
+    ------
+    ProtocolError
+        Bad robot id, sequence, more than 255 cars, or a value that is not a number.
+    """
+    try:
+        head = PLANT_TRUTH_HEAD_STRUCT.pack(MAGIC, VERSION, MsgType.PLANT_TRUTH, float(t.timestamp_s),
+                                            _check_seq(t.seq), len(t.cars))
+        pack = CAR_TRUTH_STRUCT.pack
+        return head + b"".join(pack(_id_bytes(c.robot_id), c.x_m, c.v_m_s, c.pitch_rad, c.pitch_rate_rad_s,
+                                    c.yaw_rad, c.yaw_rate_rad_s, c.torque_left_nm, c.torque_right_nm,
+                                    bool(c.fallen)) for c in t.cars)
+    except (struct.error, ValueError, TypeError) as exc:
+        raise ProtocolError(f"cannot encode plant truth: {exc}") from exc
 
 
 # --------------------------------------------------------------------------- decode
@@ -556,3 +639,26 @@ def decode_telemetry(payload: bytes, key: str | None = None, kind: str = "teleme
     if key is not None and _key_robot(key, kind) != robot:
         raise BeaconRejected("sender_mismatch", f"{kind} from {robot!r} on key {key!r}")
     return Telemetry(ts, robot, seq, m, missing, fields)
+
+
+def decode_plant_truth(payload: bytes) -> PlantTruth:
+    """Decode a :class:`PlantTruth` (non-finite car values are allowed: a diverged simulation is logged).
+
+    Raises
+    ------
+    BeaconRejected
+        ``decode`` (wrong size, bad robot id, a fallen flag other than 0/1), ``version`` or
+        ``non_finite`` (timestamp only).
+    """
+    _header(payload, MsgType.PLANT_TRUTH, PLANT_TRUTH_HEAD_STRUCT.size, exact=False)
+    _, _, _, ts, seq, n = PLANT_TRUTH_HEAD_STRUCT.unpack_from(payload)
+    _finite(timestamp_s=ts)
+    size = PLANT_TRUTH_HEAD_STRUCT.size + n * CAR_TRUTH_STRUCT.size
+    if len(payload) != size:
+        raise BeaconRejected("decode", f"{len(payload)} bytes, {n} car(s) make {size}")
+    cars = []
+    for rid, *vals, fallen in CAR_TRUTH_STRUCT.iter_unpack(bytes(payload[PLANT_TRUTH_HEAD_STRUCT.size:])):
+        if fallen > 1:
+            raise BeaconRejected("decode", f"fallen flag {fallen}")
+        cars.append(CarTruth(_robot_id(rid), *vals, fallen=bool(fallen)))
+    return PlantTruth(ts, seq, tuple(cars))

@@ -196,13 +196,15 @@ def make_truth_publisher(sc: Scenario, args: argparse.Namespace) -> tuple[Any, A
     for peer in args.wait_peer or []:
         wait_for_token(pub.session, m.alive_key(sc.fleet, peer), args.ready_timeout)
     ids = sc.robot_ids
+    key = m.plant_key(sc.fleet)
     seq = [0]
+    car, names = m.CarTruth, m.TRUTH_FIELDS
 
     def publish(t_s: float, truth: dict[str, np.ndarray]) -> None:
-        cols = {k: v.tolist() for k, v in truth.items()}
-        for i, rid in enumerate(ids):
-            fields = {k: float(v[i]) for k, v in cols.items()}
-            pub.put(m.plant_key(sc.fleet, rid), m.encode_telemetry(m.Telemetry(t_s, rid, seq[0], fields=fields)))
+        cols = [truth[k].tolist() for k in names]
+        fallen = truth["fallen"].tolist()
+        cars = tuple(car(rid, *(c[i] for c in cols), fallen=bool(fallen[i])) for i, rid in enumerate(ids))
+        pub.put(key, m.encode_plant_truth(m.PlantTruth(t_s, seq[0], cars)))
         seq[0] += 1
 
     return publish, pub

@@ -22,6 +22,14 @@ TELEMETRY_BODY = b'{"fields":{"pitch_rad":0.125},"missing_ids":["A"]}'
 TELEMETRY_HEX = ("44420103" "0000000000000840" "09000000" "42000000000000000000000000000000" "02" "32000000"
                  + TELEMETRY_BODY.hex())
 
+TRUTH = m.PlantTruth(0.25, 5, (m.CarTruth("A", 1.0, 0.5, -0.125, 0.0, 0.0, 0.0, 0.25, -0.25, False),
+                                m.CarTruth("B", 2.0, 0.0, 1.5, 0.0, 0.0, 0.0, 0.0, 0.0, True)))
+TRUTH_HEX = ("44420104" "000000000000d03f" "05000000" "02"
+             "41000000000000000000000000000000" "000000000000f03f" "000000000000e03f" "000000000000c0bf"
+             + "0000000000000000" * 3 + "000000000000d03f" "000000000000d0bf" "00"
+             "42000000000000000000000000000000" "0000000000000040" "0000000000000000" "000000000000f83f"
+             + "0000000000000000" * 5 + "01")
+
 KEY_A = "dualbeacon/fleet0/beacon/A"
 
 
@@ -44,6 +52,37 @@ def test_golden_telemetry() -> None:
     assert raw.hex() == TELEMETRY_HEX
     assert len(raw) == 37 + len(TELEMETRY_BODY)
     assert m.decode_telemetry(raw, "dualbeacon/fleet0/telemetry/B") == TELEMETRY
+
+
+def test_golden_plant_truth() -> None:
+    raw = m.encode_plant_truth(TRUTH)
+    assert raw.hex() == TRUTH_HEX
+    assert len(raw) == 17 + 2 * 81 == m.PLANT_TRUTH_HEAD_STRUCT.size + 2 * m.CAR_TRUTH_STRUCT.size
+    assert m.decode_plant_truth(raw) == TRUTH
+    assert TRUTH.cars[1].fields() == {"x_m": 2.0, "v_m_s": 0.0, "pitch_rad": 1.5, "pitch_rate_rad_s": 0.0,
+                                      "yaw_rad": 0.0, "yaw_rate_rad_s": 0.0, "torque_left_nm": 0.0,
+                                      "torque_right_nm": 0.0, "fallen": True}
+    assert m.plant_key("fleet0") == "dualbeacon/fleet0/plant"
+    assert m.parse_key("dualbeacon/fleet0/plant") == ("fleet0", "plant", None)
+
+
+def test_plant_truth_rejections() -> None:
+    raw = bytes.fromhex(TRUTH_HEX)
+    for bad, reason in ((raw[:-1], "decode"), (raw + b"\0", "decode"), (raw[:16], "decode"), (raw[:17], "decode"),
+                        (raw[:2] + b"\x02" + raw[3:], "version"), (raw[:-1] + b"\x02", "decode"),
+                        (raw[:17] + b"\xff" * 16 + raw[33:], "decode"),
+                        (raw[:4] + struct.pack("<d", math.nan) + raw[12:], "non_finite")):
+        with pytest.raises(BeaconRejected) as ei:
+            m.decode_plant_truth(bad)
+        assert ei.value.reason == reason, (bad.hex(), ei.value)
+    nan_car = m.PlantTruth(1.0, 1, (m.CarTruth("A", math.nan, math.inf, 0, 0, 0, 0, 0, 0),))
+    back = m.decode_plant_truth(m.encode_plant_truth(nan_car))  # a diverged simulation is still logged
+    assert math.isnan(back.cars[0].x_m) and back.cars[0].v_m_s == math.inf
+    with pytest.raises(ProtocolError):
+        m.encode_plant_truth(m.PlantTruth(1.0, 1, (m.CarTruth("A/B", 0, 0, 0, 0, 0, 0, 0, 0),)))
+    with pytest.raises(ProtocolError):
+        m.encode_plant_truth(m.PlantTruth(1.0, 1, tuple(m.CarTruth("A", 0, 0, 0, 0, 0, 0, 0, 0)
+                                                         for _ in range(256))))
 
 
 def test_telemetry_allows_non_finite_fields() -> None:
@@ -164,7 +203,7 @@ def test_beacon_round_trip(ts: float, rid: str, seq: int, x: float, v: float, ox
 @settings(max_examples=300, deadline=None)
 @given(st.binary(max_size=120))
 def test_random_bytes_only_raise_beacon_rejected(data: bytes) -> None:
-    for dec in (m.decode_beacon, m.decode_reference, m.decode_telemetry):
+    for dec in (m.decode_beacon, m.decode_reference, m.decode_telemetry, lambda d, _k: m.decode_plant_truth(d)):
         try:
             dec(data, None)
         except BeaconRejected as exc:
@@ -175,6 +214,7 @@ def test_struct_layouts_have_no_padding() -> None:
     assert m.BEACON_STRUCT.format.startswith("<") and m.BEACON_STRUCT.size == 4 + 8 + 4 + 16 + 4 * 8 + 1
     assert m.REFERENCE_STRUCT.size == 4 + 8 + 4 + 3 * 8
     assert m.TELEMETRY_HEAD_STRUCT.size == 4 + 8 + 4 + 16 + 1 + 4
+    assert m.PLANT_TRUTH_HEAD_STRUCT.size == 4 + 8 + 4 + 1 and m.CAR_TRUTH_STRUCT.size == 16 + 8 * 8 + 1
     assert struct.calcsize("<d") == 8
 
 

@@ -381,12 +381,11 @@ class Recorder:
                 self.log.write("/reference", t_ns, {"timestamp_s": r.timestamp_s, "seq": r.seq, "x_m": r.x_m,
                                                     "v_m_s": r.v_m_s, "a_m_s2": r.a_m_s2, "version": zm.VERSION},
                                _publish_ns(r.timestamp_s))
-            elif kind == "plant":  # the plant's ground truth (a Telemetry payload, SITL only)
-                t = zm.decode_telemetry(payload, key, kind="plant")
-                self._seq(t_ns, f"plant/{t.robot_id}", t.seq)
-                st: dict[str, Any] = {"timestamp_s": t.timestamp_s, **t.fields}
-                st["fallen"] = bool(st.get("fallen", 0.0))
-                self.on_plant_state(t.robot_id, st, t_ns)
+            elif kind == "plant":  # the SITL plant's ground truth of every car, one message a step
+                pt = zm.decode_plant_truth(payload)
+                self._seq(t_ns, "plant", pt.seq)
+                for car in pt.cars:
+                    self.on_plant_state(car.robot_id, {"timestamp_s": pt.timestamp_s, **car.fields()}, t_ns)
             else:  # alive tokens are liveliness, not data
                 return
         except BeaconRejected as exc:
