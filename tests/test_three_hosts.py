@@ -138,7 +138,9 @@ def test_three_hosts_link_cut_degrades_both_sides_and_recovers(hosts, tmp_path):
     tel = {rid: _telemetry(tmp_path / f"host{i}.mcap", rid) for i, rid in CARS.items()}
     for rid, series in tel.items():
         assert series, f"no telemetry of {rid} recorded on its host"
-        assert all(int(m["mode_code"]) == 1 for t, m in series if t_cut - 2.0 <= t <= t_end), f"{rid} not balancing"
+        off = [(round(t - t_cut, 3), m["mode"], m.get("fault_cause")) for t, m in series
+               if t_cut - 2.0 <= t <= t_end and int(m["mode_code"]) != 1]
+        assert not off, f"{rid} not balancing (s after the cut, mode, fault cause): {off[:3]}"
     def missing(rid, t0, t1):
         return [tuple(m["missing_neighbours"]) for t, m in tel[rid] if t0 <= t <= t1]
     for rid in "ABC":
