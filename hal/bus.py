@@ -4,10 +4,11 @@
 scenario or of the command line) into a :class:`CanBus`, which sends and
 receives :class:`hal.frames.Frame` and reports bus health. The shared logic
 (Frame <-> ``can.Message``, counters, error-frame and bus-off tracking) lives
-in :class:`CanBus`; each backend in :data:`BACKENDS` overrides one hook,
+in :class:`CanBus`; each backend in :data:`BACKENDS` overrides the hook
 :meth:`CanBus._open`, in the spirit of python-can's ``BusABC``
-(``_recv_internal``). python-can itself imports an interface's module only
-when it is opened.
+(``_recv_internal``, ``_apply_filters``), and ``udp_multicast`` also
+``_transmit`` and ``_apply_filters`` (its filters are group memberships).
+python-can itself imports an interface's module only when it is opened.
 
 Semantics common to every backend
     * A bus never receives the frames it sent itself (``receive_own_messages=False``;
@@ -209,7 +210,8 @@ _TAGS = itertools.count(1)
 class CanBus:
     """A CAN bus carrying :class:`Frame` objects; base of every backend.
 
-    Open with :func:`open_bus`. Subclasses override :meth:`_open` only.
+    Open with :func:`open_bus`. Subclasses override :meth:`_open`, and where the backend needs it
+    :meth:`_transmit`, :meth:`_apply_filters` and :meth:`_is_own`.
 
     Attributes
     ----------
@@ -516,6 +518,7 @@ def _grow_receive_buffer(sock: socket.socket | None) -> None:
 STANDARD_IDS = 0x800
 IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)  # Linux; Python < 3.12 lacks the name
 
+
 def _group_base(channel: str) -> int:
     try:
         base = ipaddress.IPv4Address(channel)
@@ -598,13 +601,18 @@ class UdpMulticastBus(CanBus):
                 self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, self._mreq[i])
             except OSError as exc:
                 if exc.errno != errno.ENOBUFS or not netns.raise_membership_limit():
-                    raise BusError(
-                        f"udp_multicast {self.channel}: cannot join group {self._dest[i][0]} (CAN id 0x{i:03x}), "
-                        f"membership {len(self._joined) + 1} of {len(want)}: {exc}. A socket receiving all ids "
-                        f"joins {STANDARD_IDS} groups: as root in this namespace run "
-                        f"'sysctl -w net.ipv4.igmp_max_memberships={netns.MEMBERSHIPS_WANTED}'") from exc
-                self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, self._mreq[i])
+                    raise self._join_error(i, len(want), exc) from exc
+                try:  # the namespace's limit was raised: once more
+                    self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, self._mreq[i])
+                except OSError as again:
+                    raise self._join_error(i, len(want), again) from again
             self._joined.add(i)
+
+    def _join_error(self, arb: int, wanted: int, exc: OSError) -> BusError:
+        return BusError(f"udp_multicast {self.channel}: cannot join group {self._dest[arb][0]} (CAN id 0x{arb:03x}), "
+                        f"membership {len(self._joined) + 1} of {wanted}: {exc}. A socket receiving all ids joins "
+                        f"{STANDARD_IDS} groups: as root in this namespace run "
+                        f"'sysctl -w net.ipv4.igmp_max_memberships={netns.MEMBERSHIPS_WANTED}'")
 
     def _transmit(self, msg: can.Message) -> None:
         if msg.is_extended_id or msg.is_error_frame or msg.is_fd:
