@@ -284,3 +284,11 @@ def test_pitch_beyond_limit_faults(tmp_path):
     for rid in faulted:
         log = (out / "logs" / f"firmware-{rid}.log").read_text()
         assert "in FAULT (cause: pitch_limit" in log, log[-500:]
+    # the launcher repeats those exit lines at the end, and only those; the report says when
+    said = [ln for ln in r.stderr.splitlines() if ln.startswith("dualbeacon sitl: firmware ")]
+    assert len(said) == len(faulted) and all(f"firmware {rid}: stopped at step" in ln and "in FAULT (cause: pitch_limit"
+                                             in ln for rid, ln in zip(sorted(faulted), said)), r.stderr
+    rep = cli("report", out)
+    happened = rep.stdout.split("what happened:")[-1]
+    assert all(f"{rid}: FAULT (PITCH_LIMIT) at t = " in happened for rid in faulted), rep.stdout
+    assert "paused" not in happened  # lockstep: no wall-clock pauses to speak of

@@ -256,6 +256,24 @@ RECORDER_NICE = 10
 CONTROL_NICE = -5
 
 
+def faulted_cars(logs: pathlib.Path) -> list[str]:
+    """The exit lines of the firmwares that ended in FAULT (``firmware-*.log`` in ``logs``), in name order.
+
+    A run whose cars fault still ends normally (the plant paces it); this says so at the end, and
+    ``dualbeacon report`` says when and why under "what happened".
+    """
+    out = []
+    for path in sorted(logs.glob("firmware-*.log")):
+        try:
+            lines = path.read_text(errors="replace").splitlines()
+        except OSError:
+            continue
+        last = next((ln for ln in reversed(lines) if ": stopped at step " in ln), None)
+        if last is not None and " in FAULT" in last:
+            out.append(last.split("; overruns")[0].strip())
+    return out
+
+
 def staggered_phases_ms(n: int, period_ms: float, first_ms: float = 1.0,
                         step_ms: float = 1.2) -> list[float]:
     """Sensor phases [ms] for ``n`` firmwares that share one machine: ``first_ms``, then ``step_ms`` apart,
@@ -407,6 +425,8 @@ def main(args: argparse.Namespace) -> int:
             signal.signal(s, h)
     wall = time.monotonic() - t0
     print(f"dualbeacon sitl: done in {wall:.1f} s ({sc.duration_s / wall:.2f}x real time)", file=sys.stderr)
+    for line in faulted_cars(out / "logs"):
+        print(f"dualbeacon sitl: {line}", file=sys.stderr)
     if not args.no_record:
         from tools.cmd_sim import summarise_log
 
