@@ -151,8 +151,9 @@ def test_report_says_what_happened_faults_and_falls(tmp_path):
 
 
 def test_report_names_a_pause_of_the_plant_in_real_time():
-    """``what_happened`` on a real-time run whose IMU frames stopped for 30 ms (6 periods) once and
-    20 ms once: both are counted, the longest is named, and a lockstep run says nothing of pauses."""
+    """``what_happened`` on a real-time run whose IMU frames stopped for 35 ms once and 20 ms once: both
+    are counted, the longest is named with the firmwares whose commands stopped with it (then the
+    machine stalled), and a lockstep run says nothing of pauses."""
     import dataclasses
 
     import numpy as np
@@ -166,9 +167,14 @@ def test_report_names_a_pause_of_the_plant_in_real_time():
     rx = np.concatenate([np.arange(0, 1.0, 0.005), 1.03 + np.arange(0, 1.0, 0.005), 2.05 + np.arange(0, 1.0, 0.005)])
     t = np.arange(3) * 1.0
     z = np.zeros((3, 3))
-    data = RunData(sc, Series(t, z, z, z, np.zeros(3, bool), np.zeros(3)), {}, "realtime", {}, 1.7e9 + rx)
+    steady = 1.7e9 + np.arange(0.0025, 3.0, 0.005)
+    stalled = steady[(steady < 1.7e9 + 1.0) | (steady > 1.7e9 + 1.03)]   # B stalled with the plant
+    data = RunData(sc, Series(t, z, z, z, np.zeros(3, bool), np.zeros(3)), {}, "realtime", {}, 1.7e9 + rx,
+                   {"A": steady, "B": stalled, "C": steady})
     lines = what_happened(data)
     assert len(lines) == 1 and "paused 2 time(s) for more than 15 ms" in lines[0], lines
-    assert "the longest, 35 ms, ended 1.03 s into the run" in lines[0], lines
+    assert "the longest, 35 ms, ended 1.03 s into the run, and firmware B paused with it" in lines[0], lines
+    alone = what_happened(dataclasses.replace(data, cmd_rx_s={"A": steady}))
+    assert "no firmware's commands paused with it" in alone[0], alone
     assert what_happened(dataclasses.replace(data, mode="lockstep")) == []
     assert what_happened(dataclasses.replace(data, imu_rx_s=1.7e9 + np.arange(0, 3.0, 0.005))) == []

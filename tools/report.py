@@ -46,6 +46,13 @@ def print_claims(title: str, claims: list[Claim], file=sys.stdout) -> None:
 PAUSE_PERIODS = 3
 
 
+def _paused_within(rx: np.ndarray, t0: float, t1: float, limit: float) -> bool:
+    """True when the receive times ``rx`` [s] have a gap longer than ``limit`` overlapping ``[t0, t1]`` by half of it."""
+    gap_start, gap_end = rx[:-1], rx[1:]
+    overlap = np.minimum(gap_end, t1) - np.maximum(gap_start, t0)
+    return bool(np.any((gap_end - gap_start > limit) & (overlap > 0.5 * limit)))
+
+
 def what_happened(data: RunData) -> list[str]:
     """One line per incident of a run: each car's first FAULT (with its cause) and its fall, and for a
     real-time SITL run the pauses of the plant (gaps in its IMU frames' receive times)."""
@@ -70,12 +77,16 @@ def what_happened(data: RunData) -> list[str]:
         late = np.flatnonzero(gap > limit)
         if len(late):
             k = int(late[np.argmax(gap[late])])
+            t0, t1 = rx[k], rx[k + 1]
+            with_it = [rid for rid, c in data.cmd_rx_s.items() if _paused_within(c, t0, t1, limit)]
+            who = (f"firmware {', '.join(with_it)} paused with it, so the machine (or one of its CPUs) "
+                   "stalled, not only the plant" if with_it else "no firmware's commands paused with it")
             lines.append(f"the plant's IMU frames of {data.scenario.robot_ids[0]} paused {len(late)} time(s) for more "
                          f"than {limit * 1e3:g} ms ({PAUSE_PERIODS} control periods); the longest, "
-                         f"{gap[k] * 1e3:.0f} ms, ended {rx[k + 1] - rx[0]:.2f} s into the run. In real time a car "
-                         f"faults when its sensor frames stop for {PAUSE_PERIODS} periods, and a pause of the plant "
-                         "process or of the whole machine (shared or virtual CPUs) is enough: rerun on a quieter "
-                         "machine, or use --lockstep.")
+                         f"{(t1 - t0) * 1e3:.0f} ms, ended {t1 - rx[0]:.2f} s into the run, and {who}. In real "
+                         f"time a car faults when its sensor frames stop for {PAUSE_PERIODS} periods, and a pause of "
+                         "the plant process or of the whole machine (shared or virtual CPUs) is enough: rerun on a "
+                         "quieter machine, or use --lockstep.")
     return lines
 
 

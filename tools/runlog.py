@@ -128,6 +128,9 @@ class RunData:
         Receive timestamps of the first car's IMU frames, s (the CAN interface's clock, epoch based;
         SITL only, empty for ``sim``). The plant sends them every control period, so in real time
         a gap here is a pause of the plant process (or of the machine).
+    cmd_rx_s : dict of str to numpy.ndarray
+        Receive timestamps of each car's MotorCommand frames, s (as ``imu_rx_s``): a gap there
+        is a pause of that car's firmware.
     """
 
     scenario: Scenario
@@ -136,6 +139,7 @@ class RunData:
     mode: str = "sim"
     fell_at_s: dict[str, float] = field(default_factory=dict)
     imu_rx_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    cmd_rx_s: dict[str, np.ndarray] = field(default_factory=dict)
 
 
 def read_run(path: str | pathlib.Path) -> RunData:
@@ -177,6 +181,8 @@ def read_run(path: str | pathlib.Path) -> RunData:
         telem: dict[str, dict[str, list[Any]]] = {r: {} for r in ids}
         imu_topic = f"/robot/{ids[0]}/imu" if ids else ""
         imu_rx: list[float] = []
+        cmd_topics = {f"/robot/{r}/motor_cmd": r for r in ids}
+        cmd_rx: dict[str, list[float]] = {r: [] for r in ids}
         try:
             for _schema, channel, message in reader.iter_messages(topics=None):
                 topic = channel.topic
@@ -191,6 +197,8 @@ def read_run(path: str | pathlib.Path) -> RunData:
                         row.setdefault(k, [np.nan] * len(ids))[pos[rid]] = float(d[k])
                 elif topic == imu_topic:  # decoded CAN (SITL): timestamp_s is the receive time
                     imu_rx.append(float(json.loads(message.data)["timestamp_s"]))
+                elif topic in cmd_topics:
+                    cmd_rx[cmd_topics[topic]].append(float(json.loads(message.data)["timestamp_s"]))
                 elif topic.startswith("/robot/") and topic.endswith("/telemetry"):
                     rid = topic.split("/")[2]
                     if rid in telem:
@@ -212,4 +220,5 @@ def read_run(path: str | pathlib.Path) -> RunData:
                     arr["fallen"].max(axis=0) > 0, sat)
     fell = {r: float(series.t_s[int(np.argmax(arr["fallen"][:, i] > 0))])
             for i, r in enumerate(ids) if series.fallen[i]}
-    return RunData(sc, series, tel, mode, fell, np.sort(np.array(imu_rx, dtype=float)))
+    return RunData(sc, series, tel, mode, fell, np.sort(np.array(imu_rx, dtype=float)),
+                   {r: np.sort(np.array(v, dtype=float)) for r, v in cmd_rx.items() if v})
