@@ -145,7 +145,7 @@ def test_report_says_what_happened_faults_and_falls(tmp_path):
     assert faulted and all(f"{rid}: fell at t = " in text for rid in faulted), text
     assert "paused" not in text  # a sim run has no wall clock to pause
     rj = json.loads(_cli("report", out, "--json").stdout)
-    assert len(rj[f"{out}: what happened"]) == 2 * len(faulted)
+    assert len(rj["incidents"][str(out)]) == 2 * len(faulted)
     fallen = next(c for c in rj[str(out)] if c["key"] == "fallen_cars")
     assert fallen["measured"] == len(faulted)  # the claims table agrees with the incidents
 

@@ -11,6 +11,7 @@ import json
 import pathlib
 import sys
 import textwrap
+from typing import Any
 
 import numpy as np
 
@@ -93,7 +94,7 @@ def what_happened(data: RunData) -> list[str]:
 def main(args: argparse.Namespace) -> int:
     runs = {}
     failed = 0
-    out: dict[str, list[dict[str, object]]] = {}
+    out: dict[str, Any] = {}
     for d in args.runs:
         data = read_run(d)
         claims = evaluate(data.scenario, data.series)
@@ -102,7 +103,7 @@ def main(args: argparse.Namespace) -> int:
         out[str(d)] = [c.as_dict() for c in claims]
         incidents = what_happened(data)
         if incidents:
-            out[f"{d}: what happened"] = [{"incident": line} for line in incidents]
+            out.setdefault("incidents", {})[str(d)] = incidents
         if not args.json:
             print_claims(f"== {d}: {data.scenario.name} ({data.scenario.observer}, "
                          f"{'directed' if data.scenario.topology.directed else 'undirected'}, "
