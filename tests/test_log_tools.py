@@ -348,16 +348,21 @@ def test_recorder_logs_decodes_and_counts_losses(tmp_path):
     rec.on_plant_state("A", {"timestamp_s": now, "x_m": 0.5, "v_m_s": 0.5, "pitch_rad": 0.01,
                              "pitch_rate_rad_s": 0.0, "yaw_rad": 0.0, "yaw_rate_rad_s": 0.0, "torque_left_nm": 0.0,
                              "torque_right_nm": 0.0, "fallen": False})
+    for seq in (0, 2):  # the plant's ground truth of the whole fleet; step 1 is lost
+        cars = tuple(zm.CarTruth(rid, x, 0.5, 0.01 * seq, 0.0, 0.0, 0.0, 0.1, 0.1, rid == "B")
+                     for rid, x in (("A", 0.5), ("B", -1.0)))
+        rec.on_zenoh(zm.plant_key("fleet0"), zm.encode_plant_truth(zm.PlantTruth(0.005 * seq, seq, cars)))
     rec.tick()
     s = rec.finish()
     log.close()
 
+    assert s["plant_gaps_total"] == 1 and s["zenoh_per_sender"]["plant"] == {"received": 2, "gaps": 1, "repeats": 0}
     assert s["can_frames_total"] == len(sent) and tap.frames == len(sent)
     assert s["can_counter_gaps_total"] == 3 and s["can_per_node"]["B"]["counter_gaps"] == 3
     assert s["can_per_node"]["A"]["counter_gaps"] == 0
     assert s["can_decode_errors"] == {"bad_crc": 1, "unknown_id": 1}
     assert s["beacon_gaps_total"] == 1 and s["zenoh_per_sender"]["beacon/A"]["gaps"] == 1
-    assert s["zenoh_rejected_total"] == 1 and s["lost_total"] == 4
+    assert s["zenoh_rejected_total"] == 1 and s["lost_total"] == 5  # 3 CAN + 1 beacon + 1 ground truth
 
     summary, msgs, meta = _read_all(path)
     topics = {c.topic for c in summary.channels.values()}
@@ -378,6 +383,8 @@ def test_recorder_logs_decodes_and_counts_losses(tmp_path):
     assert any("B: mode balancing -> degraded" in e for e in events)
     ls = meta["loss_summary"]
     assert ls["can_counter_gaps_total"] == "3" and ls["beacon_gaps_total"] == "1" and ls["mcap_dropped"] == "0"
+    truth_b = [m for t, _s, m in msgs if t == "/plant/B/state"]
+    assert [(m["timestamp_s"], m["pitch_rad"], m["fallen"]) for m in truth_b] == [(0.0, 0.0, True), (0.01, 0.02, True)]
     gaps = [m for t, _s, m in msgs if t == "/formation/gaps"][0]
     assert gaps["gap_A_B_m"] == pytest.approx(0.5 - (-1.0))
     assert gaps["error_A_B_m"] == pytest.approx(1.5 - 1.0)

@@ -80,6 +80,8 @@ def test_realtime_run_loses_nothing(rt_run):
     assert d["zenoh_received_total"] > 3 * 40 * 50
     assert d["beacon_gaps_total"] == 0
     assert d["can_counter_gaps_total"] == 0, {n: v["counter_gaps"] for n, v in d["can_per_node"].items()}
+    # the ground truth the claims are computed from: one PlantTruth a control step, none missing
+    assert d["plant_gaps_total"] == 0 and d["zenoh_per_sender"]["plant"]["received"] >= 40 * 200 * 0.99
 
 
 @pytest.mark.slow

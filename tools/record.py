@@ -159,6 +159,7 @@ class LossAccounting:
             "beacon_gaps_total": sum(t.gaps for k, t in self.zenoh.items() if k.startswith("beacon/")),
             "telemetry_gaps_total": sum(t.gaps for k, t in self.zenoh.items() if k.startswith("telemetry/")),
             "reference_gaps_total": sum(t.gaps for k, t in self.zenoh.items() if k.startswith("reference")),
+            "plant_gaps_total": sum(t.gaps for k, t in self.zenoh.items() if k == "plant"),
             "zenoh_received_total": sum(t.received for t in self.zenoh.values()),
             "zenoh_rejected_total": sum(self.zenoh_rejected.values()),
             "zenoh_unknown_keys": self.zenoh_unknown_keys,
@@ -173,7 +174,7 @@ class LossAccounting:
 def lost_total(summary: Mapping[str, Any]) -> int:
     """Everything counted as lost in a :meth:`LossAccounting.summary` (0 = nothing lost)."""
     return int(summary["can_counter_gaps_total"] + summary["beacon_gaps_total"] + summary["telemetry_gaps_total"]
-               + summary["reference_gaps_total"] + summary["mcap_dropped"])
+               + summary["reference_gaps_total"] + summary.get("plant_gaps_total", 0) + summary["mcap_dropped"])
 
 
 # --------------------------------------------------------------------------- recorder
@@ -836,5 +837,6 @@ def print_loss_summary(s: Mapping[str, Any], path: str = "", out: Any = None) ->
     for node, d in s["can_per_node"].items():
         p(f"    {node}: {d['frames']} frames, gaps {d['counter_gaps']}, repeats {d['counter_repeats']}")
     p(f"  Zenoh: {s['zenoh_received_total']} samples, beacon gaps {s['beacon_gaps_total']}, telemetry gaps "
-      f"{s['telemetry_gaps_total']}, reference gaps {s['reference_gaps_total']}, rejected {s['zenoh_rejected_total']}")
+      f"{s['telemetry_gaps_total']}, reference gaps {s['reference_gaps_total']}, plant truth gaps "
+      f"{s['plant_gaps_total']}, rejected {s['zenoh_rejected_total']}")
     p(f"  MCAP queue drops: {s['mcap_dropped']}")
