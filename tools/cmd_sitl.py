@@ -309,7 +309,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     rt = args.rt_priority
     prio = {"plant": rt + 10 if rt else 0, "firmware": rt, "recorder": 0}
     cn = 0 if args.lockstep or rt else args.control_nice
-    nice = {"plant": max(-20, min(19, 2 * cn)), "firmware": max(-20, min(19, cn))}
+    nice = {"plant": max(-20, min(19, 2 * cn)), "firmware": cn}   # cn is -20..19 (nice_value)
     kids = []
     if not args.no_record:
         kids.append(Child("recorder", [*py, "record", "--scenario", scenario_path, "--out", str(out / "run.mcap"),

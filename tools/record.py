@@ -174,7 +174,7 @@ class LossAccounting:
 def lost_total(summary: Mapping[str, Any]) -> int:
     """Everything counted as lost in a :meth:`LossAccounting.summary` (0 = nothing lost)."""
     return int(summary["can_counter_gaps_total"] + summary["beacon_gaps_total"] + summary["telemetry_gaps_total"]
-               + summary["reference_gaps_total"] + summary.get("plant_gaps_total", 0) + summary["mcap_dropped"])
+               + summary["reference_gaps_total"] + summary["plant_gaps_total"] + summary["mcap_dropped"])
 
 
 # --------------------------------------------------------------------------- recorder
