@@ -17,6 +17,7 @@ Error frames are counted by the bus (:meth:`CarIO.health`); a bus-off raises
 from __future__ import annotations
 
 import time
+from collections import deque
 from dataclasses import dataclass
 from typing import Callable, Iterable, Protocol
 
@@ -293,6 +294,37 @@ class CarIO:
                 return
             self._handle(frame)
 
+    def next_commands(self, timeout_s: float | None) -> tuple[list[MotorCommand], list[int]]:
+        """The next command of every node, in each node's order (lockstep).
+
+        A node's commands queue here until they are taken: a firmware that already answered the
+        next step's sensors keeps that command for the next call.
+
+        Parameters
+        ----------
+        timeout_s : float or None
+            Deadline from now, s (0: only what is queued; None: forever).
+
+        Returns
+        -------
+        commands : list of MotorCommand
+            One per node that has one, in ``node_ids`` order.
+        missing : list of int
+            The nodes with no command by the deadline (their queues are left alone).
+
+        Raises
+        ------
+        BusOffError, BusError
+            From the bus.
+        """
+        queued = self._queued
+        wanted = [n for n, q in queued.items() if not q]
+        if wanted:
+            for c in self.recv_commands(timeout_s, until_all=True, nodes=wanted):
+                queued[c.node_id].append(c)
+        missing = [n for n in self.node_ids if not queued[n]]
+        return [queued[n].popleft() for n in self.node_ids if queued[n]], missing
+
     def health(self) -> BusHealth:
         """The bus's health snapshot."""
         return self.bus.health()
@@ -341,6 +373,7 @@ class PlantBusIO:
         self.last_command_rx_s: dict[int, float] = {}
         self.firmware_heartbeats: dict[int, Heartbeat] = {}
         self.foreign_frames = 0
+        self._queued: dict[int, deque[MotorCommand]] = {n: deque() for n in self.node_ids}
 
     def filter_own_nodes(self) -> None:
         """Receive only the frames of these cars' nodes, less the emulated nodes' own (so: the firmware's
@@ -399,7 +432,8 @@ class PlantBusIO:
         elif isinstance(msg, Heartbeat) and msg.role == NodeRole.FIRMWARE:
             self.firmware_heartbeats[node] = msg
 
-    def recv_commands(self, timeout_s: float | None, until_all: bool = True) -> list[MotorCommand]:
+    def recv_commands(self, timeout_s: float | None, until_all: bool = True,
+                      nodes: Iterable[int] | None = None) -> list[MotorCommand]:
         """Receive motor commands.
 
         Parameters
@@ -410,6 +444,8 @@ class PlantBusIO:
             Return as soon as every node has sent at least one valid command in
             this call (lockstep). When False, receive until the deadline
             (with ``timeout_s=0``: drain the queue).
+        nodes : iterable of int, optional
+            With ``until_all``, the nodes to wait for (default: all).
 
         Returns
         -------
@@ -422,7 +458,7 @@ class PlantBusIO:
             From the bus.
         """
         got: list[MotorCommand] = []
-        missing = set(self.node_ids) if until_all else None
+        missing = set(self.node_ids if nodes is None else nodes) if until_all else None
         bus_recv = self.bus.recv
         clock = self._clock
         deadline = None if timeout_s is None else clock() + timeout_s
@@ -436,6 +472,37 @@ class PlantBusIO:
                 missing.discard(got[-1].node_id)
                 if not missing:
                     return got
+
+    def next_commands(self, timeout_s: float | None) -> tuple[list[MotorCommand], list[int]]:
+        """The next command of every node, in each node's order (lockstep).
+
+        A node's commands queue here until they are taken: a firmware that already answered the
+        next step's sensors keeps that command for the next call.
+
+        Parameters
+        ----------
+        timeout_s : float or None
+            Deadline from now, s (0: only what is queued; None: forever).
+
+        Returns
+        -------
+        commands : list of MotorCommand
+            One per node that has one, in ``node_ids`` order.
+        missing : list of int
+            The nodes with no command by the deadline (their queues are left alone).
+
+        Raises
+        ------
+        BusOffError, BusError
+            From the bus.
+        """
+        queued = self._queued
+        wanted = [n for n, q in queued.items() if not q]
+        if wanted:
+            for c in self.recv_commands(timeout_s, until_all=True, nodes=wanted):
+                queued[c.node_id].append(c)
+        missing = [n for n in self.node_ids if not queued[n]]
+        return [queued[n].popleft() for n in self.node_ids if queued[n]], missing
 
     def health(self) -> BusHealth:
         """The bus's health snapshot."""

@@ -3,11 +3,12 @@
 Each control period the plant samples every car's IMU and encoders and sends them
 as CAN frames (through the DBC and the E2E counters and CRC), takes the motor
 commands that arrived, runs each motor driver's watchdog and integrates the
-physics one control period. Ground truth goes out on Zenoh
-(``dualbeacon/<fleet>/plant/<id>``) for the recorder.
+physics one control period. Ground truth goes out on Zenoh, one ``PlantTruth`` a step
+for the whole fleet (``dualbeacon/<fleet>/plant``), for the recorder.
 
 - Real-time mode steps on absolute wall-clock deadlines (``--speed`` scales them).
-- Lockstep mode steps once every car's command for the step has arrived. A car that
+- Lockstep mode steps once every car's command for the step has arrived, one step in
+  flight (see :func:`run_lockstep`). A car that
   does not answer within ``--lockstep-timeout`` ends the run with an error naming it
   (a dead firmware never hangs the run).
 """
@@ -126,10 +127,6 @@ class PlantNodes:
         p.steps += 1
         self.k += 1
 
-    def missing_commands(self, cmds: list) -> list[str]:
-        got = {c.node_id for c in cmds}
-        return [self.ids[i] for i, n in enumerate(self.nodes) if n not in got]
-
 
 def wait_for_firmware(io: PlantBusIO, sc: Scenario, timeout_s: float) -> None:
     """Block until every car's firmware heartbeat has been seen.
@@ -150,18 +147,31 @@ def wait_for_firmware(io: PlantBusIO, sc: Scenario, timeout_s: float) -> None:
 
 
 def run_lockstep(nodes: PlantNodes, steps: int, timeout_s: float, stop: list[bool]) -> None:
-    """One step per complete set of motor commands."""
-    for _ in range(steps):
+    """One step per complete set of motor commands, with one step in flight.
+
+    A command computed from the sensors of step k acts from period k+1 on, so period k integrates
+    with the commands of step k-1. The plant therefore sends the sensors of step k, then waits for
+    the commands of step k-1 (not k), then integrates period k: while it waits and integrates, the
+    firmware computes step k. The trajectory is the same as stepping one at a time; a firmware is
+    never more than one command ahead, and that command waits in :meth:`PlantBusIO.next_commands`.
+    """
+    def take_previous() -> None:
+        cmds, missing = nodes.io.next_commands(timeout_s)
+        if missing:
+            names = ", ".join(nodes.ids[nodes.node_index[n]] for n in missing)
+            raise LockstepTimeout(f"lockstep: no motor command from car(s) {names} within {timeout_s:g} s "
+                                  f"at t = {nodes.t_s - nodes.dt:.3f} s (firmware dead or stalled)")
+        nodes.take_commands(cmds)
+
+    for k in range(steps):
         if stop[0]:
             return
         nodes.send_sensors()
-        cmds = nodes.io.recv_commands(timeout_s, until_all=True)
-        missing = nodes.missing_commands(cmds)
-        if missing:
-            raise LockstepTimeout(f"lockstep: no motor command from car(s) {', '.join(missing)} within "
-                                  f"{timeout_s:g} s at t = {nodes.t_s:.3f} s (firmware dead or stalled)")
-        nodes.advance()           # with the previous commands: a command acts from the next period on
-        nodes.take_commands(cmds)
+        if k:
+            take_previous()       # step k-1's: they act over period k
+        nodes.advance()
+    if steps and not stop[0]:
+        take_previous()           # the last step's, so every firmware's last send is taken
 
 
 def run_realtime(nodes: PlantNodes, steps: int, speed: float, stop: list[bool]) -> dict[str, float]:

@@ -145,6 +145,32 @@ def test_recv_commands_deadline_with_a_dead_firmware(buses) -> None:
     assert 0.09 <= dt < 0.6
 
 
+def test_next_commands_keeps_a_fast_firmwares_next_command(buses) -> None:
+    """Lockstep with one step in flight: car 1 answers step k+1 before car 2 answers step k. Each call
+    hands out one command per car, in order, and the early one waits for the next call."""
+    plant_bus, bus1, bus2, _ = buses
+    plant = PlantBusIO(plant_bus, [1, 2])
+    car1, car2 = CarIO(bus1, 1), CarIO(bus2, 2)
+    car1.write_motor(MotorCommand(1, 0.1, 0.1, True))   # car 1, step k
+    car1.write_motor(MotorCommand(1, 0.2, 0.2, True))   # car 1, step k+1
+    car2.write_motor(MotorCommand(2, 0.3, 0.3, True))   # car 2, step k
+    cmds, missing = plant.next_commands(2.0)
+    assert missing == []
+    assert [(c.node_id, c.torque_left_nm) for c in cmds] == [(1, pytest.approx(0.1, abs=1e-3)),
+                                                             (2, pytest.approx(0.3, abs=1e-3))]
+    # step k+1: car 1's is already here; car 2 is dead
+    t0 = time.monotonic()
+    cmds, missing = plant.next_commands(0.1)
+    assert time.monotonic() - t0 >= 0.09
+    assert [(c.node_id, c.torque_left_nm) for c in cmds] == [(1, pytest.approx(0.2, abs=1e-3))]
+    assert missing == [2]
+    # car 2 answers late; its command is the next, and car 1's queue is empty again
+    car2.write_motor(MotorCommand(2, 0.4, 0.4, True))
+    cmds, missing = plant.next_commands(0.1)
+    assert [c.node_id for c in cmds] == [2] and missing == [1]
+    assert sum(plant.rejected.values()) == 0
+
+
 def test_write_motor_checks_node_and_counter_sequence(buses) -> None:
     plant_bus, car_bus, *_ = buses
     car = CarIO(car_bus, 7)
