@@ -144,6 +144,9 @@ class BusHealth:
         Sends that failed (the interface raised).
     rx_errors : int
         Receives that failed (the interface raised).
+    rx_malformed : int
+        Datagrams that were not CAN frames (``udp_multicast``: not python-can's msgpack layout),
+        dropped. A receive never raises for one.
     bus_off : bool
         The controller reported bus-off and has not reported a restart.
     last_error : str or None
@@ -164,6 +167,7 @@ class BusHealth:
     rx_frames: int = 0
     tx_error_counter: int | None = None
     rx_error_counter: int | None = None
+    rx_malformed: int = 0
 
 
 # Linux <linux/can/error.h> error classes (in the error frame's id) and controller details (data[1]).
@@ -228,7 +232,8 @@ class CanBus:
     # True when the python-can backend copies (virtual) or serialises (socketcan, udp_multicast) a
     # message inside send(), so one can.Message object can be reused for every data frame.
     _reuse_tx_message: ClassVar[bool] = False
-    # Hooks besides _open: _transmit (send one can.Message), _apply_filters (filters in the OS?), _is_own.
+    # Hooks besides _open: _transmit (send one can.Message), _apply_filters (filters in the OS?), _is_own,
+    # _is_malformed (drop a bad datagram rather than fail the receive).
 
     def __init__(self, cfg: CanConfig, channel: str, reason: str = "configured") -> None:
         self.config = cfg
@@ -239,6 +244,7 @@ class CanBus:
         self._rx_frames = 0
         self._tx_errors = 0
         self._rx_errors = 0
+        self._rx_malformed = 0
         self._error_frames = 0
         self._bus_off = False
         self._state = "active"
@@ -274,6 +280,11 @@ class CanBus:
     def _transmit(self, msg: can.Message) -> None:
         """Hand one message to the interface. Override where the backend routes frames itself."""
         self._bus.send(msg)
+
+    def _is_malformed(self, exc: Exception) -> bool:
+        """True when the interface raised for one bad datagram, not for a failed socket (only
+        udp_multicast has datagrams that can be no frame at all)."""
+        return False
 
     def _apply_filters(self, pairs: tuple[tuple[int, int], ...]) -> bool:
         """Give the filters to the interface; True when the OS applies them, False to filter in :meth:`recv`.
@@ -363,14 +374,19 @@ class CanBus:
         """
         if self._closed:
             raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
-        deadline = None
-        skips = self._drops_own or bool(self._soft_filters)
-        if skips and timeout_s is not None and timeout_s > 0:
+        deadline = None  # for the retries after a skipped frame or datagram
+        if timeout_s is not None and timeout_s > 0:
             deadline = time.monotonic() + timeout_s
         while True:
             try:
                 msg = self._bus.recv(timeout_s)
             except (can.CanError, OSError, ValueError) as exc:
+                if self._is_malformed(exc):  # a datagram that is no frame: count it, drop it, go on
+                    self._rx_malformed += 1
+                    self._last_error = f"recv: dropped a malformed datagram ({exc.__cause__!r:.120})"
+                    if deadline is not None:
+                        timeout_s = max(0.0, deadline - time.monotonic())
+                    continue
                 self._rx_errors += 1
                 self._last_error = f"recv: {exc}"
                 raise BusError(f"CAN {self.name}:{self.channel} receive failed: {exc}") from exc
@@ -445,7 +461,7 @@ class CanBus:
         """A snapshot of the counters and the controller state."""
         return BusHealth("closed" if self._closed else self._state, self._error_frames, self._tx_errors,
                          self._rx_errors, self._bus_off, self._last_error, self._tx_frames, self._rx_frames,
-                         self._tec, self._rec)
+                         self._tec, self._rec, self._rx_malformed)
 
     def close(self) -> None:
         """Shut the interface down (idempotent)."""
@@ -630,6 +646,12 @@ class UdpMulticastBus(CanBus):
 
     def _is_own(self, msg: can.Message) -> bool:
         return msg.channel == self._tx_channel
+
+    def _is_malformed(self, exc: Exception) -> bool:
+        # python-can raises CanOperationError("could not unpack received message") from the msgpack or
+        # can.Message error; a socket failure is an OSError cause (or none).
+        return isinstance(exc, can.CanOperationError) and exc.__cause__ is not None and \
+            not isinstance(exc.__cause__, OSError)
 
 
 class PassThroughBus(CanBus):

@@ -255,7 +255,8 @@ def main(args: argparse.Namespace) -> int:
             run_realtime(nodes, steps, args.speed, stop)
         trips = {nodes.ids[i]: d.trips for i, d in enumerate(nodes.drivers) if d.trips}
         fallen = [nodes.ids[i] for i, f in enumerate(nodes.plant.fallen) if f]
-        print(f"plant: done at t = {nodes.t_s:.3f} s; rejected frames {io.rejected}; watchdog trips {trips or 'none'}; "
+        rejected = io.rejected | {"malformed": bus.health().rx_malformed}
+        print(f"plant: done at t = {nodes.t_s:.3f} s; rejected frames {rejected}; watchdog trips {trips or 'none'}; "
               f"fallen {fallen or 'none'}", file=sys.stderr, flush=True)
         if any(d.state == DriverState.WATCHDOG_TRIPPED for d in nodes.drivers):
             print("plant: a motor driver watchdog tripped (see status)", file=sys.stderr)

@@ -329,6 +329,41 @@ def test_udp_multicast_channel_needs_room_for_the_id_groups(private_netns) -> No
             open_bus(CanConfig("udp_multicast", channel, options={"port": 43113}))
 
 
+def test_udp_multicast_drops_malformed_datagrams(private_netns) -> None:
+    """Anything can send a datagram to a udp_multicast group. One that is no python-can frame is
+    counted and dropped; the receive goes on to the next frame and never raises."""
+    import socket
+
+    import msgpack
+
+    from hal.bus import id_group
+
+    cfg = bus_config("udp_multicast")
+    tx, rx = open_bus(cfg), open_bus(cfg)
+    try:
+        group = (id_group(cfg.channel, 0x021), int(cfg.options["port"]))
+        bad = [b"\xc1 not msgpack", msgpack.packb(42), msgpack.packb({"arbitration_id": 0x21, "colour": "red"}),
+               msgpack.packb({"arbitration_id": 0x21, "dlc": 99, "data": b"\0" * 8, "is_extended_id": False}), b""]
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
+            for datagram in bad:
+                raw.sendto(datagram, group)
+        good = codec.encode_motor_command(MotorCommand(1, 0.5, -0.5, True), 3)
+        tx.send(good)
+        t0 = time.monotonic()
+        got = rx.recv(2.0)
+        assert got is not None and got.arbitration_id == good.arbitration_id and got.data == good.data
+        assert time.monotonic() - t0 < 1.0
+        h = rx.health()
+        assert h.rx_malformed == len(bad), h
+        assert h.rx_errors == 0 and h.state == "active" and h.rx_frames == 1
+        assert "malformed datagram" in (h.last_error or "")
+        assert rx.recv(0.05) is None   # the deadline still holds with nothing left
+    finally:
+        tx.close()
+        rx.close()
+
+
 def test_udp_multicast_raises_the_membership_limit_or_says_how(private_netns, monkeypatch: pytest.MonkeyPatch) -> None:
     """An unfiltered udp_multicast socket joins 2049 groups. In a namespace still at the kernel's default
     of 20 the adapter raises ``net.ipv4.igmp_max_memberships`` (root in a private namespace may); where

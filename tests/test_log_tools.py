@@ -396,6 +396,45 @@ def test_recorder_logs_decodes_and_counts_losses(tmp_path):
         validators[sc.name].validate(m)
 
 
+@pytest.mark.netns
+def test_recorder_tap_survives_a_malformed_datagram(tmp_path, private_netns):
+    """On udp_multicast anything can send to a CAN id's group. The recorder's tap counts a datagram that
+    is no frame, keeps every frame around it and reports the count in its loss summary."""
+    import socket
+
+    from hal import codec
+    from hal.bus import CanConfig, id_group, open_bus
+    from hal.frames import ImuSample
+    from tools.mcaplog import AsyncMcapLog
+    from tools.record import CanTap, Recorder
+
+    cfg = CanConfig("udp_multicast", "239.74.163.2", options={"port": 44100 + os.getpid() % 1000})
+    log = AsyncMcapLog(tmp_path / "rec.mcap")
+    rec = Recorder(log, robots={1: "A"})
+    tap = CanTap(open_bus(cfg), rec)
+    tap.start()
+    tx = open_bus(cfg)
+    frames = [codec.encode(ImuSample(1, 0.01 * k, 0.0, 0.1, 9.8), k % 16) for k in range(6)]
+    for f in frames[:3]:
+        tx.send(f)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+        raw.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
+        raw.sendto(b"garbage", (id_group(cfg.channel, frames[0].arbitration_id), int(cfg.options["port"])))
+    for f in frames[3:]:
+        tx.send(f)
+    deadline = time.monotonic() + 10.0
+    while tap.frames < len(frames) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    tap.stop()
+    tx.close()
+    summary = rec.finish()
+    log.close()
+    assert tap.error is None
+    assert tap.frames == len(frames)
+    assert summary["can_malformed_total"] == 1
+    assert summary["can_counter_gaps_total"] == 0 and summary["lost_total"] == 0
+
+
 @pytest.mark.parametrize("poll_s", [0.0, 0.005])
 def test_recorder_decoded_frames_are_cantools_values(tmp_path, poll_s):
     """Every /robot/<id>/<kind> message is the header plus cantools' own decode of its raw frame, in order."""

@@ -127,12 +127,15 @@ class LossAccounting:
         Sequence tracking per ``<kind>/<robot>`` (beacon, telemetry, reference).
     zenoh_rejected : dict[str, int]
         Zenoh payloads that failed decoding, by reason.
+    can_malformed : int
+        Datagrams on the CAN channel that were no frame (udp_multicast), dropped by the bus.
     """
 
     can_frames: dict[int, int] = field(default_factory=dict)
     can_counters: dict[int, _SeqTrack] = field(default_factory=dict)
     decode_errors: dict[str, int] = field(default_factory=dict)
     error_frames: int = 0
+    can_malformed: int = 0
     zenoh: dict[str, _SeqTrack] = field(default_factory=dict)
     zenoh_rejected: dict[str, int] = field(default_factory=dict)
     zenoh_unknown_keys: int = 0
@@ -156,6 +159,7 @@ class LossAccounting:
             "can_counter_repeats_total": sum(t.repeats for t in self.can_counters.values()),
             "can_decode_errors_total": sum(self.decode_errors.values()),
             "can_error_frames": self.error_frames,
+            "can_malformed_total": self.can_malformed,
             "beacon_gaps_total": sum(t.gaps for k, t in self.zenoh.items() if k.startswith("beacon/")),
             "telemetry_gaps_total": sum(t.gaps for k, t in self.zenoh.items() if k.startswith("telemetry/")),
             "reference_gaps_total": sum(t.gaps for k, t in self.zenoh.items() if k.startswith("reference")),
@@ -577,6 +581,7 @@ class CanTap(threading.Thread):
         self._stopping = True
         if self.is_alive():
             self.join(timeout_s)
+        self.recorder.loss.can_malformed = self.bus.health().rx_malformed
         try:
             self.bus.close()
         except Exception:
@@ -833,7 +838,8 @@ def print_loss_summary(s: Mapping[str, Any], path: str = "", out: Any = None) ->
     verdict = "nothing lost" if s.get("lost_total", lost_total(s)) == 0 else "LOSSES"
     p(f"dualbeacon record: {path}: {verdict}")
     p(f"  CAN: {s['can_frames_total']} frames, counter gaps {s['can_counter_gaps_total']}, repeats "
-      f"{s['can_counter_repeats_total']}, decode errors {s['can_decode_errors_total']}, error frames {s['can_error_frames']}")
+      f"{s['can_counter_repeats_total']}, decode errors {s['can_decode_errors_total']}, error frames {s['can_error_frames']}, "
+      f"malformed datagrams {s.get('can_malformed_total', 0)}")
     for node, d in s["can_per_node"].items():
         p(f"    {node}: {d['frames']} frames, gaps {d['counter_gaps']}, repeats {d['counter_repeats']}")
     p(f"  Zenoh: {s['zenoh_received_total']} samples, beacon gaps {s['beacon_gaps_total']}, telemetry gaps "
