@@ -30,6 +30,7 @@ from comms.remote import integrate_reference
 from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
 from firmware_py.safety import Mode, describe_causes
+from firmware_py.sched import set_realtime_priority
 from hal.bus import open_bus
 from hal.car_io import CarIO, SensorSet
 from hal.frames import DriverState, FirmwareState, MotorCommand
@@ -454,29 +455,6 @@ def freeze_heap() -> None:
     gc.freeze()
 
 
-def set_realtime_priority(priority: int, nice: int = 0) -> str:
-    """Run this process under SCHED_FIFO at ``priority``, or else at nice value ``nice`` (either needs root
-    or CAP_SYS_NICE to raise the priority); say what happened.
-
-    Call it before any thread starts: on Linux both are per-thread, and threads inherit them.
-    """
-    import os
-
-    if priority <= 0:
-        if nice == 0:
-            return "normal scheduling"
-        try:
-            os.setpriority(os.PRIO_PROCESS, 0, nice)
-            return f"normal scheduling, nice {nice}"
-        except (PermissionError, OSError) as exc:
-            return f"normal scheduling (nice {nice} refused: {exc.strerror or exc})"
-    try:
-        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-        return f"SCHED_FIFO priority {priority}"
-    except (PermissionError, OSError) as exc:
-        return f"normal scheduling (SCHED_FIFO {priority} refused: {exc.strerror or exc})"
-
-
 def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace, clock: Any) -> Any:
     if args.no_zenoh:
         return None
@@ -501,7 +479,7 @@ def main(args: argparse.Namespace) -> int:
         raise ConfigError("command line", "--sensor-phase-ms", f"0 to {0.8 * period_ms:g} ms (80 % of the "
                           f"{period_ms:g} ms control period)", args.sensor_phase_ms)
     stop = [False]
-    sched = set_realtime_priority(args.rt_priority, args.nice)
+    sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6)
     bus = open_bus(can_config(sc, args.bus))
     t_ref = time.monotonic()
     shell: CarShell | None = None

@@ -1,6 +1,7 @@
 """firmware_py.firmware: the shell's small pure helpers."""
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -253,11 +254,11 @@ def test_set_realtime_priority_sets_the_nice_value_and_says_so() -> None:
     import subprocess
     import sys
 
-    code = ("import os; from firmware_py.firmware import set_realtime_priority as s; "
+    code = ("import os; from firmware_py.sched import set_realtime_priority as s; "
             "print(s(0, 7)); print(os.getpriority(os.PRIO_PROCESS, 0)); print(s(0, 0))")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.split("\n")[:3] == ["normal scheduling, nice 7", "7", "normal scheduling"], out.stdout
-    lower = ("import os; os.setpriority(os.PRIO_PROCESS, 0, 5); from firmware_py.firmware import "
+    lower = ("import os; os.setpriority(os.PRIO_PROCESS, 0, 5); from firmware_py.sched import "
              "set_realtime_priority as s; os.setuid(65534) if os.geteuid() == 0 else None; print(s(0, -5))")
     out = subprocess.run([sys.executable, "-c", lower], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.startswith("normal scheduling (nice -5 refused"), out.stdout
@@ -280,6 +281,52 @@ def test_the_launcher_runs_the_plant_and_firmwares_at_higher_priority_in_real_ti
     assert nices() == {"plant": str(2 * CONTROL_NICE), "firmware-A": str(CONTROL_NICE), "recorder": "10"}
     assert nices("--control-nice", "0") == {"plant": "0", "firmware-A": "0", "recorder": "10"}
     assert nices("--lockstep") == {"plant": None, "firmware-A": None, "recorder": "0"}
+    assert nices("--control-slice-us", "0") == nices()
+    assert nices("--control-slice-us", "0", "--lockstep") == nices("--lockstep")
+
+
+def test_the_launcher_gives_the_control_processes_a_short_slice_in_real_time(tmp_path) -> None:
+    from tests.sitl_helpers import one_car, sitl_args
+    from tools.cmd_sitl import CONTROL_SLICE_US, build_children
+    from tools.scenario import load_scenario
+
+    scen = one_car(tmp_path, "slice")
+    sc = load_scenario(scen)
+
+    def slices(*extra: str) -> dict[str, str | None]:
+        kids = build_children(sc, str(scen), tmp_path / "out", sitl_args(scen, tmp_path / "out", *extra),
+                              "virtual", "x")
+        return {k.name: (k.argv[k.argv.index("--slice-us") + 1] if "--slice-us" in k.argv else None) for k in kids
+                if k.name in ("plant", "firmware-A", "recorder")}
+
+    assert slices() == {"plant": repr(CONTROL_SLICE_US), "firmware-A": repr(CONTROL_SLICE_US), "recorder": None}
+    assert slices("--control-slice-us", "250") == {"plant": "250.0", "firmware-A": "250.0", "recorder": None}
+    # lockstep has no deadlines (measured: no gain), SCHED_FIFO has no slice
+    assert set(slices("--lockstep").values()) == {None}
+    assert set(slices("--rt-priority", "20").values()) == {None}
+    with pytest.raises(SystemExit):
+        sitl_args(scen, tmp_path / "out", "--control-slice-us", "50")   # the kernel's minimum is 100 us
+
+
+def test_set_realtime_priority_sets_the_slice_and_threads_inherit_it() -> None:
+    """In a child process: the slice is set through sched_setattr, read back, and inherited by a thread
+    started afterwards (the Zenoh and publisher threads start after it); a slice out of range is refused,
+    said, and the process runs on."""
+    import subprocess
+    import sys
+
+    code = ("import os, threading, time; from firmware_py.sched import set_realtime_priority as s; "
+            "print(s(0, 0, 250e-6)); t = threading.Thread(target=time.sleep, args=(0.5,)); t.start(); "
+            "print(sorted({l.split()[-1] for tid in os.listdir('/proc/self/task') "
+            "for l in open(f'/proc/self/task/{tid}/sched') if l.startswith('se.slice')})); "
+            "print(len(os.listdir('/proc/self/task'))); print(s(0, 0, 20e-6))")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    said, slices, threads, refused = out.stdout.split("\n")[:4]
+    if "ignored by this kernel" in said:
+        pytest.skip(f"this kernel ({os.uname().release}) has no custom EEVDF slices (6.12+): {said}")
+    assert said == "normal scheduling, slice 0.25 ms", out.stdout
+    assert int(threads) >= 2 and slices == "['250000']", out.stdout   # every thread, the new one too
+    assert refused.startswith("normal scheduling (slice 0.02 ms refused: slice must be 100 us"), out.stdout
 
 
 class _AliasingSensorIO(_DriftingSensorIO):

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from typing import IO
 
 from tools.errors import ChildProcessFailed, EnvironmentUnavailable
-from tools.scenario import Scenario, load_scenario, nice_value
+from tools.scenario import Scenario, load_scenario, nice_value, slice_us
 
 POLL_S = 0.1
 STOP_GRACE_S = 10.0
@@ -55,6 +55,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="real-time mode, normal scheduling: the firmwares at nice N, the plant (the cars' "
                         f"hardware) at 2N, at least -20 (default {CONTROL_NICE}; below 0 needs root, else they run at 0); "
                         "the recorder runs at +10")
+    p.add_argument("--control-slice-us", type=slice_us, default=CONTROL_SLICE_US, metavar="US",
+                   help="real-time mode, normal scheduling: the firmwares' and the plant's EEVDF scheduling "
+                        f"slice (Linux 6.12+), so each wakes at its deadline without waiting out another "
+                        f"process's slice (default {CONTROL_SLICE_US:g} us; 0: the kernel's, 3 ms)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
                    help="real-time mode: run the firmware under SCHED_FIFO priority N and the plant at N+10 "
                         "(needs root; default 0 = normal scheduling). Mind the kernel's RT throttling: "
@@ -254,6 +258,8 @@ class Supervisor:
 RECORDER_NICE = 10
 #: Real time: the firmwares' nice value; the plant's is twice it (see --control-nice).
 CONTROL_NICE = -5
+#: Real time: the firmwares' and the plant's scheduling slice [us] (see firmware_py/sched.py).
+CONTROL_SLICE_US = 100.0
 
 
 def faulted_cars(logs: pathlib.Path) -> list[str]:
@@ -310,6 +316,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     prio = {"plant": rt + 10 if rt else 0, "firmware": rt, "recorder": 0}
     cn = 0 if args.lockstep or rt else args.control_nice
     nice = {"plant": max(-20, min(19, 2 * cn)), "firmware": cn}   # cn is -20..19 (nice_value)
+    slice_arg = ["--slice-us", repr(args.control_slice_us)] if not (args.lockstep or rt) else []
     kids = []
     if not args.no_record:
         kids.append(Child("recorder", [*py, "record", "--scenario", scenario_path, "--out", str(out / "run.mcap"),
@@ -319,7 +326,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
                                        str(sc.seed), "--run-mode", "lockstep" if args.lockstep else "realtime",
                                        *zen["recorder"]], logs / "recorder.log"))
     mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
-        ["--speed", repr(args.speed), "--rt-priority", str(prio["firmware"]), "--nice", str(nice["firmware"])]
+        ["--speed", repr(args.speed), "--rt-priority", str(prio["firmware"]), "--nice", str(nice["firmware"]), *slice_arg]
     phases = staggered_phases_ms(len(sc.robot_ids), 1e3 / sc.rates.control_hz)
     for r, phase in zip(sc.robot_ids, phases):
         n = f"firmware-{r}"
@@ -330,7 +337,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     kids.append(Child("remote", [*py, "remote", "--scenario", scenario_path, "--duration", repr(sc.duration_s + 5.0),
                                  *remote_mode, *zen["remote"]], logs / "remote.log"))
     plant_mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
-        ["--speed", repr(args.speed), "--rt-priority", str(prio["plant"]), "--nice", str(nice["plant"])]
+        ["--speed", repr(args.speed), "--rt-priority", str(prio["plant"]), "--nice", str(nice["plant"]), *slice_arg]
     kids.append(Child("plant", [*py, "plant", "--scenario", scenario_path, "--bus", bus, *common, *plant_mode,
                                 *wait, *zen["plant"]], logs / "plant.log"))
     return kids

@@ -761,7 +761,7 @@ def main(args: argparse.Namespace) -> int:
     if args.nice:
         os.nice(args.nice)
     if args.rt_priority:
-        from firmware_py.firmware import set_realtime_priority
+        from firmware_py.sched import set_realtime_priority
 
         print(f"dualbeacon record: {set_realtime_priority(args.rt_priority)}", flush=True)
     log: Any = AsyncMcapLog(args.out)

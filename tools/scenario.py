@@ -426,6 +426,19 @@ def nice_value(text: str) -> int:
     return n
 
 
+def slice_us(text: str) -> float:
+    """``--slice-us``: a scheduling slice in microseconds, 0 or 100..100000."""
+    import argparse
+
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a slice in microseconds, got {text!r}") from None
+    if v != 0 and not 100.0 <= v <= 100_000.0:
+        raise argparse.ArgumentTypeError(f"a slice is 0 (the kernel's) or 100..100000 us, got {text}")
+    return v
+
+
 def add_process_arguments(p: Any, *, lockstep_timeout_s: float) -> None:
     """The command-line options every SITL process (``firmware``, ``plant``) takes, defined once."""
     p.add_argument("--scenario", required=True, help="scenario YAML")
@@ -445,6 +458,10 @@ def add_process_arguments(p: Any, *, lockstep_timeout_s: float) -> None:
     p.add_argument("--nice", type=nice_value, default=0, metavar="N",
                    help="normal scheduling: run at this nice value, -20..19 (below 0 needs root; refused, "
                         "the process says so and runs at 0)")
+    p.add_argument("--slice-us", type=slice_us, default=0.0, metavar="US",
+                   help="normal scheduling: ask the kernel (EEVDF, Linux 6.12+) for this scheduling slice, "
+                        "100..100000 us, so the loop preempts longer-running processes when it wakes; "
+                        "0 (default): the kernel's own")
     p.add_argument("--wait-peer", action="append", default=None, metavar="NAME",
                    help="also wait for this liveliness token (e.g. recorder) before starting")
 

@@ -1,0 +1,105 @@
+"""Process scheduling for the SITL's control processes: SCHED_FIFO, or a nice value and a short slice.
+
+Linux 6.6 replaced CFS with EEVDF. Under EEVDF a task asks for a *slice* (3 ms by default) and gets a
+virtual deadline one slice ahead. Since 6.12 a SCHED_OTHER task may ask for a shorter slice with
+``sched_setattr(2)``'s ``sched_runtime`` (0.1-100 ms); a task with an earlier deadline may preempt the
+running one when it wakes. A control loop that sleeps to each deadline and then runs for a fraction of
+a millisecond is exactly such a task: with a 0.1 ms slice it gets the CPU when it wakes instead of at
+the end of another process's 3 ms slice. The nice value still sets its share of the CPU.
+
+Python has no ``os.sched_setattr``, so :func:`set_slice` calls the system call through ctypes. The
+attributes are per thread and inherited by the threads started afterwards: call
+:func:`set_realtime_priority` before the Zenoh session and the publisher threads start.
+"""
+from __future__ import annotations
+
+import ctypes
+import os
+import platform
+import struct
+
+#: ``sched_setattr`` / ``sched_getattr`` system call numbers by machine (asm-generic on arm64 and riscv).
+_SYSCALLS = {"x86_64": (314, 315), "aarch64": (274, 275), "arm64": (274, 275), "riscv64": (274, 275)}
+#: ``struct sched_attr`` (SCHED_ATTR_SIZE_VER1): size, policy, flags, nice, priority, runtime,
+#: deadline, period [ns], util_min, util_max.
+_ATTR = struct.Struct("IIQiIQQQII")
+SCHED_OTHER = 0
+#: The kernel clamps a custom slice to this range [s].
+SLICE_MIN_S, SLICE_MAX_S = 100e-6, 100e-3
+
+
+def _syscall(number: int, *args: object) -> None:
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.syscall(number, *args) != 0:
+        err = ctypes.get_errno()
+        raise OSError(err, os.strerror(err))
+
+
+def set_slice(slice_s: float, nice: int) -> float:
+    """Run the calling thread (and threads it starts later) under SCHED_OTHER at ``nice`` with an EEVDF
+    slice of ``slice_s``.
+
+    Parameters
+    ----------
+    slice_s : float
+        Requested slice [s], within :data:`SLICE_MIN_S`..:data:`SLICE_MAX_S`.
+    nice : int
+        Nice value, -20..19 (below the current one needs root or CAP_SYS_NICE).
+
+    Returns
+    -------
+    float
+        The slice the kernel reports back [s]; 0.0 when it ignores the request (a kernel before 6.12).
+
+    Raises
+    ------
+    OSError
+        The system call failed (EPERM for a nice value the process may not take; ENOSYS on a machine
+        whose system call number is not known here).
+    ValueError
+        ``slice_s`` is out of range.
+    """
+    slice_ns = round(slice_s * 1e9)
+    if not round(SLICE_MIN_S * 1e9) <= slice_ns <= round(SLICE_MAX_S * 1e9):
+        raise ValueError(f"slice must be {SLICE_MIN_S * 1e6:g} us .. {SLICE_MAX_S * 1e3:g} ms, got {slice_s!r} s")
+    numbers = _SYSCALLS.get(platform.machine())
+    if numbers is None:
+        raise OSError(38, f"sched_setattr: unknown system call number on {platform.machine()}")
+    set_nr, get_nr = numbers
+    attr = ctypes.create_string_buffer(_ATTR.pack(_ATTR.size, SCHED_OTHER, 0, nice, 0, slice_ns, 0, 0, 0, 0))
+    _syscall(set_nr, 0, attr, 0)
+    back = ctypes.create_string_buffer(_ATTR.size)
+    _syscall(get_nr, 0, back, _ATTR.size, 0)
+    return _ATTR.unpack(back.raw)[5] * 1e-9
+
+
+def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0) -> str:
+    """Run this process under SCHED_FIFO at ``priority``, or else at nice value ``nice`` with a slice of
+    ``slice_s`` (0: the kernel's default); say what happened. Raising a priority needs root or
+    CAP_SYS_NICE; a refusal is said and the process runs on at normal scheduling.
+
+    Call it before any thread starts: on Linux these are per-thread, and threads inherit them.
+    """
+    if priority > 0:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            return f"SCHED_FIFO priority {priority}"
+        except (PermissionError, OSError) as exc:
+            return f"normal scheduling (SCHED_FIFO {priority} refused: {exc.strerror or exc})"
+    said = []
+    if nice != 0:
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+            said.append(f"nice {nice}")
+        except (PermissionError, OSError) as exc:
+            said.append(f"nice {nice} refused: {exc.strerror or exc}")
+    if slice_s > 0:
+        try:
+            got = set_slice(slice_s, os.getpriority(os.PRIO_PROCESS, 0))
+            said.append(f"slice {got * 1e3:g} ms" if got else "slice ignored by this kernel (needs 6.12)")
+        except (OSError, ValueError) as exc:
+            said.append(f"slice {slice_s * 1e3:g} ms refused: {getattr(exc, 'strerror', None) or exc}")
+    if not said:
+        return "normal scheduling"
+    refused = any("refused" in s or "ignored" in s for s in said)
+    return f"normal scheduling ({', '.join(said)})" if refused else f"normal scheduling, {', '.join(said)}"
