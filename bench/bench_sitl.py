@@ -12,8 +12,8 @@ Figures (see docs/benchmarks.md):
   |consecutive difference - 5 ms|, pooled over the 3 cars, the first and last 0.5 s of
   stepping dropped. A skipped (overrun) cycle shows as a ~5 ms error here.
   Baseline, same run: a bare Python loop at 200 Hz sleeping to absolute deadlines in one
-  process (the firmware's default scheduling: normal, nice -5 when root, a 0.1 ms slice),
-  error of its own ``time.monotonic()`` cycle starts.
+  process with the firmware's default scheduling (SCHED_FIFO 20 where permitted, else nice -5
+  and a 0.1 ms slice), error of its own ``time.monotonic()`` cycle starts.
 - overrun share: the firmware's own count (its log line "overruns N") / steps.
 - CPU per process: utime+stime from ``/proc/<pid>/stat`` of every child of the launcher
   (sampled every 0.25 s) over the stepping window, as % of one core.
@@ -59,10 +59,10 @@ CLK_TCK = os.sysconf("SC_CLK_TCK")
 
 BARE_LOOP = r"""
 import json, os, sys, time
-n, period, nice, slice_s = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), float(sys.argv[4])
-sys.path.insert(0, sys.argv[5])
+n, period, prio, nice, slice_s = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5])
+sys.path.insert(0, sys.argv[6])
 from firmware_py.sched import set_realtime_priority
-set_realtime_priority(0, nice, slice_s)   # as the firmware does (a refusal leaves it at normal scheduling)
+set_realtime_priority(prio, nice, slice_s)   # as the firmware does (it falls back as the firmware would)
 starts = []
 nxt = time.monotonic() + period
 for _ in range(n):
@@ -79,9 +79,9 @@ def _pct(a: np.ndarray, q: float) -> float:
     return float(np.percentile(a, q)) if len(a) else float("nan")
 
 
-def _bare_loop(nice: int, slice_s: float) -> np.ndarray:
+def _bare_loop(prio: int, nice: int, slice_s: float) -> np.ndarray:
     n = int(BARE_SECONDS / PERIOD)
-    out = subprocess.run([PY, "-c", BARE_LOOP, str(n), repr(PERIOD), str(nice), repr(slice_s), str(ROOT)],
+    out = subprocess.run([PY, "-c", BARE_LOOP, str(n), repr(PERIOD), str(prio), str(nice), repr(slice_s), str(ROOT)],
                          capture_output=True, text=True,
                          timeout=BARE_SECONDS + 30, check=True).stdout
     starts = np.array(json.loads(out))
@@ -233,9 +233,9 @@ def _cpu_share(samples: list[tuple[float, float]], t_lo: float, t_hi: float) -> 
 
 
 def _realtime(tmp: pathlib.Path) -> list[Figure]:
-    from tools.cmd_sitl import CONTROL_NICE, CONTROL_SLICE_US
+    from tools.cmd_sitl import CONTROL_NICE, CONTROL_RT_PRIORITY, CONTROL_SLICE_US
 
-    bare = _bare_loop(CONTROL_NICE if os.geteuid() == 0 else 0, CONTROL_SLICE_US * 1e-6)  # the firmware's default
+    bare = _bare_loop(CONTROL_RT_PRIORITY, CONTROL_NICE, CONTROL_SLICE_US * 1e-6)  # the firmware's default
     out = tmp / "rt"
     wall, samples = _run_sitl(out, ["--duration", repr(RT_SECONDS)], RT_SECONDS + 60.0)
     frames = _can_frames(out / "run.mcap")

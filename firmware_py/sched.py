@@ -74,19 +74,21 @@ def set_slice(slice_s: float, nice: int) -> float:
 
 
 def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0) -> str:
-    """Run this process under SCHED_FIFO at ``priority``, or else at nice value ``nice`` with a slice of
-    ``slice_s`` (0: the kernel's default); say what happened. Raising a priority needs root or
-    CAP_SYS_NICE; a refusal is said and the process runs on at normal scheduling.
+    """Run this process under SCHED_FIFO at ``priority``; where that is refused (or ``priority`` is 0),
+    under normal scheduling at nice value ``nice`` with a slice of ``slice_s`` (0: the kernel's
+    default). Say what happened.
 
-    Call it before any thread starts: on Linux these are per-thread, and threads inherit them.
+    Raising a priority needs root or CAP_SYS_NICE; a refusal is said and the process runs on with what
+    it may take (a slice needs no privilege). Call it before any thread starts: on Linux these are
+    per-thread, and threads inherit them.
     """
+    said = []
     if priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
             return f"SCHED_FIFO priority {priority}"
         except (PermissionError, OSError) as exc:
-            return f"normal scheduling (SCHED_FIFO {priority} refused: {exc.strerror or exc})"
-    said = []
+            said.append(f"SCHED_FIFO {priority} refused: {exc.strerror or exc}")
     if nice != 0:
         try:
             os.setpriority(os.PRIO_PROCESS, 0, nice)

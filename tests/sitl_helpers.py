@@ -72,7 +72,7 @@ class Fleet:
         self.sc = load_scenario(str(scenario)).with_overrides(duration_s, None)
         self.out = out
         iface, _, chan = bus.partition(":")
-        # the launcher's defaults (normal scheduling since 9d49d16; rt_priority opts in to SCHED_FIFO)
+        # the launcher's defaults (SCHED_FIFO where permitted, else nice and slice); rt_priority overrides
         extra = (["--lockstep"] if lockstep else []) + \
             (["--rt-priority", str(rt_priority)] if rt_priority is not None and os.geteuid() == 0 else [])
         args = sitl_args(scenario, out, *extra)

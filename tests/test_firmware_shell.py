@@ -262,6 +262,21 @@ def test_set_realtime_priority_sets_the_nice_value_and_says_so() -> None:
              "set_realtime_priority as s; os.setuid(65534) if os.geteuid() == 0 else None; print(s(0, -5))")
     out = subprocess.run([sys.executable, "-c", lower], capture_output=True, text=True, timeout=60, check=True)
     assert out.stdout.startswith("normal scheduling (nice -5 refused"), out.stdout
+    # SCHED_FIFO refused: the process falls back to the nice value and the slice, and says so
+    fifo = ("import os; from firmware_py.sched import set_realtime_priority as s; "
+            "os.setuid(65534) if os.geteuid() == 0 else None; print(s(20, 0, 100e-6)); "
+            "print(os.sched_getscheduler(0) == os.SCHED_OTHER)")
+    out = subprocess.run([sys.executable, "-c", fifo], capture_output=True, text=True, timeout=60, check=True)
+    said, other = out.stdout.split("\n")[:2]
+    assert said.startswith("normal scheduling (SCHED_FIFO 20 refused: "), said
+    assert said.endswith(", slice 0.1 ms)") or "slice ignored" in said, said
+    assert other == "True"
+    if os.geteuid() == 0:   # and granted where it may: SCHED_FIFO, every later thread too
+        code = ("import os, threading; from firmware_py.sched import set_realtime_priority as s; "
+                "print(s(20, -5, 100e-6)); t = threading.Thread(target=lambda: print(os.sched_getscheduler(0) "
+                "== os.SCHED_FIFO, os.sched_getparam(0).sched_priority)); t.start(); t.join()")
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+        assert out.stdout.split("\n")[:2] == ["SCHED_FIFO priority 20", "True 20"], out.stdout
 
 
 def test_the_launcher_runs_the_plant_and_firmwares_at_higher_priority_in_real_time(tmp_path) -> None:
@@ -285,6 +300,27 @@ def test_the_launcher_runs_the_plant_and_firmwares_at_higher_priority_in_real_ti
     assert nices("--control-slice-us", "0", "--lockstep") == nices("--lockstep")
 
 
+def test_the_launcher_runs_the_control_processes_under_sched_fifo_in_real_time(tmp_path) -> None:
+    from tests.sitl_helpers import one_car, sitl_args
+    from tools.cmd_sitl import CONTROL_RT_PRIORITY, build_children
+    from tools.scenario import load_scenario
+
+    scen = one_car(tmp_path, "fifo")
+    sc = load_scenario(scen)
+
+    def prios(*extra: str) -> dict[str, str | None]:
+        kids = build_children(sc, str(scen), tmp_path / "out", sitl_args(scen, tmp_path / "out", *extra),
+                              "virtual", "x")
+        return {k.name: (k.argv[k.argv.index("--rt-priority") + 1] if "--rt-priority" in k.argv else None)
+                for k in kids if k.name in ("plant", "firmware-A", "recorder")}
+
+    rt = CONTROL_RT_PRIORITY
+    assert prios() == {"plant": str(rt + 10), "firmware-A": str(rt), "recorder": "0"}
+    assert prios("--rt-priority", "40") == {"plant": "50", "firmware-A": "40", "recorder": "0"}
+    assert prios("--rt-priority", "0") == {"plant": "0", "firmware-A": "0", "recorder": "0"}
+    assert prios("--lockstep") == {"plant": None, "firmware-A": None, "recorder": "0"}
+
+
 def test_the_launcher_gives_the_control_processes_a_short_slice_in_real_time(tmp_path) -> None:
     from tests.sitl_helpers import one_car, sitl_args
     from tools.cmd_sitl import CONTROL_SLICE_US, build_children
@@ -301,9 +337,9 @@ def test_the_launcher_gives_the_control_processes_a_short_slice_in_real_time(tmp
 
     assert slices() == {"plant": repr(CONTROL_SLICE_US), "firmware-A": repr(CONTROL_SLICE_US), "recorder": None}
     assert slices("--control-slice-us", "250") == {"plant": "250.0", "firmware-A": "250.0", "recorder": None}
-    # lockstep has no deadlines (measured: no gain), SCHED_FIFO has no slice
+    # lockstep has no deadlines (measured: no gain); under SCHED_FIFO the slice is the fallback
     assert set(slices("--lockstep").values()) == {None}
-    assert set(slices("--rt-priority", "20").values()) == {None}
+    assert slices("--rt-priority", "0") == slices()
     with pytest.raises(SystemExit):
         sitl_args(scen, tmp_path / "out", "--control-slice-us", "50")   # the kernel's minimum is 100 us
 

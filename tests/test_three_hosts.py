@@ -32,8 +32,9 @@ pytestmark = [pytest.mark.netns, pytest.mark.timeout(200)]
 CARS = {1: "A", 2: "B", 3: "C"}
 PORT, LOCAL_PORT = 7447, 7448
 BUS = "udp_multicast:239.74.163.2"
-# SCHED_FIFO (opt-in, as root): 9 processes on 2 cores under normal scheduling make the firmware miss
-# 3 sensor periods (SENSOR_TIMEOUT FAULT) within seconds on this loaded machine; with it the test passes.
+# SCHED_FIFO, as `dualbeacon sitl` gives its control processes (as root): 9 processes on 2 cores under
+# normal scheduling make the firmware miss 3 sensor periods (SENSOR_TIMEOUT FAULT) within seconds on this
+# loaded machine; with it the test passes.
 RT = ["--rt-priority", "50"] if os.geteuid() == 0 else []
 
 

@@ -59,10 +59,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="real-time mode, normal scheduling: the firmwares' and the plant's EEVDF scheduling "
                         f"slice (Linux 6.12+), so each wakes at its deadline without waiting out another "
                         f"process's slice (default {CONTROL_SLICE_US:g} us; 0: the kernel's, 3 ms)")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                   help="real-time mode: run the firmware under SCHED_FIFO priority N and the plant at N+10 "
-                        "(needs root; default 0 = normal scheduling). Mind the kernel's RT throttling: "
-                        "real-time tasks using over 95 %% of a CPU are stopped for ~50 ms")
+    p.add_argument("--rt-priority", type=int, default=CONTROL_RT_PRIORITY, metavar="N",
+                   help="real-time mode: run the firmwares under SCHED_FIFO priority N and the plant at N+10 "
+                        f"(default {CONTROL_RT_PRIORITY}; needs root or CAP_SYS_NICE, else each falls back to "
+                        "--control-nice and --control-slice-us and says so); 0: normal scheduling")
 
 
 class ForkedProcess:
@@ -256,7 +256,9 @@ class Supervisor:
 #: write queue to catch up from); the loop's deadlines come first, as a flight stack's logger runs
 #: last. Lockstep has no deadlines, and a starved recorder would only fall behind the whole run.
 RECORDER_NICE = 10
-#: Real time: the firmwares' nice value; the plant's is twice it (see --control-nice).
+#: Real time: the firmwares' SCHED_FIFO priority; the plant's is 10 above (see --rt-priority).
+CONTROL_RT_PRIORITY = 20
+#: Real time, normal scheduling: the firmwares' nice value; the plant's is twice it (see --control-nice).
 CONTROL_NICE = -5
 #: Real time: the firmwares' and the plant's scheduling slice [us] (see firmware_py/sched.py).
 CONTROL_SLICE_US = 100.0
@@ -308,15 +310,14 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
                *(x for ep in m.connect for x in ("--zenoh-connect", ep))] for n, m in zip(names, mesh)}
     common = ["--duration", repr(sc.duration_s), "--seed", str(sc.seed)]
     wait = ([] if args.no_record else ["--wait-peer", "recorder"]) + ["--ready-timeout", repr(args.ready_timeout)]
-    # optional real-time priorities: the plant (the cars' physics and sensor nodes) above the firmware.
-    # The recorder stays at normal priority: it is the heaviest process. Seen here: on a loaded 2-core
-    # machine, SCHED_FIFO processes hit the kernel's RT throttling (sched_rt_runtime_us = 95 %) and every
-    # one of them stalled for ~50 ms, long enough for the driver watchdog. So it is opt-in.
-    rt = args.rt_priority
+    # Real time: SCHED_FIFO, the plant (the cars' physics and sensor nodes) above the firmwares; where
+    # that is refused, a raised nice value and a short slice (docs/sitl.md, "Real time"). The recorder
+    # runs at normal scheduling, niced: it is the heaviest process and catches up from its buffers.
+    rt = 0 if args.lockstep else args.rt_priority
     prio = {"plant": rt + 10 if rt else 0, "firmware": rt, "recorder": 0}
-    cn = 0 if args.lockstep or rt else args.control_nice
+    cn = 0 if args.lockstep else args.control_nice
     nice = {"plant": max(-20, min(19, 2 * cn)), "firmware": cn}   # cn is -20..19 (nice_value)
-    slice_arg = ["--slice-us", repr(args.control_slice_us)] if not (args.lockstep or rt) else []
+    slice_arg = ["--slice-us", repr(args.control_slice_us)] if not args.lockstep else []
     kids = []
     if not args.no_record:
         kids.append(Child("recorder", [*py, "record", "--scenario", scenario_path, "--out", str(out / "run.mcap"),
