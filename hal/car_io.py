@@ -294,37 +294,6 @@ class CarIO:
                 return
             self._handle(frame)
 
-    def next_commands(self, timeout_s: float | None) -> tuple[list[MotorCommand], list[int]]:
-        """The next command of every node, in each node's order (lockstep).
-
-        A node's commands queue here until they are taken: a firmware that already answered the
-        next step's sensors keeps that command for the next call.
-
-        Parameters
-        ----------
-        timeout_s : float or None
-            Deadline from now, s (0: only what is queued; None: forever).
-
-        Returns
-        -------
-        commands : list of MotorCommand
-            One per node that has one, in ``node_ids`` order.
-        missing : list of int
-            The nodes with no command by the deadline (their queues are left alone).
-
-        Raises
-        ------
-        BusOffError, BusError
-            From the bus.
-        """
-        queued = self._queued
-        wanted = [n for n, q in queued.items() if not q]
-        if wanted:
-            for c in self.recv_commands(timeout_s, until_all=True, nodes=wanted):
-                queued[c.node_id].append(c)
-        missing = [n for n in self.node_ids if not queued[n]]
-        return [queued[n].popleft() for n in self.node_ids if queued[n]], missing
-
     def health(self) -> BusHealth:
         """The bus's health snapshot."""
         return self.bus.health()

@@ -279,20 +279,29 @@ def test_set_realtime_priority_sets_the_nice_value_and_says_so() -> None:
         assert out.stdout.split("\n")[:2] == ["SCHED_FIFO priority 20", "True 20"], out.stdout
 
 
-def test_the_launcher_runs_the_plant_and_firmwares_at_higher_priority_in_real_time(tmp_path) -> None:
+def _launcher_option(tmp_path, option: str):
+    """A function of launcher arguments giving ``option``'s value in the plant's, firmware A's and the
+    recorder's command lines as ``dualbeacon sitl`` builds them (None where it is not passed)."""
     from tests.sitl_helpers import one_car, sitl_args
-    from tools.cmd_sitl import CONTROL_NICE, build_children
+    from tools.cmd_sitl import build_children
     from tools.scenario import load_scenario
 
-    scen = one_car(tmp_path, "nice")
+    scen = one_car(tmp_path, option.strip("-"))
     sc = load_scenario(scen)
 
-    def nices(*extra: str) -> dict[str, str | None]:
+    def value(*extra: str) -> dict[str, str | None]:
         kids = build_children(sc, str(scen), tmp_path / "out", sitl_args(scen, tmp_path / "out", *extra),
                               "virtual", "x")
-        return {k.name: (k.argv[k.argv.index("--nice") + 1] if "--nice" in k.argv else None) for k in kids
+        return {k.name: (k.argv[k.argv.index(option) + 1] if option in k.argv else None) for k in kids
                 if k.name in ("plant", "firmware-A", "recorder")}
 
+    return value
+
+
+def test_the_launcher_runs_the_plant_and_firmwares_at_higher_priority_in_real_time(tmp_path) -> None:
+    from tools.cmd_sitl import CONTROL_NICE
+
+    nices = _launcher_option(tmp_path, "--nice")
     assert nices() == {"plant": str(2 * CONTROL_NICE), "firmware-A": str(CONTROL_NICE), "recorder": "10"}
     assert nices("--control-nice", "0") == {"plant": "0", "firmware-A": "0", "recorder": "10"}
     assert nices("--lockstep") == {"plant": None, "firmware-A": None, "recorder": "0"}
@@ -301,19 +310,9 @@ def test_the_launcher_runs_the_plant_and_firmwares_at_higher_priority_in_real_ti
 
 
 def test_the_launcher_runs_the_control_processes_under_sched_fifo_in_real_time(tmp_path) -> None:
-    from tests.sitl_helpers import one_car, sitl_args
-    from tools.cmd_sitl import CONTROL_RT_PRIORITY, build_children
-    from tools.scenario import load_scenario
+    from tools.cmd_sitl import CONTROL_RT_PRIORITY
 
-    scen = one_car(tmp_path, "fifo")
-    sc = load_scenario(scen)
-
-    def prios(*extra: str) -> dict[str, str | None]:
-        kids = build_children(sc, str(scen), tmp_path / "out", sitl_args(scen, tmp_path / "out", *extra),
-                              "virtual", "x")
-        return {k.name: (k.argv[k.argv.index("--rt-priority") + 1] if "--rt-priority" in k.argv else None)
-                for k in kids if k.name in ("plant", "firmware-A", "recorder")}
-
+    prios = _launcher_option(tmp_path, "--rt-priority")
     rt = CONTROL_RT_PRIORITY
     assert prios() == {"plant": str(rt + 10), "firmware-A": str(rt), "recorder": "0"}
     assert prios("--rt-priority", "40") == {"plant": "50", "firmware-A": "40", "recorder": "0"}
@@ -322,26 +321,17 @@ def test_the_launcher_runs_the_control_processes_under_sched_fifo_in_real_time(t
 
 
 def test_the_launcher_gives_the_control_processes_a_short_slice_in_real_time(tmp_path) -> None:
-    from tests.sitl_helpers import one_car, sitl_args
-    from tools.cmd_sitl import CONTROL_SLICE_US, build_children
-    from tools.scenario import load_scenario
+    from tests.sitl_helpers import sitl_args
+    from tools.cmd_sitl import CONTROL_SLICE_US
 
-    scen = one_car(tmp_path, "slice")
-    sc = load_scenario(scen)
-
-    def slices(*extra: str) -> dict[str, str | None]:
-        kids = build_children(sc, str(scen), tmp_path / "out", sitl_args(scen, tmp_path / "out", *extra),
-                              "virtual", "x")
-        return {k.name: (k.argv[k.argv.index("--slice-us") + 1] if "--slice-us" in k.argv else None) for k in kids
-                if k.name in ("plant", "firmware-A", "recorder")}
-
+    slices = _launcher_option(tmp_path, "--slice-us")
     assert slices() == {"plant": repr(CONTROL_SLICE_US), "firmware-A": repr(CONTROL_SLICE_US), "recorder": None}
     assert slices("--control-slice-us", "250") == {"plant": "250.0", "firmware-A": "250.0", "recorder": None}
     # lockstep has no deadlines (measured: no gain); under SCHED_FIFO the slice is the fallback
     assert set(slices("--lockstep").values()) == {None}
     assert slices("--rt-priority", "0") == slices()
     with pytest.raises(SystemExit):
-        sitl_args(scen, tmp_path / "out", "--control-slice-us", "50")   # the kernel's minimum is 100 us
+        sitl_args(tmp_path / "x.yaml", tmp_path / "out", "--control-slice-us", "50")   # the kernel's minimum: 100 us
 
 
 def test_set_realtime_priority_sets_the_slice_and_threads_inherit_it() -> None:
