@@ -36,11 +36,17 @@ def _quantise_kernel(x: np.ndarray, lo: float, hi: float, offset: float, scale: 
 
 
 def _quantise(values: ArrayLike, sig: SignalInfo) -> NDArray[np.float64]:
-    x = np.asarray(values, dtype=np.float64)
-    out, bad = _quantise_kernel(np.ascontiguousarray(x.ravel()), sig.minimum, sig.maximum, sig.offset, sig.scale)
+    if type(values) is np.ndarray and values.dtype == np.float64 and values.ndim == 1 and \
+            values.flags.c_contiguous:   # the simulator's own arrays: straight to the kernel
+        out, bad = _quantise_kernel(values, sig.minimum, sig.maximum, sig.offset, sig.scale)
+    else:
+        x = np.asarray(values, dtype=np.float64)
+        out, bad = _quantise_kernel(np.ascontiguousarray(x.ravel()), sig.minimum, sig.maximum, sig.offset,
+                                    sig.scale)
+        out = out.reshape(x.shape)
     if bad:
         raise ProtocolError(f"{sig.name}: NaN cannot be encoded")
-    return out.reshape(x.shape)
+    return out
 
 
 _GP = signal_info(IMU, "gyro_pitch_rad_s")

@@ -155,3 +155,44 @@ def specific_force(state: np.ndarray, fallen: np.ndarray, pp: np.ndarray, out: n
         fx, fz = px, pz + g
         out[i, 0] = fx * cp - fz * sp
         out[i, 1] = fx * sp + fz * cp
+
+
+@numba.njit(cache=True)
+def sample_sensors(state: np.ndarray, fallen: np.ndarray, pp: np.ndarray, x0_m: np.ndarray, bias: np.ndarray,
+                   noise: np.ndarray, half_track_m: float, counts_per_rad: float, imu_out: np.ndarray,
+                   enc_out: np.ndarray) -> None:
+    """Every car's IMU and encoder reading now, before the CAN quantisation.
+
+    Parameters
+    ----------
+    state, fallen, pp
+        As for :func:`rk4_advance`.
+    x0_m : ndarray
+        (N,) start positions [m] (the encoders count from there).
+    bias : ndarray
+        (N, 2) gyro biases (pitch, yaw) [rad/s].
+    noise : ndarray
+        (N, 4) noise already scaled: gyro pitch, gyro yaw [rad/s], accel x, accel z [m/s^2].
+    half_track_m : float
+        Half the track width [m].
+    counts_per_rad : float
+        Encoder counts per wheel radian.
+    imu_out : ndarray
+        (4, N) out, a row each (contiguous): gyro pitch, gyro yaw [rad/s], accel x, accel z [m/s^2].
+    enc_out : ndarray
+        (N, 2) int64 out: left, right counts, floor of the wheel angle relative to the body.
+    """
+    f = np.empty((state.shape[0], 2))
+    specific_force(state, fallen, pp, f)
+    r = pp[P_R]
+    for i in range(state.shape[0]):
+        s = state[i]
+        imu_out[0, i] = s[3] + bias[i, 0] + noise[i, 0]
+        imu_out[1, i] = s[5] + bias[i, 1] + noise[i, 1]
+        imu_out[2, i] = f[i, 0] + noise[i, 2]
+        imu_out[3, i] = f[i, 1] + noise[i, 3]
+        phi_l = (s[0] - x0_m[i] - half_track_m * s[4]) / r - s[2]
+        phi_r = (s[0] - x0_m[i] + half_track_m * s[4]) / r - s[2]
+        enc_out[i, 0] = int(math.floor(phi_l * counts_per_rad))
+        enc_out[i, 1] = int(math.floor(phi_r * counts_per_rad))
+

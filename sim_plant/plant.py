@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sim_plant.params import CarParams
-from sim_plant.physics import NSTATE, pack_params, rk4_advance, specific_force
+from sim_plant.physics import NSTATE, pack_params, rk4_advance, sample_sensors
 
 
 @dataclass(frozen=True)
@@ -68,7 +68,7 @@ class Plant:
         self.rng = np.random.Generator(np.random.PCG64(seed))
         bias = car.gyro_bias_rad_s
         self.gyro_bias = self.rng.uniform(-bias, bias, size=(self.n, 2)) if noise else np.zeros((self.n, 2))
-        self._f = np.empty((self.n, 2))
+        self._no_noise = np.zeros((self.n, 4))
         self.steps = 0
 
     @property
@@ -79,22 +79,16 @@ class Plant:
     def sample(self) -> RawSensors:
         """Read every car's IMU and encoders now (one draw of noise per call)."""
         c = self.car
-        s = self.state
-        specific_force(s, self.fallen, self.pp, self._f)
         if self.noise:
             w = self.rng.standard_normal((self.n, 4))
-            ng = w[:, 0:2] * c.gyro_noise_rad_s
-            na = w[:, 2:4] * c.accel_noise_m_s2
+            w[:, 0:2] *= c.gyro_noise_rad_s
+            w[:, 2:4] *= c.accel_noise_m_s2
         else:
-            ng = na = np.zeros((self.n, 2))
-        half_w = 0.5 * c.track_width_m
-        # encoders measure the wheel's rotation relative to the body
-        phi_l = (s[:, 0] - self.x0_m - half_w * s[:, 4]) / c.wheel_radius_m - s[:, 2]
-        phi_r = (s[:, 0] - self.x0_m + half_w * s[:, 4]) / c.wheel_radius_m - s[:, 2]
-        k = c.counts_per_rev / (2.0 * math.pi)
-        enc = np.stack([np.floor(phi_l * k), np.floor(phi_r * k)], axis=1).astype(np.int64)
-        return RawSensors(s[:, 3] + self.gyro_bias[:, 0] + ng[:, 0], s[:, 5] + self.gyro_bias[:, 1] + ng[:, 1],
-                          self._f[:, 0] + na[:, 0], self._f[:, 1] + na[:, 1], enc)
+            w = self._no_noise
+        imu, enc = np.empty((4, self.n)), np.empty((self.n, 2), dtype=np.int64)
+        sample_sensors(self.state, self.fallen, self.pp, self.x0_m, self.gyro_bias, w, 0.5 * c.track_width_m,
+                       c.counts_per_rev / (2.0 * math.pi), imu, enc)
+        return RawSensors(imu[0], imu[1], imu[2], imu[3], enc)
 
     def advance(self, torque_left_nm: np.ndarray, torque_right_nm: np.ndarray) -> None:
         """Integrate one control period with the wheel torque commands held (zero-order hold)."""

@@ -182,3 +182,40 @@ def test_encoder_counts_integer_and_floor_of_rotation(car):
     assert pl.sample().enc_counts.tolist() == [[0, 0]]
     pl.state[0, 0] = 1.0 + car.wheel_radius_m * 2 * math.pi / car.counts_per_rev * 10.5
     assert pl.sample().enc_counts.tolist() == [[10, 10]]
+
+
+def _sample_reference(pl: Plant, w: np.ndarray | None) -> tuple[np.ndarray, ...]:
+    """The sensor model written out with numpy (the kernel's specification): gyro = rate + bias + noise,
+    accel = specific force + noise, encoders = floor of the wheel angle relative to the body in counts."""
+    from sim_plant.physics import specific_force
+
+    c, s = pl.car, pl.state
+    f = np.empty((pl.n, 2))
+    specific_force(s, pl.fallen, pl.pp, f)
+    ng = np.zeros((pl.n, 2)) if w is None else w[:, 0:2] * c.gyro_noise_rad_s
+    na = np.zeros((pl.n, 2)) if w is None else w[:, 2:4] * c.accel_noise_m_s2
+    half_w, k = 0.5 * c.track_width_m, c.counts_per_rev / (2.0 * np.pi)
+    phi_l = (s[:, 0] - pl.x0_m - half_w * s[:, 4]) / c.wheel_radius_m - s[:, 2]
+    phi_r = (s[:, 0] - pl.x0_m + half_w * s[:, 4]) / c.wheel_radius_m - s[:, 2]
+    enc = np.stack([np.floor(phi_l * k), np.floor(phi_r * k)], axis=1).astype(np.int64)
+    return (s[:, 3] + pl.gyro_bias[:, 0] + ng[:, 0], s[:, 5] + pl.gyro_bias[:, 1] + ng[:, 1], f[:, 0] + na[:, 0],
+            f[:, 1] + na[:, 1], enc)
+
+
+@pytest.mark.parametrize("noise", [False, True])
+def test_compiled_sensor_sample_equals_the_numpy_model_bit_for_bit(car, noise):
+    """Plant.sample runs one compiled kernel; on random states (some cars fallen, wheels far from the start,
+    negative angles) it gives exactly what the sensor model written with numpy gives, noise draws included."""
+    rng = np.random.default_rng(3)
+    pl = Plant(car, np.array([0.0, 0.5, -1.0, 2.0, 7.5]), seed=11, noise=noise, plant_hz=1000, control_hz=200)
+    for _ in range(50):
+        pl.state[:] = rng.normal(0.0, [5.0, 1.0, 0.4, 2.0, 3.0, 1.0, 0.5, 0.5], size=pl.state.shape)
+        pl.fallen[:] = rng.random(pl.n) < 0.3
+        twin = np.random.Generator(np.random.PCG64(0))
+        twin.bit_generator.state = pl.rng.bit_generator.state      # the draws sample() is about to make
+        w = twin.standard_normal((pl.n, 4)) if noise else None
+        got = pl.sample()
+        want = _sample_reference(pl, w)
+        for g, e, name in zip((got.gyro_pitch_rad_s, got.gyro_yaw_rad_s, got.accel_x_m_s2, got.accel_z_m_s2,
+                               got.enc_counts), want, ("gyro pitch", "gyro yaw", "accel x", "accel z", "encoders")):
+            assert g.dtype == e.dtype and np.array_equal(g, e), name
