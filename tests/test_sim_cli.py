@@ -178,3 +178,21 @@ def test_report_names_a_pause_of_the_plant_in_real_time():
     assert "no firmware's commands paused with it" in alone[0], alone
     assert what_happened(dataclasses.replace(data, mode="lockstep")) == []
     assert what_happened(dataclasses.replace(data, imu_rx_s=1.7e9 + np.arange(0, 3.0, 0.005))) == []
+
+
+def test_the_command_asks_openblas_for_one_thread_unless_told_otherwise() -> None:
+    """``tools.cli`` (the ``dualbeacon`` command) sets ``OPENBLAS_NUM_THREADS=1`` before numpy loads, so
+    no BLAS thread spin-waits beside the control loop; a value the user set is kept."""
+    import os
+    import subprocess
+    import sys
+
+    code = ("import os, tools.cli, numpy; numpy.ones((8, 8)) @ numpy.ones((8, 8)); "
+            "print(os.environ['OPENBLAS_NUM_THREADS'], len(os.listdir('/proc/self/task')))")
+    env = {k: v for k, v in os.environ.items() if k != "OPENBLAS_NUM_THREADS"}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True, env=env,
+                         cwd=ROOT)
+    assert out.stdout.split() == ["1", "1"], out.stdout          # the variable, and no OpenBLAS thread
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True,
+                         env={**env, "OPENBLAS_NUM_THREADS": "2"}, cwd=ROOT)
+    assert out.stdout.split()[0] == "2", out.stdout

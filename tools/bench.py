@@ -11,6 +11,10 @@ import pathlib
 import sys
 from dataclasses import dataclass
 
+from tools import single_threaded_blas
+
+single_threaded_blas()  # as the dualbeacon command does: the figures are what a user's run gets
+
 
 @dataclass(frozen=True)
 class Figure:

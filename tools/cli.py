@@ -8,7 +8,11 @@ import argparse
 import importlib
 import sys
 
-from tools.errors import DualbeaconError
+from tools import single_threaded_blas
+
+single_threaded_blas()  # before any command imports numpy
+
+from tools.errors import DualbeaconError  # noqa: E402
 
 #: subcommand -> (module, one-line help). Modules are imported only when their command runs.
 COMMANDS: dict[str, tuple[str, str]] = {
