@@ -30,7 +30,7 @@ from comms.remote import integrate_reference
 from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
 from firmware_py.safety import Mode, describe_causes
-from firmware_py.sched import set_realtime_priority
+from firmware_py.sched import pin_cpus, set_realtime_priority
 from hal.bus import open_bus
 from hal.car_io import CarIO, SensorSet
 from hal.frames import DriverState, FirmwareState, MotorCommand
@@ -479,7 +479,7 @@ def main(args: argparse.Namespace) -> int:
         raise ConfigError("command line", "--sensor-phase-ms", f"0 to {0.8 * period_ms:g} ms (80 % of the "
                           f"{period_ms:g} ms control period)", args.sensor_phase_ms)
     stop = [False]
-    sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6)
+    sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6) + pin_cpus(args.cpus)
     bus = open_bus(can_config(sc, args.bus))
     t_ref = time.monotonic()
     shell: CarShell | None = None

@@ -105,3 +105,40 @@ def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0) ->
         return "normal scheduling"
     refused = any("refused" in s or "ignored" in s for s in said)
     return f"normal scheduling ({', '.join(said)})" if refused else f"normal scheduling, {', '.join(said)}"
+
+
+def parse_cpus(text: str) -> frozenset[int]:
+    """A CPU list as ``taskset -c`` takes it (``"1"``, ``"0,2-3"``).
+
+    Raises
+    ------
+    ValueError
+        Not such a list, or a CPU this process may not run on (named, with the ones it may).
+    """
+    cpus: set[int] = set()
+    try:
+        for part in text.split(","):
+            lo, _, hi = part.strip().partition("-")
+            a, b = int(lo), int(hi or lo)
+            if a < 0 or b < a:
+                raise ValueError
+            cpus.update(range(a, b + 1))
+    except ValueError:
+        raise ValueError(f"expected a CPU list such as 1 or 0,2-3, got {text!r}") from None
+    allowed = os.sched_getaffinity(0)
+    if not cpus <= allowed:
+        raise ValueError(f"CPU(s) {sorted(cpus - allowed)} not available: this process may run on {sorted(allowed)}")
+    return frozenset(cpus)
+
+
+def pin_cpus(cpus: frozenset[int] | None) -> str:
+    """Run this process (and the threads it starts later) on ``cpus`` only; None leaves it where it is.
+
+    Returns a few words for the process's first log line (empty for None). Call it before any thread
+    starts: affinity is per thread and inherited.
+    """
+    if not cpus:
+        return ""
+    os.sched_setaffinity(0, cpus)
+    return f", CPU {','.join(map(str, sorted(cpus)))}"
+

@@ -230,9 +230,9 @@ def main(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     from firmware_py.firmware import freeze_heap
-    from firmware_py.sched import set_realtime_priority
+    from firmware_py.sched import pin_cpus, set_realtime_priority
 
-    sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6)
+    sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6) + pin_cpus(args.cpus)
     publish, pub = make_truth_publisher(sc, args)
     bus = open_bus(can_config(sc, args.bus))
     token = None

@@ -405,3 +405,34 @@ def test_a_nice_value_outside_minus_20_to_19_is_a_usage_error(tmp_path, argv: li
     r = cli(*args, timeout=60)
     assert r.returncode == 2, (r.returncode, r.stderr[-500:])
     assert "nice value in -20..19" in r.stderr, r.stderr[-500:]
+
+
+def test_the_launcher_pins_firmwares_and_plant_only_when_asked(tmp_path) -> None:
+    cpus = _launcher_option(tmp_path, "--cpus")
+    assert cpus() == {"plant": None, "firmware-A": None, "recorder": None}       # unpinned by default
+    one = sorted(os.sched_getaffinity(0))[0]
+    assert cpus("--firmware-cpus", str(one)) == {"plant": None, "firmware-A": str(one), "recorder": None}
+    assert cpus("--firmware-cpus", str(one), "--plant-cpus", str(one)) == \
+        {"plant": str(one), "firmware-A": str(one), "recorder": None}
+    assert set(cpus("--firmware-cpus", str(one), "--lockstep").values()) == {None}
+
+
+def test_cpu_lists_are_checked_and_pinning_is_inherited_by_later_threads() -> None:
+    import subprocess
+    import sys
+
+    from firmware_py.sched import parse_cpus
+
+    allowed = sorted(os.sched_getaffinity(0))
+    assert parse_cpus(",".join(map(str, allowed))) == frozenset(allowed)
+    assert parse_cpus(f"{allowed[0]}-{allowed[0]}") == frozenset(allowed[:1])
+    for bad, why in (("x", "expected a CPU list"), ("3-1", "expected a CPU list"), ("-1", "expected a CPU list"),
+                     (str(max(allowed) + 64), "not available")):
+        with pytest.raises(ValueError, match=why):
+            parse_cpus(bad)
+    cpu = allowed[-1]
+    code = ("import os, threading; from firmware_py.sched import pin_cpus; "
+            f"print(pin_cpus(frozenset({{{cpu}}}))); t = threading.Thread(target=lambda: "
+            "print(sorted(os.sched_getaffinity(0)))); t.start(); t.join()")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.split("\n")[:2] == [f", CPU {cpu}", f"[{cpu}]"], out.stdout

@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 from typing import IO
 
 from tools.errors import ChildProcessFailed, EnvironmentUnavailable
-from tools.scenario import Scenario, load_scenario, nice_value, slice_us
+from tools.scenario import Scenario, cpu_list, load_scenario, nice_value, slice_us
 
 POLL_S = 0.1
 STOP_GRACE_S = 10.0
@@ -59,6 +59,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="real-time mode, normal scheduling: the firmwares' and the plant's EEVDF scheduling "
                         f"slice (Linux 6.12+), so each wakes at its deadline without waiting out another "
                         f"process's slice (default {CONTROL_SLICE_US:g} us; 0: the kernel's, 3 ms)")
+    p.add_argument("--firmware-cpus", type=cpu_list, default=None, metavar="LIST",
+                   help="real time: pin the firmwares to these CPUs (taskset -c style, e.g. 1); default: unpinned. "
+                        "With --plant-cpus on other CPUs, the plant no longer preempts a firmware's cycle "
+                        "(docs/sitl.md: lower p99, but a stall of those CPUs stops every firmware)")
+    p.add_argument("--plant-cpus", type=cpu_list, default=None, metavar="LIST",
+                   help="real time: pin the plant to these CPUs; default: unpinned")
     p.add_argument("--rt-priority", type=int, default=CONTROL_RT_PRIORITY, metavar="N",
                    help="real-time mode: run the firmwares under SCHED_FIFO priority N and the plant at N+10 "
                         f"(default {CONTROL_RT_PRIORITY}; needs root or CAP_SYS_NICE, else each falls back to "
@@ -318,6 +324,8 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     cn = 0 if args.lockstep else args.control_nice
     nice = {"plant": max(-20, min(19, 2 * cn)), "firmware": cn}   # cn is -20..19 (nice_value)
     slice_arg = ["--slice-us", repr(args.control_slice_us)] if not args.lockstep else []
+    pins = {who: ["--cpus", ",".join(map(str, sorted(cpus)))] if cpus and not args.lockstep else []
+            for who, cpus in (("firmware", args.firmware_cpus), ("plant", args.plant_cpus))}
     kids = []
     if not args.no_record:
         kids.append(Child("recorder", [*py, "record", "--scenario", scenario_path, "--out", str(out / "run.mcap"),
@@ -327,7 +335,8 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
                                        str(sc.seed), "--run-mode", "lockstep" if args.lockstep else "realtime",
                                        *zen["recorder"]], logs / "recorder.log"))
     mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
-        ["--speed", repr(args.speed), "--rt-priority", str(prio["firmware"]), "--nice", str(nice["firmware"]), *slice_arg]
+        ["--speed", repr(args.speed), "--rt-priority", str(prio["firmware"]), "--nice", str(nice["firmware"]), *slice_arg,
+         *pins["firmware"]]
     phases = staggered_phases_ms(len(sc.robot_ids), 1e3 / sc.rates.control_hz)
     for r, phase in zip(sc.robot_ids, phases):
         n = f"firmware-{r}"
@@ -338,7 +347,8 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     kids.append(Child("remote", [*py, "remote", "--scenario", scenario_path, "--duration", repr(sc.duration_s + 5.0),
                                  *remote_mode, *zen["remote"]], logs / "remote.log"))
     plant_mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
-        ["--speed", repr(args.speed), "--rt-priority", str(prio["plant"]), "--nice", str(nice["plant"]), *slice_arg]
+        ["--speed", repr(args.speed), "--rt-priority", str(prio["plant"]), "--nice", str(nice["plant"]), *slice_arg,
+         *pins["plant"]]
     kids.append(Child("plant", [*py, "plant", "--scenario", scenario_path, "--bus", bus, *common, *plant_mode,
                                 *wait, *zen["plant"]], logs / "plant.log"))
     return kids

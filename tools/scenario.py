@@ -439,6 +439,18 @@ def slice_us(text: str) -> float:
     return v
 
 
+def cpu_list(text: str) -> frozenset[int]:
+    """``--cpus``, ``--firmware-cpus``, ``--plant-cpus``: a CPU list this process may run on."""
+    import argparse
+
+    from firmware_py.sched import parse_cpus
+
+    try:
+        return parse_cpus(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+
+
 def add_process_arguments(p: Any, *, lockstep_timeout_s: float) -> None:
     """The command-line options every SITL process (``firmware``, ``plant``) takes, defined once."""
     p.add_argument("--scenario", required=True, help="scenario YAML")
@@ -462,6 +474,8 @@ def add_process_arguments(p: Any, *, lockstep_timeout_s: float) -> None:
                    help="normal scheduling: ask the kernel (EEVDF, Linux 6.12+) for this scheduling slice, "
                         "100..100000 us, so the loop preempts longer-running processes when it wakes; "
                         "0 (default): the kernel's own")
+    p.add_argument("--cpus", type=cpu_list, default=None, metavar="LIST",
+                   help="run on these CPUs only, as taskset -c takes them (e.g. 1 or 0,2-3); default: any")
     p.add_argument("--wait-peer", action="append", default=None, metavar="NAME",
                    help="also wait for this liveliness token (e.g. recorder) before starting")
 
