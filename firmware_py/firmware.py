@@ -285,11 +285,6 @@ class CarShell:
             pass
 
 
-def _rejected(counts: dict[str, int], bus: Any) -> dict[str, int]:
-    """The receiver's rejections by reason, and the bus's malformed datagrams (udp_multicast) as ``malformed``."""
-    return {**counts, "malformed": bus.health().rx_malformed}
-
-
 def predict_position(x_m: float, v_m_s: float, age_s: float) -> float:
     """A neighbour's observer position carried forward ``age_s`` seconds at its speed [m].
 
@@ -535,7 +530,8 @@ def main(args: argparse.Namespace) -> int:
         why = "; the plant ended the run" if plant_ended else ""
         print(f"firmware {args.robot}: stopped at step {shell.k} in {mode}{why}; overruns {shell.overruns}; "
               f"rejected CAN "
-              f"{ {k: v for k, v in _rejected(shell.io.rejected, bus).items() if v} or 'none'}; unpaired sensor samples "
+              f"{ {k: v for k, v in (shell.io.rejected | {'malformed': bus.health().rx_malformed}).items() if v} or 'none'}; "
+              f"unpaired sensor samples "
               f"{shell.io.unpaired_samples}; beacons "
               f"{ {k: v for k, v in counters.get('rejected', {}).items() if v} or 'none rejected'}",
               file=sys.stderr, flush=True)

@@ -82,28 +82,33 @@ def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0) ->
     it may take (a slice needs no privilege). Call it before any thread starts: on Linux these are
     per-thread, and threads inherit them.
     """
-    said = []
+    said: list[str] = []
+    refused = False
     if priority > 0:
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
             return f"SCHED_FIFO priority {priority}"
         except (PermissionError, OSError) as exc:
             said.append(f"SCHED_FIFO {priority} refused: {exc.strerror or exc}")
+            refused = True
     if nice != 0:
         try:
             os.setpriority(os.PRIO_PROCESS, 0, nice)
             said.append(f"nice {nice}")
         except (PermissionError, OSError) as exc:
             said.append(f"nice {nice} refused: {exc.strerror or exc}")
+            refused = True
     if slice_s > 0:
         try:
             got = set_slice(slice_s, os.getpriority(os.PRIO_PROCESS, 0))
-            said.append(f"slice {got * 1e3:g} ms" if got else "slice ignored by this kernel (needs 6.12)")
         except (OSError, ValueError) as exc:
             said.append(f"slice {slice_s * 1e3:g} ms refused: {getattr(exc, 'strerror', None) or exc}")
+            refused = True
+        else:
+            said.append(f"slice {got * 1e3:g} ms" if got else "slice ignored by this kernel (needs 6.12)")
+            refused = refused or not got
     if not said:
         return "normal scheduling"
-    refused = any("refused" in s or "ignored" in s for s in said)
     return f"normal scheduling ({', '.join(said)})" if refused else f"normal scheduling, {', '.join(said)}"
 
 

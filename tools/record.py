@@ -839,7 +839,7 @@ def print_loss_summary(s: Mapping[str, Any], path: str = "", out: Any = None) ->
     p(f"dualbeacon record: {path}: {verdict}")
     p(f"  CAN: {s['can_frames_total']} frames, counter gaps {s['can_counter_gaps_total']}, repeats "
       f"{s['can_counter_repeats_total']}, decode errors {s['can_decode_errors_total']}, error frames {s['can_error_frames']}, "
-      f"malformed datagrams {s.get('can_malformed_total', 0)}")
+      f"malformed datagrams {s['can_malformed_total']}")
     for node, d in s["can_per_node"].items():
         p(f"    {node}: {d['frames']} frames, gaps {d['counter_gaps']}, repeats {d['counter_repeats']}")
     p(f"  Zenoh: {s['zenoh_received_total']} samples, beacon gaps {s['beacon_gaps_total']}, telemetry gaps "

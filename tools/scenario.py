@@ -427,15 +427,18 @@ def nice_value(text: str) -> int:
 
 
 def slice_us(text: str) -> float:
-    """``--slice-us``: a scheduling slice in microseconds, 0 or 100..100000."""
+    """``--slice-us``: a scheduling slice in microseconds, 0 (the kernel's) or the range the kernel takes."""
     import argparse
 
+    from firmware_py.sched import SLICE_MAX_S, SLICE_MIN_S
+
+    lo, hi = round(SLICE_MIN_S * 1e6), round(SLICE_MAX_S * 1e6)
     try:
         v = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"expected a slice in microseconds, got {text!r}") from None
-    if v != 0 and not 100.0 <= v <= 100_000.0:
-        raise argparse.ArgumentTypeError(f"a slice is 0 (the kernel's) or 100..100000 us, got {text}")
+    if v != 0 and not lo <= v <= hi:
+        raise argparse.ArgumentTypeError(f"a slice is 0 (the kernel's) or {lo}..{hi} us, got {text}")
     return v
 
 
