@@ -58,6 +58,36 @@ cores are shared. So the overhead is one thread hop (the hard requirement that
 Zenoh I/O never runs on the control thread) plus a handful of cold Python
 steps, each already one or two calls deep; no single step is left to remove.
 
+Session 7: the receive path was the
+larger share. Stamped in the receiver, BeaconLink's handler took p50 37 us
+before the beacon was in the table: ``str(sample.key_expr)`` 7.4,
+``to_bytes`` 3.3, the lock 3.6, validate 17.8, table and history 3.8; and
+zenoh-python's default (indirect) callback adds a Python thread between
+Zenoh's network thread and the handler, one more wake-up. Three changes:
+the handlers run on Zenoh's thread (``direct_callbacks=True``, now the
+default), the beacon handler takes its key from its subscription, and
+``Beacon`` is built with one dict (its frozen dataclass ``__init__`` set 8
+fields one ``object.__setattr__`` at a time). Eleven interleaved pairs with
+the previous revision (a ``git worktree`` of it, the same bench code),
+14:37-14:55 UTC, load 0.7-1.7 [us]:
+
+======================================  =====================  =====================
+figure                                  before: median (range)  after: median (range)
+======================================  =====================  =====================
+p50 added by BeaconLink                 100 (57-125)           73 (56-106)
+p50 overhead over bare                  38 % (22-51)           29.6 % (23-46)
+runs meeting p50 overhead <= 30 %       1 of 11                6 of 11
+p99 BeaconLink                          973 (728-1454)         984 (619-1549)
+p99 bare Zenoh                          672 (511-873)          809 (654-1002)
+beacons lost                            0                      0
+======================================  =====================  =====================
+
+So the p50 overhead target (<= 30 %) is now met in the median and in about
+half of the runs (before: 1 in 11); the run-to-run spread of bare Zenoh itself (p50 229-291 us) is as
+large as what is left. The p99 did not move (it is the machine's: bare
+Zenoh's own p99 spans 0.51-1.00 ms across these runs), and <= 1 ms is met
+in 6 of 11 runs, before and after.
+
 The lost beacons (5 of 5,400 in the issue's run; 0-40 per run before, bursts
 of 2-15 consecutive seqs in any of the three methods, bare Zenoh included)
 were Zenoh's congestion control DROP at the sender: an ``express`` message is

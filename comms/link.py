@@ -92,14 +92,16 @@ class BeaconLink:
         each accepted beacon (outside the link's lock; exceptions are
         counted as ``internal`` and swallowed). Keep it short.
     direct_callbacks : bool, optional
-        Run the beacon and reference handlers directly on Zenoh's network
-        thread (``zenoh.handlers.Callback(..., indirect=False)``) instead of
-        zenoh-python's default extra Python thread per subscriber. Saves a
-        thread hop (the handlers are short and never block); the price is
-        that Zenoh's thread waits for the GIL while another thread holds it.
-        Default False: no latency gain was measurable on the loaded 2-core
-        development machine (issue 4, interleaved: p50 0-30 us lower, p99
-        higher), so Zenoh's safer default stays.
+        True (default): run the beacon and reference handlers directly on
+        Zenoh's network thread (``zenoh.handlers.Callback(..., indirect=False)``)
+        instead of zenoh-python's extra Python thread per subscriber. That
+        saves a thread wake-up on every beacon (with two smaller changes, the
+        p50 latency BeaconLink adds over bare Zenoh went from a median of 100
+        to 73 us in 11 interleaved pairs, p99 unchanged:
+        ``bench/bench_beacons.py``). The handlers are short and
+        never block on I/O; the price is that Zenoh's thread waits for the GIL
+        while another thread of the process holds it (the control cycle holds
+        it for ~0.5 ms; Zenoh's leases are seconds). False: Zenoh's default.
     publisher_thread : bool, optional
         True (default): beacons go through the bounded queue and this link's
         publisher thread, so the caller never enters Zenoh. False: the
@@ -115,7 +117,7 @@ class BeaconLink:
                  reference_timeout_s: float = 1.5, queue_len: int = 64,
                  clock: Callable[[], float] = time.monotonic,
                  on_beacon: Callable[[Beacon, float], None] | None = None,
-                 direct_callbacks: bool = False, publisher_thread: bool = True) -> None:
+                 direct_callbacks: bool = True, publisher_thread: bool = True) -> None:
         self.config = session_cfg
         self.fleet, self.robot_id = fleet, robot_id
         self.hears = tuple(hears)
@@ -168,7 +170,7 @@ class BeaconLink:
             self._tpub = self.session.declare_publisher(
                 self._telemetry_key, congestion_control=zenoh.CongestionControl.DROP)
             for key in keys:
-                self._subs.append(self.session.declare_subscriber(key, self._handler(self._on_beacon)))
+                self._subs.append(self.session.declare_subscriber(key, self._handler(self._beacon_handler(key))))
             if self.hears_reference:
                 self._subs.append(self.session.declare_subscriber(msg.reference_key(fleet),
                                                                   self._handler(self._on_reference)))
@@ -278,9 +280,15 @@ class BeaconLink:
 
     # ----------------------------------------------------------------- incoming
 
-    def _on_beacon(self, sample: zenoh.Sample) -> None:
+    def _beacon_handler(self, key: str) -> Callable[[zenoh.Sample], None]:
+        on_beacon = self._on_beacon
+        return lambda sample: on_beacon(key, sample)
+
+    def _on_beacon(self, key: str, sample: zenoh.Sample) -> None:
+        # ``key`` is the subscription's (exact) key, not the sample's: reading the sample's costs ~7 us cold
+        # a beacon. A put on a wildcard (``beacon/*``) reaches every subscription; the beacon must name
+        # this one's car either way (sender_mismatch otherwise).
         try:
-            key = str(sample.key_expr)
             payload = sample.payload.to_bytes()
         except Exception:  # noqa: BLE001
             with self._lock:

@@ -176,7 +176,7 @@ def parse_key(key: str) -> tuple[str, str, str | None]:
 
 # --------------------------------------------------------------------------- messages
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, init=False)
 class Beacon:
     """A car's beacon: what its neighbours' observers consume.
 
@@ -208,6 +208,14 @@ class Beacon:
     obs_x_m: float
     obs_v_m_s: float
     mode: SafetyMode = SafetyMode.BALANCING
+
+    def __init__(self, timestamp_s: float, robot_id: str, seq: int, x_m: float, v_m_s: float, obs_x_m: float,
+                 obs_v_m_s: float, mode: SafetyMode = SafetyMode.BALANCING) -> None:
+        # The dataclass's frozen __init__ sets each field through object.__setattr__: 8 calls, ~1 us warm
+        # and ~10x that cold, on the beacon path of every cycle that sends one. One dict does the same.
+        object.__setattr__(self, "__dict__", {"timestamp_s": timestamp_s, "robot_id": robot_id, "seq": seq,
+                                              "x_m": x_m, "v_m_s": v_m_s, "obs_x_m": obs_x_m,
+                                              "obs_v_m_s": obs_v_m_s, "mode": mode})
 
 
 @dataclass(frozen=True)
@@ -542,17 +550,7 @@ def decode_beacon(payload: bytes, key: str | None = None) -> Beacon:
             or 0.0 * (ts + x + v + ox + ov) != 0.0
             or (key is not None and _BEACON_KEY_CACHE.get(key) != robot)):
         return _decode_beacon_checked(payload, key)
-    # Beacon(...) without the frozen dataclass's __init__, which sets each of the 8 fields through
-    # object.__setattr__ (1.1 us warm, more cold): the instance dict is set at once. The result is an
-    # ordinary, equal, hashable, still frozen Beacon (test_fast_decode_builds_an_ordinary_beacon).
-    b = _object_new(Beacon)
-    _object_setattr(b, "__dict__", {"timestamp_s": ts, "robot_id": robot, "seq": seq, "x_m": x, "v_m_s": v,
-                                    "obs_x_m": ox, "obs_v_m_s": ov, "mode": _MODES[mode]})
-    return b
-
-
-_object_new = object.__new__
-_object_setattr = object.__setattr__
+    return Beacon(ts, robot, seq, x, v, ox, ov, _MODES[mode])
 
 
 def _decode_beacon_checked(payload: bytes, key: str | None) -> Beacon:

@@ -232,6 +232,24 @@ def test_fast_decode_builds_an_ordinary_beacon() -> None:
             got.x_m = 0.0  # type: ignore[misc]
 
 
+def test_beacon_constructor_builds_an_ordinary_frozen_dataclass() -> None:
+    """Beacon's one-dict __init__ behaves as the dataclass's would: positional, keywords, the default
+    mode, equality and hash, asdict, replace, and no assignment afterwards."""
+    import dataclasses
+
+    by_kw = Beacon(timestamp_s=BEACON.timestamp_s, robot_id=BEACON.robot_id, seq=BEACON.seq, x_m=BEACON.x_m,
+                   v_m_s=BEACON.v_m_s, obs_x_m=BEACON.obs_x_m, obs_v_m_s=BEACON.obs_v_m_s, mode=BEACON.mode)
+    assert by_kw == BEACON and hash(by_kw) == hash(BEACON)
+    assert [f.name for f in dataclasses.fields(Beacon)] == list(dataclasses.asdict(BEACON))
+    assert Beacon(0.0, "A", 1, 0.0, 0.0, 0.0, 0.0).mode is SafetyMode.BALANCING
+    moved = dataclasses.replace(BEACON, seq=BEACON.seq + 1)
+    assert moved.seq == BEACON.seq + 1 and moved.x_m == BEACON.x_m and moved != BEACON
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        by_kw.seq = 0  # type: ignore[misc]
+    with pytest.raises(TypeError):
+        Beacon(0.0, "A", 1, 0.0, 0.0, 0.0)  # type: ignore[call-arg]
+
+
 def test_fast_paths_keep_every_check_once_the_caches_are_warm() -> None:
     raw = m.encode_beacon(BEACON)
     m.decode_beacon(raw, KEY_A)

@@ -359,6 +359,29 @@ def test_every_bad_input_is_counted_and_dropped(fleet: Callable[..., dict[str, C
         sess.close()
 
 
+def test_a_wildcard_put_counts_only_for_the_car_it_names(fleet: Callable[..., dict[str, Car]]) -> None:
+    """Zenoh delivers a put on ``beacon/*`` to every beacon subscription. A handler takes its key from
+    its subscription, so the beacon must name that subscription's car: C (hearing A and B) accepts
+    A's beacon on A's subscription and counts it as a sender mismatch on B's."""
+    cars = fleet(["A", "B", "C"], [("A", "C"), ("B", "C")], directed=True)
+    connect(cars)
+    c = cars["C"].link
+    base = c.counters()
+    sess = raw_peer_of(loopback_endpoint(cars["C"]))
+    try:
+        time.sleep(0.3)
+        sess.put(f"dualbeacon/{FLEET}/beacon/*", m.encode_beacon(Beacon(0.0, "A", 20_000, 1.5, 0, 0, 0)))
+        assert until(lambda: c.counters()["rejected"]["sender_mismatch"] - base["rejected"]["sender_mismatch"] >= 1
+                     and c.snapshot(c.now()).neighbours["A"].seq == 20_000)
+        time.sleep(0.05)
+        got = c.counters()
+        assert got["rejected"]["sender_mismatch"] - base["rejected"]["sender_mismatch"] == 1
+        assert got["accepted"] - base["accepted"] == 1
+        assert c.snapshot(c.now()).neighbours["A"].x_m == 1.5
+    finally:
+        sess.close()
+
+
 def test_garbage_on_every_key_never_crashes(fleet: Callable[..., dict[str, Car]]) -> None:
     ids = ["A", "B", "C"]
     cars = fleet(ids, [("A", "B"), ("B", "C"), ("A", "C")], directed=False, reference_to=ids)
