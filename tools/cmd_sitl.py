@@ -208,6 +208,8 @@ def resolve_bus(arg: str) -> tuple[str, str]:
 
     if arg == "auto":
         iface, chan, reason = resolve_auto(CanConfig())
+        if iface == "udp_multicast" and not netns.in_private_netns():
+            reason = "auto: no vcan0, and a private network namespace can be made for this run"
         print(f"dualbeacon sitl: bus {iface}:{chan} ({reason})", file=sys.stderr, flush=True)
     else:
         iface, _, chan = arg.partition(":")
@@ -220,7 +222,8 @@ def resolve_bus(arg: str) -> tuple[str, str]:
                                      "namespace); `dualbeacon sim` runs everything in one process")
     if iface == "udp_multicast" and not netns.in_private_netns():
         netns.enter_private_netns()
-        print("dualbeacon sitl: entered a private network namespace for udp_multicast (loopback only)",
+        print("dualbeacon sitl: entered a private network namespace for udp_multicast (loopback only; nothing "
+              "reaches the host's network)",
               file=sys.stderr, flush=True)
     return iface, chan
 
