@@ -5,6 +5,7 @@ Every session: peer mode, multicast scouting off, explicit loopback endpoints.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -95,6 +96,17 @@ def raw_peer_of(listen_ep: str) -> zenoh.Session:
 def loopback_endpoint(car: Car) -> str:
     """The car's listen endpoint."""
     return car.link.config.listen[0]
+
+
+@contextlib.contextmanager
+def injector(car: Car) -> Iterator[zenoh.Session]:
+    """A raw session connected to ``car``'s link, given once its routes have settled; closed after."""
+    sess = raw_peer_of(loopback_endpoint(car))
+    try:
+        time.sleep(0.3)
+        yield sess
+    finally:
+        sess.close()
 
 
 # ---------------------------------------------------------------------------- session
@@ -330,9 +342,7 @@ def test_every_bad_input_is_counted_and_dropped(fleet: Callable[..., dict[str, C
     connect(cars)
     b = cars["B"].link
     base = b.counters()
-    sess = raw_peer_of(loopback_endpoint(cars["B"]))
-    try:
-        time.sleep(0.3)
+    with injector(cars["B"]) as sess:
         key_a = m.beacon_key(FLEET, "A")
         good = m.encode_beacon(Beacon(0.0, "A", 10_000, 0, 0, 0, 0))
         bad = {
@@ -355,8 +365,6 @@ def test_every_bad_input_is_counted_and_dropped(fleet: Callable[..., dict[str, C
             assert c["rejected"][r] - base["rejected"][r] == n, r
         assert c["accepted"] - base["accepted"] == 1
         assert b.snapshot(b.now()).neighbours["A"].seq == 10_000
-    finally:
-        sess.close()
 
 
 def test_a_wildcard_put_counts_only_for_the_car_it_names(fleet: Callable[..., dict[str, Car]]) -> None:
@@ -367,9 +375,7 @@ def test_a_wildcard_put_counts_only_for_the_car_it_names(fleet: Callable[..., di
     connect(cars)
     c = cars["C"].link
     base = c.counters()
-    sess = raw_peer_of(loopback_endpoint(cars["C"]))
-    try:
-        time.sleep(0.3)
+    with injector(cars["C"]) as sess:
         sess.put(f"dualbeacon/{FLEET}/beacon/*", m.encode_beacon(Beacon(0.0, "A", 20_000, 1.5, 0, 0, 0)))
         assert until(lambda: c.counters()["rejected"]["sender_mismatch"] - base["rejected"]["sender_mismatch"] >= 1
                      and c.snapshot(c.now()).neighbours["A"].seq == 20_000)
@@ -378,21 +384,17 @@ def test_a_wildcard_put_counts_only_for_the_car_it_names(fleet: Callable[..., di
         assert got["rejected"]["sender_mismatch"] - base["rejected"]["sender_mismatch"] == 1
         assert got["accepted"] - base["accepted"] == 1
         assert c.snapshot(c.now()).neighbours["A"].x_m == 1.5
-    finally:
-        sess.close()
 
 
 def test_garbage_on_every_key_never_crashes(fleet: Callable[..., dict[str, Car]]) -> None:
     ids = ["A", "B", "C"]
     cars = fleet(ids, [("A", "B"), ("B", "C"), ("A", "C")], directed=False, reference_to=ids)
     connect(cars)
-    sess = raw_peer_of(loopback_endpoint(cars["A"]))
     rng = random.Random(7)
     keys = [m.reference_key(FLEET), f"dualbeacon/{FLEET}/unknown", f"dualbeacon/{FLEET}/beacon/Z"]
     for r in ids:
         keys += [m.beacon_key(FLEET, r), m.telemetry_key(FLEET, r), m.alive_key(FLEET, r)]
-    try:
-        time.sleep(0.3)
+    with injector(cars["A"]) as sess:
         for _ in range(30):
             for k in keys:
                 n = rng.choice([0, 1, 4, 40, 65, 66, 200, 5000])
@@ -412,8 +414,6 @@ def test_garbage_on_every_key_never_crashes(fleet: Callable[..., dict[str, Car]]
             assert cnt["rejected"]["decode"] + cnt["rejected"]["version"] > 0
             assert cnt["rejected"]["internal"] == 0
             assert sum(cnt["reference_rejected"].values()) > 0
-    finally:
-        sess.close()
 
 
 # ---------------------------------------------------------------------------- presence
