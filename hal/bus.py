@@ -746,8 +746,7 @@ def resolve_auto(cfg: CanConfig | None = None) -> tuple[str, str, str]:
     why_not = netns.netns_unavailable_reason()
     if why_not is None:
         return ("udp_multicast", chan or DEFAULT_CHANNELS["udp_multicast"],
-                "udp_multicast: no vcan0; a private network namespace can be made "
-                "(enter it with hal.netns.enter_private_netns() before opening)")
+                "udp_multicast: no vcan0, and a private network namespace can be made")
     return ("virtual", chan or DEFAULT_CHANNELS["virtual"],
             f"virtual: no vcan0 and no private network namespace ({why_not}); all nodes must share one process")
 

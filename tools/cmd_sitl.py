@@ -208,8 +208,6 @@ def resolve_bus(arg: str) -> tuple[str, str]:
 
     if arg == "auto":
         iface, chan, reason = resolve_auto(CanConfig())
-        if iface == "udp_multicast" and not netns.in_private_netns():
-            reason = "auto: no vcan0, and a private network namespace can be made for this run"
         print(f"dualbeacon sitl: bus {iface}:{chan} ({reason})", file=sys.stderr, flush=True)
     else:
         iface, _, chan = arg.partition(":")
