@@ -16,6 +16,7 @@ bench is the one other place, because the bare loop is its baseline.
 """
 from __future__ import annotations
 
+import functools
 import os
 import statistics
 import sys
@@ -108,6 +109,87 @@ def _cantools_costs(n: int = 20_000) -> tuple[float, float]:
     return enc, dec
 
 
+PINGPONG = 3_000
+
+
+def _pingpong_side(open_pair, first: bool, n: int, conn) -> None:
+    """One side of a ping-pong; sends (CPU s of this thread, wall s) of its n round trips to ``conn``."""
+    send, recv = open_pair()
+    conn.send("ready")
+    conn.recv()                     # both sides have joined their groups
+    if first:
+        send()
+    c0, t0 = time.thread_time(), time.perf_counter()
+    for i in range(n):
+        assert recv() is not None, "lost a ping-pong frame"
+        if first and i == n - 1:
+            break
+        send()
+    conn.send((time.thread_time() - c0, time.perf_counter() - t0))
+
+
+def _hal_pair(cfg: CanConfig, rx_id: int, tx_id: int):
+    bus = open_bus(cfg)
+    bus.set_filters([(rx_id, 0x7FF)])
+    frame = Frame(tx_id, bytes(8))
+    return (lambda: bus.send(frame)), (lambda: bus.recv(1.0))
+
+
+def _bare_pair(cfg: CanConfig, rx_id: int, tx_id: int):
+    bus = can.Bus(interface="udp_multicast", channel=cfg.channel, receive_own_messages=False, **cfg.options)
+    bus.set_filters([{"can_id": rx_id, "can_mask": 0x7FF, "extended": False}])
+    msg = can.Message(arbitration_id=tx_id, data=bytes(8), is_extended_id=False)
+    return (lambda: bus.send(msg)), (lambda: bus.recv(1.0))
+
+
+def _pingpong(make, port: int) -> tuple[float, float]:
+    """(CPU us per round trip and side, wall us per round trip) of two processes bouncing one frame."""
+    import multiprocessing as mp
+
+    cfg = CanConfig("udp_multicast", "239.74.163.2", options={"port": port})
+    ctx = mp.get_context("fork")
+    ends = [ctx.Pipe() for _ in range(2)]
+    procs = [ctx.Process(target=_pingpong_side, args=(functools.partial(make, cfg, rx, tx), first, PINGPONG, c),
+                         daemon=True)
+             for (_, c), (rx, tx, first) in zip(ends, ((0x21, 0x22, True), (0x22, 0x21, False)))]
+    for p in procs:
+        p.start()
+    try:
+        for here, _ in ends:
+            if not here.poll(30) or here.recv() != "ready":
+                raise RuntimeError("a ping-pong side did not start")
+        for here, _ in ends:
+            here.send("go")
+        got = [here.recv() if here.poll(60) else (float("nan"), float("nan")) for here, _ in ends]
+    finally:
+        for p in procs:
+            p.join(5)
+            if p.is_alive():
+                p.kill()
+    cpu = statistics.mean(c for c, _ in got) / PINGPONG * 1e6
+    return cpu, got[0][1] / PINGPONG * 1e6
+
+
+def _udp_wakeups() -> list[Figure]:
+    """Frames that wake a waiting process: the case of every SITL step (bench_sitl's lockstep)."""
+    try:
+        from hal import netns
+
+        netns.enter_private_netns()
+    except Exception as exc:  # noqa: BLE001 - any failure means: skip, and say why
+        return [Figure(f"udp_multicast ping-pong skipped: no private network namespace ({exc})", float("nan"), "-")]
+    hal, bare = [], []
+    for i in range(3):   # interleaved, best of 3 each
+        hal.append(_pingpong(_hal_pair, 43900 + 2 * i))
+        bare.append(_pingpong(_bare_pair, 43901 + 2 * i))
+    (h_cpu, h_rtt), (b_cpu, b_rtt) = min(hal), min(bare)
+    return [
+        Figure("HAL udp_multicast ping-pong, 2 processes: CPU per frame sent+received (best of 3)", h_cpu,
+               "us CPU", "bare python-can udp_multicast, the same", b_cpu),
+        Figure("HAL udp_multicast ping-pong: round trip (wall)", h_rtt, "us", "bare python-can udp_multicast", b_rtt),
+    ]
+
+
 def run() -> list[Figure]:
     channel = f"bench-hal-{os.getpid()}"
     hal_tx = open_bus(CanConfig("virtual", channel))
@@ -148,6 +230,7 @@ def run() -> list[Figure]:
                "bare python-can send+recv + cantools encode/decode", ct_cost),
         Figure("codec encode_imu (with CRC)", enc * 1e6, "us/frame", "cantools Message.encode", ct_enc * 1e6),
         Figure("codec decode Imu (with CRC check)", dec * 1e6, "us/frame", "cantools Message.decode", ct_dec * 1e6),
+        *_udp_wakeups(),
     ]
 
 

@@ -7,7 +7,8 @@ receives :class:`hal.frames.Frame` and reports bus health. The shared logic
 in :class:`CanBus`; each backend in :data:`BACKENDS` overrides the hook
 :meth:`CanBus._open`, in the spirit of python-can's ``BusABC``
 (``_recv_internal``, ``_apply_filters``), and ``udp_multicast`` also
-``_transmit`` and ``_apply_filters`` (its filters are group memberships).
+``_transmit``, ``_receive`` (it reads its socket itself, :mod:`hal.datagram`)
+and ``_apply_filters`` (its filters are group memberships).
 python-can itself imports an interface's module only when it is opened.
 
 Semantics common to every backend
@@ -52,8 +53,10 @@ import json
 import logging
 import os
 import pathlib
+import select
 import shutil
 import socket
+import struct
 import subprocess
 import time
 from collections.abc import Sequence
@@ -63,6 +66,7 @@ from typing import Any, ClassVar, Iterator, Mapping
 import can
 
 from hal import netns
+from hal.datagram import MalformedDatagram, decode_datagram, encode_datagram
 from hal.frames import Frame
 from tools.errors import BusError, BusOffError, ConfigError
 
@@ -211,11 +215,23 @@ def error_frame(error_class: int, data: bytes = bytes(8)) -> Frame:
 _TAGS = itertools.count(1)
 
 
+class _Dropped(Exception):
+    """From a backend's :meth:`CanBus._receive`: a datagram that is no frame for this bus (its own, a CAN
+    FD frame on a classic bus, or one that is no frame at all: then ``malformed`` says why)."""
+
+    def __init__(self, malformed: str | None = None) -> None:
+        super().__init__(malformed or "not for this bus")
+        self.malformed = malformed
+
+
+_SKIPPED = Frame(0, b"")  # recv's marker for "received something, not a frame to return"
+
+
 class CanBus:
     """A CAN bus carrying :class:`Frame` objects; base of every backend.
 
     Open with :func:`open_bus`. Subclasses override :meth:`_open`, and where the backend needs it
-    :meth:`_transmit`, :meth:`_apply_filters` and :meth:`_is_own`.
+    :meth:`_transmit`, :meth:`_receive` and :meth:`_apply_filters`.
 
     Attributes
     ----------
@@ -228,12 +244,11 @@ class CanBus:
     """
 
     interface: ClassVar[str] = ""
-    _drops_own: ClassVar[bool] = False  # True when the backend must filter its own frames (_is_own)
     # True when the python-can backend copies (virtual) or serialises (socketcan, udp_multicast) a
     # message inside send(), so one can.Message object can be reused for every data frame.
     _reuse_tx_message: ClassVar[bool] = False
-    # Hooks besides _open: _transmit (send one can.Message), _apply_filters (filters in the OS?), _is_own,
-    # _is_malformed (drop a bad datagram rather than fail the receive).
+    # Hooks besides _open: _transmit (send one frame), _receive (receive one), _apply_filters (filters
+    # in the OS?).
 
     def __init__(self, cfg: CanConfig, channel: str, reason: str = "configured") -> None:
         self.config = cfg
@@ -273,18 +288,38 @@ class CanBus:
         """Open and return the python-can bus. Override in a backend."""
         raise NotImplementedError
 
-    def _is_own(self, msg: can.Message) -> bool:
-        """True for a received frame this bus sent itself (only udp_multicast needs it)."""
-        return False
+    def _transmit(self, frame: Frame) -> None:
+        """Hand one frame to the interface. Override where the backend writes frames itself."""
+        self._bus.send(self._message(frame))
 
-    def _transmit(self, msg: can.Message) -> None:
-        """Hand one message to the interface. Override where the backend routes frames itself."""
-        self._bus.send(msg)
+    def _receive(self, timeout_s: float | None) -> Frame | None:
+        """One frame from the interface, None at the timeout. Override where the backend reads itself.
 
-    def _is_malformed(self, exc: Exception) -> bool:
-        """True when the interface raised for one bad datagram, not for a failed socket (only
-        udp_multicast has datagrams that can be no frame at all)."""
-        return False
+        Raises :class:`_Dropped` for something received that is no frame for this bus (the caller
+        counts it when malformed and goes on); any other ``can.CanError``, ``OSError`` or
+        ``ValueError`` is a failed interface.
+        """
+        msg = self._bus.recv(timeout_s)
+        if msg is None:
+            return None
+        return Frame(msg.arbitration_id, bytes(msg.data), msg.timestamp, msg.is_extended_id, msg.is_error_frame,
+                     msg.is_remote_frame, msg.dlc, self.channel)
+
+    def _message(self, frame: Frame) -> can.Message:
+        """The ``can.Message`` to send for ``frame`` (one reused object for data frames where allowed)."""
+        if frame.dlc is None and not (frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame):
+            msg = self._tx_msg
+            if msg is None:
+                return can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False,
+                                   channel=self._tx_channel)
+            data = frame.data   # the backend copies or serialises the message in send(): reuse one object
+            msg.arbitration_id = frame.arbitration_id
+            msg.data = data
+            msg.dlc = len(data)
+            return msg
+        return can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
+                           is_extended_id=frame.is_extended_id, is_error_frame=frame.is_error_frame,
+                           is_remote_frame=frame.is_remote_frame, dlc=frame.dlc, channel=self._tx_channel)
 
     def _apply_filters(self, pairs: tuple[tuple[int, int], ...]) -> bool:
         """Give the filters to the interface; True when the OS applies them, False to filter in :meth:`recv`.
@@ -325,22 +360,8 @@ class CanBus:
         """
         if self._closed:
             raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
-        if frame.dlc is None and not (frame.is_extended_id or frame.is_error_frame or frame.is_remote_frame):
-            msg = self._tx_msg
-            if msg is None:
-                msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data, is_extended_id=False,
-                                  channel=self._tx_channel)
-            else:  # the backend copies or serialises the message in send(): reuse one object
-                data = frame.data
-                msg.arbitration_id = frame.arbitration_id
-                msg.data = data
-                msg.dlc = len(data)
-        else:
-            msg = can.Message(arbitration_id=frame.arbitration_id, data=frame.data,
-                              is_extended_id=frame.is_extended_id, is_error_frame=frame.is_error_frame,
-                              is_remote_frame=frame.is_remote_frame, dlc=frame.dlc, channel=self._tx_channel)
         try:
-            self._transmit(msg)
+            self._transmit(frame)
         except (can.CanError, OSError, ValueError) as exc:
             self._tx_errors += 1
             self._last_error = f"send: {exc}"
@@ -379,27 +400,24 @@ class CanBus:
             deadline = time.monotonic() + timeout_s
         while True:
             try:
-                msg = self._bus.recv(timeout_s)
-            except (can.CanError, OSError, ValueError) as exc:
-                if self._is_malformed(exc):  # a datagram that is no frame: count it, drop it, go on
+                frame = self._receive(timeout_s)
+            except _Dropped as drop:
+                if drop.malformed is not None:  # a datagram that is no frame: count it, drop it, go on
                     self._rx_malformed += 1
-                    self._last_error = f"recv: dropped a malformed datagram ({exc.__cause__!r:.120})"
-                    if deadline is not None:
-                        timeout_s = max(0.0, deadline - time.monotonic())
-                    continue
+                    self._last_error = f"recv: dropped a malformed datagram ({drop.malformed:.120})"
+                frame = _SKIPPED
+            except (can.CanError, OSError, ValueError) as exc:
                 self._rx_errors += 1
                 self._last_error = f"recv: {exc}"
                 raise BusError(f"CAN {self.name}:{self.channel} receive failed: {exc}") from exc
-            if msg is None:
+            if frame is None:
                 return None
-            if (self._drops_own and self._is_own(msg)) or (self._soft_filters and self._filtered_out(msg)):
+            if frame is _SKIPPED or (self._soft_filters and self._filtered_out(frame)):
                 if deadline is not None:
                     timeout_s = max(0.0, deadline - time.monotonic())
                 continue
             self._rx_frames += 1
-            frame = Frame(msg.arbitration_id, bytes(msg.data), msg.timestamp, msg.is_extended_id,
-                          msg.is_error_frame, msg.is_remote_frame, msg.dlc, self.channel)
-            if msg.is_error_frame:
+            if frame.is_error_frame:
                 self._on_error_frame(frame)
             return frame
 
@@ -451,10 +469,10 @@ class CanBus:
         """True when :meth:`set_filters` filters are set and applied by the OS, not in Python."""
         return self._os_filtered
 
-    def _filtered_out(self, msg: can.Message) -> bool:
-        if msg.is_extended_id or msg.is_error_frame:
+    def _filtered_out(self, frame: Frame) -> bool:
+        if frame.is_extended_id or frame.is_error_frame:
             return False
-        arb = msg.arbitration_id
+        arb = frame.arbitration_id
         return not any(arb & m == i for i, m in self._soft_filters)
 
     def health(self) -> BusHealth:
@@ -533,6 +551,7 @@ def _grow_receive_buffer(sock: socket.socket | None) -> None:
 #: Standard (11-bit) CAN ids; on ``udp_multicast`` each has its own group (:func:`id_group`).
 STANDARD_IDS = 0x800
 IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)  # Linux; Python < 3.12 lacks the name
+SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)     # Linux
 
 
 def _group_base(channel: str) -> int:
@@ -561,13 +580,15 @@ class UdpMulticastBus(CanBus):
     """python-can ``udp_multicast``, refused outside a private network namespace.
 
     Acceptance filters are group memberships: a standard-id frame is sent to :func:`id_group` of its
-    id, and the socket joins the groups of the ids its filters pass. The socket is python-can's own
-    (python-can receives and unpacks every datagram); only the destination of a send differs.
+    id, and the socket joins the groups of the ids its filters pass. The socket and the datagram are
+    python-can's own, so any python-can ``udp_multicast`` peer interoperates; but this bus reads and
+    writes the socket itself with the pure codecs of :mod:`hal.datagram`, skipping python-can's
+    per-frame layers (a frame that wakes a waiting process costs about half the CPU that way,
+    ``bench/bench_hal.py``). Extended-id and error frames go through python-can's ``send``.
     """
 
     interface = "udp_multicast"
     _reuse_tx_message = True
-    _drops_own = True
 
     def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
         if not netns.in_private_netns():
@@ -576,23 +597,25 @@ class UdpMulticastBus(CanBus):
                 "so multicast would reach the real network; enter a private one first "
                 "(hal.netns.enter_private_netns(), as root) or use the virtual interface")
         base = _group_base(channel)  # a clear error for a channel with no room for the id groups
-        from can.interfaces.udp_multicast.utils import pack_message
-
         # Every datagram carries this bus's tag in its channel field, so own frames can be dropped.
         self._tx_channel = f"{channel}#{os.getpid()}.{next(_TAGS)}"
         bus = can.Bus(interface="udp_multicast", channel=channel, receive_own_messages=False, **cfg.options)
         mc = getattr(bus, "_multicast", None)
         sock: socket.socket | None = getattr(mc, "_socket", None)
-        if sock is None or sock.family != socket.AF_INET:
+        if sock is None or sock.family != socket.AF_INET or not getattr(mc, "timestamp_nanosecond", False):
             bus.shutdown()
-            raise BusError(f"python-can {can.__version__}: its udp_multicast bus has no IPv4 socket "
-                           "(python-can.interfaces.udp_multicast changed?); dualbeacon needs one to filter by group")
+            raise BusError(f"python-can {can.__version__}: its udp_multicast bus has no IPv4 socket with "
+                           "SO_TIMESTAMPNS (python-can.interfaces.udp_multicast changed?); dualbeacon needs one "
+                           "to filter by group and to read it itself")
         _grow_receive_buffer(sock)
         # Receive only the groups this socket joined (Linux's default also delivers any group another
         # socket of the namespace joined on the same port, which would undo the filtering).
         sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
         self._sock = sock
-        self._pack = pack_message
+        self._rlist = (sock,)
+        # python-can's own receive settings for this socket (datagram size, SO_TIMESTAMPNS cmsg)
+        self._rx_sizes = (int(mc.max_buffer), int(mc.received_ancillary_buffer_size))  # type: ignore[union-attr]
+        self._ts_struct = struct.Struct(mc.received_timestamp_struct)  # type: ignore[union-attr]
         port = int(mc.port)  # type: ignore[union-attr]
         self._dest = [(str(ipaddress.IPv4Address(base + 1 + i)), port) for i in range(STANDARD_IDS)]
         self._mreq = [socket.inet_aton(g) + bytes(4) for g, _ in self._dest]  # ip_mreq, INADDR_ANY
@@ -630,11 +653,27 @@ class UdpMulticastBus(CanBus):
                         f"{STANDARD_IDS} groups: as root in this namespace run "
                         f"'sysctl -w net.ipv4.igmp_max_memberships={netns.MEMBERSHIPS_WANTED}'")
 
-    def _transmit(self, msg: can.Message) -> None:
-        if msg.is_extended_id or msg.is_error_frame or msg.is_fd:
-            self._bus.send(msg)  # python-can's own path, to the channel's group
+    def _transmit(self, frame: Frame) -> None:
+        if frame.is_extended_id or frame.is_error_frame:
+            self._bus.send(self._message(frame))  # python-can's own path, to the channel's group
         else:
-            self._sock.sendto(self._pack(msg), self._dest[msg.arbitration_id])
+            self._sock.sendto(encode_datagram(frame, self._tx_channel), self._dest[frame.arbitration_id])
+
+    def _receive(self, timeout_s: float | None) -> Frame | None:
+        # python-can's GeneralPurposeUdpMulticastBus.recv + unpack_message, straight to a Frame
+        if not select.select(self._rlist, (), (), timeout_s)[0]:
+            return None
+        payload, cmsgs, _flags, _addr = self._sock.recvmsg(*self._rx_sizes)
+        if len(cmsgs) != 1 or cmsgs[0][:2] != (socket.SOL_SOCKET, SO_TIMESTAMPNS):
+            raise _Dropped("no kernel receive timestamp")
+        sec, nsec = self._ts_struct.unpack(cmsgs[0][2])
+        try:
+            frame, tag = decode_datagram(payload, sec + nsec * 1e-9, self.channel)
+        except MalformedDatagram as exc:
+            raise _Dropped(str(exc)) from None
+        if frame is None or tag == self._tx_channel:
+            raise _Dropped()  # CAN FD, or this bus's own frame
+        return frame
 
     def _apply_filters(self, pairs: tuple[tuple[int, int], ...]) -> bool:
         self._bus.set_filters(None)
@@ -643,15 +682,6 @@ class UdpMulticastBus(CanBus):
         else:
             self._join([a for a in range(STANDARD_IDS) if any(a & m == i for i, m in pairs)])
         return True
-
-    def _is_own(self, msg: can.Message) -> bool:
-        return msg.channel == self._tx_channel
-
-    def _is_malformed(self, exc: Exception) -> bool:
-        # python-can raises CanOperationError("could not unpack received message") from the msgpack or
-        # can.Message error; a socket failure is an OSError cause (or none).
-        return isinstance(exc, can.CanOperationError) and exc.__cause__ is not None and \
-            not isinstance(exc.__cause__, OSError)
 
 
 class PassThroughBus(CanBus):
