@@ -9,9 +9,11 @@ our conversion to :class:`Frame`). The datagram is the same, so any python-can
 ``udp_multicast`` peer interoperates (``tests/test_datagram.py`` checks both directions against
 python-can's own functions).
 
-Why: on the 2-core development VM, a frame that wakes a waiting process costs the receiver about
-twice as much CPU through python-can's layers as through these (``bench/bench_hal.py``: the
-wake-up ping-pong figures). A lockstep SITL step receives about 20 frames across its processes.
+Why: python-can's per-frame layers cost more than the frame. On the 2-core development VM a queued
+frame's ``CanBus.recv`` took 6.4 us this way against 10.9 us, and a frame that wakes a waiting
+process ~57 us of CPU per round trip and side against ~71 us for bare python-can
+(``bench/bench_hal.py``, the ping-pong figures). A lockstep SITL step receives about 20 frames
+across its processes.
 
 The checks are python-can's (``can.Message(check=True)``): id range, DLC against the data, no
 FD-only flags on a classic frame; a remote frame's data is dropped, as ``can.Message`` drops it. An FD frame is dropped, as python-can's
