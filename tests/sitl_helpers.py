@@ -6,10 +6,13 @@
   supervised by the test itself, so a test can kill, stop, continue and restart single children. Every
   child runs in its own session; the finaliser SIGKILLs every process group it started.
 - :func:`mcap_messages`: every message of some topics from a ``run.mcap`` with the mcap library's reader.
+- :func:`xfail_if_the_machine_stalled`: around a real-time check, turns its failure into an xfail only
+  when the recording shows a stall that faults or upsets a car by design; any other failure fails.
 """
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import pathlib
@@ -19,6 +22,8 @@ import sys
 import time
 from typing import Any
 
+import numpy as np
+import pytest
 import yaml
 from mcap.reader import make_reader
 
@@ -250,3 +255,71 @@ class CanWatch:
         self._stop = True
         self._t.join(2)
         self.bus.close()
+
+
+#: In real time a car faults when its sensor frames stop for 3 control periods (and its driver's watchdog
+#: cuts torque after 50 ms without a command): a pause longer than this upsets a car by design [s].
+STALL_S = 3 * 0.005
+
+
+def longest_pause(mcaps: list[pathlib.Path], skip_commands_of: tuple[int, ...] = (),
+                  end_margin_s: float = 0.5) -> tuple[float, str]:
+    """The longest gap between consecutive IMU frames of a car (the plant paused) or MotorCommand frames of
+    a car (its firmware paused), from the recorders' raw ``/can/*`` topics (kernel receive times).
+
+    Parameters
+    ----------
+    mcaps : list of pathlib.Path
+        Recordings (one per bus).
+    skip_commands_of : tuple of int
+        Node ids whose firmware the test stops on purpose.
+    end_margin_s : float
+        Shutdown left out at the end of each stream [s] (the streams are regular from their first frame).
+
+    Returns
+    -------
+    (float, str)
+        The gap [s] and what paused, e.g. ``"the plant's IMU frames of node 2, ending 26.9 s in"``.
+    """
+    from hal import codec
+
+    imu, cmd = codec.MESSAGES[codec.IMU].command, codec.MESSAGES[codec.MOTOR_COMMAND].command  # the DBC
+    times: dict[tuple[str, int, int], list[float]] = {}
+    for path in mcaps:
+        with open(path, "rb") as f:
+            r = make_reader(f)
+            topics = [ch.topic for ch in r.get_summary().channels.values()
+                      if ch.topic.startswith("/can/") and ch.topic != "/can/decode_errors"]
+            for _s, _ch, m in r.iter_messages(topics=topics):
+                d = json.loads(m.data)
+                arb = d["arbitration_id"]
+                node, kind = arb >> codec.NODE_SHIFT, arb & codec.COMMAND_MASK
+                if kind == imu or (kind == cmd and node not in skip_commands_of):
+                    times.setdefault((path.name, node, kind), []).append(d["timestamp_s"])
+    best, what = 0.0, "nothing"
+    for (name, node, kind), ts in times.items():
+        t = np.sort(np.array(ts))
+        t = t[t < t[-1] - end_margin_s]
+        if len(t) < 2:
+            continue
+        gaps = np.diff(t)
+        k = int(np.argmax(gaps))
+        if gaps[k] > best:
+            who = f"the plant's IMU frames of node {node}" if kind == imu else f"firmware (node {node})'s commands"
+            best, what = float(gaps[k]), f"{who} in {name}, ending {t[k + 1] - t[0]:.2f} s in"
+    return best, what
+
+
+@contextlib.contextmanager
+def xfail_if_the_machine_stalled(*mcaps: pathlib.Path, skip_commands_of: tuple[int, ...] = ()):
+    """A real-time check whose failure is an xfail only when the run had a stall longer than
+    :data:`STALL_S` (of the plant, of a firmware or of the whole shared machine: in real time that
+    faults or upsets a car by design); every other failure fails the test."""
+    try:
+        yield
+    except AssertionError as exc:
+        gap, what = longest_pause(list(mcaps), skip_commands_of)
+        if gap > STALL_S:
+            pytest.xfail(f"{what} paused {1e3 * gap:.0f} ms (> 3 control periods: a stall on this shared "
+                         f"machine, which upsets a car in real time by design); the check said: {str(exc)[:400]}")
+        raise

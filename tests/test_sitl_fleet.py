@@ -25,7 +25,7 @@ import numpy as np
 import pytest
 
 from hal.frames import ImuSample, MotorCommand
-from tests.sitl_helpers import CanWatch, Fleet, bus_channel, mcap_messages, wait_for, write_scenario
+from tests.sitl_helpers import CanWatch, Fleet, bus_channel, mcap_messages, wait_for, write_scenario, xfail_if_the_machine_stalled
 
 pytestmark = [pytest.mark.netns, pytest.mark.timeout(150)]
 
@@ -75,7 +75,8 @@ def run(tmp_path_factory, private_netns_module):
     by: dict[str, list[tuple[float, dict]]] = {}
     for tp, t, m in mcap_messages(f.out / "run.mcap", topics):
         by.setdefault(tp, []).append((t * 1e-9, m))
-    return {"by": by, "t_kill": t_kill, "t_restart": t_restart, "t_end": t_end, "cmds_B": w.of(MotorCommand, 2)}
+    return {"by": by, "t_kill": t_kill, "t_restart": t_restart, "t_end": t_end, "cmds_B": w.of(MotorCommand, 2),
+            "mcap": f.out / "run.mcap"}
 
 
 @pytest.fixture(scope="module")
@@ -86,8 +87,14 @@ def private_netns_module():
         pytest.skip(f"needs a private network namespace: {NETNS_ERROR}")
 
 
-@pytest.mark.xfail(strict=False, reason="FLAKY ON SHARED MACHINES (issue 3/4): real time on 2 cores shared with other work; a cycle late by more than a period can fault a car (sensor timeout, driver watchdog) and the run then fails this check; it passes in most runs on a quiet machine")
 def test_kill_degrades_neighbours_keeps_formation_and_rejoins(run):
+    """In real time on a shared machine a stall can upset a car: then the checks xfail naming the stall
+    (B's own commands, stopped on purpose, do not count), and fail otherwise."""
+    with xfail_if_the_machine_stalled(run["mcap"], skip_commands_of=(2,)):
+        _check_kill_degrade_rejoin(run)
+
+
+def _check_kill_degrade_rejoin(run) -> None:
     by, t_kill, t_restart, t_end = run["by"], run["t_kill"], run["t_restart"], run["t_end"]
     # --- degraded within 3 beacon periods of B's last beacon
     b_beacons = [t for t, _ in by["/robot/B/beacon"]]

@@ -17,18 +17,12 @@ import json
 import numpy as np
 import pytest
 
-from tests.sitl_helpers import PAPER, bus_channel, cli, mcap_metadata
+from tests.sitl_helpers import PAPER, bus_channel, cli, mcap_metadata, xfail_if_the_machine_stalled
 from tools.claims import evaluate
 from tools.runlog import read_run
 
 pytestmark = [pytest.mark.netns, pytest.mark.timeout(240)]
 SCEN = PAPER / "first_order_undirected.yaml"
-
-
-FLAKY_UNDER_LOAD = pytest.mark.xfail(
-    strict=False, reason="FLAKY ON SHARED MACHINES (issue 3/4): real time on 2 cores shared with other work; "
-    "a stall longer than the 50 ms driver watchdog or 3 sensor periods faults a car, and the run then fails "
-    "this check; it passes in most runs on a quiet machine")
 
 
 @pytest.fixture(scope="module", params=["first_order_undirected", "first_order_directed"])
@@ -45,17 +39,19 @@ def rt_run(request, tmp_path_factory):
 
 
 @pytest.mark.slow
-@FLAKY_UNDER_LOAD
 def test_realtime_meets_paper_claims(rt_run):
     """Every claim, the speeds' 0.02 m/s included. (Before the firmware stepped skipped cycles' time and
-    told the estimator a stale set's age, each overrun kicked a car's speed by ~0.05 m/s.)"""
+    told the estimator a stale set's age, each overrun kicked a car's speed by ~0.05 m/s.)
+
+    On a machine shared with other work, real time can stall long enough to fault or upset a car; the
+    check then xfails naming the stall (:func:`xfail_if_the_machine_stalled`), and fails otherwise."""
     r = cli("report", rt_run, timeout=120)
     print(r.stdout[-2500:])
-    assert r.returncode == 0, r.stdout[-2500:]
+    with xfail_if_the_machine_stalled(rt_run / "run.mcap"):
+        assert r.returncode == 0, r.stdout[-2500:]
 
 
 @pytest.mark.slow
-@FLAKY_UNDER_LOAD
 def test_realtime_formation_pitch_and_falls_hold(rt_run):
     """The claims the reference timing does not touch: formation (claimed for the undirected graph only),
     pitch, falls, saturation."""
@@ -64,10 +60,11 @@ def test_realtime_formation_pitch_and_falls_hold(rt_run):
     claims = {c.key: c for c in evaluate(run.scenario, run.series)}
     formation = ("formation_error_before_t=20_s", "formation_error_last_1_s") if not run.scenario.topology.directed \
         else ()
-    for key in (*formation, "max_pitch", "fallen_cars", "torque_saturated_share"):
-        c = claims[key]
-        print(f"{key}: {c.measured:.4g} (limit {c.limit})")
-        assert c.ok, c
+    with xfail_if_the_machine_stalled(rt_run / "run.mcap"):
+        for key in (*formation, "max_pitch", "fallen_cars", "torque_saturated_share"):
+            c = claims[key]
+            print(f"{key}: {c.measured:.4g} (limit {c.limit})")
+            assert c.ok, c
 
 
 @pytest.mark.slow

@@ -25,7 +25,7 @@ import pytest
 import yaml
 
 from tests.netns_mesh import ThreeHostMesh
-from tests.sitl_helpers import DUALBEACON, PAPER, mcap_messages
+from tests.sitl_helpers import DUALBEACON, PAPER, mcap_messages, xfail_if_the_machine_stalled
 
 pytestmark = [pytest.mark.netns, pytest.mark.timeout(200)]
 
@@ -92,8 +92,9 @@ def _telemetry(path, rid):
     return [(t * 1e-9, m) for _, t, m in mcap_messages(path, [f"/robot/{rid}/telemetry"])]
 
 
-@pytest.mark.xfail(strict=False, reason="FLAKY ON SHARED MACHINES (issue 3/4): real time on 2 cores shared with other work; a cycle late by more than a period can fault a car (sensor timeout, driver watchdog) and the run then fails this check; it passes in most runs on a quiet machine")
 def test_three_hosts_link_cut_degrades_both_sides_and_recovers(hosts, tmp_path):
+    """Real time on a shared machine: the checks on the recordings xfail naming a stall when one upset a
+    car (:func:`xfail_if_the_machine_stalled`), and fail otherwise."""
     full = _scenarios(tmp_path)
     py = [sys.executable, "-m", "tools.cli"]
     fw = {}
@@ -137,6 +138,11 @@ def test_three_hosts_link_cut_degrades_both_sides_and_recovers(hosts, tmp_path):
     for p in hosts.procs:
         p.wait(20)
     tel = {rid: _telemetry(tmp_path / f"host{i}.mcap", rid) for i, rid in CARS.items()}
+    with xfail_if_the_machine_stalled(*(tmp_path / f"host{i}.mcap" for i in CARS)):
+        _check_cut_and_restore(tel, t_cut, t_restore, t_end)
+
+
+def _check_cut_and_restore(tel, t_cut: float, t_restore: float, t_end: float) -> None:
     for rid, series in tel.items():
         assert series, f"no telemetry of {rid} recorded on its host"
         off = [(round(t - t_cut, 3), m["mode"], m.get("fault_cause")) for t, m in series
