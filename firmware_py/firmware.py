@@ -30,7 +30,7 @@ from comms.remote import integrate_reference
 from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
 from firmware_py.safety import Mode, describe_causes
-from firmware_py.sched import pin_cpus, set_realtime_priority
+from firmware_py.sched import normal_scheduling, pin_cpus, set_realtime_priority
 from hal.bus import open_bus
 from hal.car_io import CarIO, SensorSet
 from hal.frames import DriverState, FirmwareState, MotorCommand
@@ -474,7 +474,6 @@ def main(args: argparse.Namespace) -> int:
         raise ConfigError("command line", "--sensor-phase-ms", f"0 to {0.8 * period_ms:g} ms (80 % of the "
                           f"{period_ms:g} ms control period)", args.sensor_phase_ms)
     stop = [False]
-    sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6) + pin_cpus(args.cpus)
     bus = open_bus(can_config(sc, args.bus))
     t_ref = time.monotonic()
     shell: CarShell | None = None
@@ -499,13 +498,16 @@ def main(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGINT, on_stop)
     signal.signal(signal.SIGUSR1, on_rearm)
     steps = int(round(sc.duration_s * sc.rates.control_hz))
+    freeze_heap()
+    # real-time scheduling only now, for every thread: the start-up above (CarShell's warm-up, the
+    # collection) must not run under SCHED_FIFO beside other real-time loops (firmware_py/sched.py)
+    sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6) + pin_cpus(args.cpus)
     print(f"firmware {args.robot}: node {shell.node_id}, bus {bus.interface}:{bus.channel} ({bus.reason}; node filter "
           f"{'in the kernel' if bus.kernel_filtered else 'in the HAL'}), hears "
           f"{shell.hears or 'no one'}{' + reference' if shell.hears_ref else ''}, "
           f"{'lockstep' if args.lockstep else 'timer'}, {sched}", file=sys.stderr, flush=True)
     code = 0
     plant_ended = False
-    freeze_heap()
     try:
         first = start_up(shell, link, args.ready_timeout, set(args.wait_peer or []), stop)
         if args.lockstep:
@@ -538,4 +540,5 @@ def main(args: argparse.Namespace) -> int:
         if link is not None:
             link.close()
         bus.close()
+        normal_scheduling()   # the teardown from here on must not hold a CPU from other real-time loops
     return code

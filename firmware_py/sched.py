@@ -8,8 +8,13 @@ a millisecond is exactly such a task: with a 0.1 ms slice it gets the CPU when i
 the end of another process's 3 ms slice. The nice value still sets its share of the CPU.
 
 Python has no ``os.sched_setattr``, so :func:`set_slice` calls the system call through ctypes. The
-attributes are per thread and inherited by the threads started afterwards: call
-:func:`set_realtime_priority` before the Zenoh session and the publisher threads start.
+attributes are per thread and inherited by the threads started afterwards; :func:`set_realtime_priority`
+and :func:`pin_cpus` set them on every thread the process has (the Zenoh session's, the publisher
+threads), so a process calls them once its start-up work is done, just before its loop. Called first,
+the start-up (imports done, ~0.3 s of scipy and numba warm-up, a full garbage collection) would run
+under SCHED_FIFO and keep a CPU from every other real-time loop of the same priority: a firmware
+restarted beside running ones, or the processes of one host starting beside another's (measured: a
+68 ms stall of a running plant and firmware, and the driver watchdog tripped).
 """
 from __future__ import annotations
 
@@ -17,6 +22,7 @@ import ctypes
 import os
 import platform
 import struct
+import threading
 
 #: ``sched_setattr`` / ``sched_getattr`` system call numbers by machine (asm-generic on arm64 and riscv).
 _SYSCALLS = {"x86_64": (314, 315), "aarch64": (274, 275), "arm64": (274, 275), "riscv64": (274, 275)}
@@ -35,9 +41,31 @@ def _syscall(number: int, *args: object) -> None:
         raise OSError(err, os.strerror(err))
 
 
-def set_slice(slice_s: float, nice: int) -> float:
-    """Run the calling thread (and threads it starts later) under SCHED_OTHER at ``nice`` with an EEVDF
-    slice of ``slice_s``.
+def thread_ids() -> list[int]:
+    """Every thread of this process (``/proc/self/task``), the calling thread first."""
+    me = threading.get_native_id()
+    try:
+        others = sorted(int(t) for t in os.listdir("/proc/self/task") if int(t) != me)
+    except OSError:
+        others = []
+    return [me, *others]
+
+
+def _each_thread(apply, *args: object) -> None:
+    """``apply(tid, *args)`` on every thread: the calling thread's error is raised; another thread that
+    ended meanwhile is skipped."""
+    first, *others = thread_ids()
+    apply(first, *args)
+    for tid in others:
+        try:
+            apply(tid, *args)
+        except ProcessLookupError:
+            pass
+
+
+def set_slice(slice_s: float, nice: int, tid: int = 0) -> float:
+    """Run a thread (and the threads it starts later) under SCHED_OTHER at ``nice`` with an EEVDF slice
+    of ``slice_s``.
 
     Parameters
     ----------
@@ -45,6 +73,8 @@ def set_slice(slice_s: float, nice: int) -> float:
         Requested slice [s], within :data:`SLICE_MIN_S`..:data:`SLICE_MAX_S`.
     nice : int
         Nice value, -20..19 (below the current one needs root or CAP_SYS_NICE).
+    tid : int
+        The thread (a native thread id); 0 is the calling thread.
 
     Returns
     -------
@@ -67,40 +97,46 @@ def set_slice(slice_s: float, nice: int) -> float:
         raise OSError(38, f"sched_setattr: unknown system call number on {platform.machine()}")
     set_nr, get_nr = numbers
     attr = ctypes.create_string_buffer(_ATTR.pack(_ATTR.size, SCHED_OTHER, 0, nice, 0, slice_ns, 0, 0, 0, 0))
-    _syscall(set_nr, 0, attr, 0)
+    _syscall(set_nr, tid, attr, 0)
     back = ctypes.create_string_buffer(_ATTR.size)
-    _syscall(get_nr, 0, back, _ATTR.size, 0)
+    _syscall(get_nr, tid, back, _ATTR.size, 0)
     return _ATTR.unpack(back.raw)[5] * 1e-9
 
 
 def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0) -> str:
-    """Run this process under SCHED_FIFO at ``priority``; where that is refused (or ``priority`` is 0),
-    under normal scheduling at nice value ``nice`` with a slice of ``slice_s`` (0: the kernel's
-    default). Say what happened.
+    """Run this process (every thread it has, and so those it starts later) under SCHED_FIFO at
+    ``priority``; where that is refused (or ``priority`` is 0), under normal scheduling at nice value
+    ``nice`` with a slice of ``slice_s`` (0: the kernel's default). Say what happened.
 
     Raising a priority needs root or CAP_SYS_NICE; a refusal is said and the process runs on with what
-    it may take (a slice needs no privilege). Call it before any thread starts: on Linux these are
-    per-thread, and threads inherit them.
+    it may take (a slice needs no privilege). Call it after the start-up work, just before the loop
+    (see the module's docstring).
     """
     said: list[str] = []
     refused = False
     if priority > 0:
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            _each_thread(os.sched_setscheduler, os.SCHED_FIFO, os.sched_param(priority))
             return f"SCHED_FIFO priority {priority}"
         except (PermissionError, OSError) as exc:
             said.append(f"SCHED_FIFO {priority} refused: {exc.strerror or exc}")
             refused = True
     if nice != 0:
         try:
-            os.setpriority(os.PRIO_PROCESS, 0, nice)
+            _each_thread(lambda tid, n: os.setpriority(os.PRIO_PROCESS, tid, n), nice)
             said.append(f"nice {nice}")
         except (PermissionError, OSError) as exc:
             said.append(f"nice {nice} refused: {exc.strerror or exc}")
             refused = True
     if slice_s > 0:
         try:
-            got = set_slice(slice_s, os.getpriority(os.PRIO_PROCESS, 0))
+            now = os.getpriority(os.PRIO_PROCESS, 0)
+            got = set_slice(slice_s, now)
+            for tid in thread_ids()[1:]:
+                try:
+                    set_slice(slice_s, now, tid)
+                except ProcessLookupError:
+                    pass
         except (OSError, ValueError) as exc:
             said.append(f"slice {slice_s * 1e3:g} ms refused: {getattr(exc, 'strerror', None) or exc}")
             refused = True
@@ -110,6 +146,16 @@ def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0) ->
     if not said:
         return "normal scheduling"
     return f"normal scheduling ({', '.join(said)})" if refused else f"normal scheduling, {', '.join(said)}"
+
+
+def normal_scheduling() -> None:
+    """Every thread back to SCHED_OTHER (its nice value unchanged): for a process that is ending, whose
+    teardown (the error path, the interpreter's exit: ~25 ms of CPU) must not keep a CPU from the
+    real-time loops around it. Never raises."""
+    try:
+        _each_thread(os.sched_setscheduler, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass
 
 
 def parse_cpus(text: str) -> frozenset[int]:
@@ -137,13 +183,13 @@ def parse_cpus(text: str) -> frozenset[int]:
 
 
 def pin_cpus(cpus: frozenset[int] | None) -> str:
-    """Run this process (and the threads it starts later) on ``cpus`` only; None leaves it where it is.
+    """Run this process (every thread it has, and those it starts later) on ``cpus`` only; None leaves
+    it where it is.
 
-    Returns a few words for the process's first log line (empty for None). Call it before any thread
-    starts: affinity is per thread and inherited.
+    Returns a few words for the process's first log line (empty for None).
     """
     if not cpus:
         return ""
-    os.sched_setaffinity(0, cpus)
+    _each_thread(os.sched_setaffinity, cpus)
     return f", CPU {','.join(map(str, sorted(cpus)))}"
 

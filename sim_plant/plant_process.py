@@ -230,18 +230,21 @@ def main(args: argparse.Namespace) -> int:
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
     from firmware_py.firmware import freeze_heap
-    from firmware_py.sched import pin_cpus, set_realtime_priority
+    from firmware_py.sched import normal_scheduling, pin_cpus, set_realtime_priority
 
-    sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6) + pin_cpus(args.cpus)
     publish, pub = make_truth_publisher(sc, args)
     bus = open_bus(can_config(sc, args.bus))
     token = None
-    print(f"plant: {len(sc.robots)} car(s), bus {bus.interface}:{bus.channel} ({bus.reason}), "
-          f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}, {sched}", file=sys.stderr, flush=True)
     try:
         io = PlantBusIO(bus, [r.node_id for r in sc.robots])
         io.filter_own_nodes()
         nodes = PlantNodes(sc, io, publish)
+        freeze_heap()
+        # real-time scheduling only now, for every thread: the start-up must not run under SCHED_FIFO
+        # beside other real-time loops (firmware_py/sched.py)
+        sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6) + pin_cpus(args.cpus)
+        print(f"plant: {len(sc.robots)} car(s), bus {bus.interface}:{bus.channel} ({bus.reason}), "
+              f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}, {sched}", file=sys.stderr, flush=True)
         wait_for_firmware(io, sc, args.ready_timeout)
         if pub is not None:
             # "the plant's clock starts now": a real-time remote waits for this token to start its script
@@ -249,7 +252,6 @@ def main(args: argparse.Namespace) -> int:
 
             token = pub.session.liveliness().declare_token(m.alive_key(sc.fleet, PLANT_TOKEN))
         steps = int(round(sc.duration_s * sc.rates.control_hz))
-        freeze_heap()
         if args.lockstep:
             run_lockstep(nodes, steps, args.lockstep_timeout, stop)
         else:
@@ -270,4 +272,5 @@ def main(args: argparse.Namespace) -> int:
                 pass
         if pub is not None:
             pub.close()
+        normal_scheduling()   # the teardown from here on must not hold a CPU from other real-time loops
     return 0

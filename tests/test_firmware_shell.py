@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import pathlib
 import time
 
 import numpy as np
@@ -353,6 +354,68 @@ def test_set_realtime_priority_sets_the_slice_and_threads_inherit_it() -> None:
     assert said == "normal scheduling, slice 0.25 ms", out.stdout
     assert int(threads) >= 2 and slices == "['250000']", out.stdout   # every thread, the new one too
     assert refused.startswith("normal scheduling (slice 0.02 ms refused: slice must be 100 us"), out.stdout
+
+
+def test_scheduling_reaches_the_threads_started_before_it() -> None:
+    """The firmware and the plant set their scheduling after their start-up, when the Zenoh session's and
+    the publisher threads already run: every thread gets it (nice, slice, SCHED_FIFO as root, and the
+    CPU affinity), and a thread started afterwards inherits it. In a child process."""
+    import subprocess
+    import sys
+
+    code = ("import os, threading; from firmware_py.sched import set_realtime_priority as s, pin_cpus as p; "
+            "e = threading.Event(); t = threading.Thread(target=e.wait); t.start(); "
+            "print(s(0, 3, 0)); print(os.getpriority(os.PRIO_PROCESS, t.native_id)); "
+            "cpu = min(os.sched_getaffinity(0)); p(frozenset({cpu})); "
+            "print(os.sched_getaffinity(t.native_id) == {cpu}); e.set(); t.join()")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    assert out.stdout.split("\n")[:3] == ["normal scheduling, nice 3", "3", "True"], out.stdout
+    if os.geteuid() == 0:
+        code = ("import os, threading; from firmware_py.sched import set_realtime_priority as s; "
+                "e = threading.Event(); t = threading.Thread(target=e.wait); t.start(); print(s(20)); "
+                "print(os.sched_getscheduler(t.native_id) == os.SCHED_FIFO, "
+                "os.sched_getparam(t.native_id).sched_priority); e.set(); t.join()")
+        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+        assert out.stdout.split("\n")[:2] == ["SCHED_FIFO priority 20", "True 20"], out.stdout
+
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+VICTIM = """
+import os, sys, time
+os.sched_setaffinity(0, {0}); os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(20))
+print("ready", flush=True)
+t = time.monotonic(); end = t + float(sys.argv[1]); worst = 0.0
+while t < end:
+    time.sleep(0.001); n = time.monotonic(); worst = max(worst, n - t); t = n
+print(worst)
+"""
+
+
+@pytest.mark.skipif(os.geteuid() != 0, reason="SCHED_FIFO needs root")
+def test_a_firmware_starting_and_ending_does_not_stall_a_running_real_time_loop() -> None:
+    """A real-time loop (SCHED_FIFO 20, CPU 0, waking every 1 ms) runs while a firmware with the same
+    priority and CPU starts, waits for a plant that never comes, and exits. Its start-up (imports,
+    CarShell's warm-up: ~0.3 s of CPU) and its teardown run under normal scheduling, so the loop never
+    waits for them. With SCHED_FIFO set first (before 8th session) the loop stalled 64-179 ms here; its
+    own worst wake-up alone is ~6 ms. A stall of this VM can also reach tens of ms, hence two tries."""
+    import subprocess
+    import sys
+
+    worst = []
+    for _ in range(2):
+        victim = subprocess.Popen([sys.executable, "-c", VICTIM, "4.5"], stdout=subprocess.PIPE, text=True)
+        assert victim.stdout.readline().strip() == "ready"
+        fw = subprocess.run([sys.executable, "-m", "tools.cli", "firmware", "--scenario",
+                             str(ROOT / "scenarios" / "paper" / "first_order_undirected.yaml"), "--robot", "A",
+                             "--bus", f"virtual:victim-{os.getpid()}", "--no-zenoh", "--rt-priority", "20",
+                             "--cpus", "0", "--ready-timeout", "1"], cwd=ROOT, capture_output=True, text=True,
+                            timeout=60)
+        assert "SCHED_FIFO priority 20, CPU 0" in fw.stderr and "no sensor frames" in fw.stderr, fw.stderr[-500:]
+        worst.append(float(victim.communicate(timeout=30)[0]) * 1e3)
+        if worst[-1] < 40.0:
+            break
+    print(f"the real-time loop's worst wake-up while the firmware started and ended: {worst} ms")
+    assert min(worst) < 40.0, worst
 
 
 class _AliasingSensorIO(_DriftingSensorIO):
