@@ -170,19 +170,14 @@ def _run_sitl(out: pathlib.Path, extra: list[str], timeout_s: float) -> tuple[fl
 def _can_frames(mcap_path: pathlib.Path) -> dict[tuple[int, int], tuple[np.ndarray, np.ndarray]]:
     """{(node, command): (receive times (epoch s), 4-bit E2E counters)} of the Imu and MotorCommand
     frames on the raw ``/can/*`` topic, in receive order."""
-    from mcap.reader import make_reader
+    from tools.replay import logged_frames
 
     got: dict[tuple[int, int], list[tuple[float, int]]] = {}
-    with mcap_path.open("rb") as f:
-        r = make_reader(f)
-        topics = [ch.topic for ch in r.get_summary().channels.values()
-                  if ch.topic.startswith("/can/") and ch.topic != "/can/decode_errors"]
-        for _s, _ch, m in r.iter_messages(topics=topics):
-            d = json.loads(m.data)
-            arb = d["arbitration_id"]
-            key = (arb >> NODE_SHIFT, arb & ((1 << NODE_SHIFT) - 1))
-            if key[1] in (CMD_MOTOR, CMD_IMU) and len(d["data"]) > 1:
-                got.setdefault(key, []).append((d["timestamp_s"] or m.log_time * 1e-9, d["data"][1] & 0x0F))
+    for t, frame in logged_frames(str(mcap_path)):   # timestamp_s, else the log time
+        arb = frame.arbitration_id
+        key = (arb >> NODE_SHIFT, arb & ((1 << NODE_SHIFT) - 1))
+        if key[1] in (CMD_MOTOR, CMD_IMU) and len(frame.data) > 1:
+            got.setdefault(key, []).append((t, frame.data[1] & 0x0F))
     out = {}
     for k, v in got.items():
         v.sort()

@@ -282,20 +282,16 @@ def longest_pause(mcaps: list[pathlib.Path], skip_commands_of: tuple[int, ...] =
         The gap [s] and what paused, e.g. ``"the plant's IMU frames of node 2, ending 26.9 s in"``.
     """
     from hal import codec
+    from tools.replay import logged_frames
 
     imu, cmd = codec.MESSAGES[codec.IMU].command, codec.MESSAGES[codec.MOTOR_COMMAND].command  # the DBC
     times: dict[tuple[str, int, int], list[float]] = {}
     for path in mcaps:
-        with open(path, "rb") as f:
-            r = make_reader(f)
-            topics = [ch.topic for ch in r.get_summary().channels.values()
-                      if ch.topic.startswith("/can/") and ch.topic != "/can/decode_errors"]
-            for _s, _ch, m in r.iter_messages(topics=topics):
-                d = json.loads(m.data)
-                arb = d["arbitration_id"]
-                node, kind = arb >> codec.NODE_SHIFT, arb & codec.COMMAND_MASK
-                if kind == imu or (kind == cmd and node not in skip_commands_of):
-                    times.setdefault((path.name, node, kind), []).append(d["timestamp_s"])
+        for t, frame in logged_frames(str(path)):
+            arb = frame.arbitration_id
+            node, kind = arb >> codec.NODE_SHIFT, arb & codec.COMMAND_MASK
+            if kind == imu or (kind == cmd and node not in skip_commands_of):
+                times.setdefault((path.name, node, kind), []).append(t)
     best, what = 0.0, "nothing"
     for (name, node, kind), ts in times.items():
         t = np.sort(np.array(ts))

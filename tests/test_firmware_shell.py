@@ -14,6 +14,14 @@ from hal.car_io import CarIO, SensorSet
 from hal.frames import EncoderSample, ImuSample
 
 
+def run_child(code: str) -> "subprocess.CompletedProcess[str]":
+    """Run ``code`` in a fresh interpreter (scheduling is per thread and would stay with the test run)."""
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+
+
 @pytest.mark.parametrize("x, v, age, want", [
     (1.0, 0.5, 0.0, 1.0),          # a fresh beacon is used as it is
     (1.0, 0.5, 0.02, 1.01),        # 20 ms old at 0.5 m/s: 1 cm further on
@@ -21,6 +29,7 @@ from hal.frames import EncoderSample, ImuSample
     (1.0, 0.5, -0.003, 1.0),       # a negative age (clock step) is not extrapolated backwards
     (1.0, 0.5, 5.0, 1.1),          # clipped at 0.2 s
 ])
+
 def test_predict_position(x: float, v: float, age: float, want: float) -> None:
     assert predict_position(x, v, age) == pytest.approx(want, abs=1e-12)
 
@@ -252,22 +261,19 @@ def test_timer_deadlines_follow_a_drifting_sensor_clock(monkeypatch, drift: floa
 def test_set_realtime_priority_sets_the_nice_value_and_says_so() -> None:
     """In a child process (nice is per thread on Linux and would stay with the test run): a nice value
     is applied and reported; one the process may not take is refused, said, and it runs on."""
-    import subprocess
-    import sys
-
     code = ("import os; from firmware_py.sched import set_realtime_priority as s; "
             "print(s(0, 7)); print(os.getpriority(os.PRIO_PROCESS, 0)); print(s(0, 0))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    out = run_child(code)
     assert out.stdout.split("\n")[:3] == ["normal scheduling, nice 7", "7", "normal scheduling"], out.stdout
     lower = ("import os; os.setpriority(os.PRIO_PROCESS, 0, 5); from firmware_py.sched import "
              "set_realtime_priority as s; os.setuid(65534) if os.geteuid() == 0 else None; print(s(0, -5))")
-    out = subprocess.run([sys.executable, "-c", lower], capture_output=True, text=True, timeout=60, check=True)
+    out = run_child(lower)
     assert out.stdout.startswith("normal scheduling (nice -5 refused"), out.stdout
     # SCHED_FIFO refused: the process falls back to the nice value and the slice, and says so
     fifo = ("import os; from firmware_py.sched import set_realtime_priority as s; "
             "os.setuid(65534) if os.geteuid() == 0 else None; print(s(20, 0, 100e-6)); "
             "print(os.sched_getscheduler(0) == os.SCHED_OTHER)")
-    out = subprocess.run([sys.executable, "-c", fifo], capture_output=True, text=True, timeout=60, check=True)
+    out = run_child(fifo)
     said, other = out.stdout.split("\n")[:2]
     assert said.startswith("normal scheduling (SCHED_FIFO 20 refused: "), said
     assert said.endswith(", slice 0.1 ms)") or "slice ignored" in said, said
@@ -276,7 +282,7 @@ def test_set_realtime_priority_sets_the_nice_value_and_says_so() -> None:
         code = ("import os, threading; from firmware_py.sched import set_realtime_priority as s; "
                 "print(s(20, -5, 100e-6)); t = threading.Thread(target=lambda: print(os.sched_getscheduler(0) "
                 "== os.SCHED_FIFO, os.sched_getparam(0).sched_priority)); t.start(); t.join()")
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+        out = run_child(code)
         assert out.stdout.split("\n")[:2] == ["SCHED_FIFO priority 20", "True 20"], out.stdout
 
 
@@ -339,15 +345,12 @@ def test_set_realtime_priority_sets_the_slice_and_threads_inherit_it() -> None:
     """In a child process: the slice is set through sched_setattr, read back, and inherited by a thread
     started afterwards (the Zenoh and publisher threads start after it); a slice out of range is refused,
     said, and the process runs on."""
-    import subprocess
-    import sys
-
     code = ("import os, threading, time; from firmware_py.sched import set_realtime_priority as s; "
             "print(s(0, 0, 250e-6)); t = threading.Thread(target=time.sleep, args=(0.5,)); t.start(); "
             "print(sorted({l.split()[-1] for tid in os.listdir('/proc/self/task') "
             "for l in open(f'/proc/self/task/{tid}/sched') if l.startswith('se.slice')})); "
             "print(len(os.listdir('/proc/self/task'))); print(s(0, 0, 20e-6))")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    out = run_child(code)
     said, slices, threads, refused = out.stdout.split("\n")[:4]
     if "ignored by this kernel" in said:
         pytest.skip(f"this kernel ({os.uname().release}) has no custom EEVDF slices (6.12+): {said}")
@@ -359,23 +362,23 @@ def test_set_realtime_priority_sets_the_slice_and_threads_inherit_it() -> None:
 def test_scheduling_reaches_the_threads_started_before_it() -> None:
     """The firmware and the plant set their scheduling after their start-up, when the Zenoh session's and
     the publisher threads already run: every thread gets it (nice, slice, SCHED_FIFO as root, and the
-    CPU affinity), and a thread started afterwards inherits it. In a child process."""
-    import subprocess
-    import sys
-
+    CPU affinity; the tests above show that threads started later inherit it). In a child process."""
     code = ("import os, threading; from firmware_py.sched import set_realtime_priority as s, pin_cpus as p; "
             "e = threading.Event(); t = threading.Thread(target=e.wait); t.start(); "
-            "print(s(0, 3, 0)); print(os.getpriority(os.PRIO_PROCESS, t.native_id)); "
+            "print(s(0, 3, 250e-6)); print(os.getpriority(os.PRIO_PROCESS, t.native_id)); "
+            "print([l.split()[-1] for l in open(f'/proc/self/task/{t.native_id}/sched') if l.startswith('se.slice')]); "
             "cpu = min(os.sched_getaffinity(0)); p(frozenset({cpu})); "
             "print(os.sched_getaffinity(t.native_id) == {cpu}); e.set(); t.join()")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
-    assert out.stdout.split("\n")[:3] == ["normal scheduling, nice 3", "3", "True"], out.stdout
+    said, nice, slices, pinned = run_child(code).stdout.split("\n")[:4]
+    assert nice == "3" and pinned == "True", (said, nice, pinned)
+    if "ignored by this kernel" not in said:
+        assert said == "normal scheduling, nice 3, slice 0.25 ms" and slices == "['250000']", (said, slices)
     if os.geteuid() == 0:
         code = ("import os, threading; from firmware_py.sched import set_realtime_priority as s; "
                 "e = threading.Event(); t = threading.Thread(target=e.wait); t.start(); print(s(20)); "
                 "print(os.sched_getscheduler(t.native_id) == os.SCHED_FIFO, "
                 "os.sched_getparam(t.native_id).sched_priority); e.set(); t.join()")
-        out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+        out = run_child(code)
         assert out.stdout.split("\n")[:2] == ["SCHED_FIFO priority 20", "True 20"], out.stdout
 
 
@@ -481,9 +484,6 @@ def test_the_launcher_pins_firmwares_and_plant_only_when_asked(tmp_path) -> None
 
 
 def test_cpu_lists_are_checked_and_pinning_is_inherited_by_later_threads() -> None:
-    import subprocess
-    import sys
-
     from firmware_py.sched import parse_cpus
 
     allowed = sorted(os.sched_getaffinity(0))
@@ -497,5 +497,5 @@ def test_cpu_lists_are_checked_and_pinning_is_inherited_by_later_threads() -> No
     code = ("import os, threading; from firmware_py.sched import pin_cpus; "
             f"print(pin_cpus(frozenset({{{cpu}}}))); t = threading.Thread(target=lambda: "
             "print(sorted(os.sched_getaffinity(0)))); t.start(); t.join()")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60, check=True)
+    out = run_child(code)
     assert out.stdout.split("\n")[:2] == [f", CPU {cpu}", f"[{cpu}]"], out.stdout
