@@ -14,7 +14,10 @@ threads), so a process calls them once its start-up work is done, just before it
 the start-up (imports done, ~0.3 s of scipy and numba warm-up, a full garbage collection) would run
 under SCHED_FIFO and keep a CPU from every other real-time loop of the same priority: a firmware
 restarted beside running ones, or the processes of one host starting beside another's (measured: a
-68 ms stall of a running plant and firmware, and the driver watchdog tripped).
+68 ms stall of a running plant and firmware, and the driver watchdog tripped). For the same reason
+the I/O threads run one priority below the control loop: at its priority, the Zenoh threads of the
+running firmwares, busy with a peer that joins, held both CPUs from every control loop for ~70 ms
+(the three-host test, as its third host came up).
 """
 from __future__ import annotations
 
@@ -104,9 +107,11 @@ def set_slice(slice_s: float, nice: int, tid: int = 0) -> float:
 
 
 def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0) -> str:
-    """Run this process (every thread it has, and so those it starts later) under SCHED_FIFO at
-    ``priority``; where that is refused (or ``priority`` is 0), under normal scheduling at nice value
-    ``nice`` with a slice of ``slice_s`` (0: the kernel's default). Say what happened.
+    """Run this process under SCHED_FIFO: the calling thread (the control loop) at ``priority``, every
+    other thread it has (Zenoh's, the publisher threads: I/O) one below, so a burst of their work never
+    delays a control loop; threads started later inherit their creator's. Where that is refused (or
+    ``priority`` is 0), every thread runs under normal scheduling at nice value ``nice`` with a slice
+    of ``slice_s`` (0: the kernel's default). Say what happened.
 
     Raising a priority needs root or CAP_SYS_NICE; a refusal is said and the process runs on with what
     it may take (a slice needs no privilege). Call it after the start-up work, just before the loop
@@ -116,8 +121,14 @@ def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0) ->
     refused = False
     if priority > 0:
         try:
-            _each_thread(os.sched_setscheduler, os.SCHED_FIFO, os.sched_param(priority))
-            return f"SCHED_FIFO priority {priority}"
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            io = max(1, priority - 1)
+            for tid in thread_ids()[1:]:
+                try:
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(io))
+                except ProcessLookupError:
+                    pass
+            return f"SCHED_FIFO priority {priority} (I/O threads {io})"
         except (PermissionError, OSError) as exc:
             said.append(f"SCHED_FIFO {priority} refused: {exc.strerror or exc}")
             refused = True

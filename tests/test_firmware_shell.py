@@ -283,7 +283,7 @@ def test_set_realtime_priority_sets_the_nice_value_and_says_so() -> None:
                 "print(s(20, -5, 100e-6)); t = threading.Thread(target=lambda: print(os.sched_getscheduler(0) "
                 "== os.SCHED_FIFO, os.sched_getparam(0).sched_priority)); t.start(); t.join()")
         out = run_child(code)
-        assert out.stdout.split("\n")[:2] == ["SCHED_FIFO priority 20", "True 20"], out.stdout
+        assert out.stdout.split("\n")[:2] == ["SCHED_FIFO priority 20 (I/O threads 19)", "True 20"], out.stdout
 
 
 def _launcher_option(tmp_path, option: str):
@@ -361,8 +361,9 @@ def test_set_realtime_priority_sets_the_slice_and_threads_inherit_it() -> None:
 
 def test_scheduling_reaches_the_threads_started_before_it() -> None:
     """The firmware and the plant set their scheduling after their start-up, when the Zenoh session's and
-    the publisher threads already run: every thread gets it (nice, slice, SCHED_FIFO as root, and the
-    CPU affinity; the tests above show that threads started later inherit it). In a child process."""
+    the publisher threads already run: every thread gets it (nice, slice, the CPU affinity, and as root
+    SCHED_FIFO, one priority below the calling thread's: I/O must not delay the control loop; the tests
+    above show that threads started later inherit it). In a child process."""
     code = ("import os, threading; from firmware_py.sched import set_realtime_priority as s, pin_cpus as p; "
             "e = threading.Event(); t = threading.Thread(target=e.wait); t.start(); "
             "print(s(0, 3, 250e-6)); print(os.getpriority(os.PRIO_PROCESS, t.native_id)); "
@@ -379,7 +380,7 @@ def test_scheduling_reaches_the_threads_started_before_it() -> None:
                 "print(os.sched_getscheduler(t.native_id) == os.SCHED_FIFO, "
                 "os.sched_getparam(t.native_id).sched_priority); e.set(); t.join()")
         out = run_child(code)
-        assert out.stdout.split("\n")[:2] == ["SCHED_FIFO priority 20", "True 20"], out.stdout
+        assert out.stdout.split("\n")[:2] == ["SCHED_FIFO priority 20 (I/O threads 19)", "True 19"], out.stdout
 
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -413,7 +414,7 @@ def test_a_firmware_starting_and_ending_does_not_stall_a_running_real_time_loop(
                              "--bus", f"virtual:victim-{os.getpid()}", "--no-zenoh", "--rt-priority", "20",
                              "--cpus", "0", "--ready-timeout", "1"], cwd=ROOT, capture_output=True, text=True,
                             timeout=60)
-        assert "SCHED_FIFO priority 20, CPU 0" in fw.stderr and "no sensor frames" in fw.stderr, fw.stderr[-500:]
+        assert "SCHED_FIFO priority 20 (I/O threads 19), CPU 0" in fw.stderr and "no sensor frames" in fw.stderr, fw.stderr[-500:]
         worst.append(float(victim.communicate(timeout=30)[0]) * 1e3)
         if worst[-1] < 40.0:
             break
