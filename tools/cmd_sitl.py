@@ -66,7 +66,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--plant-cpus", type=cpu_list, default=None, metavar="LIST",
                    help="real time: pin the plant to these CPUs; default: unpinned")
     p.add_argument("--rt-priority", type=int, default=CONTROL_RT_PRIORITY, metavar="N",
-                   help="real-time mode: run the firmwares under SCHED_FIFO priority N and the plant at N+10 "
+                   help="real-time mode: run the firmwares' control loops under SCHED_FIFO priority N and the "
+                        "plant's at N+10, each process's I/O threads one below "
                         f"(default {CONTROL_RT_PRIORITY}; needs root or CAP_SYS_NICE, else each falls back to "
                         "--control-nice and --control-slice-us and says so); 0: normal scheduling")
 

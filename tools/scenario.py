@@ -469,7 +469,8 @@ def add_process_arguments(p: Any, *, lockstep_timeout_s: float) -> None:
     p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
     p.add_argument("--no-zenoh", action="store_true", help="no Zenoh (a firmware then hears no one)")
     p.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                   help="run under SCHED_FIFO priority N (1-99; needs root); 0: normal scheduling")
+                   help="run the loop under SCHED_FIFO priority N (1-99; needs root), set after the start-up, "
+                        "its I/O threads (Zenoh) at N-1; 0: normal scheduling")
     p.add_argument("--nice", type=nice_value, default=0, metavar="N",
                    help="normal scheduling: run at this nice value, -20..19 (below 0 needs root; refused, "
                         "the process says so and runs at 0)")
