@@ -356,10 +356,15 @@ class CanBus:
         BusOffError
             The interface is down (bus-off without restart, or link down).
         BusError
-            The bus is closed, or the interface refused the frame.
+            The bus is closed, the frame is no classic CAN frame (an id beyond 11 or 29 bits, more
+            than 8 data bytes), or the interface refused it.
         """
         if self._closed:
             raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
+        arb, n = frame.arbitration_id, len(frame.data)
+        if not 0 <= arb <= (0x1FFFFFFF if frame.is_extended_id else 0x7FF) or n > 8:
+            raise BusError(f"CAN {self.name}:{self.channel}: not a classic CAN frame: id 0x{arb:x} "
+                           f"({'29' if frame.is_extended_id else '11'}-bit), {n} data bytes")
         try:
             self._transmit(frame)
         except (can.CanError, OSError, ValueError) as exc:

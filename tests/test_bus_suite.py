@@ -221,6 +221,18 @@ def test_error_frames_and_bus_off_are_reported(pair) -> None:
     assert len(recv_frames(rx, 1)) == 1
 
 
+def test_a_frame_that_is_no_classic_can_frame_is_refused_clearly(pair) -> None:
+    """An 11-bit id above 0x7FF, a 29-bit id above 0x1FFFFFFF, 9 data bytes: a BusError that says so, on
+    every interface (python-can's virtual bus would carry them; udp_multicast had no group for them)."""
+    tx, rx = pair
+    for bad in (Frame(0x800, b""), Frame(0x20000000, b"", is_extended_id=True), Frame(0x21, bytes(9))):
+        with pytest.raises(BusError, match="not a classic CAN frame"):
+            tx.send(bad)
+    tx.send(Frame(0x7FF, bytes(8)))          # the limits themselves are fine
+    got = recv_frames(rx, 1)
+    assert [(f.arbitration_id, f.data) for f in got] == [(0x7FF, bytes(8))]
+
+
 def test_close_and_reopen(interface: str) -> None:
     cfg = bus_config(interface)
     tx = open_bus(cfg)
