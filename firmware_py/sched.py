@@ -54,11 +54,12 @@ def thread_ids() -> list[int]:
     return [me, *others]
 
 
-def _each_thread(apply, *args: object) -> None:
-    """``apply(tid, *args)`` on every thread: the calling thread's error is raised; another thread that
-    ended meanwhile is skipped."""
+def _each_thread(apply, *args: object, calling: bool = True) -> None:
+    """``apply(tid, *args)`` on every thread (``calling=False``: but the calling one). The calling
+    thread's error is raised; another thread that ended meanwhile is skipped."""
     first, *others = thread_ids()
-    apply(first, *args)
+    if calling:
+        apply(first, *args)
     for tid in others:
         try:
             apply(tid, *args)
@@ -123,11 +124,7 @@ def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0) ->
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
             io = max(1, priority - 1)
-            for tid in thread_ids()[1:]:
-                try:
-                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(io))
-                except ProcessLookupError:
-                    pass
+            _each_thread(os.sched_setscheduler, os.SCHED_FIFO, os.sched_param(io), calling=False)
             return f"SCHED_FIFO priority {priority} (I/O threads {io})"
         except (PermissionError, OSError) as exc:
             said.append(f"SCHED_FIFO {priority} refused: {exc.strerror or exc}")
@@ -143,11 +140,7 @@ def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0) ->
         try:
             now = os.getpriority(os.PRIO_PROCESS, 0)
             got = set_slice(slice_s, now)
-            for tid in thread_ids()[1:]:
-                try:
-                    set_slice(slice_s, now, tid)
-                except ProcessLookupError:
-                    pass
+            _each_thread(lambda tid: set_slice(slice_s, now, tid), calling=False)
         except (OSError, ValueError) as exc:
             said.append(f"slice {slice_s * 1e3:g} ms refused: {getattr(exc, 'strerror', None) or exc}")
             refused = True
