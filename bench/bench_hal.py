@@ -160,7 +160,9 @@ def _pingpong(make, port: int) -> tuple[float, float]:
                 raise RuntimeError("a ping-pong side did not start")
         for here, _ in ends:
             here.send("go")
-        got = [here.recv() if here.poll(60) else (float("nan"), float("nan")) for here, _ in ends]
+        got = [here.recv() if here.poll(60) else None for here, _ in ends]
+        if None in got:
+            raise RuntimeError("a ping-pong side did not finish (a frame lost?)")
     finally:
         for p in procs:
             p.join(5)
@@ -179,9 +181,12 @@ def _udp_wakeups() -> list[Figure]:
     except Exception as exc:  # noqa: BLE001 - any failure means: skip, and say why
         return [Figure(f"udp_multicast ping-pong skipped: no private network namespace ({exc})", float("nan"), "-")]
     hal, bare = [], []
-    for i in range(3):   # interleaved, best of 3 each
-        hal.append(_pingpong(_hal_pair, 43900 + 2 * i))
-        bare.append(_pingpong(_bare_pair, 43901 + 2 * i))
+    try:
+        for i in range(3):   # interleaved, best of 3 each
+            hal.append(_pingpong(_hal_pair, 43900 + 2 * i))
+            bare.append(_pingpong(_bare_pair, 43901 + 2 * i))
+    except Exception as exc:  # noqa: BLE001 - report it and go on with the other figures
+        return [Figure(f"udp_multicast ping-pong failed: {str(exc)[:200]}", float("nan"), "-")]
     (h_cpu, h_rtt), (b_cpu, b_rtt) = min(hal), min(bare)
     return [
         Figure("HAL udp_multicast ping-pong, 2 processes: CPU per frame sent+received (best of 3)", h_cpu,
