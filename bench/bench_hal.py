@@ -114,7 +114,7 @@ PINGPONG = 3_000
 
 def _pingpong_side(open_pair, first: bool, n: int, conn) -> None:
     """One side of a ping-pong; sends (CPU s of this thread, wall s) of its n round trips to ``conn``."""
-    send, recv = open_pair()
+    send, recv, close = open_pair()
     conn.send("ready")
     conn.recv()                     # both sides have joined their groups
     if first:
@@ -126,20 +126,21 @@ def _pingpong_side(open_pair, first: bool, n: int, conn) -> None:
             break
         send()
     conn.send((time.thread_time() - c0, time.perf_counter() - t0))
+    close()
 
 
 def _hal_pair(cfg: CanConfig, rx_id: int, tx_id: int):
     bus = open_bus(cfg)
     bus.set_filters([(rx_id, 0x7FF)])
     frame = Frame(tx_id, bytes(8))
-    return (lambda: bus.send(frame)), (lambda: bus.recv(1.0))
+    return (lambda: bus.send(frame)), (lambda: bus.recv(1.0)), bus.close
 
 
 def _bare_pair(cfg: CanConfig, rx_id: int, tx_id: int):
     bus = can.Bus(interface="udp_multicast", channel=cfg.channel, receive_own_messages=False, **cfg.options)
     bus.set_filters([{"can_id": rx_id, "can_mask": 0x7FF, "extended": False}])
     msg = can.Message(arbitration_id=tx_id, data=bytes(8), is_extended_id=False)
-    return (lambda: bus.send(msg)), (lambda: bus.recv(1.0))
+    return (lambda: bus.send(msg)), (lambda: bus.recv(1.0)), bus.shutdown
 
 
 def _pingpong(make, port: int) -> tuple[float, float]:
