@@ -525,6 +525,7 @@ def main(args: argparse.Namespace) -> int:
         code = 1
     finally:
         shell.stop_motors()
+        normal_scheduling()   # the teardown from here on must not hold a CPU from other real-time loops
         mode = Mode(int(shell.state.mode[0])).name
         if mode == "FAULT" and shell.out is not None:
             mode += f" (cause: {describe_causes(int(shell.out.cause[0]))})"
@@ -540,5 +541,4 @@ def main(args: argparse.Namespace) -> int:
         if link is not None:
             link.close()
         bus.close()
-        normal_scheduling()   # the teardown from here on must not hold a CPU from other real-time loops
     return code

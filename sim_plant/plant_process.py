@@ -264,6 +264,7 @@ def main(args: argparse.Namespace) -> int:
         if any(d.state == DriverState.WATCHDOG_TRIPPED for d in nodes.drivers):
             print("plant: a motor driver watchdog tripped (see status)", file=sys.stderr)
     finally:
+        normal_scheduling()   # the teardown from here on must not hold a CPU from other real-time loops
         bus.close()
         if token is not None:
             try:
@@ -272,5 +273,4 @@ def main(args: argparse.Namespace) -> int:
                 pass
         if pub is not None:
             pub.close()
-        normal_scheduling()   # the teardown from here on must not hold a CPU from other real-time loops
     return 0
