@@ -590,3 +590,35 @@ def test_record_sigkill_then_recover(tmp_path):
         seqs = [json.loads(m.data)["seq"] for _s, c, m in make_reader(f).iter_messages() if c.topic == "/robot/A/beacon"]
     assert seqs == list(range(len(seqs)))  # a gap-free prefix
     assert len(seqs) >= 150  # at most ~1 s (the flush interval) plus the chunk in progress is lost
+
+
+def test_can_tap_stop_logs_its_backlog(tmp_path) -> None:
+    """A tap that fell behind (here: asleep for 0.5 s between polls, as a starved recorder is) still has
+    frames in its socket when it is stopped. stop() logs every one of them; before, the tap left at its
+    next wake-up and the backlog was lost while the loss summary said nothing was."""
+    from hal import codec
+    from hal.bus import CanConfig, open_bus
+    from hal.frames import ImuSample
+    from tools.mcaplog import AsyncMcapLog
+    from tools.record import CanTap, Recorder
+
+    log = AsyncMcapLog(tmp_path / "drain.mcap")
+    rec = Recorder(log, robots={1: "A"})
+    chan = f"drain_{os.getpid()}"
+    tx = open_bus(CanConfig(interface="virtual", channel=chan))
+    tap = CanTap(open_bus(CanConfig(interface="virtual", channel=chan)), rec, poll_s=0.5)
+    tap.start()
+    time.sleep(0.1)                                   # the tap found the bus empty and sleeps
+    frames = [codec.encode_imu(ImuSample(1, 0.001 * k, 0.0, 0.0, 9.81), k % 16) for k in range(200)]
+    for f in frames:
+        tx.send(f)
+    tap.stop()
+    assert not tap.is_alive()
+    assert tap.frames == len(frames)
+    summary = rec.finish()
+    log.close()
+    tx.close()
+    assert summary["can_frames_total"] == len(frames) and summary["can_counter_gaps_total"] == 0, summary
+    with open(tmp_path / "drain.mcap", "rb") as f:
+        raw = [json.loads(m.data) for _s, _c, m in make_reader(f).iter_messages(topics=[f"/can/{chan}"])]
+    assert [bytes(r["data"]) for r in raw] == [f.data for f in frames]

@@ -75,6 +75,9 @@ _MAX_CACHED_KEYS = 4096  # Zenoh keys whose parse is cached (a flood of distinct
 #: CanTap's default receive batching: sleep this long when the socket is empty, s (20 ms: 2.5 points of
 #: a core less than 5 ms at the 3-car SITL load, and a frame's log time is its kernel timestamp anyway).
 CAN_POLL_S = 0.02
+#: :meth:`CanTap.stop` logs the tap's backlog for at most this long [s] (an interface without receive
+#: timestamps could otherwise keep it draining while its senders run).
+DRAIN_LIMIT_S = 1.0
 #: ZenohTap's default: sleep this long when its FIFO is empty, s; and the FIFO's size, samples
 #: (~45 s of the 3-car SITL's ~1400 samples/s).
 ZENOH_POLL_S = 0.005
@@ -546,6 +549,9 @@ class CanTap(threading.Thread):
         frame in time: its log time and ``timestamp_s`` are both the
         interface's receive time (SO_TIMESTAMP on socketcan and udp_multicast).
         0 waits for each frame.
+
+    :meth:`stop` drains: every frame received before it is logged, so a tap
+    that fell behind (its process starved of CPU) loses none of its backlog.
     """
 
     def __init__(self, bus: Any, recorder: Recorder, poll_s: float = CAN_POLL_S) -> None:
@@ -555,18 +561,23 @@ class CanTap(threading.Thread):
         self.poll_s = float(poll_s)
         self.frames = 0
         self.error: BaseException | None = None
-        self._stopping = False
+        self._stop_at: float | None = None   # epoch s of stop(); frames received before it are drained
 
     def run(self) -> None:
         rec, recv, poll_s = self.recorder, self.bus.recv, self.poll_s
         timeout_s = 0.0 if poll_s > 0 else 0.05
         try:
-            while not self._stopping:
+            while True:
+                stop_at = self._stop_at  # read before the receive: what was queued before stop() is logged
                 f = recv(timeout_s)
                 if f is None:
+                    if stop_at is not None:
+                        return
                     if poll_s > 0:
                         time.sleep(poll_s)  # the socket is empty: let frames gather
                     continue
+                if stop_at is not None and (f.timestamp_s > stop_at or time.time() > stop_at + DRAIN_LIMIT_S):
+                    return  # received after stop() (the senders may still be running): the drain is done
                 if f.channel is None:
                     f.channel = self.bus.channel
                 rec.on_can_frame(f)  # log time: the interface's receive time (kernel timestamp), not now
@@ -578,7 +589,9 @@ class CanTap(threading.Thread):
             self.error = exc
 
     def stop(self, timeout_s: float = 2.0) -> None:
-        self._stopping = True
+        """Log every frame the interface received before this call (a recorder that fell behind has a
+        backlog in its socket), then stop; wait at most ``timeout_s`` [s]."""
+        self._stop_at = time.time()
         if self.is_alive():
             self.join(timeout_s)
         self.recorder.loss.can_malformed = self.bus.health().rx_malformed
