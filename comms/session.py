@@ -14,6 +14,7 @@ Every session also gets a deeper transmit queue for ``Priority.REAL_TIME``
 from __future__ import annotations
 
 import json
+import os
 import socket
 from dataclasses import dataclass, field
 from typing import Any
@@ -119,6 +120,17 @@ class ZenohConfig:
         return conf
 
 
+#: Pid of the process once it has opened a Zenoh session (see :func:`zenoh_started_here`).
+_opened_in_pid: int | None = None
+
+
+def zenoh_started_here() -> bool:
+    """True once this process has opened a Zenoh session. Zenoh's runtime threads do not survive
+    ``fork()``: a child forked after that finds a runtime without threads, and its session calls hang
+    (measured: ``close()`` never returns). Importing ``zenoh`` alone is safe."""
+    return _opened_in_pid == os.getpid()
+
+
 def open_session(cfg: ZenohConfig) -> zenoh.Session:
     """Open a Zenoh session.
 
@@ -137,7 +149,9 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
         Naming the endpoint when a listen endpoint cannot be bound or parsed
         (connect endpoints that are merely absent are retried, not errors).
     """
+    global _opened_in_pid
     conf = cfg.to_zenoh()
+    _opened_in_pid = os.getpid()
     try:
         return zenoh.open(conf)
     except Exception as exc:  # zenoh.ZError

@@ -18,6 +18,16 @@ from tools.cmd_sitl import CLI, Child, ForkedProcess
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 
 
+@pytest.fixture(autouse=True)
+def _no_zenoh_in_this_process(request: pytest.FixtureRequest):
+    """ForkedProcess refuses to fork once this process has opened a Zenoh session (see the last test);
+    the test session opens some in other files, so these run where it has not (``make test``'s order)."""
+    from comms.session import zenoh_started_here
+
+    if zenoh_started_here() and "refused_clearly" not in request.node.name:
+        pytest.skip("this test process has opened a Zenoh session (test order): a fork cannot use Zenoh")
+
+
 def _fork(tmp_path: pathlib.Path, argv: list[str], env: dict[str, str] | None = None) -> tuple[ForkedProcess, pathlib.Path]:
     log_path = tmp_path / "child.log"
     with log_path.open("wb") as log:
@@ -70,3 +80,23 @@ def test_fork_refuses_a_command_that_is_not_dualbeacon(tmp_path: pathlib.Path) -
     with pytest.raises(ValueError, match="dualbeacon command"):
         c.start(dict(os.environ), fork=True)
     c.log.close()
+
+
+def test_fork_after_a_zenoh_session_is_refused_clearly() -> None:
+    """Zenoh's runtime threads do not survive fork(): a child forked after the parent opened a session
+    hangs in its own Zenoh calls. ForkedProcess refuses, and says why. In a fresh interpreter."""
+    code = ("import io\n"
+            "from comms.session import ZenohConfig, open_session, zenoh_started_here\n"
+            "from tools.cmd_sitl import ForkedProcess\n"
+            "from tools.errors import EnvironmentUnavailable\n"
+            "print(zenoh_started_here())\n"
+            "open_session(ZenohConfig(listen=['tcp/127.0.0.1:0'])).close()\n"
+            "print(zenoh_started_here())\n"
+            "try:\n"
+            "    ForkedProcess(['remote'], io.BytesIO(), {})\n"
+            "except EnvironmentUnavailable as exc:\n"
+            "    print('refused:', exc)\n")
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    lines = out.stdout.splitlines()
+    assert lines[:2] == ["False", "True"], (out.stdout, out.stderr[-500:])
+    assert lines[2].startswith("refused: cannot fork `dualbeacon remote`") and "--spawn exec" in lines[2], lines

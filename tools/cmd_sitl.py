@@ -82,6 +82,12 @@ class ForkedProcess:
     """
 
     def __init__(self, argv: list[str], log: IO[bytes], env: dict[str, str]) -> None:
+        from comms.session import zenoh_started_here
+
+        if zenoh_started_here():
+            raise EnvironmentUnavailable(
+                f"cannot fork `dualbeacon {' '.join(argv[:1])}`: this process has opened a Zenoh session, and "
+                "Zenoh's runtime does not survive fork() (the child's Zenoh calls would hang); use --spawn exec")
         self.args = argv
         self.returncode: int | None = None
         sys.stdout.flush()
