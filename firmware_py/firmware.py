@@ -501,7 +501,7 @@ def main(args: argparse.Namespace) -> int:
     freeze_heap()
     # real-time scheduling only now, for every thread: the start-up above (CarShell's warm-up, the
     # collection) must not run under SCHED_FIFO beside other real-time loops (firmware_py/sched.py)
-    sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6) + pin_cpus(args.cpus)
+    sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6, args.batch) + pin_cpus(args.cpus)
     print(f"firmware {args.robot}: node {shell.node_id}, bus {bus.interface}:{bus.channel} ({bus.reason}; node filter "
           f"{'in the kernel' if bus.kernel_filtered else 'in the HAL'}), hears "
           f"{shell.hears or 'no one'}{' + reference' if shell.hears_ref else ''}, "

@@ -33,6 +33,7 @@ _SYSCALLS = {"x86_64": (314, 315), "aarch64": (274, 275), "arm64": (274, 275), "
 #: deadline, period [ns], util_min, util_max.
 _ATTR = struct.Struct("IIQiIQQQII")
 SCHED_OTHER = 0
+SCHED_BATCH = 3
 #: The kernel clamps a custom slice to this range [s].
 SLICE_MIN_S, SLICE_MAX_S = 100e-6, 100e-3
 
@@ -67,8 +68,8 @@ def _each_thread(apply, *args: object, calling: bool = True) -> None:
             pass
 
 
-def set_slice(slice_s: float, nice: int, tid: int = 0) -> float:
-    """Run a thread (and the threads it starts later) under SCHED_OTHER at ``nice`` with an EEVDF slice
+def set_slice(slice_s: float, nice: int, tid: int = 0, policy: int = SCHED_OTHER) -> float:
+    """Run a thread (and the threads it starts later) under ``policy`` at ``nice`` with an EEVDF slice
     of ``slice_s``.
 
     Parameters
@@ -79,6 +80,8 @@ def set_slice(slice_s: float, nice: int, tid: int = 0) -> float:
         Nice value, -20..19 (below the current one needs root or CAP_SYS_NICE).
     tid : int
         The thread (a native thread id); 0 is the calling thread.
+    policy : int
+        :data:`SCHED_OTHER` or :data:`SCHED_BATCH`.
 
     Returns
     -------
@@ -100,19 +103,20 @@ def set_slice(slice_s: float, nice: int, tid: int = 0) -> float:
     if numbers is None:
         raise OSError(38, f"sched_setattr: unknown system call number on {platform.machine()}")
     set_nr, get_nr = numbers
-    attr = ctypes.create_string_buffer(_ATTR.pack(_ATTR.size, SCHED_OTHER, 0, nice, 0, slice_ns, 0, 0, 0, 0))
+    attr = ctypes.create_string_buffer(_ATTR.pack(_ATTR.size, policy, 0, nice, 0, slice_ns, 0, 0, 0, 0))
     _syscall(set_nr, tid, attr, 0)
     back = ctypes.create_string_buffer(_ATTR.size)
     _syscall(get_nr, tid, back, _ATTR.size, 0)
     return _ATTR.unpack(back.raw)[5] * 1e-9
 
 
-def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0) -> str:
+def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0, batch: bool = False) -> str:
     """Run this process under SCHED_FIFO: the calling thread (the control loop) at ``priority``, every
     other thread it has (Zenoh's, the publisher threads: I/O) one below, so a burst of their work never
     delays a control loop; threads started later inherit their creator's. Where that is refused (or
     ``priority`` is 0), every thread runs under normal scheduling at nice value ``nice`` with a slice
-    of ``slice_s`` (0: the kernel's default). Say what happened.
+    of ``slice_s`` (0: the kernel's default), as SCHED_BATCH with ``batch`` (lockstep: see the module's
+    docstring). Say what happened.
 
     Raising a priority needs root or CAP_SYS_NICE; a refusal is said and the process runs on with what
     it may take (a slice needs no privilege). Call it after the start-up work, just before the loop
@@ -136,11 +140,15 @@ def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0) ->
         except (PermissionError, OSError) as exc:
             said.append(f"nice {nice} refused: {exc.strerror or exc}")
             refused = True
+    policy = SCHED_BATCH if batch else SCHED_OTHER
+    if batch:   # no privilege needed: a process may always give up wake-up preemption
+        _each_thread(os.sched_setscheduler, os.SCHED_BATCH, os.sched_param(0))
+        said.append("SCHED_BATCH")
     if slice_s > 0:
         try:
             now = os.getpriority(os.PRIO_PROCESS, 0)
-            got = set_slice(slice_s, now)
-            _each_thread(lambda tid: set_slice(slice_s, now, tid), calling=False)
+            got = set_slice(slice_s, now, 0, policy)
+            _each_thread(lambda tid: set_slice(slice_s, now, tid, policy), calling=False)
         except (OSError, ValueError) as exc:
             said.append(f"slice {slice_s * 1e3:g} ms refused: {getattr(exc, 'strerror', None) or exc}")
             refused = True

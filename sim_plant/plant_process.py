@@ -242,7 +242,7 @@ def main(args: argparse.Namespace) -> int:
         freeze_heap()
         # real-time scheduling only now, for every thread: the start-up must not run under SCHED_FIFO
         # beside other real-time loops (firmware_py/sched.py)
-        sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6) + pin_cpus(args.cpus)
+        sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6, args.batch) + pin_cpus(args.cpus)
         print(f"plant: {len(sc.robots)} car(s), bus {bus.interface}:{bus.channel} ({bus.reason}), "
               f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}, {sched}", file=sys.stderr, flush=True)
         wait_for_firmware(io, sc, args.ready_timeout)

@@ -341,6 +341,36 @@ def test_the_launcher_gives_the_control_processes_a_short_slice_in_real_time(tmp
         sitl_args(tmp_path / "x.yaml", tmp_path / "out", "--control-slice-us", "50")   # the kernel's minimum: 100 us
 
 
+def test_the_launcher_runs_every_lockstep_process_as_sched_batch(tmp_path) -> None:
+    from tests.sitl_helpers import one_car, sitl_args
+    from tools.cmd_sitl import build_children
+    from tools.scenario import load_scenario
+
+    scen = one_car(tmp_path, "batch")
+    sc = load_scenario(scen)
+
+    def batched(*extra: str) -> dict[str, bool]:
+        kids = build_children(sc, str(scen), tmp_path / "out", sitl_args(scen, tmp_path / "out", *extra),
+                              "virtual", "x")
+        return {k.name: "--batch" in k.argv for k in kids}
+
+    assert batched("--lockstep") == {"recorder": True, "firmware-A": True, "remote": False, "plant": True}
+    assert set(batched().values()) == {False}   # real time keeps wake-up preemption: deadlines count
+
+
+def test_batch_scheduling_reaches_every_thread_and_keeps_the_nice_value() -> None:
+    """In a child process: a thread started before the call and one started after both run under
+    SCHED_BATCH, at the nice value asked for; no privilege is needed."""
+    code = ("import os, threading; from firmware_py.sched import set_realtime_priority as s; "
+            "e = threading.Event(); t = threading.Thread(target=e.wait); t.start(); print(s(0, 4, batch=True)); "
+            "u = threading.Thread(target=lambda: print(os.sched_getscheduler(0) == os.SCHED_BATCH)); u.start(); "
+            "u.join(); print(os.sched_getscheduler(0) == os.SCHED_BATCH, "
+            "os.sched_getscheduler(t.native_id) == os.SCHED_BATCH, os.getpriority(os.PRIO_PROCESS, t.native_id)); "
+            "e.set(); t.join()")
+    out = run_child(code)
+    assert out.stdout.split("\n")[:3] == ["normal scheduling, nice 4, SCHED_BATCH", "True", "True True 4"], out.stdout
+
+
 def test_set_realtime_priority_sets_the_slice_and_threads_inherit_it() -> None:
     """In a child process: the slice is set through sched_setattr, read back, and inherited by a thread
     started afterwards (the Zenoh and publisher threads start after it); a slice out of range is refused,

@@ -334,15 +334,17 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     slice_arg = ["--slice-us", repr(args.control_slice_us)] if not args.lockstep else []
     pins = {who: ["--cpus", ",".join(map(str, sorted(cpus)))] if cpus and not args.lockstep else []
             for who, cpus in (("firmware", args.firmware_cpus), ("plant", args.plant_cpus))}
+    # lockstep: throughput only; no process preempts another on waking (firmware_py/sched.py)
+    batch = ["--batch"] if args.lockstep else []
     kids = []
     if not args.no_record:
         kids.append(Child("recorder", [*py, "record", "--scenario", scenario_path, "--out", str(out / "run.mcap"),
                                        "--bus", bus, "--rt-priority", str(0 if args.lockstep else prio["recorder"]),
-                                       "--nice", str(0 if args.lockstep else RECORDER_NICE),
+                                       "--nice", str(0 if args.lockstep else RECORDER_NICE), *batch,
                                        "--run-duration", repr(sc.duration_s), "--run-seed",
                                        str(sc.seed), "--run-mode", "lockstep" if args.lockstep else "realtime",
                                        *zen["recorder"]], logs / "recorder.log"))
-    mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
+    mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout), *batch] if args.lockstep else \
         ["--speed", repr(args.speed), "--rt-priority", str(prio["firmware"]), "--nice", str(nice["firmware"]), *slice_arg,
          *pins["firmware"]]
     phases = staggered_phases_ms(len(sc.robot_ids), 1e3 / sc.rates.control_hz)
@@ -354,7 +356,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     remote_mode = ["--lockstep"] if args.lockstep else ["--wait-peer", "plant"]
     kids.append(Child("remote", [*py, "remote", "--scenario", scenario_path, "--duration", repr(sc.duration_s + 5.0),
                                  *remote_mode, *zen["remote"]], logs / "remote.log"))
-    plant_mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout)] if args.lockstep else \
+    plant_mode = ["--lockstep", "--lockstep-timeout", repr(args.lockstep_timeout), *batch] if args.lockstep else \
         ["--speed", repr(args.speed), "--rt-priority", str(prio["plant"]), "--nice", str(nice["plant"]), *slice_arg,
          *pins["plant"]]
     kids.append(Child("plant", [*py, "plant", "--scenario", scenario_path, "--bus", bus, *common, *plant_mode,

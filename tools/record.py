@@ -726,6 +726,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--nice", type=_niceness, default=0, metavar="N",
                         help="lower this process's CPU priority by N (os.nice): on a busy machine the control "
                              "processes then run first, and the recorder catches up from its socket buffers")
+    parser.add_argument("--batch", action="store_true",
+                        help="run as SCHED_BATCH: waking does not preempt a running process (lockstep: the sitl "
+                             "launcher sets it there, as for the plant and the firmwares)")
     parser.add_argument("--run-duration", type=float, default=None, metavar="S",
                         help="the run's --duration override, kept in the log's scenario metadata")
     parser.add_argument("--run-seed", type=int, default=None, metavar="N",
@@ -773,10 +776,10 @@ def main(args: argparse.Namespace) -> int:
     old = {s: signal.signal(s, on_signal) for s in (signal.SIGINT, signal.SIGTERM)}
     if args.nice:
         os.nice(args.nice)
-    if args.rt_priority:
+    if args.rt_priority or args.batch:
         from firmware_py.sched import set_realtime_priority
 
-        print(f"dualbeacon record: {set_realtime_priority(args.rt_priority)}", flush=True)
+        print(f"dualbeacon record: {set_realtime_priority(args.rt_priority, batch=args.batch)}", flush=True)
     log: Any = AsyncMcapLog(args.out)
     if args.foxglove_ws is not None:
         from tools.foxglove import LiveView

@@ -478,6 +478,9 @@ def add_process_arguments(p: Any, *, lockstep_timeout_s: float) -> None:
                    help="normal scheduling: ask the kernel (EEVDF, Linux 6.12+) for this scheduling slice, "
                         "100..100000 us, so the loop preempts longer-running processes when it wakes; "
                         "0 (default): the kernel's own")
+    p.add_argument("--batch", action="store_true",
+                   help="normal scheduling as SCHED_BATCH: waking does not preempt a running process (for "
+                        "lockstep, where throughput is all that counts; the sitl launcher sets it there)")
     p.add_argument("--cpus", type=cpu_list, default=None, metavar="LIST",
                    help="run on these CPUs only, as taskset -c takes them (e.g. 1 or 0,2-3); default: any")
     p.add_argument("--wait-peer", action="append", default=None, metavar="NAME",
