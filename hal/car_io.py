@@ -442,6 +442,29 @@ class PlantBusIO:
                 if not missing:
                     return got
 
+    def queued_commands(self) -> list[tuple[MotorCommand, float]]:
+        """Every valid motor command already queued, each with its frame's receive time (real time).
+
+        Returns
+        -------
+        list of (MotorCommand, float)
+            In arrival order; the time is the frame's ``timestamp_s`` (the interface's receive clock,
+            epoch s: the kernel's on socketcan and udp_multicast).
+
+        Raises
+        ------
+        BusOffError, BusError
+            From the bus.
+        """
+        got: list[MotorCommand] = []
+        out: list[tuple[MotorCommand, float]] = []
+        bus_recv, handle = self.bus.recv, self._handle
+        while (frame := bus_recv(0.0)) is not None:
+            handle(frame, got)
+            if len(got) > len(out):
+                out.append((got[-1], frame.timestamp_s))
+        return out
+
     def next_commands(self, timeout_s: float | None) -> tuple[list[MotorCommand], list[int]]:
         """The next command of every node, in each node's order (lockstep).
 

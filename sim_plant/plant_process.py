@@ -15,6 +15,7 @@ for the whole fleet (``dualbeacon/<fleet>/plant``), for the recorder.
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import time
@@ -80,11 +81,13 @@ class PlantNodes:
         if self.publish is not None:
             self.publish(self.t_s, self.plant.truth())
 
-    def take_commands(self, cmds: list) -> None:
+    def take_commands(self, cmds: list, t_s: float | None = None) -> None:
+        """Hand valid commands to their cars' drivers, as received at ``t_s`` (default: this step's time) [s]."""
+        t = self.t_s if t_s is None else t_s
         for c in cmds:
             i = self.node_index.get(c.node_id)
             if i is not None:
-                self.drivers[i].command(c, self.t_s)
+                self.drivers[i].command(c, t)
 
     def housekeeping(self) -> None:
         """Watchdogs, then the drivers' status and every node's heartbeat when due."""
@@ -108,24 +111,45 @@ class PlantNodes:
         self.plant.advance(tl, tr)
         self.k += 1
 
-    def advance_live(self, t0_mono: float, substep_s: float) -> None:
-        """Real time: integrate the period substep by substep, each with the commands that have arrived.
+    def advance_received(self, t0_s: float, substep_s: float, commands: list[tuple[Any, float]]) -> None:
+        """Real time: integrate the period that began at ``t0_s``, each command from the first substep
+        after it was received.
 
         A motor driver applies a command when it receives it, not at the next control period, so a
-        command that arrives a little late costs a little, not a whole period.
+        command that arrives a little late costs a little, not a whole period. The plant need not be
+        awake for that: the frames' receive times say which substep each command acts from, and the
+        substeps before it are integrated with the torques held before it. Nothing samples the physics
+        inside a period, so the trajectory is the same as applying each command on arrival.
+
+        Parameters
+        ----------
+        t0_s : float
+            The period's start on the frames' receive clock [s].
+        substep_s : float
+            One physics substep on that clock [s] (the scenario's, divided by ``--speed``).
+        commands : list of (MotorCommand, float)
+            Commands with their receive times [s] (:meth:`hal.car_io.PlantBusIO.queued_commands`).
+            One received after the period acts from the next.
         """
         self.housekeeping()
         p = self.plant
-        for j in range(p.nsub):
-            if j:
-                delay = t0_mono + j * substep_s - time.monotonic()
-                if delay > 0:
-                    time.sleep(delay)
-                self.take_commands(self.io.recv_commands(0.0, until_all=False))
-            tl, tr = applied_torques(self.drivers)
-            rk4_advance(p.state, p.fallen, tl, tr, p.pp, p.dt_plant, 1)
+        done = 0
+        for cmd, rx_s in commands:
+            # received during substep j-1: acts from substep j, as the driver's next tick
+            acts = min(p.nsub, max(0, math.ceil((rx_s - t0_s) / substep_s)))
+            self._integrate(done, acts)
+            done = max(done, acts)
+            self.take_commands([cmd], self.t_s + acts * p.dt_plant)
+        self._integrate(done, p.nsub)
         p.steps += 1
         self.k += 1
+
+    def _integrate(self, start: int, stop: int) -> None:
+        """Substeps ``start`` up to ``stop`` of this period with the torques the drivers hold now."""
+        if stop > start:
+            p = self.plant
+            tl, tr = applied_torques(self.drivers)
+            rk4_advance(p.state, p.fallen, tl, tr, p.pp, p.dt_plant, stop - start)
 
 
 def wait_for_firmware(io: PlantBusIO, sc: Scenario, timeout_s: float) -> None:
@@ -175,11 +199,20 @@ def run_lockstep(nodes: PlantNodes, steps: int, timeout_s: float, stop: list[boo
 
 
 def run_realtime(nodes: PlantNodes, steps: int, speed: float, stop: list[bool]) -> dict[str, float]:
-    """Step on absolute deadlines; commands are whatever arrived during the last period."""
+    """Step on absolute deadlines, waking once a period.
+
+    At each deadline the plant integrates the period that just ended with the commands received in it
+    (:meth:`PlantNodes.advance_received`), then samples and sends the sensors. Waking once a period,
+    not once a physics substep, it takes a fifth of the wake-ups, and it runs only at the period's
+    start: the firmwares' cycles come later in the period, and the plant (above them under SCHED_FIFO)
+    no longer preempts them.
+    """
     period = nodes.dt / speed
+    substep = period / nodes.plant.nsub
     t0 = time.monotonic()
     late = 0
-    for k in range(steps):
+    t_start_s = 0.0                       # the current period's start on the frames' clock
+    for k in range(steps + 1):
         if stop[0]:
             break
         deadline = t0 + k * period
@@ -188,9 +221,16 @@ def run_realtime(nodes: PlantNodes, steps: int, speed: float, stop: list[bool]) 
             time.sleep(delay)
         elif delay < -period:
             late += 1
-        nodes.take_commands(nodes.io.recv_commands(0.0, until_all=False))
+        # the frames' receive clock (epoch based) at this deadline
+        at_deadline_s = time.time() - (time.monotonic() - deadline)
+        if k == 0:
+            nodes.take_commands([c for c, _ in nodes.io.queued_commands()])
+        else:
+            nodes.advance_received(t_start_s, substep, nodes.io.queued_commands())
+        if k == steps:
+            break
+        t_start_s = at_deadline_s
         nodes.send_sensors()
-        nodes.advance_live(deadline, period / nodes.plant.nsub)
     return {"late_steps": late}
 
 

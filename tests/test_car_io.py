@@ -145,6 +145,29 @@ def test_recv_commands_deadline_with_a_dead_firmware(buses) -> None:
     assert 0.09 <= dt < 0.6
 
 
+def test_queued_commands_come_with_their_receive_times(buses) -> None:
+    """The real-time plant integrates each period after the fact from these times, so they must be the
+    receive clock's (epoch based, as the interfaces stamp frames), in arrival order; other frames are
+    handled but not returned."""
+    plant_bus, car1_bus, car2_bus, _ = buses
+    plant = PlantBusIO(plant_bus, [1, 2])
+    car1, car2 = CarIO(car1_bus, 1), CarIO(car2_bus, 2)
+    assert plant.queued_commands() == []
+    t0 = time.time()
+    car1.write_motor(MotorCommand(1, 0.25, -0.25, True))
+    car1.send_heartbeat(FirmwareState.BALANCING)
+    time.sleep(0.02)
+    car2.write_motor(MotorCommand(2, 0.5, 0.5, True))
+    time.sleep(0.05)
+    got = plant.queued_commands()
+    t1 = time.time()
+    assert [(c.node_id, c.torque_left_nm) for c, _ in got] == [(1, 0.25), (2, 0.5)]
+    (_, rx1), (_, rx2) = got
+    assert t0 - 0.01 <= rx1 and rx1 + 0.015 <= rx2 <= t1 + 0.01, (t0, rx1, rx2, t1)
+    assert plant.firmware_heartbeats[1].state is FirmwareState.BALANCING
+    assert plant.queued_commands() == []
+
+
 def test_next_commands_keeps_a_fast_firmwares_next_command(buses) -> None:
     """Lockstep with one step in flight: car 1 answers step k+1 before car 2 answers step k. Each call
     hands out one command per car, in order, and the early one waits for the next call."""

@@ -219,3 +219,49 @@ def test_compiled_sensor_sample_equals_the_numpy_model_bit_for_bit(car, noise):
         for g, e, name in zip((got.gyro_pitch_rad_s, got.gyro_yaw_rad_s, got.accel_x_m_s2, got.accel_z_m_s2,
                                got.enc_counts), want, ("gyro pitch", "gyro yaw", "accel x", "accel z", "encoders")):
             assert g.dtype == e.dtype and np.array_equal(g, e), name
+
+
+def test_real_time_plant_applies_each_command_from_the_substep_after_its_receive_time(tmp_path) -> None:
+    """``PlantNodes.advance_received`` integrates a period after the fact from the commands' receive
+    times: a command received 2.5 substeps into the period acts from substep 3, the next from where it
+    was received, one received after the period from the next period on. Bit-exact against integrating
+    piece by piece."""
+    from hal.frames import MotorCommand
+    from sim_plant.plant_process import PlantNodes
+    from tests.sitl_helpers import one_car
+    from tools.scenario import load_scenario
+
+    sc = load_scenario(one_car(tmp_path, "live"))
+    node = sc.robots[0].node_id
+    nodes = PlantNodes(sc, io=None)   # the emulated nodes are not used: the commands are handed in
+    p = nodes.plant
+    assert p.nsub == 5
+    nodes.k = 1                       # not step 0, so the housekeeping sends nothing (no status, heartbeat due)
+    sub, t0 = 0.001, 1000.0
+    fallen = np.zeros(1, dtype=np.bool_)
+
+    def torques(*lr: float) -> tuple[np.ndarray, np.ndarray]:
+        return np.array([lr[0]]), np.array([lr[1]])
+
+    before = p.state.copy()
+    nodes.advance_received(t0, sub, [(MotorCommand(node, 0.3, 0.2, True), t0 + 2.5 * sub),
+                                     (MotorCommand(node, -0.1, 0.1, True), t0 + 3.9 * sub),
+                                     (MotorCommand(node, 0.05, 0.05, True), t0 + 5.2 * sub)])
+    want = before.copy()
+    for n, (tl, tr) in ((3, (0.0, 0.0)), (1, (0.3, 0.2)), (1, (-0.1, 0.1))):
+        rk4_advance(want, fallen, *torques(tl, tr), p.pp, p.dt_plant, n)
+    np.testing.assert_array_equal(p.state, want)
+    d = nodes.drivers[0]
+    assert (d.torque_left_nm, d.torque_right_nm) == (0.05, 0.05)   # held into the next period
+    assert d.last_rx_s == pytest.approx(nodes.dt + 5 * p.dt_plant)  # when it acts, on the plant's clock
+    assert nodes.k == 2 and p.steps == 1
+    # one substep off is a different trajectory: the test can tell
+    late = before.copy()
+    for n, (tl, tr) in ((4, (0.0, 0.0)), (1, (0.3, 0.2))):
+        rk4_advance(late, fallen, *torques(tl, tr), p.pp, p.dt_plant, n)
+    assert not np.array_equal(want, late)
+    # a period without commands: the held torque throughout
+    mid = p.state.copy()
+    nodes.advance_received(t0 + 5 * sub, sub, [])
+    rk4_advance(mid, fallen, *torques(0.05, 0.05), p.pp, p.dt_plant, 5)
+    np.testing.assert_array_equal(p.state, mid)
