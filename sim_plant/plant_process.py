@@ -62,6 +62,7 @@ class PlantNodes:
         self.hb_div = max(1, int(round(sc.rates.control_hz / HEARTBEAT_HZ)))
         self.k = 0
         self.seq = 0
+        self.off_clock_commands = 0   # real time: commands whose receive time was not on the wall clock
         self.warm_up(car)
 
     def warm_up(self, car: Any) -> None:
@@ -129,14 +130,20 @@ class PlantNodes:
             One physics substep on that clock [s] (the scenario's, divided by ``--speed``).
         commands : list of (MotorCommand, float)
             Commands with their receive times [s] (:meth:`hal.car_io.PlantBusIO.queued_commands`).
-            One received after the period acts from the next.
+            One received after the period acts from the next, and so does one whose receive time is
+            more than a period off (an interface that stamps frames on a clock of its own; counted in
+            :attr:`off_clock_commands`).
         """
         self.housekeeping()
         p = self.plant
         done = 0
         for cmd, rx_s in commands:
             # received during substep j-1: acts from substep j, as the driver's next tick
-            acts = min(p.nsub, max(0, math.ceil((rx_s - t0_s) / substep_s)))
+            into = (rx_s - t0_s) / substep_s
+            if not -p.nsub <= into <= 3 * p.nsub:   # not the wall clock (an interface's own): from the next period
+                self.off_clock_commands += 1
+                into = p.nsub
+            acts = min(p.nsub, max(0, math.ceil(into)))
             self._integrate(done, acts)
             done = max(done, acts)
             self.take_commands([cmd], self.t_s + acts * p.dt_plant)
@@ -301,6 +308,10 @@ def main(args: argparse.Namespace) -> int:
         rejected = io.rejected | {"malformed": bus.health().rx_malformed}
         print(f"plant: done at t = {nodes.t_s:.3f} s; rejected frames {rejected}; watchdog trips {trips or 'none'}; "
               f"fallen {fallen or 'none'}", file=sys.stderr, flush=True)
+        if nodes.off_clock_commands:
+            print(f"plant: {nodes.off_clock_commands} motor command(s) had receive times more than a period off "
+                  "the wall clock (the CAN interface stamps frames on a clock of its own?); they acted from the "
+                  "period after the one they came in", file=sys.stderr)
         if any(d.state == DriverState.WATCHDOG_TRIPPED for d in nodes.drivers):
             print("plant: a motor driver watchdog tripped (see status)", file=sys.stderr)
     finally:

@@ -265,3 +265,10 @@ def test_real_time_plant_applies_each_command_from_the_substep_after_its_receive
     nodes.advance_received(t0 + 5 * sub, sub, [])
     rk4_advance(mid, fallen, *torques(0.05, 0.05), p.pp, p.dt_plant, 5)
     np.testing.assert_array_equal(p.state, mid)
+    assert nodes.off_clock_commands == 0
+    # a receive time on another clock (an interface's own, seconds since it powered up): from the next period
+    held = p.state.copy()
+    nodes.advance_received(t0 + 10 * sub, sub, [(MotorCommand(node, 0.4, 0.4, True), 12.5)])
+    rk4_advance(held, fallen, *torques(0.05, 0.05), p.pp, p.dt_plant, 5)
+    np.testing.assert_array_equal(p.state, held)
+    assert nodes.off_clock_commands == 1 and nodes.drivers[0].torque_left_nm == 0.4
