@@ -20,7 +20,7 @@ Key expressions::
     dualbeacon/<fleet>/beacon/<robot>      Beacon, one key per car
     dualbeacon/<fleet>/reference           Reference, from ``dualbeacon remote``
     dualbeacon/<fleet>/telemetry/<robot>   Telemetry, for logging only
-    dualbeacon/<fleet>/plant               PlantTruth, the SITL plant's ground truth of every car
+    dualbeacon/<fleet>/plant               PlantTruthBatch, the SITL plant's ground truth of every car
     dualbeacon/<fleet>/alive/<robot>       liveliness token of a car's session
 
 Decoders are pure and raise :class:`tools.errors.BeaconRejected` with a
@@ -66,6 +66,11 @@ TELEMETRY_HEAD_STRUCT = struct.Struct("<2sBBdI16sBI")
 PLANT_TRUTH_HEAD_STRUCT = struct.Struct("<2sBBdIB")
 #: One car in a PlantTruth: robot_id 16s, then the :data:`TRUTH_FIELDS` f64 in order, fallen u8. 81 bytes.
 CAR_TRUTH_STRUCT = struct.Struct("<16s8dB")
+#: PlantTruthBatch head: header, timestamp_s f64 (the plant's clock when it sent the batch), n_steps u8;
+#: then ``n_steps`` times: sampled_s f64 (the plant's clock when it sampled that step), then the step's
+#: whole PlantTruth payload (its own header included). 13 bytes + 8 + (17 + 81 a car) a step.
+PLANT_TRUTH_BATCH_HEAD_STRUCT = struct.Struct("<2sBBdB")
+_SAMPLED_STRUCT = struct.Struct("<d")
 #: The float fields of a car's ground truth, in wire order (``dualbeacon.PlantState`` in the log).
 TRUTH_FIELDS = ("x_m", "v_m_s", "pitch_rad", "pitch_rate_rad_s", "yaw_rad", "yaw_rate_rad_s",
                 "torque_left_nm", "torque_right_nm")
@@ -80,6 +85,7 @@ class MsgType(enum.IntEnum):
     REFERENCE = 2
     TELEMETRY = 3
     PLANT_TRUTH = 4
+    PLANT_TRUTH_BATCH = 5
 
 
 class SafetyMode(enum.IntEnum):
@@ -132,7 +138,8 @@ def telemetry_key(fleet: str, robot: str) -> str:
 
 
 def plant_key(fleet: str) -> str:
-    """``dualbeacon/<fleet>/plant``: the SITL plant's ground truth of every car, one :class:`PlantTruth` a step."""
+    """``dualbeacon/<fleet>/plant``: the SITL plant's ground truth of every car, a :class:`PlantTruthBatch`
+    every few steps."""
     return f"{ROOT}/{_check_id(fleet, 'fleet')}/plant"
 
 
@@ -330,6 +337,30 @@ class PlantTruth:
     cars: tuple[CarTruth, ...]
 
 
+@dataclass(frozen=True)
+class PlantTruthBatch:
+    """Consecutive steps of the SITL plant's ground truth in one message.
+
+    The plant sends one every few control periods (one Zenoh message a step cost all processes
+    together ~0.1 ms of CPU a step, most of it in the per-message path: publisher thread, Zenoh, the
+    recorder's receive). Each step keeps its own time, so the log loses nothing.
+
+    Parameters
+    ----------
+    timestamp_s : float
+        The plant's clock when it sent the batch [s] (``time.time()``).
+    steps : tuple of PlantTruth
+        1..255 steps, oldest first.
+    sampled_s : tuple of float
+        For each step, the plant's clock when it sampled that step [s] (``time.time()``): the
+        recorder logs the step at this time, not at the batch's arrival.
+    """
+
+    timestamp_s: float
+    steps: tuple[PlantTruth, ...]
+    sampled_s: tuple[float, ...]
+
+
 # --------------------------------------------------------------------------- encode
 
 #: Checked robot ids -> their ASCII bytes (encode fast path); bounded like the decode caches.
@@ -429,6 +460,27 @@ def encode_plant_truth(t: PlantTruth) -> bytes:
                                     bool(c.fallen)) for c in t.cars)
     except (struct.error, ValueError, TypeError) as exc:
         raise ProtocolError(f"cannot encode plant truth: {exc}") from exc
+
+
+def encode_plant_truth_batch(b: PlantTruthBatch) -> bytes:
+    """Encode a :class:`PlantTruthBatch` (13 bytes + 8 + a :class:`PlantTruth` a step).
+
+    Raises
+    ------
+    ProtocolError
+        No step or more than 255, a ``sampled_s`` for each step missing, or a bad step
+        (:func:`encode_plant_truth`).
+    """
+    if not 1 <= len(b.steps) <= 255 or len(b.sampled_s) != len(b.steps):
+        raise ProtocolError(f"cannot encode a plant truth batch of {len(b.steps)} step(s) and "
+                            f"{len(b.sampled_s)} sample time(s): 1..255 of each, as many of one as of the other")
+    try:
+        head = PLANT_TRUTH_BATCH_HEAD_STRUCT.pack(MAGIC, VERSION, MsgType.PLANT_TRUTH_BATCH, float(b.timestamp_s),
+                                                  len(b.steps))
+        pack = _SAMPLED_STRUCT.pack
+        return head + b"".join(pack(float(t)) + encode_plant_truth(step) for t, step in zip(b.sampled_s, b.steps))
+    except (struct.error, ValueError, TypeError) as exc:
+        raise ProtocolError(f"cannot encode plant truth batch: {exc}") from exc
 
 
 # --------------------------------------------------------------------------- decode
@@ -660,3 +712,35 @@ def decode_plant_truth(payload: bytes) -> PlantTruth:
             raise BeaconRejected("decode", f"fallen flag {fallen}")
         cars.append(CarTruth(_robot_id(rid), *vals, fallen=bool(fallen)))
     return PlantTruth(ts, seq, tuple(cars))
+
+
+def decode_plant_truth_batch(payload: bytes) -> PlantTruthBatch:
+    """Decode a :class:`PlantTruthBatch`.
+
+    Raises
+    ------
+    BeaconRejected
+        ``decode`` (no step, a step cut short or bytes left over, or a step :func:`decode_plant_truth`
+        rejects for that reason), ``version``, or ``non_finite`` (a timestamp or sample time).
+    """
+    _header(payload, MsgType.PLANT_TRUTH_BATCH, PLANT_TRUTH_BATCH_HEAD_STRUCT.size, exact=False)
+    _, _, _, ts, n = PLANT_TRUTH_BATCH_HEAD_STRUCT.unpack_from(payload)
+    _finite(timestamp_s=ts)
+    if n == 0:
+        raise BeaconRejected("decode", "a plant truth batch of no step")
+    raw = bytes(payload)
+    at, steps, sampled = PLANT_TRUTH_BATCH_HEAD_STRUCT.size, [], []
+    head = _SAMPLED_STRUCT.size + PLANT_TRUTH_HEAD_STRUCT.size
+    for i in range(n):
+        if len(raw) < at + head:
+            raise BeaconRejected("decode", f"{len(raw)} bytes: step {i + 1} of {n} is cut short")
+        (t,) = _SAMPLED_STRUCT.unpack_from(raw, at)
+        _finite(sampled_s=t)
+        size = PLANT_TRUTH_HEAD_STRUCT.size + raw[at + head - 1] * CAR_TRUTH_STRUCT.size
+        start = at + _SAMPLED_STRUCT.size
+        steps.append(decode_plant_truth(raw[start:start + size]))
+        sampled.append(t)
+        at = start + size
+    if at != len(raw):
+        raise BeaconRejected("decode", f"{len(raw) - at} byte(s) after the last of {n} step(s)")
+    return PlantTruthBatch(ts, tuple(steps), tuple(sampled))

@@ -3,8 +3,8 @@
 Each control period the plant samples every car's IMU and encoders and sends them
 as CAN frames (through the DBC and the E2E counters and CRC), takes the motor
 commands that arrived, runs each motor driver's watchdog and integrates the
-physics one control period. Ground truth goes out on Zenoh, one ``PlantTruth`` a step
-for the whole fleet (``dualbeacon/<fleet>/plant``), for the recorder.
+physics one control period. Ground truth goes out on Zenoh, every step of the whole fleet, a
+``PlantTruthBatch`` every few steps (``dualbeacon/<fleet>/plant``), for the recorder.
 
 - Real-time mode steps on absolute wall-clock deadlines (``--speed`` scales them).
 - Lockstep mode steps once every car's command for the step has arrived, one step in
@@ -241,30 +241,69 @@ def run_realtime(nodes: PlantNodes, steps: int, speed: float, stop: list[bool]) 
     return {"late_steps": late}
 
 
+#: Control periods of ground truth in one Zenoh message (20 ms at 200 Hz; one a step cost ~0.1 ms of CPU
+#: a step across the processes, most of it per message).
+TRUTH_BATCH_STEPS = 4
+
+
+class TruthPublisher:
+    """The plant's ground truth on Zenoh: every step, sent as a :class:`comms.messages.PlantTruthBatch`
+    every :data:`TRUTH_BATCH_STEPS` steps from a :class:`comms.pubthread.QueuedPublisher` (off the plant's
+    loop). Each step keeps the wall-clock time it was sampled at, which the recorder logs it at.
+    :meth:`close` sends what is left first.
+    """
+
+    def __init__(self, sc: Scenario, args: argparse.Namespace) -> None:
+        from comms import messages as m
+        from comms.pubthread import QueuedPublisher
+        from comms.session import ZenohConfig, wait_for_token
+
+        self._m = m
+        self.pub = QueuedPublisher(ZenohConfig.from_dict(sc.zenoh, listen=args.zenoh_listen,
+                                                         connect=args.zenoh_connect))
+        for peer in args.wait_peer or []:
+            wait_for_token(self.pub.session, m.alive_key(sc.fleet, peer), args.ready_timeout)
+        self.session = self.pub.session
+        self.ids = sc.robot_ids
+        self.key = m.plant_key(sc.fleet)
+        self.seq = 0
+        self._steps: list = []
+        self._sampled: list[float] = []
+
+    def __call__(self, t_s: float, truth: dict[str, np.ndarray]) -> None:
+        """Take one step's ground truth (``Plant.truth()``) at simulated time ``t_s`` [s]."""
+        m = self._m
+        cols = [truth[k].tolist() for k in m.TRUTH_FIELDS]
+        fallen = truth["fallen"].tolist()
+        cars = tuple(m.CarTruth(rid, *(c[i] for c in cols), fallen=bool(fallen[i])) for i, rid in enumerate(self.ids))
+        self._steps.append(m.PlantTruth(t_s, self.seq, cars))
+        self._sampled.append(time.time())
+        self.seq += 1
+        if len(self._steps) >= TRUTH_BATCH_STEPS:
+            self.flush()
+
+    def flush(self) -> None:
+        """Send the steps taken since the last batch (none: nothing)."""
+        if self._steps:
+            m = self._m
+            self.pub.put(self.key, m.encode_plant_truth_batch(m.PlantTruthBatch(time.time(), tuple(self._steps),
+                                                                                  tuple(self._sampled))))
+            self._steps, self._sampled = [], []
+
+    def close(self) -> None:
+        """Send what is left, then close the publisher (it sends what it has queued)."""
+        try:
+            self.flush()
+        finally:
+            self.pub.close()
+
+
 def make_truth_publisher(sc: Scenario, args: argparse.Namespace) -> tuple[Any, Any]:
-    """A function publishing ground truth on Zenoh, and the object to close (or (None, None))."""
+    """The ground-truth publisher (called once a step) and the object to close, or (None, None) without Zenoh."""
     if args.no_zenoh:
         return None, None
-    from comms import messages as m
-    from comms.pubthread import QueuedPublisher
-    from comms.session import ZenohConfig, wait_for_token
-
-    pub = QueuedPublisher(ZenohConfig.from_dict(sc.zenoh, listen=args.zenoh_listen, connect=args.zenoh_connect))
-    for peer in args.wait_peer or []:
-        wait_for_token(pub.session, m.alive_key(sc.fleet, peer), args.ready_timeout)
-    ids = sc.robot_ids
-    key = m.plant_key(sc.fleet)
-    seq = [0]
-    car, names = m.CarTruth, m.TRUTH_FIELDS
-
-    def publish(t_s: float, truth: dict[str, np.ndarray]) -> None:
-        cols = [truth[k].tolist() for k in names]
-        fallen = truth["fallen"].tolist()
-        cars = tuple(car(rid, *(c[i] for c in cols), fallen=bool(fallen[i])) for i, rid in enumerate(ids))
-        pub.put(key, m.encode_plant_truth(m.PlantTruth(t_s, seq[0], cars)))
-        seq[0] += 1
-
-    return publish, pub
+    pub = TruthPublisher(sc, args)
+    return pub, pub
 
 
 def main(args: argparse.Namespace) -> int:

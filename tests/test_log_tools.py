@@ -300,6 +300,34 @@ def _read_all(path):
     return summary, msgs, meta
 
 
+def test_recorder_logs_each_ground_truth_step_when_the_plant_sampled_it(tmp_path):
+    """The plant sends its ground truth a few steps a message; each step is logged at its own sample time
+    (up to a batch before the message arrived), never after the arrival (a clock that is ahead)."""
+    from comms import messages as zm
+    from tools.mcaplog import AsyncMcapLog
+    from tools.record import Recorder
+
+    path = tmp_path / "truth.mcap"
+    log = AsyncMcapLog(path)
+    rec = Recorder(log, robots={1: "A"}, offsets_m={"A": 0.0}, order=["A"])
+    arrival_ns = 1_800_000_000_000_000_000
+    t = arrival_ns * 1e-9
+    car = zm.CarTruth("A", 0.5, 0.5, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    sampled = (t - 0.015, t - 0.010, t - 0.005, t + 3.0)   # the last one on a clock 3 s ahead
+    steps = tuple(zm.PlantTruth(0.005 * k, k, (car,)) for k in range(4))
+    rec.on_zenoh(zm.plant_key("fleet0"), zm.encode_plant_truth_batch(zm.PlantTruthBatch(t, steps, sampled)),
+                 arrival_ns)
+    s = rec.finish()
+    log.close()
+    assert s["plant_gaps_total"] == 0 and s["zenoh_per_sender"]["plant"]["received"] == 4
+    with open(path, "rb") as f:
+        got = [(m.log_time, json.loads(m.data)["timestamp_s"]) for _s, ch, m in make_reader(f).iter_messages()
+               if ch.topic == "/plant/A/state"]
+    assert [ts for _, ts in got] == [0.0, 0.005, 0.01, 0.015]
+    want = [int(x * 1e9) for x in sampled[:3]] + [arrival_ns]
+    assert [lt for lt, _ in got] == want
+
+
 def test_recorder_logs_decodes_and_counts_losses(tmp_path):
     import jsonschema
 
@@ -348,10 +376,10 @@ def test_recorder_logs_decodes_and_counts_losses(tmp_path):
     rec.on_plant_state("A", {"timestamp_s": now, "x_m": 0.5, "v_m_s": 0.5, "pitch_rad": 0.01,
                              "pitch_rate_rad_s": 0.0, "yaw_rad": 0.0, "yaw_rate_rad_s": 0.0, "torque_left_nm": 0.0,
                              "torque_right_nm": 0.0, "fallen": False})
-    for seq in (0, 2):  # the plant's ground truth of the whole fleet; step 1 is lost
-        cars = tuple(zm.CarTruth(rid, x, 0.5, 0.01 * seq, 0.0, 0.0, 0.0, 0.1, 0.1, rid == "B")
-                     for rid, x in (("A", 0.5), ("B", -1.0)))
-        rec.on_zenoh(zm.plant_key("fleet0"), zm.encode_plant_truth(zm.PlantTruth(0.005 * seq, seq, cars)))
+    steps = tuple(zm.PlantTruth(0.005 * seq, seq, tuple(zm.CarTruth(rid, x, 0.5, 0.01 * seq, 0.0, 0.0, 0.0, 0.1, 0.1,
+                                                                    rid == "B") for rid, x in (("A", 0.5), ("B", -1.0))))
+                  for seq in (0, 2))   # the plant's ground truth of the whole fleet; step 1 is lost
+    rec.on_zenoh(zm.plant_key("fleet0"), zm.encode_plant_truth_batch(zm.PlantTruthBatch(now, steps, (now, now))))
     rec.tick()
     s = rec.finish()
     log.close()

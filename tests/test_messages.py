@@ -85,6 +85,40 @@ def test_plant_truth_rejections() -> None:
                                                          for _ in range(256))))
 
 
+TRUTH_BATCH = m.PlantTruthBatch(100.5, (TRUTH, m.PlantTruth(0.255, 6, TRUTH.cars[:1])), (100.25, 100.375))
+TRUTH_BATCH_HEX = ("44420105" "0000000000205940" "02"
+                   "0000000000105940" + TRUTH_HEX
+                   + "0000000000185940" "44420104" "52b81e85eb51d03f" "06000000" "01" + TRUTH_HEX[34:34 + 162])
+
+
+def test_golden_plant_truth_batch() -> None:
+    raw = m.encode_plant_truth_batch(TRUTH_BATCH)
+    assert raw.hex() == TRUTH_BATCH_HEX
+    assert len(raw) == 13 + (8 + 17 + 2 * 81) + (8 + 17 + 81)
+    assert m.decode_plant_truth_batch(raw) == TRUTH_BATCH
+    assert m.MsgType(raw[3]) is m.MsgType.PLANT_TRUTH_BATCH
+
+
+def test_plant_truth_batch_rejections() -> None:
+    raw = bytes.fromhex(TRUTH_BATCH_HEX)
+    first = 13 + 8 + 17 + 2 * 81
+    for bad, reason in ((raw[:-1], "decode"), (raw + b"\0", "decode"), (raw[:12], "decode"),
+                        (raw[:12] + b"\0", "decode"),                       # no step
+                        (raw[:12] + b"\x03" + raw[13:], "decode"),          # a third step announced, none sent
+                        (raw[:first + 10], "decode"),                        # the second step cut short
+                        (raw[:2] + b"\x02" + raw[3:], "version"),
+                        (raw[:3] + b"\x04" + raw[4:], "decode"),            # a lone PlantTruth's type
+                        (raw[:4] + struct.pack("<d", math.inf) + raw[12:], "non_finite"),
+                        (raw[:13] + struct.pack("<d", math.nan) + raw[21:], "non_finite"),   # a sample time
+                        (raw[:21] + raw[21:23] + b"\x07" + raw[24:], "version")):         # a step's own version
+        with pytest.raises(BeaconRejected) as ei:
+            m.decode_plant_truth_batch(bad)
+        assert ei.value.reason == reason, (bad.hex(), ei.value)
+    for steps, sampled in (((), ()), ((TRUTH,), ()), ((TRUTH,) * 256, (1.0,) * 256)):
+        with pytest.raises(ProtocolError):
+            m.encode_plant_truth_batch(m.PlantTruthBatch(1.0, steps, sampled))
+
+
 def test_telemetry_allows_non_finite_fields() -> None:
     t = Telemetry(1.0, "C", 1, SafetyMode.FAULT, (), {"u_n_m": math.nan, "x_m": math.inf})
     back = m.decode_telemetry(m.encode_telemetry(t))

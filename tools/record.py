@@ -389,11 +389,14 @@ class Recorder:
                 self.log.write("/reference", t_ns, {"timestamp_s": r.timestamp_s, "seq": r.seq, "x_m": r.x_m,
                                                     "v_m_s": r.v_m_s, "a_m_s2": r.a_m_s2, "version": zm.VERSION},
                                _publish_ns(r.timestamp_s))
-            elif kind == "plant":  # the SITL plant's ground truth of every car, one message a step
-                pt = zm.decode_plant_truth(payload)
-                self._seq(t_ns, "plant", pt.seq)
-                for car in pt.cars:
-                    self.on_plant_state(car.robot_id, {"timestamp_s": pt.timestamp_s, **car.fields()}, t_ns)
+            elif kind == "plant":  # the SITL plant's ground truth of every car, a few steps a message
+                batch = zm.decode_plant_truth_batch(payload)
+                for pt, sampled_s in zip(batch.steps, batch.sampled_s):
+                    self._seq(t_ns, "plant", pt.seq)
+                    # logged when the plant sampled it (a step waits for its batch), never after its arrival
+                    step_ns = min(int(sampled_s * 1e9), t_ns)
+                    for car in pt.cars:
+                        self.on_plant_state(car.robot_id, {"timestamp_s": pt.timestamp_s, **car.fields()}, step_ns)
             else:  # alive tokens are liveliness, not data
                 return
         except BeaconRejected as exc:
