@@ -112,7 +112,8 @@ class PlantNodes:
         self.plant.advance(tl, tr)
         self.k += 1
 
-    def advance_received(self, t0_s: float, substep_s: float, commands: list[tuple[Any, float]]) -> None:
+    def advance_received(self, t0_s: float, substep_s: float, commands: list[tuple[Any, float]],
+                         now_s: float) -> None:
         """Real time: integrate the period that began at ``t0_s``, each command from the first substep
         after it was received.
 
@@ -130,9 +131,11 @@ class PlantNodes:
             One physics substep on that clock [s] (the scenario's, divided by ``--speed``).
         commands : list of (MotorCommand, float)
             Commands with their receive times [s] (:meth:`hal.car_io.PlantBusIO.queued_commands`).
-            One received after the period acts from the next, and so does one whose receive time is
-            more than a period off (an interface that stamps frames on a clock of its own; counted in
-            :attr:`off_clock_commands`).
+            One received after the period acts from the next, and so does one whose receive time lies
+            before the previous period or after ``now_s`` (an interface that stamps frames on a clock of
+            its own; counted in :attr:`off_clock_commands`).
+        now_s : float
+            When the commands were taken from the bus, on the same clock [s].
         """
         self.housekeeping()
         p = self.plant
@@ -140,7 +143,7 @@ class PlantNodes:
         for cmd, rx_s in commands:
             # received during substep j-1: acts from substep j, as the driver's next tick
             into = (rx_s - t0_s) / substep_s
-            if not -p.nsub <= into <= 3 * p.nsub:   # not the wall clock (an interface's own): from the next period
+            if not -p.nsub <= into or rx_s > now_s + 1e-3:   # not this clock (an interface's own): next period
                 self.off_clock_commands += 1
                 into = p.nsub
             acts = min(p.nsub, max(0, math.ceil(into)))
@@ -233,7 +236,7 @@ def run_realtime(nodes: PlantNodes, steps: int, speed: float, stop: list[bool]) 
         if k == 0:
             nodes.take_commands([c for c, _ in nodes.io.queued_commands()])
         else:
-            nodes.advance_received(t_start_s, substep, nodes.io.queued_commands())
+            nodes.advance_received(t_start_s, substep, nodes.io.queued_commands(), time.time())
         if k == steps:
             break
         t_start_s = at_deadline_s
@@ -348,9 +351,9 @@ def main(args: argparse.Namespace) -> int:
         print(f"plant: done at t = {nodes.t_s:.3f} s; rejected frames {rejected}; watchdog trips {trips or 'none'}; "
               f"fallen {fallen or 'none'}", file=sys.stderr, flush=True)
         if nodes.off_clock_commands:
-            print(f"plant: {nodes.off_clock_commands} motor command(s) had receive times more than a period off "
-                  "the wall clock (the CAN interface stamps frames on a clock of its own?); they acted from the "
-                  "period after the one they came in", file=sys.stderr)
+            print(f"plant: {nodes.off_clock_commands} motor command(s) had receive times off the wall clock "
+                  "(the CAN interface stamps frames on a clock of its own?); they acted from the period after the "
+                  "one they came in", file=sys.stderr)
         if any(d.state == DriverState.WATCHDOG_TRIPPED for d in nodes.drivers):
             print("plant: a motor driver watchdog tripped (see status)", file=sys.stderr)
     finally:

@@ -226,6 +226,8 @@ def test_real_time_plant_applies_each_command_from_the_substep_after_its_receive
     times: a command received 2.5 substeps into the period acts from substep 3, the next from where it
     was received, one received after the period from the next period on. Bit-exact against integrating
     piece by piece."""
+    from hal.bus import CanConfig, open_bus
+    from hal.car_io import PlantBusIO
     from hal.frames import MotorCommand
     from sim_plant.plant_process import PlantNodes
     from tests.sitl_helpers import one_car
@@ -233,10 +235,11 @@ def test_real_time_plant_applies_each_command_from_the_substep_after_its_receive
 
     sc = load_scenario(one_car(tmp_path, "live"))
     node = sc.robots[0].node_id
-    nodes = PlantNodes(sc, io=None)   # the emulated nodes are not used: the commands are handed in
+    bus = open_bus(CanConfig("virtual", f"received-{id(tmp_path)}"))   # the drivers' status goes out on it
+    nodes = PlantNodes(sc, PlantBusIO(bus, [node]))   # the commands are handed in, as the bus would
     p = nodes.plant
     assert p.nsub == 5
-    nodes.k = 1                       # not step 0, so the housekeeping sends nothing (no status, heartbeat due)
+    nodes.k = 1
     sub, t0 = 0.001, 1000.0
     fallen = np.zeros(1, dtype=np.bool_)
 
@@ -246,7 +249,7 @@ def test_real_time_plant_applies_each_command_from_the_substep_after_its_receive
     before = p.state.copy()
     nodes.advance_received(t0, sub, [(MotorCommand(node, 0.3, 0.2, True), t0 + 2.5 * sub),
                                      (MotorCommand(node, -0.1, 0.1, True), t0 + 3.9 * sub),
-                                     (MotorCommand(node, 0.05, 0.05, True), t0 + 5.2 * sub)])
+                                     (MotorCommand(node, 0.05, 0.05, True), t0 + 5.2 * sub)], t0 + 5.3 * sub)
     want = before.copy()
     for n, (tl, tr) in ((3, (0.0, 0.0)), (1, (0.3, 0.2)), (1, (-0.1, 0.1))):
         rk4_advance(want, fallen, *torques(tl, tr), p.pp, p.dt_plant, n)
@@ -262,13 +265,22 @@ def test_real_time_plant_applies_each_command_from_the_substep_after_its_receive
     assert not np.array_equal(want, late)
     # a period without commands: the held torque throughout
     mid = p.state.copy()
-    nodes.advance_received(t0 + 5 * sub, sub, [])
+    nodes.advance_received(t0 + 5 * sub, sub, [], t0 + 10.2 * sub)
     rk4_advance(mid, fallen, *torques(0.05, 0.05), p.pp, p.dt_plant, 5)
     np.testing.assert_array_equal(p.state, mid)
     assert nodes.off_clock_commands == 0
     # a receive time on another clock (an interface's own, seconds since it powered up): from the next period
     held = p.state.copy()
-    nodes.advance_received(t0 + 10 * sub, sub, [(MotorCommand(node, 0.4, 0.4, True), 12.5)])
+    nodes.advance_received(t0 + 10 * sub, sub, [(MotorCommand(node, 0.4, 0.4, True), 12.5)], t0 + 15.2 * sub)
     rk4_advance(held, fallen, *torques(0.05, 0.05), p.pp, p.dt_plant, 5)
     np.testing.assert_array_equal(p.state, held)
     assert nodes.off_clock_commands == 1 and nodes.drivers[0].torque_left_nm == 0.4
+    # ... or one stamped after it was taken from the bus; but not one that came in while the plant was
+    # late (here 20 substeps into a period it integrates only now): that one acts from the next period
+    later = p.state.copy()
+    nodes.advance_received(t0 + 15 * sub, sub, [(MotorCommand(node, 0.1, 0.1, True), t0 + 35 * sub),
+                                                (MotorCommand(node, 0.2, 0.2, True), t0 + 45 * sub)], t0 + 40 * sub)
+    rk4_advance(later, fallen, *torques(0.4, 0.4), p.pp, p.dt_plant, 5)
+    np.testing.assert_array_equal(p.state, later)
+    assert nodes.off_clock_commands == 2 and nodes.drivers[0].torque_left_nm == 0.2
+    bus.close()
