@@ -306,6 +306,17 @@ def latest_sensors(io: CarIO) -> SensorSet | None:
         last, periods = s, periods + s.periods
 
 
+def newest_of(early: SensorSet | None, later: SensorSet | None) -> SensorSet | None:
+    """The newer of two consecutive reads' sets, its ``periods`` counting both (``later`` came after
+    ``early``; either may be None)."""
+    if early is None:
+        return later
+    if later is None:
+        return early
+    later.periods += early.periods
+    return later
+
+
 def sensor_lag(lag: int, cycles: int, sensors: SensorSet | None) -> int:
     """How many periods older than its cycle's due set the set in use is, after one more cycle.
 
@@ -359,13 +370,20 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
     missing = 0
     lag, cycles, lagging = 0, 1, 0
     while shell.k < steps and not stop[0]:
+        # Take this period's set as it arrives (the plant sends it ~phase before the deadline), then sleep
+        # to the deadline: the cycle then starts with its sensors decoded, and its command goes out that
+        # much sooner and steadier (reading them at the deadline took 0.13 ms at p50, 0.3 ms at p99).
+        early = None
         wait = next_t - time.monotonic()
+        if wait > 0 and first is None:
+            early = shell.io.read_sensors(wait)
+            wait = next_t - time.monotonic()
         if wait > 0:
             time.sleep(wait)          # no spinning: a spin holds the GIL and starves the Zenoh threads
         start = time.monotonic()
         shell.loop_period_s = 0.0 if last_start is None else start - last_start
         last_start = start
-        sensors = latest_sensors(shell.io) or first
+        sensors = newest_of(early, latest_sensors(shell.io)) or first
         lag = 0 if first is not None else sensor_lag(lag, cycles, sensors)   # the first set sets the phase
         lagging = lagging + 1 if lag else 0
         if lagging >= LAG_RESYNC_CYCLES:

@@ -93,6 +93,19 @@ def test_timer_loop_ends_when_the_plant_stops_after_the_duration() -> None:
     assert early.got.count(False) >= 3
 
 
+def test_newest_of_two_reads_keeps_the_later_set_and_counts_both() -> None:
+    from firmware_py.firmware import newest_of
+
+    def s(periods: int, t: float) -> SensorSet:
+        return SensorSet(ImuSample(1, t, 0.0, 0.0, 9.81), EncoderSample(1, 0, 0), t, periods)
+
+    assert newest_of(None, None) is None
+    a, b = s(1, 1.0), s(2, 2.0)
+    assert newest_of(a, None) is a and newest_of(None, b) is b
+    got = newest_of(s(1, 1.0), s(2, 2.0))
+    assert got.timestamp_s == 2.0 and got.periods == 3     # the early set's period is not lost to the lag count
+
+
 @pytest.mark.parametrize("lag, cycles, periods, want", [
     (0, 1, 1, 0),       # this period's set, as due
     (0, 1, None, 1),    # none arrived: the set in use is now one period old
@@ -203,13 +216,18 @@ class _DriftingSensorIO:
 
     def __init__(self, clock: _FakeClockTime, period: float, drift: float, t0: float) -> None:
         self.clock, self.step, self.t0, self.n = clock, period * (1.0 + drift), t0, 0
+        self.reads: list[float] = []   # the fake clock when each set was taken
 
     def arrival(self, n: int) -> float:
         return self.t0 + n * self.step
 
     def read_sensors(self, timeout_s: float) -> SensorSet | None:
-        if self.arrival(self.n) > self.clock.now:
+        """As ``CarIO.read_sensors``: the next set once it has arrived, waiting up to ``timeout_s``."""
+        if self.arrival(self.n) > self.clock.now + timeout_s:
+            self.clock.now += timeout_s
             return None
+        self.clock.now = max(self.clock.now, self.arrival(self.n))
+        self.reads.append(self.clock.now)
         s = SensorSet(ImuSample(1, 0.0, 0.0, 0.0, 9.81), EncoderSample(1, 0, 0),
                       self.arrival(self.n) + _FakeClockTime.EPOCH)
         self.n += 1
@@ -238,11 +256,14 @@ def test_timer_deadlines_follow_a_drifting_sensor_clock(monkeypatch, drift: floa
     (no phase correction) slips: cycles without a set, and sets read as a period old or new."""
     import firmware_py.firmware as fw
 
+    shell_io: list = []
+
     def run(gain: float):
         clock = _FakeClockTime()
         monkeypatch.setattr(fw, "time", clock)
         monkeypatch.setattr(fw, "PHASE_GAIN", gain)
         io = _DriftingSensorIO(clock, 0.005, drift, t0=clock.now)
+        shell_io.append(io)
         shell = _RecordingShell(io, clock)
         first = io.read_sensors(0.0)
         fw.run_timer(shell, steps=4000, speed=1.0, stop=[False], first=first, first_rx_s=clock.now)
@@ -250,6 +271,9 @@ def test_timer_deadlines_follow_a_drifting_sensor_clock(monkeypatch, drift: floa
 
     rows = run(fw.PHASE_GAIN)
     assert all(got for _, _, got, _ in rows)
+    # each set is taken as it arrives, not at its cycle's deadline (the loop then sleeps to the deadline)
+    assert len(shell_io[0].reads) >= 4000 and all(
+        t == shell_io[0].arrival(n) for n, t in enumerate(shell_io[0].reads[1:], 1))
     assert all(age == 0.0 for *_, age in rows)
     phase = np.array([start - rx for start, rx, _, _ in rows])
     # (a proportional loop lags a drift: 1 ms + drift * period / PHASE_GAIN = 1 +- 0.4 ms here)
@@ -461,9 +485,8 @@ class _AliasingSensorIO(_DriftingSensorIO):
         self.lose_from = lose_from
 
     def read_sensors(self, timeout_s: float) -> SensorSet | None:
-        if self.lose_from <= self.n < self.lose_from + 16 and self.arrival(self.n) <= self.clock.now:
-            self.n += 1                                   # lost on the bus
-            return None
+        while self.lose_from <= self.n < self.lose_from + 16 and self.arrival(self.n) <= self.clock.now + timeout_s:
+            self.n += 1                                   # lost on the bus: never arrives
         return super().read_sensors(timeout_s)
 
 
