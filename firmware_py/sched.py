@@ -140,10 +140,15 @@ def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0, ba
         except (PermissionError, OSError) as exc:
             said.append(f"nice {nice} refused: {exc.strerror or exc}")
             refused = True
-    policy = SCHED_BATCH if batch else SCHED_OTHER
-    if batch:   # no privilege needed: a process may always give up wake-up preemption
-        _each_thread(os.sched_setscheduler, os.SCHED_BATCH, os.sched_param(0))
-        said.append("SCHED_BATCH")
+    policy = SCHED_OTHER
+    if batch:   # no privilege needed: a process may always give up wake-up preemption (a sandbox may refuse)
+        try:
+            _each_thread(os.sched_setscheduler, os.SCHED_BATCH, os.sched_param(0))
+            policy = SCHED_BATCH
+            said.append("SCHED_BATCH")
+        except OSError as exc:
+            said.append(f"SCHED_BATCH refused: {exc.strerror or exc}")
+            refused = True
     if slice_s > 0:
         try:
             now = os.getpriority(os.PRIO_PROCESS, 0)
