@@ -67,7 +67,7 @@ import can
 
 from hal import netns
 from hal.datagram import MalformedDatagram, decode_datagram, encode_datagram
-from hal.frames import Frame
+from hal.frames import MAX_ARBITRATION_ID, MAX_CLASSIC_DATA, Frame
 from tools.errors import BusError, BusOffError, ConfigError
 
 log = logging.getLogger(__name__)
@@ -362,7 +362,7 @@ class CanBus:
         if self._closed:
             raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
         arb, n = frame.arbitration_id, len(frame.data)
-        if not 0 <= arb <= (0x1FFFFFFF if frame.is_extended_id else 0x7FF) or n > 8:
+        if not 0 <= arb <= MAX_ARBITRATION_ID[frame.is_extended_id] or n > MAX_CLASSIC_DATA:
             raise BusError(f"CAN {self.name}:{self.channel}: not a classic CAN frame: id 0x{arb:x} "
                            f"({'29' if frame.is_extended_id else '11'}-bit), {n} data bytes")
         try:

@@ -38,6 +38,7 @@ from typing import Any, Callable
 import cantools
 
 from hal.frames import (
+    MAX_ARBITRATION_ID,
     STATE_ENUM_BY_ROLE,
     DriverState,
     EncoderSample,
@@ -57,7 +58,7 @@ from tools.errors import FrameRejected, ProtocolError
 DBC_PATH = pathlib.Path(__file__).resolve().with_name("protocol.dbc")
 NODE_SHIFT = 5
 COMMAND_MASK = (1 << NODE_SHIFT) - 1
-MAX_STANDARD_ID = 0x7FF
+MAX_STANDARD_ID = MAX_ARBITRATION_ID[False]   # the protocol uses 11-bit ids
 MIN_NODE_ID = 1
 MAX_NODE_ID = MAX_STANDARD_ID >> NODE_SHIFT  # 63
 

@@ -23,14 +23,13 @@ from __future__ import annotations
 
 import msgpack
 
-from hal.frames import Frame
+from hal.frames import MAX_ARBITRATION_ID, Frame
 
 #: The map keys python-can writes (``pack_message``), in its order; a datagram may leave some out
 #: (``can.Message`` defaults them) but may hold no other.
 KEYS = ("timestamp", "arbitration_id", "is_extended_id", "is_remote_frame", "is_error_frame",
         "channel", "dlc", "data", "is_fd", "bitrate_switch", "error_state_indicator")
 _KEYSET = frozenset(KEYS)
-_MAX_ID = {False: 0x7FF, True: 0x1FFFFFFF}
 
 
 class MalformedDatagram(ValueError):
@@ -111,7 +110,7 @@ def decode_datagram(payload: bytes, timestamp_s: float, channel: str) -> tuple[F
     dlc = d.get("dlc")
     if dlc is None:
         dlc = len(data)
-    if type(arb) is not int or not 0 <= arb <= _MAX_ID[ext]:
+    if type(arb) is not int or not 0 <= arb <= MAX_ARBITRATION_ID[ext]:
         raise MalformedDatagram(f"arbitration id {arb!r} out of range for a {'29' if ext else '11'}-bit id")
     if type(dlc) is not int or not 0 <= dlc <= (64 if fd else 8):
         raise MalformedDatagram(f"dlc {dlc!r} out of range")

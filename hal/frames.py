@@ -14,6 +14,11 @@ from __future__ import annotations
 import enum
 from dataclasses import dataclass
 
+#: The highest arbitration id of a classic CAN frame, by ``is_extended_id`` (11 or 29 bits).
+MAX_ARBITRATION_ID = {False: 0x7FF, True: 0x1FFFFFFF}
+#: The most data bytes a classic CAN frame carries.
+MAX_CLASSIC_DATA = 8
+
 
 @dataclass(slots=True)
 class Frame:
