@@ -395,6 +395,18 @@ def test_batch_scheduling_reaches_every_thread_and_keeps_the_nice_value() -> Non
     assert out.stdout.split("\n")[:3] == ["normal scheduling, nice 4, SCHED_BATCH", "True", "True True 4"], out.stdout
 
 
+def test_a_refused_sched_batch_is_said_and_the_process_runs_on() -> None:
+    """A sandbox (seccomp) may refuse sched_setscheduler. MOCK: the refusal is a stand-in raising EPERM,
+    as no refusing sandbox is at hand; the nice value still applies, and the line says what happened."""
+    code = ("import os, errno; from firmware_py.sched import set_realtime_priority as s\n"
+            "def refuse(*a): raise PermissionError(errno.EPERM, 'Operation not permitted')\n"
+            "os.sched_setscheduler = refuse\n"
+            "print(s(0, 2, batch=True)); print(os.sched_getscheduler(0) == os.SCHED_OTHER, os.getpriority(os.PRIO_PROCESS, 0))")
+    out = run_child(code)
+    assert out.stdout.split("\n")[:2] == ["normal scheduling (nice 2, SCHED_BATCH refused: Operation not permitted)",
+                                          "True 2"], (out.stdout, out.stderr)
+
+
 def test_set_realtime_priority_sets_the_slice_and_threads_inherit_it() -> None:
     """In a child process: the slice is set through sched_setattr, read back, and inherited by a thread
     started afterwards (the Zenoh and publisher threads start after it); a slice out of range is refused,
