@@ -9,7 +9,8 @@ turns a star of peers (all connecting to one) into the full mesh that peer
 mode needs (Zenoh peers do not forward for each other).
 
 Every session also gets a deeper transmit queue for ``Priority.REAL_TIME``
-(:data:`REAL_TIME_QUEUE_BATCHES`), the priority of beacons and the reference.
+(:data:`REAL_TIME_QUEUE_BATCHES`), the priority of beacons and the reference, and every
+process Zenoh's receive pool as the owner of its links' sockets (:data:`ZENOH_RUNTIME_DEFAULT`).
 """
 from __future__ import annotations
 
@@ -34,6 +35,18 @@ MODES = ("peer", "client", "router")
 #: 16 x ``batch_size`` (64 KiB) per link, allocated lazily. Only REAL_TIME traffic (beacons, the
 #: reference) uses this queue.
 REAL_TIME_QUEUE_BATCHES = 16
+
+#: Zenoh's thread pools for every process that imports this module, unless ``ZENOH_RUNTIME`` is already
+#: set in its environment (then the user's wins; Zenoh reads it once, when it builds its first pool).
+#: A tokio socket is served by the reactor of the pool that opened it: the ``acc`` pool's for an accepted
+#: link, ``net``'s for a dialled one. With Zenoh's defaults each message on a link so woke that pool's
+#: thread first, which then woke an ``rx`` worker to read it. Handed over to ``rx``, the reader is woken
+#: directly; ``rx`` then runs 3 workers (its own and the two handed over) instead of 2 + 2 + 2 threads.
+#: Measured on this 2-core VM, 3 interleaved runs each of bench/bench_beacons.py: one-way p50 through
+#: BeaconLink 280-320 -> 229-243 us, bare Zenoh 210-241 -> 184-192 us; real-time SITL (3 ABBA pairs)
+#: unchanged within its spread (docs/zenoh.md, "Thread pools").
+ZENOH_RUNTIME_DEFAULT = "(rx: (worker_threads: 1), acc: (handover: rx), net: (handover: rx))"
+os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_DEFAULT)  # read by Zenoh once, at its first pool
 
 
 @dataclass(frozen=True)

@@ -133,6 +133,48 @@ def test_real_time_queue_is_deep_enough_for_beacon_bursts() -> None:
     assert json.loads(ZenohConfig(extra=extra).to_zenoh().get_json("transport/link/tx/queue/size/real_time")) == 4
 
 
+THREADS_CHILD = textwrap.dedent("""
+    import json, os, sys, time
+    from comms.session import loopback_mesh, open_session
+    a, b = loopback_mesh(2)
+    sa, sb = open_session(a), open_session(b)
+    got = []
+    sub = sb.declare_subscriber("dualbeacon/threads/x", lambda s: got.append(s.payload.to_bytes()))
+    end = time.monotonic() + 10
+    while not got and time.monotonic() < end:
+        sa.put("dualbeacon/threads/x", b"1")
+        time.sleep(0.02)
+    names = sorted(open(f"/proc/self/task/{t}/comm").read().strip() for t in os.listdir("/proc/self/task"))
+    print(json.dumps({"env": os.environ.get("ZENOH_RUNTIME"), "got": len(got), "threads": names}))
+    sub.undeclare(); sa.close(); sb.close()
+""")
+
+
+@pytest.mark.parametrize("user_value", [None, "(rx: (worker_threads: 2))"])
+def test_zenoh_pools_hand_their_sockets_to_rx_unless_the_user_says(repo_root: object,
+                                                                   user_value: str | None) -> None:
+    # Two real sessions linked on loopback in a child process (Zenoh reads ZENOH_RUNTIME once per process).
+    from comms.session import ZENOH_RUNTIME_DEFAULT
+
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    env["PYTHONPATH"] = str(repo_root)
+    if user_value is not None:
+        env["ZENOH_RUNTIME"] = user_value
+    out = subprocess.run([sys.executable, "-c", THREADS_CHILD], capture_output=True, text=True, env=env,
+                         timeout=60, check=True).stdout
+    got = json.loads(out.strip().splitlines()[-1])
+    assert got["got"] >= 1, "the two sessions never exchanged a message"
+    pools = [t.rsplit("-", 1)[0] for t in got["threads"] if t.rsplit("-", 1)[-1].isdigit()]
+    if user_value is None:
+        assert got["env"] == ZENOH_RUNTIME_DEFAULT
+        # the accepted and the dialled link are both served by rx's own reactor: no acc-*/net-* thread
+        assert "acc" not in pools and "net" not in pools, got["threads"]
+        assert "rx" in pools and "tx" in pools, got["threads"]
+    else:
+        assert got["env"] == user_value  # the user's layout wins
+        assert "acc" in pools and "net" in pools and "rx" in pools, got["threads"]
+
+
 def test_wakeup_coalesces_and_never_loses_a_wake() -> None:
     import threading
 
