@@ -43,7 +43,7 @@ REAL_TIME_QUEUE_BATCHES = 16
 #: thread first, which then woke an ``rx`` worker to read it. Handed over to ``rx``, the reader is woken
 #: directly; ``rx`` then runs 3 workers (its own and the two handed over) instead of 2 + 2 + 2 threads.
 #: Measured on this 2-core VM, 3 interleaved runs each of bench/bench_beacons.py: one-way p50 through
-#: BeaconLink 280-320 -> 229-243 us, bare Zenoh 210-241 -> 184-192 us; real-time SITL (3 ABBA pairs)
+#: BeaconLink 280-320 -> 229-243 us, bare Zenoh 210-241 -> 184-192 us; real-time SITL (7 ABBA pairs)
 #: unchanged within its spread (docs/zenoh.md, "Thread pools").
 ZENOH_RUNTIME_DEFAULT = "(rx: (worker_threads: 1), acc: (handover: rx), net: (handover: rx))"
 os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_DEFAULT)  # read by Zenoh once, at its first pool
