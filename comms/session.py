@@ -41,7 +41,7 @@ REAL_TIME_QUEUE_BATCHES = 16
 #: A tokio socket is served by the reactor of the pool that opened it: the ``acc`` pool's for an accepted
 #: link, ``net``'s for a dialled one. With Zenoh's defaults each message on a link so woke that pool's
 #: thread first, which then woke an ``rx`` worker to read it. Handed over to ``rx``, the reader is woken
-#: directly; ``rx`` then runs 3 workers (its own and the two handed over) instead of 2 + 2 + 2 threads.
+#: directly; the handed-over pools run on rx's workers (threads rx-*), and there are no acc-* and net-* threads.
 #: Measured on this 2-core VM, 3 interleaved runs each of bench/bench_beacons.py: one-way p50 through
 #: BeaconLink 280-320 -> 229-243 us, bare Zenoh 210-241 -> 184-192 us; real-time SITL (7 ABBA pairs)
 #: unchanged within its spread (docs/zenoh.md, "Thread pools").
