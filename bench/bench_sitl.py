@@ -17,6 +17,10 @@ Figures (see docs/benchmarks.md):
 - overrun share: the firmware's own count (its log line "overruns N") / steps.
 - CPU per process: utime+stime from ``/proc/<pid>/stat`` of every child of the launcher
   (sampled every 0.25 s) over the stepping window, as % of one core.
+- the machine's pauses, as context for the misses: the longest interval in which no car sent a
+  MotorCommand (every firmware paused together; each is its own process, so that is the
+  machine), and the host's steal time over the run (``/proc/stat``, busiest CPU). On this VM the
+  long pauses come with no steal: the host woke the halted vCPUs late (docs/benchmarks.md).
 - sensor-to-motor latency: for each car's Imu frame, the recorder receive time of that
   car's next MotorCommand frame minus the Imu frame's. In real-time mode the firmware's
   timer is not phase-locked to the plant's, so this is up to one period by design; p50
@@ -219,6 +223,22 @@ def _overruns(logs: pathlib.Path) -> dict[str, tuple[int, int]]:
     return out
 
 
+def _steal_s() -> list[float]:
+    """Each CPU's steal time so far [s] (``/proc/stat``: time the host ran something else while this
+    VM's vCPU was runnable); zeros where the kernel does not report it."""
+    tick = os.sysconf("SC_CLK_TCK")
+    with open("/proc/stat") as f:
+        return [int(ln.split()[8]) / tick for ln in f if ln.startswith("cpu") and ln[3] != " "]
+
+
+def _all_cars_gap(mc_times: list[np.ndarray], t_lo: float, t_hi: float) -> float:
+    """Longest interval [s] in (t_lo, t_hi) in which no car sent a MotorCommand: every firmware
+    paused together, which no one process's work causes (each firmware is its own process)."""
+    t = np.sort(np.concatenate(mc_times))
+    t = t[(t > t_lo) & (t < t_hi)]
+    return float(np.diff(t).max()) if len(t) > 1 else float("nan")
+
+
 def _cpu_share(samples: list[tuple[float, float]], t_lo: float, t_hi: float) -> float:
     win = [(t, c) for t, c in samples if t_lo <= t <= t_hi]
     if len(win) < 2:
@@ -232,7 +252,9 @@ def _realtime(tmp: pathlib.Path) -> list[Figure]:
 
     bare = _bare_loop(CONTROL_RT_PRIORITY, CONTROL_NICE, CONTROL_SLICE_US * 1e-6)  # the firmware's default
     out = tmp / "rt"
+    steal0 = _steal_s()
     wall, samples = _run_sitl(out, ["--duration", repr(RT_SECONDS)], RT_SECONDS + 60.0)
+    steal_ms = 1e3 * max((b - a for a, b in zip(steal0, _steal_s())), default=0.0)
     frames = _can_frames(out / "run.mcap")
     nodes = sorted({n for n, c in frames if c == CMD_MOTOR})
     t_first = min(frames[(n, CMD_IMU)][0][0] for n in nodes)
@@ -289,6 +311,12 @@ def _realtime(tmp: pathlib.Path) -> list[Figure]:
                "one control period", PERIOD * 1e3),
         Figure(f"RT SITL: wall time of the whole run (launcher start to exit)", wall, "s",
                "simulated duration", RT_SECONDS),
+        # context for the misses above: the machine's own pauses (docs/benchmarks.md, "Session 10")
+        Figure("RT SITL: longest time no car sent a MotorCommand (every firmware paused together)",
+               1e3 * _all_cars_gap([frames[(n, CMD_MOTOR)][0] for n in nodes], t_first + 0.5, t_last - 0.5), "ms",
+               "one control period", PERIOD * 1e3),
+        Figure("RT SITL: host steal time during the run, busiest CPU (whole run)", steal_ms, "ms",
+               "wall time of the run", 1e3 * wall),
     ]
     for name in sorted(samples):
         share = _cpu_share(samples[name], t_first + 1.0, t_last - 0.5)
