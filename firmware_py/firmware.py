@@ -100,6 +100,7 @@ class CarShell:
         self.nb_offsets = np.array([[offsets[j] for j in self.hears]], dtype=np.float64).reshape(1, m)
         # the core's inputs, filled in place every cycle (no allocation on the control path)
         self.nb_x, self.nb_v, self.nb_w = np.zeros((1, m)), np.zeros((1, m)), np.zeros((1, m))
+        self.nb_seq: int | None = None   # lockstep: the beacon seq the arrays hold (see neighbours)
         self.inp = np.zeros((1, core.NIN))
         self.inp[0, core.N_AZ] = 9.81
         self.enc = np.zeros((1, 2), dtype=np.int64)
@@ -139,21 +140,31 @@ class CarShell:
     # ---------------------------------------------------------------- inputs
     def neighbours(self, t_s: float) -> None:
         """Neighbours' observer states into ``self.nb_x/nb_v/nb_w``: exact step k-1 beacons in lockstep,
-        fresh ones otherwise."""
+        fresh ones otherwise.
+
+        In lockstep, step k takes each neighbour's beacon of seq ``k // beacon_div``: the same beacons
+        for ``beacon_div`` steps in a row, carried as they are (no age). Those steps keep the arrays of
+        the first of them instead of fetching the same beacons again (``self.nb_seq``).
+        """
         x, v, w = self.nb_x, self.nb_v, self.nb_w
-        w[:] = 0.0
         if self.link is None or not self.hears:
+            w[:] = 0.0
             self.missing = list(self.hears)
             return
         if self.lockstep:
-            want = {j: self.k // self.beacon_div for j in self.hears}
+            seq = self.k // self.beacon_div
+            if seq == self.nb_seq:
+                return
+            want = {j: seq for j in self.hears}
             if not self.link.wait_for(want, self.timeout_s):
                 raise LockstepTimeout(f"{self.robot_id}: no beacon seq {want} from {self.hears} within "
                                       f"{self.timeout_s:g} s at step {self.k}")
             got, ages = self.link.beacons_at(want), {}
+            self.nb_seq = seq
         else:
             snap = self.link.snapshot(self.link.now())
             got, ages = snap.neighbours, snap.ages_s
+        w[:] = 0.0
         for i, j in enumerate(self.hears):
             b = got.get(j)
             if b is not None and b.mode not in NOT_CONTROLLING:
