@@ -700,3 +700,57 @@ def test_queued_publisher_delivers_bursts_in_order_and_sends_the_queue_on_close(
         sub.undeclare()
     finally:
         sub_session.close()
+
+
+def test_lockstep_fetches_each_beacon_seq_once_and_steps_on_exactly_those_beacons(tmp_path, monkeypatch) -> None:
+    """(Here, not in test_firmware_shell: a test process that opened Zenoh cannot fork, and
+    test_launcher_fork runs after that file.) Real BeaconLinks on loopback: car B's beacons of seqs 0..2 reach car A's link, and A's lockstep
+    shell steps 12 times (beacon_div 4). Step k must use B's beacon of seq k // 4, as it is; the link is
+    asked once per seq (the 3 steps after the first keep its arrays)."""
+    from firmware_py import core
+    from firmware_py.firmware import CarShell
+    from hal.bus import CanConfig, open_bus
+    from hal.car_io import CarIO, SensorSet
+    from hal.frames import EncoderSample, ImuSample
+    from tests.sitl_helpers import write_scenario
+    from tools.scenario import load_scenario
+
+    sc = load_scenario(write_scenario(tmp_path, "first_order_undirected", "two", topology={
+        "directed": False, "edges": [["A", "B"]], "reference_to": []},
+        robots=[{"id": "A", "offset": 0.0, "x0": 0.0}, {"id": "B", "offset": 1.0, "x0": 1.0}]))
+    div = int(round(sc.rates.control_hz / sc.rates.beacon_hz))
+    assert div == 4
+    ca, cb = loopback_mesh(2)
+    link_a = BeaconLink(ca, sc.fleet, "A", ["B"], False)
+    link_b = BeaconLink(cb, sc.fleet, "B", ["A"], False)
+    bus = open_bus(CanConfig("virtual", f"nbseq-{id(tmp_path)}"))
+    obs_x = {0: 1.25, 1: 1.5, 2: 1.75}
+    try:
+        end = time.monotonic() + 10
+        while not link_a.alive_peers() and time.monotonic() < end:
+            time.sleep(0.02)
+        for seq, x in obs_x.items():
+            link_b.publish_beacon(Beacon(seq * div * 0.005, "B", seq, x - 0.1, 0.2, x, 0.3))
+        assert link_a.wait_for({"B": 2}, 10.0), link_a.counters()
+        asked: list[dict[str, int]] = []
+        real_wait = link_a.wait_for
+        monkeypatch.setattr(link_a, "wait_for", lambda want, t: asked.append(dict(want)) or real_wait(want, t))
+        used: list[tuple[float, float, float]] = []
+        real_step = core.step_packed
+
+        def spy(cfg_, s, inp, enc, nb_x, nb_v, nb_off, nb_w, dt):
+            used.append((float(nb_x[0, 0]), float(nb_v[0, 0]), float(nb_w[0, 0])))
+            return real_step(cfg_, s, inp, enc, nb_x, nb_v, nb_off, nb_w, dt)
+
+        shell = CarShell(sc, "A", CarIO(bus, 1), link_a, lockstep=True)  # warms the core up: before the spy
+        monkeypatch.setattr(core, "step_packed", spy)
+        sensors = SensorSet(ImuSample(1, 0.0, 0.0, 0.0, 9.81), EncoderSample(1, 0, 0), 0.0)
+        for _ in range(3 * div):
+            shell.cycle(sensors)
+        assert used == [(obs_x[k // div], 0.3, 1.0) for k in range(3 * div)]
+        assert asked == [{"B": 0}, {"B": 1}, {"B": 2}]
+        assert shell.missing == []
+    finally:
+        link_a.close()
+        link_b.close()
+        bus.close()
