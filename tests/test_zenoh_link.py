@@ -703,10 +703,12 @@ def test_queued_publisher_delivers_bursts_in_order_and_sends_the_queue_on_close(
 
 
 def test_lockstep_fetches_each_beacon_seq_once_and_steps_on_exactly_those_beacons(tmp_path, monkeypatch) -> None:
-    """(Here, not in test_firmware_shell: a test process that opened Zenoh cannot fork, and
-    test_launcher_fork runs after that file.) Real BeaconLinks on loopback: car B's beacons of seqs 0..2 reach car A's link, and A's lockstep
+    """Real BeaconLinks on loopback: car B's beacons of seqs 0..2 reach car A's link, and A's lockstep
     shell steps 12 times (beacon_div 4). Step k must use B's beacon of seq k // 4, as it is; the link is
-    asked once per seq (the 3 steps after the first keep its arrays)."""
+    asked once per seq (the 3 steps after the first keep its arrays).
+
+    A CarShell test, but it lives here: a test process that has opened Zenoh cannot fork, and
+    test_launcher_fork runs after test_firmware_shell."""
     from firmware_py import core
     from firmware_py.firmware import CarShell
     from hal.bus import CanConfig, open_bus
