@@ -160,7 +160,8 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
     ------
     CommsError
         Naming the endpoint when a listen endpoint cannot be bound or parsed
-        (connect endpoints that are merely absent are retried, not errors).
+        (connect endpoints that are merely absent are retried, not errors); naming
+        ``ZENOH_RUNTIME`` when Zenoh panics (it does on a value it cannot parse).
     """
     global _opened_in_pid
     conf = cfg.to_zenoh()
@@ -172,6 +173,15 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
         bad = [ep for ep in [*cfg.listen, *cfg.connect] if ep.split("/", 1)[-1] in msg or ep in msg]
         where = f" (endpoint {bad[0]})" if bad else f" (listen {cfg.listen}, connect {cfg.connect})"
         raise CommsError(f"cannot open zenoh {cfg.mode} session{where}: {msg}") from exc
+    except BaseException as exc:  # a Rust panic arrives as pyo3's PanicException, not an Exception
+        if type(exc).__name__ != "PanicException":
+            raise
+        # the usual one: Zenoh builds its thread pools at the first open and panics on a ZENOH_RUNTIME
+        # it cannot parse (Rust has printed its backtrace above by now)
+        raise CommsError(f"cannot open zenoh {cfg.mode} session: Zenoh panicked: {str(exc)[:400]}. "
+                         f"Environment ZENOH_RUNTIME={os.environ.get('ZENOH_RUNTIME')!r}: expected a RON struct "
+                         f"of the pools app, acc, tx, rx, net, e.g. {ZENOH_RUNTIME_DEFAULT!r} (this project's "
+                         "default, used when the variable is unset)") from None
 
 
 def free_port(host: str = "127.0.0.1") -> int:

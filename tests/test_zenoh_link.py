@@ -175,6 +175,25 @@ def test_zenoh_pools_hand_their_sockets_to_rx_unless_the_user_says(repo_root: ob
         assert "acc" in pools and "net" in pools and "rx" in pools, got["threads"]
 
 
+def test_a_zenoh_runtime_zenoh_cannot_parse_is_a_clear_error(repo_root: object) -> None:
+    # Zenoh panics on it at the first open (a Rust panic, pyo3's PanicException: a BaseException)
+    env = {**os.environ, "PYTHONPATH": str(repo_root), "ZENOH_RUNTIME": "(bogus: (worker_threads: 1))"}
+    code = textwrap.dedent("""
+        from comms.session import loopback_mesh, open_session
+        from tools.errors import CommsError
+        try:
+            open_session(loopback_mesh(1)[0]).close()
+            print("OPENED")
+        except CommsError as exc:
+            print("COMMS-ERROR", exc)
+    """)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=60)
+    assert out.returncode == 0, out.stderr[-2000:]
+    line = out.stdout.strip().splitlines()[-1]
+    assert line.startswith("COMMS-ERROR cannot open zenoh peer session: Zenoh panicked"), out.stdout
+    assert "ZENOH_RUNTIME='(bogus: (worker_threads: 1))'" in line and "bogus" in line.split("Environment")[0]
+
+
 def test_wakeup_coalesces_and_never_loses_a_wake() -> None:
     import threading
 
