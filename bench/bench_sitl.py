@@ -228,7 +228,8 @@ def _steal_s() -> list[float]:
     VM's vCPU was runnable); zeros where the kernel does not report it."""
     tick = os.sysconf("SC_CLK_TCK")
     with open("/proc/stat") as f:
-        return [int(ln.split()[8]) / tick for ln in f if ln.startswith("cpu") and ln[3] != " "]
+        cpus = [ln.split() for ln in f if ln.startswith("cpu") and ln[3] != " "]
+    return [int(c[8]) / tick if len(c) > 8 else 0.0 for c in cpus]
 
 
 def _all_cars_gap(mc_times: list[np.ndarray], t_lo: float, t_hi: float) -> float:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import msgpack
 
-from hal.frames import MAX_ARBITRATION_ID, Frame
+from hal.frames import MAX_ARBITRATION_ID, MAX_CLASSIC_DATA, Frame
 
 #: The map keys python-can writes (``pack_message``), in its order; a datagram may leave some out
 #: (``can.Message`` defaults them) but may hold no other.
@@ -112,7 +112,7 @@ def decode_datagram(payload: bytes, timestamp_s: float, channel: str) -> tuple[F
         dlc = len(data)
     if type(arb) is not int or not 0 <= arb <= MAX_ARBITRATION_ID[ext]:
         raise MalformedDatagram(f"arbitration id {arb!r} out of range for a {'29' if ext else '11'}-bit id")
-    if type(dlc) is not int or not 0 <= dlc <= (64 if fd else 8):
+    if type(dlc) is not int or not 0 <= dlc <= (64 if fd else MAX_CLASSIC_DATA):
         raise MalformedDatagram(f"dlc {dlc!r} out of range")
     if rtr and (err or fd):
         raise MalformedDatagram("a remote frame that is also an error or FD frame")
