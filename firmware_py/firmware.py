@@ -31,7 +31,7 @@ from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
 from firmware_py.safety import Mode, describe_causes
 from firmware_py.sched import normal_scheduling, pin_cpus, set_realtime_priority
-from hal.bus import open_bus
+from hal.bus import PreparedFrame, open_bus
 from hal.car_io import CarIO, SensorSet
 from hal.frames import DriverState, FirmwareState, MotorCommand
 from sim_plant.params import load_car_params
@@ -48,6 +48,15 @@ MAX_STEP_PERIODS = 20
 #: Timer mode: each due sensor set's arrival moves the deadlines by this share of its phase error (as a
 #: phase-locked loop), the error clipped to PHASE_CLIP_S: it follows a drift of up to 1000 ppm.
 PHASE_GAIN = 0.01
+#: Timer mode: the core steps this long (wall time) before each deadline, on the set that arrived by
+#: then, and the encoded command waits for the deadline. More than a cold step takes at p99 (0.4-0.6
+#: ms on the 2-core VM), less than the launcher's 1.2 ms stagger of the cars' phases, so a car's step
+#: does not run into the previous car's deadline (stepping on arrival, all cars at once, did).
+COMPUTE_LEAD_S = 0.0009
+#: Timer mode: the last this long before a deadline is spun, not slept. A sleeping vCPU's timer
+#: wake-up comes 0.2-0.5 ms late at p99 here; awake, the send leaves on time. The spin holds the GIL
+#: (the Zenoh threads wait at most this long) and costs ~3 % of a core per car.
+SPIN_S = 0.0003
 PHASE_CLIP_S = 0.0005
 #: Timer mode: a sensor lag that is not 0 for this many cycles in a row is reset to 0. A late set is a
 #: one- or two-cycle event; a lag that stays says the count went wrong (16 frames lost in a row look
@@ -107,6 +116,7 @@ class CarShell:
         self.hears_ref = robot_id in sc.topology.reference_to
         self.k = 0
         self.k_end = 0            # self.k after the previous cycle (before any skipped cycles)
+        self.k_before = 0         # self.k_end before the step just taken (what act() publishes on)
         # a step after skipped cycles integrates their time: its configuration (the CSI discretised for
         # it) is made here, as making one in the loop stalls it for ~80 ms (scipy's first expm)
         self.step_configs = [self.cfg] + [core.replace(self.cfg, dt_s=n * self.dt)
@@ -194,16 +204,23 @@ class CarShell:
 
     # ---------------------------------------------------------------- one cycle
     def cycle(self, sensors: SensorSet | None, sensor_age_s: float = 0.0) -> core.CoreOutputs:
-        """Step the core on this period's sensors (None: none arrived) and send the command.
+        """Step the core on this period's sensors (None: none arrived) and send the command at once
+        (:meth:`step`, then :meth:`act`)."""
+        self.act(self.step(sensors, sensor_age_s))
+        return self.out
+
+    def step(self, sensors: SensorSet | None, sensor_age_s: float = 0.0) -> PreparedFrame:
+        """Step the core on this period's sensors (None: none arrived); return the command, encoded, unsent.
 
         The step integrates the time that really passed since the previous cycle: more than one
         period after an overrun skipped cycles. (Stepping one period there made the estimator read two
         periods of wheel travel as one: a speed spike, then a torque kick.) ``sensor_age_s`` is how
         long before this cycle's time the set was sampled, s (:func:`sensor_lag` periods in real time).
+        Pure of the bus and the link's outputs: :meth:`act` sends the command and publishes.
         """
         t_s = self.k * self.dt
         periods = min(self.k - self.k_end + 1, MAX_STEP_PERIODS)
-        k_before = self.k_end
+        self.k_before = self.k_end
         if sensors is not None:
             self.sensors_last = sensors
         s, inp = self.sensors_last, self.inp
@@ -223,21 +240,27 @@ class CarShell:
         inp[0, core.N_REF_X], inp[0, core.N_REF_V], inp[0, core.N_REF_W] = self.reference(t_s)
         self.state, out = core.step_packed(self.step_configs[periods - 1], self.state, inp, self.enc, self.nb_x,
                                            self.nb_v, self.nb_offsets, self.nb_w, periods * self.dt)
-        self.io.write_motor(MotorCommand(self.node_id, float(out.torque_left_nm[0]), float(out.torque_right_nm[0]),
-                                         bool(out.enable[0])))
         self.out = out
         self.sat_steps += int(out.saturated[0])
         self.k += 1
-        self.k_end = k = self.k
-        # a beacon when k reaches a multiple of beacon_div, telemetry and heartbeat when k - 1 does; after
-        # skipped cycles, when it passed one since the previous cycle
+        self.k_end = self.k
+        return self.io.prepare_motor(MotorCommand(self.node_id, float(out.torque_left_nm[0]),
+                                                  float(out.torque_right_nm[0]), bool(out.enable[0])))
+
+    def act(self, cmd: PreparedFrame) -> None:
+        """Send the command of the step just taken, then its beacon, telemetry and heartbeat when due.
+
+        A beacon goes when k reaches a multiple of beacon_div, telemetry and heartbeat when k - 1 does;
+        after skipped cycles, when one passed since the previous cycle.
+        """
+        self.io.send_motor(cmd)
+        k, k_before, t_s = self.k, self.k_before, (self.k - 1) * self.dt
         if k // self.beacon_div > k_before // self.beacon_div:
             self.publish_beacon(t_s)
         if (k - 1) // self.telemetry_div > (k_before - 1) // self.telemetry_div or k == self.last_step:
             self.publish_telemetry(t_s)
         if (k - 1) // self.hb_div > (k_before - 1) // self.hb_div:
-            self.io.send_heartbeat(FirmwareState(int(out.mode[0])))
-        return out
+            self.io.send_heartbeat(FirmwareState(int(self.out.mode[0])))
 
     # ---------------------------------------------------------------- outputs (queued, off this thread)
     def beacon_mode(self) -> Any:
@@ -358,7 +381,10 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
 
     The deadlines are phased ``phase_s`` (scenario time) after the sensor stream (the first set's
     arrival), so each cycle reads a set sampled just before it and its command reaches the driver
-    before the next period: the one-sample delay the controller is designed for.
+    before the next period: the one-sample delay the controller is designed for. The core steps
+    ``COMPUTE_LEAD_S`` before the deadline, or as the period's set comes in when it is later
+    (:func:`due_sensors`); the encoded command is sent at the deadline (its last ``SPIN_S`` spun), so its
+    timing on the bus is the loop's wake-up alone. A cycle whose set is late steps and sends at once.
 
     Each cycle tells the core how many periods older than due its sensor set is (:func:`sensor_lag`,
     from the sets' rolling counters), so a stale or early set is not read as a speed change; a cycle
@@ -373,6 +399,7 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
     """
     period = shell.dt / speed
     phase = phase_s / speed
+    lead = min(COMPUTE_LEAD_S, phase)
     now = time.monotonic()
     next_t = (now if first_rx_s is None else first_rx_s) + phase
     while next_t <= now:          # the first set may have waited in the queue: keep its phase, skip its time
@@ -381,20 +408,12 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
     missing = 0
     lag, cycles, lagging = 0, 1, 0
     while shell.k < steps and not stop[0]:
-        # Take this period's set as it arrives (the plant sends it ~phase before the deadline), then sleep
-        # to the deadline: the cycle then starts with its sensors decoded, and its command goes out that
-        # much sooner and steadier (reading them at the deadline took 0.13 ms at p50, 0.3 ms at p99).
-        early = None
-        wait = next_t - time.monotonic()
-        if wait > 0 and first is None:
-            early = shell.io.read_sensors(wait)
-            wait = next_t - time.monotonic()
-        if wait > 0:
-            time.sleep(wait)          # no spinning: a spin holds the GIL and starves the Zenoh threads
-        start = time.monotonic()
-        shell.loop_period_s = 0.0 if last_start is None else start - last_start
-        last_start = start
-        sensors = newest_of(early, latest_sensors(shell.io)) or first
+        # Step the core `lead` before the deadline on the set in by then (the plant sends it ~phase before
+        # the deadline), encode the command, and at the deadline only send it: it then leaves on time, not
+        # after a sensor decode, a core step and an encode, each slow just after a wake-up (docs/sitl.md).
+        if first is None:
+            sleep_until(next_t - lead)
+        sensors = due_sensors(shell.io, next_t, lag, cycles, first)
         lag = 0 if first is not None else sensor_lag(lag, cycles, sensors)   # the first set sets the phase
         lagging = lagging + 1 if lag else 0
         if lagging >= LAG_RESYNC_CYCLES:
@@ -403,11 +422,17 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
         missing = 0 if sensors is not None else missing + 1
         if end_step is not None and shell.k >= end_step and missing >= end_after_missing:
             return True
+        ready = time.monotonic()
         if sensors is not None and lag == 0:       # this period's set: keep the deadlines phased on it
-            err = sensors.timestamp_s - (time.time() - start) - (next_t - phase)
+            err = sensors.timestamp_s - (time.time() - ready) - (next_t - phase)
             next_t += PHASE_GAIN * min(max(err, -PHASE_CLIP_S), PHASE_CLIP_S)
-        shell.cycle(sensors, lag * shell.dt)
-        shell.compute_s = time.monotonic() - start
+        cmd = shell.step(sensors, lag * shell.dt)
+        shell.compute_s = time.monotonic() - ready
+        sleep_until(next_t, SPIN_S)
+        start = time.monotonic()
+        shell.loop_period_s = 0.0 if last_start is None else start - last_start
+        last_start = start
+        shell.act(cmd)
         next_t += period
         cycles = 1
         late = time.monotonic() - next_t
@@ -418,6 +443,47 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
             next_t += missed * period
             cycles += missed
     return False
+
+
+def sleep_until(t: float, spin_s: float = 0.0) -> None:
+    """Sleep to ``t`` [s of ``time.monotonic()``], spinning its last ``spin_s`` [s] (none when late).
+
+    No longer spin: a spin holds the GIL and starves the Zenoh threads.
+    """
+    wait = t - time.monotonic()
+    if wait > spin_s:
+        time.sleep(wait - spin_s)
+    while time.monotonic() < t:
+        pass
+
+
+def due_sensors(io: CarIO, deadline: float, lag: int, cycles: int, first: SensorSet | None = None) -> SensorSet | None:
+    """The newest sensor set, returned as soon as it is this period's, else at ``deadline``.
+
+    Parameters
+    ----------
+    io : CarIO
+    deadline : float
+        The cycle's deadline, s of ``time.monotonic()``.
+    lag, cycles : int
+        As for :func:`sensor_lag`: the set is this period's once its lag would be 0 or less.
+    first : SensorSet or None
+        The start-up's set, taken as this period's.
+
+    Returns
+    -------
+    SensorSet or None
+        None when none arrived by the deadline. A set already queued but older than due (one that came
+        late, after its own cycle) does not end the wait: the due one may still come before the deadline.
+    """
+    sensors = newest_of(first, latest_sensors(io))
+    while first is None and sensor_lag(lag, cycles, sensors) > 0:
+        wait = deadline - time.monotonic()
+        got = io.read_sensors(wait) if wait > 0 else None
+        if got is None:
+            break
+        sensors = newest_of(sensors, newest_of(got, latest_sensors(io)))
+    return sensors
 
 
 def start_up(shell: CarShell, link: Any, timeout_s: float, wait_peers: set[str], stop: list[bool]) -> SensorSet | None:

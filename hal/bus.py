@@ -227,6 +227,22 @@ class _Dropped(Exception):
 _SKIPPED = Frame(0, b"")  # recv's marker for "received something, not a frame to return"
 
 
+@dataclass(frozen=True, slots=True)
+class PreparedFrame:
+    """A frame checked and encoded by :meth:`CanBus.prepare`, for :meth:`CanBus.send_prepared` of the same bus.
+
+    Attributes
+    ----------
+    frame : Frame
+        The frame as given.
+    wire : object
+        The backend's encoding of it (the frame itself where the backend does not encode ahead).
+    """
+
+    frame: Frame
+    wire: Any
+
+
 class CanBus:
     """A CAN bus carrying :class:`Frame` objects; base of every backend.
 
@@ -291,6 +307,15 @@ class CanBus:
     def _transmit(self, frame: Frame) -> None:
         """Hand one frame to the interface. Override where the backend writes frames itself."""
         self._bus.send(self._message(frame))
+
+    def _encode_tx(self, frame: Frame) -> Any:
+        """What :meth:`_transmit_encoded` sends for ``frame``: the frame itself unless a backend encodes
+        ahead (override both together)."""
+        return frame
+
+    def _transmit_encoded(self, wire: Any) -> None:
+        """Send what :meth:`_encode_tx` made."""
+        self._transmit(wire)
 
     def _receive(self, timeout_s: float | None) -> Frame | None:
         """One frame from the interface, None at the timeout. Override where the backend reads itself.
@@ -359,14 +384,41 @@ class CanBus:
             The bus is closed, the frame is no classic CAN frame (an id beyond 11 or 29 bits, more
             than 8 data bytes), or the interface refused it.
         """
+        self._check_frame(frame)
+        self._guarded(self._transmit, frame)
+
+    def prepare(self, frame: Frame) -> PreparedFrame:
+        """Check and encode one frame now, to send it later with :meth:`send_prepared`.
+
+        A real-time loop encodes its command as soon as it is computed and only sends at its deadline:
+        the send is then the system call alone (on ``udp_multicast``, the datagram is built here).
+
+        Raises
+        ------
+        BusError
+            As :meth:`send`: the frame is no classic CAN frame.
+        """
+        self._check_frame(frame)
+        return PreparedFrame(frame, self._encode_tx(frame))
+
+    def send_prepared(self, prepared: PreparedFrame) -> None:
+        """Send a frame from :meth:`prepare` (of this bus). Raises as :meth:`send`."""
+        if self._closed:
+            raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
+        self._guarded(self._transmit_encoded, prepared.wire)
+
+    def _check_frame(self, frame: Frame) -> None:
         if self._closed:
             raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
         arb, n = frame.arbitration_id, len(frame.data)
         if not 0 <= arb <= MAX_ARBITRATION_ID[frame.is_extended_id] or n > MAX_CLASSIC_DATA:
             raise BusError(f"CAN {self.name}:{self.channel}: not a classic CAN frame: id 0x{arb:x} "
                            f"({'29' if frame.is_extended_id else '11'}-bit), {n} data bytes")
+
+    def _guarded(self, transmit: Any, what: Any) -> None:
+        """``transmit(what)``, its failures counted and raised as BusError (BusOffError when down)."""
         try:
-            self._transmit(frame)
+            transmit(what)
         except (can.CanError, OSError, ValueError) as exc:
             self._tx_errors += 1
             self._last_error = f"send: {exc}"
@@ -663,6 +715,17 @@ class UdpMulticastBus(CanBus):
             self._bus.send(self._message(frame))  # python-can's own path, to the channel's group
         else:
             self._sock.sendto(encode_datagram(frame, self._tx_channel), self._dest[frame.arbitration_id])
+
+    def _encode_tx(self, frame: Frame) -> Any:
+        if frame.is_extended_id or frame.is_error_frame:
+            return frame
+        return encode_datagram(frame, self._tx_channel), self._dest[frame.arbitration_id]
+
+    def _transmit_encoded(self, wire: Any) -> None:
+        if isinstance(wire, Frame):
+            self._transmit(wire)
+        else:
+            self._sock.sendto(*wire)
 
     def _receive(self, timeout_s: float | None) -> Frame | None:
         # python-can's GeneralPurposeUdpMulticastBus.recv + unpack_message, straight to a Frame

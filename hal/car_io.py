@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from typing import Callable, Iterable, Protocol
 
 from hal import codec
-from hal.bus import BusHealth, CanBus
+from hal.bus import BusHealth, CanBus, PreparedFrame
 from hal.frames import (
     EncoderSample,
     FirmwareState,
@@ -85,10 +85,15 @@ class MotorSink(Protocol):
 
     Timing contract: :meth:`write_motor` does not block (it queues one frame);
     the driver's watchdog zeroes torque when no valid command came for 50 ms,
-    so the caller must write at least every 50 ms.
+    so the caller must write at least every 50 ms. :meth:`prepare_motor` encodes
+    a command ahead, so that :meth:`send_motor` at a deadline is the send alone.
     """
 
     def write_motor(self, cmd: MotorCommand) -> None: ...
+
+    def prepare_motor(self, cmd: MotorCommand) -> PreparedFrame: ...
+
+    def send_motor(self, prepared: PreparedFrame) -> None: ...
 
 
 class HeartbeatSink(Protocol):
@@ -275,10 +280,27 @@ class CarIO:
         BusError
             From the bus.
         """
+        self.send_motor(self.prepare_motor(cmd))
+
+    def prepare_motor(self, cmd: MotorCommand) -> PreparedFrame:
+        """Encode a motor command for this car now, to send with :meth:`send_motor`.
+
+        It carries the next rolling counter, which advances only when a frame is sent: a prepared
+        command never sent (the loop stopped) leaves no gap the driver would drop the next one for.
+        Prepare and send one command at a time.
+
+        Raises
+        ------
+        ProtocolError
+            ``cmd.node_id`` is another car's, or a value is NaN.
+        """
         if cmd.node_id != self.node_id:
             raise ProtocolError(f"CarIO {self.node_id} cannot command node {cmd.node_id}")
-        frame = codec.encode_motor_command(cmd, self._cmd_counter)
-        self.bus.send(frame)
+        return self.bus.prepare(codec.encode_motor_command(cmd, self._cmd_counter))
+
+    def send_motor(self, prepared: PreparedFrame) -> None:
+        """Send a command from :meth:`prepare_motor`. Raises BusError from the bus."""
+        self.bus.send_prepared(prepared)
         self._cmd_counter = (self._cmd_counter + 1) & 0xF
 
     def send_heartbeat(self, state: FirmwareState) -> None:

@@ -233,6 +233,31 @@ def test_a_frame_that_is_no_classic_can_frame_is_refused_clearly(pair) -> None:
     assert [(f.arbitration_id, f.data) for f in got] == [(0x7FF, bytes(8))]
 
 
+def test_a_prepared_frame_arrives_as_a_sent_one(pair) -> None:
+    """``prepare`` then ``send_prepared`` (the real-time firmware's encode-ahead, send-at-the-deadline)
+    puts the same frames on the bus as ``send``, counted alike; a frame no classic CAN frame is refused
+    at ``prepare``, and a prepared frame is not sent once the bus is closed."""
+    tx, rx = pair
+    ready = [tx.prepare(Frame(arb, bytes.fromhex(payload))) for _, arb, payload in GOLDEN]
+    assert tx.health().tx_frames == 0                  # preparing sends nothing
+    for p in ready:
+        tx.send_prepared(p)
+    tx.send_prepared(ready[0])                          # the same bytes again: a second frame
+    got = recv_frames(rx, len(GOLDEN) + 1)
+    assert [(f.arbitration_id, f.data.hex()) for f in got] == [
+        (arb, payload) for _, arb, payload in GOLDEN + GOLDEN[:1]]
+    assert tx.health().tx_frames == len(GOLDEN) + 1
+    ext = tx.prepare(Frame(0x1ABCDEF, b"\x01\x02", is_extended_id=True))   # python-can's own path
+    tx.send_prepared(ext)
+    assert [(f.arbitration_id, f.data, f.is_extended_id) for f in recv_frames(rx, 1)] == [(0x1ABCDEF, b"\x01\x02", True)]
+    for bad in (Frame(0x800, b""), Frame(0x21, bytes(9))):
+        with pytest.raises(BusError, match="not a classic CAN frame"):
+            tx.prepare(bad)
+    tx.close()
+    with pytest.raises(BusError, match="closed"):
+        tx.send_prepared(ready[1])
+
+
 def test_close_and_reopen(interface: str) -> None:
     cfg = bus_config(interface)
     tx = open_bus(cfg)

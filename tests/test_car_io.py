@@ -211,6 +211,27 @@ def test_write_motor_checks_node_and_counter_sequence(buses) -> None:
     assert [codec.frame_counter(f) for f in frames] == [i % 16 for i in range(20)]
 
 
+def test_a_prepared_command_never_sent_leaves_no_counter_gap(buses) -> None:
+    """The real-time firmware encodes each command when it computes it and sends it at its deadline.
+    The rolling counter advances only on the send, so a command prepared and dropped (the loop
+    stopped in between) does not make the driver drop the next one as a skipped counter."""
+    plant_bus, car_bus, *_ = buses
+    plant = PlantBusIO(plant_bus, [7])
+    car = CarIO(car_bus, 7)
+    with pytest.raises(ProtocolError):
+        car.prepare_motor(MotorCommand(8, 0.0, 0.0, True))
+    car.send_motor(car.prepare_motor(MotorCommand(7, 0.1, 0.1, True)))
+    car.prepare_motor(MotorCommand(7, 0.2, 0.2, True))          # never sent
+    car.send_motor(car.prepare_motor(MotorCommand(7, 0.3, 0.3, True)))
+    car.write_motor(MotorCommand(7, 0.0, 0.0, False))
+    got = []
+    deadline = time.monotonic() + 2.0
+    while len(got) < 3 and time.monotonic() < deadline:
+        got += plant.recv_commands(0.2, until_all=False)
+    assert [(round(c.torque_left_nm, 3), c.enable) for c in got] == [(0.1, True), (0.3, True), (0.0, False)]
+    assert sum(plant.rejected.values()) == 0, plant.rejected
+
+
 def test_bus_off_reaches_the_firmware(buses) -> None:
     plant_bus, car_bus, *_ = buses
     car = CarIO(car_bus, 3)

@@ -73,9 +73,13 @@ class _StandInShell:
         self.loop_period_s = self.compute_s = 0.0
         self.got: list[bool] = []
 
-    def cycle(self, sensors: object | None, sensor_age_s: float = 0.0) -> None:
+    def step(self, sensors: object | None, sensor_age_s: float = 0.0) -> object:
         self.got.append(sensors is not None)
         self.k += 1
+        return self.k
+
+    def act(self, cmd: object) -> None:
+        pass
 
 
 def test_timer_loop_ends_when_the_plant_stops_after_the_duration() -> None:
@@ -198,17 +202,22 @@ class _FakeClockTime:
 
     EPOCH = 1.8e9
 
-    def __init__(self) -> None:
+    def __init__(self, oversleep_s: float = 0.0, tick_s: float = 1e-7) -> None:
         self.now = 100.0
+        self.oversleep_s = oversleep_s   # each sleep wakes this much late (a VM's timer wake-up)
+        self.tick_s = tick_s             # each reading of the clock takes this long (so a spin ends)
+        self.sleeps: list[float] = []    # the clock when each sleep began
 
     def monotonic(self) -> float:
+        self.now += self.tick_s
         return self.now
 
     def time(self) -> float:
         return self.now + self.EPOCH
 
     def sleep(self, s: float) -> None:
-        self.now += max(0.0, s)
+        self.sleeps.append(self.now)
+        self.now += max(0.0, s) + self.oversleep_s
 
 
 class _DriftingSensorIO:
@@ -241,19 +250,24 @@ class _RecordingShell(_StandInShell):
 
     def __init__(self, io, clock) -> None:
         super().__init__(io)
-        self.clock, self.rows = clock, []
+        self.clock, self.rows, self.sent = clock, [], []
 
-    def cycle(self, sensors, sensor_age_s: float = 0.0) -> None:
+    def step(self, sensors, sensor_age_s: float = 0.0) -> int:
         self.rows.append((self.clock.now, self.io.arrival(self.io.n - 1), sensors is not None, sensor_age_s))
         self.clock.now += 0.0004                      # compute
         self.k += 1
+        return self.k
+
+    def act(self, cmd: int) -> None:
+        self.sent.append((cmd, self.clock.now))
 
 
 @pytest.mark.parametrize("drift", [+8e-4, -8e-4])
 def test_timer_deadlines_follow_a_drifting_sensor_clock(monkeypatch, drift: float) -> None:
     """A sensor clock 800 ppm off (16 ms over 20 s: three periods): the deadlines follow the stream, so
-    every cycle reads its own set, fresh (age 0), within 0.5 ms of the phase after it arrived. The negative control
-    (no phase correction) slips: cycles without a set, and sets read as a period old or new."""
+    every cycle steps on its own set, fresh (age 0), as it arrives, and sends within 0.5 ms of the phase
+    after it. The negative control (no phase correction) slips: cycles without a set, and sets read as a
+    period old or new."""
     import firmware_py.firmware as fw
 
     shell_io: list = []
@@ -267,19 +281,49 @@ def test_timer_deadlines_follow_a_drifting_sensor_clock(monkeypatch, drift: floa
         shell = _RecordingShell(io, clock)
         first = io.read_sensors(0.0)
         fw.run_timer(shell, steps=4000, speed=1.0, stop=[False], first=first, first_rx_s=clock.now)
-        return shell.rows[200:]
+        return shell.rows[200:], shell.sent[200:]
 
-    rows = run(fw.PHASE_GAIN)
+    rows, sent = run(fw.PHASE_GAIN)
     assert all(got for _, _, got, _ in rows)
-    # each set is taken as it arrives, not at its cycle's deadline (the loop then sleeps to the deadline)
-    assert len(shell_io[0].reads) >= 4000 and all(
-        t == shell_io[0].arrival(n) for n, t in enumerate(shell_io[0].reads[1:], 1))
     assert all(age == 0.0 for *_, age in rows)
-    phase = np.array([start - rx for start, rx, _, _ in rows])
+    # the command of each step is sent at its deadline, the phase after the set
+    assert [k for k, _ in sent] == list(range(201, 4001))
+    phase = np.array([t - rx for (_, rx, _, _), (_, t) in zip(rows, sent)])
     # (a proportional loop lags a drift: 1 ms + drift * period / PHASE_GAIN = 1 +- 0.4 ms here)
     assert phase.min() > 0.00055 and phase.max() < 0.00145, (phase.min(), phase.max())
-    slipped = run(0.0)
+    # the core steps COMPUTE_LEAD_S before that deadline, on a set that arrived by then (or as it arrives)
+    ahead = np.array([t - t_step for (t_step, _, _, _), (_, t) in zip(rows, sent)])
+    assert np.all(np.abs(ahead - np.minimum(fw.COMPUTE_LEAD_S, phase)) < 2e-5), ahead
+    slipped, _ = run(0.0)
     assert any(not got for _, _, got, _ in slipped) or any(age != 0.0 for *_, age in slipped)
+
+
+@pytest.mark.parametrize("oversleep_ms", [0.0, 0.2])
+def test_the_core_steps_ahead_and_the_command_leaves_at_the_deadline(monkeypatch, oversleep_ms: float) -> None:
+    """Sets arrive 1 ms before their deadline. The loop sleeps to COMPUTE_LEAD_S before it, steps, then
+    sleeps to SPIN_S before it and spins the rest: each command leaves at its deadline, also when every
+    sleep wakes 0.2 ms late (a VM's timer). The negative control (no spin) sends 0.2 ms late."""
+    import firmware_py.firmware as fw
+
+    def run(spin_s: float) -> tuple[np.ndarray, np.ndarray]:
+        clock = _FakeClockTime(oversleep_s=1e-3 * oversleep_ms)
+        monkeypatch.setattr(fw, "time", clock)
+        monkeypatch.setattr(fw, "SPIN_S", spin_s)
+        io = _DriftingSensorIO(clock, 0.005, 0.0, t0=clock.now)
+        shell = _RecordingShell(io, clock)
+        first = io.read_sensors(0.0)
+        fw.run_timer(shell, steps=400, speed=1.0, stop=[False], first=first, first_rx_s=clock.now)
+        deadlines = np.array([rx for _, rx, _, _ in shell.rows[100:]]) + fw.SENSOR_PHASE_S
+        steps = np.array([t for t, *_ in shell.rows[100:]]) - deadlines
+        sends = np.array([t for _, t in shell.sent[100:]]) - deadlines
+        return steps, sends
+
+    steps, sends = run(3e-4)
+    assert np.all(np.abs(steps + fw.COMPUTE_LEAD_S - 1e-3 * oversleep_ms) < 1e-5), steps[:5]
+    assert np.all((sends >= 0.0) & (sends < 1e-5)), sends[:5]   # spun to the deadline (a few clock ticks)
+    if oversleep_ms:
+        _, slept = run(0.0)
+        assert np.all(np.abs(slept - 1e-3 * oversleep_ms) < 1e-5), slept[:5]
 
 
 def test_set_realtime_priority_sets_the_nice_value_and_says_so() -> None:
@@ -523,6 +567,59 @@ def test_a_lag_count_gone_wrong_is_resynchronised(monkeypatch) -> None:
     assert all(age == 0.0 for age in a[back:]), [(i, age) for i, age in enumerate(a) if age and i >= back][:5]
     b = ages(10 ** 6)
     assert all(age == 16 * 0.005 for age in b[back:]), b[back:back + 5]   # 16 periods "old" to the end
+
+
+class _LateSetIO(_DriftingSensorIO):
+    """Sets every period, set n arriving ``late_s[n]`` after its time."""
+
+    def __init__(self, clock: _FakeClockTime, period: float, t0: float, late_s: dict[int, float]) -> None:
+        super().__init__(clock, period, 0.0, t0)
+        self.late_s = late_s
+
+    def arrival(self, n: int) -> float:
+        return super().arrival(n) + self.late_s.get(n, 0.0)
+
+
+def _first_set_ends_the_wait(io, deadline: float, lag: int, cycles: int, first=None):
+    """NEGATIVE CONTROL for ``due_sensors``: returns on the first set to arrive, due or not."""
+    import firmware_py.firmware as fw
+
+    s = fw.newest_of(first, fw.latest_sensors(io))
+    wait = deadline - fw.time.monotonic()
+    if s is None and first is None and wait > 0:
+        got = io.read_sensors(wait)
+        s = fw.newest_of(got, fw.latest_sensors(io)) if got is not None else None
+    return s
+
+
+def test_a_late_set_is_sent_on_at_once_and_the_next_cycle_waits_for_its_own(monkeypatch) -> None:
+    """Set 50 arrives 1.5 ms late, past its cycle's 1 ms deadline. That cycle steps without it at the
+    deadline and sends at once. The next finds set 50 queued at its step time, but it is a period old: it
+    waits on for its own set (51, 0.3 ms late: after that step time, before the deadline) and steps on
+    it fresh; so does every cycle after. The negative control returns on the queued set: that cycle
+    steps on a set a period old."""
+    import firmware_py.firmware as fw
+
+    def run() -> _RecordingShell:
+        clock = _FakeClockTime()
+        monkeypatch.setattr(fw, "time", clock)
+        io = _LateSetIO(clock, 0.005, clock.now, {50: 0.0015, 51: 0.0003})
+        shell = _RecordingShell(io, clock)
+        first = io.read_sensors(0.0)
+        fw.run_timer(shell, steps=120, speed=1.0, stop=[False], first=first, first_rx_s=clock.now)
+        return shell
+
+    shell = run()
+    rows, t0 = shell.rows, shell.io.t0
+    assert rows[50][2] is False and rows[50][0] == pytest.approx(t0 + 50 * 0.005 + 0.001, abs=1e-5)  # deadline
+    assert shell.sent[50][1] == pytest.approx(rows[50][0] + 0.0004, abs=1e-5)                 # sent on at once
+    assert all(got and age == 0.0 for _, _, got, age in rows[51:]), rows[51:55]
+    assert rows[51][:2] == (pytest.approx(t0 + 51 * 0.005 + 0.0003, abs=1e-5), t0 + 51 * 0.005 + 0.0003)
+    assert rows[52][0] == pytest.approx(t0 + 52 * 0.005 + 0.001 - fw.COMPUTE_LEAD_S, abs=1e-5)   # lead ahead
+    assert all(t == pytest.approx(t0 + (k - 1) * 0.005 + 0.001, abs=1e-5) for k, t in shell.sent[51:])
+    monkeypatch.setattr(fw, "due_sensors", _first_set_ends_the_wait)
+    behind = run().rows[51]
+    assert behind[1] == t0 + 50 * 0.005 + 0.0015 and behind[3] == 0.005, behind   # set 50, a period old
 
 
 @pytest.mark.parametrize("argv", [["firmware", "--robot", "A", "--nice", "25"],
