@@ -546,6 +546,54 @@ def test_zenoh_tap_takes_every_sample(poll_s):
     assert (tr.received, tr.gaps, tr.repeats) == (n, 0, 0)
 
 
+def test_zenoh_tap_logs_each_sample_at_its_receive_time_not_at_its_poll():
+    """Batched with a 50 ms poll, each beacon's log time is still its receive time: within a few ms of
+    its put, not up to the 50 ms the tap's thread sleeps between drains (the tap stamped at the drain)."""
+    from comms import messages as zm
+    from comms.session import ZenohConfig, free_port, open_session
+    from tools.record import Recorder, ZenohTap
+
+    class _Log:  # the recorder's log API, keeping the log times
+        dropped = 0
+
+        def __init__(self):
+            self.times = {}
+
+        def add_channel(self, *_a, **_k):
+            return 0
+
+        def write(self, topic, t_ns, message, publish_time_ns=None):
+            if topic == "/robot/A/beacon":
+                self.times[message["seq"]] = t_ns
+            return True
+
+        def metadata(self, *_a):
+            pass
+
+    log = _Log()
+    rec = Recorder(log)
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    rx = open_session(ZenohConfig(listen=[ep]))
+    tx = open_session(ZenohConfig(connect=[ep]))
+    tap = ZenohTap(rx, "fstamp", rec, poll_s=0.05)
+    try:
+        pub = tx.declare_publisher(zm.beacon_key("fstamp", "A"))
+        _wait_matched(pub)
+        put_ns = {}
+        for seq in range(20):
+            put_ns[seq] = time.time_ns()
+            pub.put(zm.encode_beacon(zm.Beacon(time.time(), "A", seq, 0.0, 0.5, 0.0, 0.5)))
+            time.sleep(0.013)        # not a multiple of the poll: the puts fall all over it
+        deadline = time.monotonic() + 5
+        while len(log.times) < 20 and time.monotonic() < deadline:
+            time.sleep(0.01)
+    finally:
+        tap.stop()
+        tx.close()
+    delay_ms = sorted((log.times[s] - put_ns[s]) / 1e6 for s in put_ns)
+    assert len(delay_ms) == 20 and delay_ms[0] >= 0.0 and delay_ms[-1] < 10.0, delay_ms
+
+
 def _wait_matched(pub, timeout_s=20.0):
     """Wait until the recorder's subscription has reached this publisher."""
     deadline = time.monotonic() + timeout_s

@@ -54,6 +54,7 @@ import signal
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any, Callable, Mapping
 
@@ -616,15 +617,16 @@ class ZenohTap:
     recorder : Recorder
         Where samples go.
     poll_s : float, optional
-        Batch the samples (default :data:`ZENOH_POLL_S`, 5 ms): Zenoh queues
-        them in a FIFO channel of ``capacity`` samples, and a thread of the
-        tap's own takes all it holds, then sleeps ``poll_s``; as for
-        :class:`CanTap`, that is ~200 wake-ups a second instead of one per
-        sample, and log times come up to ``poll_s`` after the receive. 0
-        handles each sample in Zenoh's callback instead.
+        Batch the samples (default :data:`ZENOH_POLL_S`, 5 ms): Zenoh's
+        callback only stamps each sample with its receive time and queues it,
+        and a thread of the tap's own takes all it holds, then sleeps
+        ``poll_s``; as for :class:`CanTap`, that is ~200 wake-ups a second
+        instead of one per sample. The log time is the receive time either
+        way. 0 handles each sample in Zenoh's callback instead.
     capacity : int, optional
-        FIFO size, samples (default :data:`ZENOH_FIFO`). When it is full,
-        Zenoh holds back the session's receive, so nothing is dropped here.
+        Queue size, samples (default :data:`ZENOH_FIFO`). When it is full,
+        Zenoh's callback waits for the tap to drain it (so Zenoh holds back
+        the session's receive), and nothing is dropped here.
     """
 
     def __init__(self, session: Any, fleet: str, recorder: Recorder, poll_s: float = ZENOH_POLL_S,
@@ -634,14 +636,14 @@ class ZenohTap:
         self.session = session
         self.recorder = recorder
         self.poll_s = float(poll_s)
+        self.capacity = int(capacity)
         self.samples = 0
         self.key = fleet_wildcard(fleet)
         self._stopping = False
         self._thread: threading.Thread | None = None
+        self._queue: deque[tuple[int, Any]] = deque()
         if self.poll_s > 0:
-            import zenoh
-
-            self._sub = session.declare_subscriber(self.key, zenoh.handlers.FifoChannel(int(capacity)))
+            self._sub = session.declare_subscriber(self.key, self._stamp)
             self._thread = threading.Thread(target=self._poll, name="zenoh-tap", daemon=True)
             self._thread.start()
         else:
@@ -650,20 +652,28 @@ class ZenohTap:
         # (the SITL's firmware and plant wait for it, so nothing is published before the recorder listens).
         self._token = session.liveliness().declare_token(alive_key(fleet, RECORDER_TOKEN))
 
-    def _on_sample(self, sample: Any) -> None:
+    def _on_sample(self, sample: Any, recv_ns: int | None = None) -> None:
         self.samples += 1
+        t_ns = time.time_ns() if recv_ns is None else recv_ns
         try:
-            self.recorder.on_zenoh(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns())
+            self.recorder.on_zenoh(str(sample.key_expr), sample.payload.to_bytes(), t_ns)
         except Exception as exc:  # never kill Zenoh's thread (or the tap's)
             self.recorder.event(time.time_ns(), fx.ERROR, f"recorder failed on {sample.key_expr}: {exc}", "recorder")
 
+    def _stamp(self, sample: Any) -> None:
+        """Zenoh's callback: the receive time and the sample, queued for the tap's thread."""
+        q = self._queue
+        while len(q) >= self.capacity and not self._stopping:
+            time.sleep(0.001)           # hold Zenoh's receive back until the tap catches up
+        q.append((time.time_ns(), sample))
+
     def _poll(self) -> None:
-        try_recv, on_sample, poll_s = self._sub.try_recv, self._on_sample, self.poll_s
+        q, on_sample, poll_s = self._queue, self._on_sample, self.poll_s
         while True:
             stopping = self._stopping  # read before draining: what was queued before stop() is logged
-            sample = try_recv()
-            if sample is not None:
-                on_sample(sample)
+            if q:
+                t_ns, sample = q.popleft()
+                on_sample(sample, t_ns)
             elif stopping:
                 return
             else:
