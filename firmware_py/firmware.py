@@ -74,6 +74,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="real time: start each cycle this long after its sensor set is due [ms of scenario time], "
                         "within the first 80 %% of the control period (the launcher staggers the cars of one "
                         "machine, so they do not all wake at once)")
+    p.add_argument("--spin-us", type=float, default=1e6 * SPIN_S, metavar="US",
+                   help="real time: spin, not sleep, the last US microseconds before each deadline, 0 to 1000 "
+                        "(0: sleep only; the spin holds a core that long a cycle and sends on time when the "
+                        "timer wakes late)")
 
 
 class CarShell:
@@ -376,14 +380,14 @@ def sensor_lag(lag: int, cycles: int, sensors: SensorSet | None) -> int:
 
 def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first: SensorSet | None = None,
               first_rx_s: float | None = None, end_step: int | None = None, end_after_missing: int = 2,
-              phase_s: float = SENSOR_PHASE_S) -> bool:
+              phase_s: float = SENSOR_PHASE_S, spin_s: float = SPIN_S) -> bool:
     """Fixed-rate loop on absolute deadlines; overruns are counted and missed cycles skipped.
 
     The deadlines are phased ``phase_s`` (scenario time) after the sensor stream (the first set's
     arrival), so each cycle reads a set sampled just before it and its command reaches the driver
     before the next period: the one-sample delay the controller is designed for. The core steps
     ``COMPUTE_LEAD_S`` before the deadline, or as the period's set comes in when it is later
-    (:func:`due_sensors`); the encoded command is sent at the deadline (its last ``SPIN_S`` spun), so its
+    (:func:`due_sensors`); the encoded command is sent at the deadline (its last ``spin_s`` spun), so its
     timing on the bus is the loop's wake-up alone. A cycle whose set is late steps and sends at once.
 
     Each cycle tells the core how many periods older than due its sensor set is (:func:`sensor_lag`,
@@ -428,7 +432,7 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
             next_t += PHASE_GAIN * min(max(err, -PHASE_CLIP_S), PHASE_CLIP_S)
         cmd = shell.step(sensors, lag * shell.dt)
         shell.compute_s = time.monotonic() - ready
-        sleep_until(next_t, SPIN_S)
+        sleep_until(next_t, spin_s)
         start = time.monotonic()
         shell.loop_period_s = 0.0 if last_start is None else start - last_start
         last_start = start
@@ -568,6 +572,10 @@ def main(args: argparse.Namespace) -> int:
 
         raise ConfigError("command line", "--sensor-phase-ms", f"0 to {0.8 * period_ms:g} ms (80 % of the "
                           f"{period_ms:g} ms control period)", args.sensor_phase_ms)
+    if not 0.0 <= args.spin_us <= 1000.0:
+        from tools.errors import ConfigError
+
+        raise ConfigError("command line", "--spin-us", "0 to 1000 us", args.spin_us)
     stop = [False]
     bus = open_bus(can_config(sc, args.bus))
     t_ref = time.monotonic()
@@ -614,7 +622,7 @@ def main(args: argparse.Namespace) -> int:
             plant_ended = run_timer(shell, steps + int(TIMER_GRACE_S * sc.rates.control_hz), args.speed, stop, first,
                                     rx_mono, end_step=steps,
                                     end_after_missing=max(1, sc.limits.sensor_timeout_periods - 1),
-                                    phase_s=1e-3 * args.sensor_phase_ms)
+                                    phase_s=1e-3 * args.sensor_phase_ms, spin_s=1e-6 * args.spin_us)
     except BusOffError as exc:
         print(f"firmware {args.robot}: bus-off: {exc}; torque cut", file=sys.stderr)
         code = 1

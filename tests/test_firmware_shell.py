@@ -186,13 +186,16 @@ def test_the_launcher_staggers_the_cars_sensor_phases(n: int, want: list[float])
     assert staggered_phases_ms(n, 5.0) == pytest.approx(want)
 
 
-def test_firmware_rejects_a_sensor_phase_outside_the_period(tmp_path) -> None:
+@pytest.mark.parametrize("option, value, want", [("--sensor-phase-ms", "4.5", "0 to 4 ms"),
+                                                  ("--spin-us", "1500", "0 to 1000 us"),
+                                                  ("--spin-us", "-1", "0 to 1000 us")])
+def test_firmware_rejects_a_sensor_phase_or_spin_out_of_range(tmp_path, option: str, value: str, want: str) -> None:
     from tests.sitl_helpers import cli, one_car
 
     r = cli("firmware", "--scenario", one_car(tmp_path, "phase"), "--robot", "A", "--no-zenoh", "--bus", "virtual:x",
-            "--sensor-phase-ms", "4.5", timeout=60)
+            option, value, timeout=60)
     assert r.returncode == 2, (r.returncode, r.stderr[-500:])
-    assert "--sensor-phase-ms" in r.stderr and "0 to 4 ms" in r.stderr, r.stderr[-500:]
+    assert option in r.stderr and want in r.stderr, r.stderr[-500:]
 
 
 class _FakeClockTime:
@@ -301,18 +304,17 @@ def test_timer_deadlines_follow_a_drifting_sensor_clock(monkeypatch, drift: floa
 @pytest.mark.parametrize("oversleep_ms", [0.0, 0.2])
 def test_the_core_steps_ahead_and_the_command_leaves_at_the_deadline(monkeypatch, oversleep_ms: float) -> None:
     """Sets arrive 1 ms before their deadline. The loop sleeps to COMPUTE_LEAD_S before it, steps, then
-    sleeps to SPIN_S before it and spins the rest: each command leaves at its deadline, also when every
+    sleeps to ``spin_s`` before it and spins the rest: each command leaves at its deadline, also when every
     sleep wakes 0.2 ms late (a VM's timer). The negative control (no spin) sends 0.2 ms late."""
     import firmware_py.firmware as fw
 
     def run(spin_s: float) -> tuple[np.ndarray, np.ndarray]:
         clock = _FakeClockTime(oversleep_s=1e-3 * oversleep_ms)
         monkeypatch.setattr(fw, "time", clock)
-        monkeypatch.setattr(fw, "SPIN_S", spin_s)
         io = _DriftingSensorIO(clock, 0.005, 0.0, t0=clock.now)
         shell = _RecordingShell(io, clock)
         first = io.read_sensors(0.0)
-        fw.run_timer(shell, steps=400, speed=1.0, stop=[False], first=first, first_rx_s=clock.now)
+        fw.run_timer(shell, steps=400, speed=1.0, stop=[False], first=first, first_rx_s=clock.now, spin_s=spin_s)
         deadlines = np.array([rx for _, rx, _, _ in shell.rows[100:]]) + fw.SENSOR_PHASE_S
         steps = np.array([t for t, *_ in shell.rows[100:]]) - deadlines
         sends = np.array([t for _, t in shell.sent[100:]]) - deadlines
