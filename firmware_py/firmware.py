@@ -48,6 +48,7 @@ MAX_STEP_PERIODS = 20
 #: Timer mode: each due sensor set's arrival moves the deadlines by this share of its phase error (as a
 #: phase-locked loop), the error clipped to PHASE_CLIP_S: it follows a drift of up to 1000 ppm.
 PHASE_GAIN = 0.01
+PHASE_CLIP_S = 0.0005
 #: Timer mode: the core steps this long (wall time) before each deadline, on the set that arrived by
 #: then, and the encoded command waits for the deadline. More than a cold step takes at p99 (0.4-0.6
 #: ms on the 2-core VM), less than the launcher's 1.2 ms stagger of the cars' phases, so a car's step
@@ -57,7 +58,6 @@ COMPUTE_LEAD_S = 0.0009
 #: wake-up comes 0.2-0.5 ms late at p99 here; awake, the send leaves on time. The spin holds the GIL
 #: (the Zenoh threads wait at most this long) and costs ~3 % of a core per car.
 SPIN_S = 0.0003
-PHASE_CLIP_S = 0.0005
 #: Timer mode: a sensor lag that is not 0 for this many cycles in a row is reset to 0. A late set is a
 #: one- or two-cycle event; a lag that stays says the count went wrong (16 frames lost in a row look
 #: like none to a 4-bit counter), and the stream is taken as it now is.
@@ -220,7 +220,7 @@ class CarShell:
         period after an overrun skipped cycles. (Stepping one period there made the estimator read two
         periods of wheel travel as one: a speed spike, then a torque kick.) ``sensor_age_s`` is how
         long before this cycle's time the set was sampled, s (:func:`sensor_lag` periods in real time).
-        Pure of the bus and the link's outputs: :meth:`act` sends the command and publishes.
+        Sends and publishes nothing: :meth:`act` does.
         """
         t_s = self.k * self.dt
         periods = min(self.k - self.k_end + 1, MAX_STEP_PERIODS)
@@ -452,7 +452,7 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
 def sleep_until(t: float, spin_s: float = 0.0) -> None:
     """Sleep to ``t`` [s of ``time.monotonic()``], spinning its last ``spin_s`` [s] (none when late).
 
-    No longer spin: a spin holds the GIL and starves the Zenoh threads.
+    Keep ``spin_s`` short: a spin holds the GIL, and the Zenoh threads wait for it that long.
     """
     wait = t - time.monotonic()
     if wait > spin_s:

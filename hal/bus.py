@@ -385,7 +385,11 @@ class CanBus:
             than 8 data bytes), or the interface refused it.
         """
         self._check_frame(frame)
-        self._guarded(self._transmit, frame)
+        try:
+            self._transmit(frame)
+        except (can.CanError, OSError, ValueError) as exc:
+            raise self._tx_error(exc) from exc
+        self._tx_frames += 1
 
     def prepare(self, frame: Frame) -> PreparedFrame:
         """Check and encode one frame now, to send it later with :meth:`send_prepared`.
@@ -405,7 +409,11 @@ class CanBus:
         """Send a frame from :meth:`prepare` (of this bus). Raises as :meth:`send`."""
         if self._closed:
             raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
-        self._guarded(self._transmit_encoded, prepared.wire)
+        try:
+            self._transmit_encoded(prepared.wire)
+        except (can.CanError, OSError, ValueError) as exc:
+            raise self._tx_error(exc) from exc
+        self._tx_frames += 1
 
     def _check_frame(self, frame: Frame) -> None:
         if self._closed:
@@ -415,20 +423,16 @@ class CanBus:
             raise BusError(f"CAN {self.name}:{self.channel}: not a classic CAN frame: id 0x{arb:x} "
                            f"({'29' if frame.is_extended_id else '11'}-bit), {n} data bytes")
 
-    def _guarded(self, transmit: Any, what: Any) -> None:
-        """``transmit(what)``, its failures counted and raised as BusError (BusOffError when down)."""
-        try:
-            transmit(what)
-        except (can.CanError, OSError, ValueError) as exc:
-            self._tx_errors += 1
-            self._last_error = f"send: {exc}"
-            err = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
-            if err == errno.ENETDOWN:
-                self._bus_off = True
-                self._state = "bus_off"
-                raise BusOffError(f"CAN {self.name}:{self.channel} is down: {exc}") from exc
-            raise BusError(f"CAN {self.name}:{self.channel} send failed: {exc}") from exc
-        self._tx_frames += 1
+    def _tx_error(self, exc: Exception) -> BusError:
+        """Count a failed send; the error to raise for it (BusOffError when the interface is down)."""
+        self._tx_errors += 1
+        self._last_error = f"send: {exc}"
+        err = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
+        if err == errno.ENETDOWN:
+            self._bus_off = True
+            self._state = "bus_off"
+            return BusOffError(f"CAN {self.name}:{self.channel} is down: {exc}")
+        return BusError(f"CAN {self.name}:{self.channel} send failed: {exc}")
 
     def recv(self, timeout_s: float | None = 0.0) -> Frame | None:
         """Receive one frame.
