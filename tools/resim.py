@@ -41,7 +41,7 @@ from typing import Any, Iterable, Mapping, Sequence
 
 from comms.messages import Beacon, Reference, SafetyMode
 from hal import codec
-from hal.bus import BusHealth
+from hal.bus import BusHealth, PreparedFrame
 from hal.car_io import CarIO
 from hal.frames import Frame, MotorCommand, NodeRole
 from tools.errors import DualbeaconError, FrameRejected, LockstepTimeout, LogError
@@ -277,6 +277,14 @@ class LogBus:
     def send(self, frame: Frame) -> None:
         """Keep a sent frame (with the log position it was sent at)."""
         self.sent.append((frame, self.position))
+
+    def prepare(self, frame: Frame) -> PreparedFrame:
+        """As :meth:`hal.bus.CanBus.prepare`: the frame, for :meth:`send_prepared`."""
+        return PreparedFrame(frame, frame)
+
+    def send_prepared(self, prepared: PreparedFrame) -> None:
+        """Keep a prepared frame as :meth:`send` keeps a frame."""
+        self.send(prepared.frame)
 
     def health(self) -> BusHealth:
         """Always active (bus-off in a log is not re-enacted); error frames counted."""
