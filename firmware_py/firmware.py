@@ -58,6 +58,7 @@ COMPUTE_LEAD_S = 0.0009
 #: wake-up comes 0.2-0.5 ms late at p99 here; awake, the send leaves on time. The spin holds the GIL
 #: (the Zenoh threads wait at most this long) and costs ~3 % of a core per car.
 SPIN_S = 0.0003
+SPIN_SHARE_MAX = 0.1      #: the spin is at most this share of the (wall-clock) period
 #: Timer mode: a sensor lag that is not 0 for this many cycles in a row is reset to 0. A late set is a
 #: one- or two-cycle event; a lag that stays says the count went wrong (16 frames lost in a row look
 #: like none to a 4-bit counter), and the stream is taken as it now is.
@@ -75,7 +76,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "within the first 80 %% of the control period (the launcher staggers the cars of one "
                         "machine, so they do not all wake at once)")
     p.add_argument("--spin-us", type=float, default=1e6 * SPIN_S, metavar="US",
-                   help="real time: spin, not sleep, the last US microseconds before each deadline, 0 to 1000 "
+                   help="real time: spin, not sleep, the last US microseconds before each deadline, 0 to 1000, at most "
+                        "a tenth of the period "
                         "(0: sleep only; the spin holds a core that long a cycle and sends on time when the "
                         "timer wakes late)")
 
@@ -404,6 +406,7 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
     period = shell.dt / speed
     phase = phase_s / speed
     lead = min(COMPUTE_LEAD_S, phase)
+    spin_s = min(spin_s, SPIN_SHARE_MAX * period)   # --speed 10: not a spin through most of the period
     now = time.monotonic()
     next_t = (now if first_rx_s is None else first_rx_s) + phase
     while next_t <= now:          # the first set may have waited in the queue: keep its phase, skip its time

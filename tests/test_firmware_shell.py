@@ -209,7 +209,7 @@ class _FakeClockTime:
         self.now = 100.0
         self.oversleep_s = oversleep_s   # each sleep wakes this much late (a VM's timer wake-up)
         self.tick_s = tick_s             # each reading of the clock takes this long (so a spin ends)
-        self.sleeps: list[float] = []    # the clock when each sleep began
+        self.woke: list[float] = []      # the clock when each sleep ended
 
     def monotonic(self) -> float:
         self.now += self.tick_s
@@ -219,8 +219,8 @@ class _FakeClockTime:
         return self.now + self.EPOCH
 
     def sleep(self, s: float) -> None:
-        self.sleeps.append(self.now)
         self.now += max(0.0, s) + self.oversleep_s
+        self.woke.append(self.now)
 
 
 class _DriftingSensorIO:
@@ -250,6 +250,7 @@ class _RecordingShell(_StandInShell):
     """The stand-in shell, recording each cycle's start, the newest set's arrival and the sensor age."""
 
     dt = 0.005
+    step_time_s = 0.0004
 
     def __init__(self, io, clock) -> None:
         super().__init__(io)
@@ -257,7 +258,7 @@ class _RecordingShell(_StandInShell):
 
     def step(self, sensors, sensor_age_s: float = 0.0) -> int:
         self.rows.append((self.clock.now, self.io.arrival(self.io.n - 1), sensors is not None, sensor_age_s))
-        self.clock.now += 0.0004                      # compute
+        self.clock.now += self.step_time_s            # compute
         self.k += 1
         return self.k
 
@@ -326,6 +327,25 @@ def test_the_core_steps_ahead_and_the_command_leaves_at_the_deadline(monkeypatch
     if oversleep_ms:
         _, slept = run(0.0)
         assert np.all(np.abs(slept - 1e-3 * oversleep_ms) < 1e-5), slept[:5]
+
+
+@pytest.mark.parametrize("speed, spun_s", [(1.0, 3e-4), (10.0, 5e-5)])
+def test_the_spin_is_at_most_a_tenth_of_the_period(monkeypatch, speed: float, spun_s: float) -> None:
+    """A 0.3 ms spin before each deadline; at --speed 10 (a 0.5 ms period) it is cut to a tenth of the
+    period, 0.05 ms, rather than spinning through most of it."""
+    import firmware_py.firmware as fw
+
+    clock = _FakeClockTime()
+    monkeypatch.setattr(fw, "time", clock)
+    io = _DriftingSensorIO(clock, 0.005 / speed, 0.0, t0=clock.now)
+    shell = _RecordingShell(io, clock)
+    shell.step_time_s = 1e-5
+    first = io.read_sensors(0.0)
+    fw.run_timer(shell, steps=300, speed=speed, stop=[False], first=first, first_rx_s=clock.now, spin_s=3e-4)
+    woke = np.array(clock.woke)
+    spins = [t - woke[woke < t][-1] for _, t in shell.sent[100:]]   # from the last wake-up to the send
+    assert len(spins) == 200 and np.allclose(spins, spun_s, atol=2e-6), (min(spins), max(spins))
+    assert shell.overruns == 0
 
 
 def test_set_realtime_priority_sets_the_nice_value_and_says_so() -> None:
