@@ -45,7 +45,11 @@ REAL_TIME_QUEUE_BATCHES = 16
 #: Measured on this 2-core VM, 3 interleaved runs each of bench/bench_beacons.py: one-way p50 through
 #: BeaconLink 280-320 -> 229-243 us, bare Zenoh 210-241 -> 184-192 us; real-time SITL (7 ABBA pairs)
 #: unchanged within its spread (docs/zenoh.md, "Thread pools").
-ZENOH_RUNTIME_DEFAULT = "(rx: (worker_threads: 1), acc: (handover: rx), net: (handover: rx))"
+#: rx keeps Zenoh's 2 workers: a worker can block for seconds on a dead link (dropping a TCP link waits
+#: out its linger, eclipse-zenoh/zenoh#1101; a push to a dead transport waits ``wait_before_close``,
+#: #1876). With one, that wedged the session: a link cut past the lease stopped every peer's beacons in
+#: 3 of 31 runs of tests/test_netns_hosts.py; with two, in none of 12.
+ZENOH_RUNTIME_DEFAULT = "(rx: (worker_threads: 2), acc: (handover: rx), net: (handover: rx))"
 os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_DEFAULT)  # read by Zenoh once, at its first pool
 
 
