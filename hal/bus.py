@@ -407,17 +407,19 @@ class CanBus:
 
     def send_prepared(self, prepared: PreparedFrame) -> None:
         """Send a frame from :meth:`prepare` (of this bus). Raises as :meth:`send`."""
-        if self._closed:
-            raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
+        self._check_open()
         try:
             self._transmit_encoded(prepared.wire)
         except (can.CanError, OSError, ValueError) as exc:
             raise self._tx_error(exc) from exc
         self._tx_frames += 1
 
-    def _check_frame(self, frame: Frame) -> None:
+    def _check_open(self) -> None:
         if self._closed:
             raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
+
+    def _check_frame(self, frame: Frame) -> None:
+        self._check_open()
         arb, n = frame.arbitration_id, len(frame.data)
         if not 0 <= arb <= MAX_ARBITRATION_ID[frame.is_extended_id] or n > MAX_CLASSIC_DATA:
             raise BusError(f"CAN {self.name}:{self.channel}: not a classic CAN frame: id 0x{arb:x} "
@@ -454,8 +456,7 @@ class CanBus:
         BusError
             The bus is closed, or the interface failed.
         """
-        if self._closed:
-            raise BusError(f"CAN bus {self.name}:{self.channel} is closed")
+        self._check_open()
         deadline = None  # for the retries after a skipped frame or datagram
         if timeout_s is not None and timeout_s > 0:
             deadline = time.monotonic() + timeout_s
