@@ -153,7 +153,7 @@ def test_report_says_what_happened_faults_and_falls(tmp_path):
 def test_report_names_a_pause_of_the_plant_in_real_time():
     """``what_happened`` on a real-time run whose IMU frames stopped for 35 ms once and 20 ms once: both
     are counted, the longest is named with the firmwares whose commands stopped with it (then the
-    machine stalled), and a lockstep run says nothing of pauses."""
+    machine stalled, and they get no line of their own), and a lockstep run says nothing of pauses."""
     import dataclasses
 
     import numpy as np
@@ -177,7 +177,42 @@ def test_report_names_a_pause_of_the_plant_in_real_time():
     alone = what_happened(dataclasses.replace(data, cmd_rx_s={"A": steady}))
     assert "no firmware's commands paused with it" in alone[0], alone
     assert what_happened(dataclasses.replace(data, mode="lockstep")) == []
-    assert what_happened(dataclasses.replace(data, imu_rx_s=1.7e9 + np.arange(0, 3.0, 0.005))) == []
+    # the plant steady: B's pause is then its own (the next test)
+    own = what_happened(dataclasses.replace(data, imu_rx_s=1.7e9 + np.arange(0, 3.0, 0.005)))
+    assert len(own) == 2 and own[0].startswith("firmware B's motor commands paused 1 time(s)"), own
+
+
+def test_report_names_a_pause_of_one_firmware_while_the_plant_ran_on():
+    """``what_happened`` on a real-time run where the plant's IMU frames never paused, but car C's commands
+    stopped for 60 ms (past the driver's 50 ms watchdog) and car A's for 30 ms: one line each, the longest
+    pause with its end, whether it tripped the watchdog, and one line on why. A pause with the plant's
+    (the machine stalled) is left to the plant's line, as the test above shows."""
+    import numpy as np
+
+    from tools.claims import Series
+    from tools.report import what_happened
+    from tools.runlog import RunData
+    from tools.scenario import load_scenario
+
+    sc = load_scenario(str(SCEN))
+    t0 = 1.7e9
+    imu = t0 + np.arange(0, 3.0, 0.005)
+    steady = t0 + np.arange(0.0025, 3.0, 0.005)
+    c = steady[(steady < t0 + 2.0) | (steady > t0 + 2.06)]
+    a = steady[(steady < t0 + 0.5) | (steady > t0 + 0.53)]
+    z = np.zeros((3, 3))
+    data = RunData(sc, Series(np.arange(3.0), z, z, z, np.zeros(3, bool), np.zeros(3)), {}, "realtime", {}, imu,
+                   {"A": a, "B": steady, "C": c})
+    lines = what_happened(data)
+    assert len(lines) == 3, lines
+    assert lines[0].startswith("firmware A's motor commands paused 1 time(s) for more than 15 ms while the plant "
+                               "ran on; the longest, 3"), lines
+    assert "within the motor driver's watchdog" in lines[0], lines
+    assert lines[1].startswith("firmware C's motor commands paused 1 time(s)"), lines
+    assert "the longest, 6" in lines[1] and "ended 2.06 s into the run" in lines[1], lines
+    assert "longer than the motor driver's watchdog: it cut the torque" in lines[1], lines
+    assert "50 ms watchdog" in lines[2] and "--lockstep" in lines[2], lines
+    assert what_happened(RunData(sc, data.series, {}, "realtime", {}, imu, {"A": steady, "C": steady})) == []
 
 
 def test_the_command_asks_openblas_for_one_thread_unless_told_otherwise() -> None:

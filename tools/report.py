@@ -54,9 +54,41 @@ def _paused_within(rx: np.ndarray, t0: float, t1: float, limit: float) -> bool:
     return bool(np.any((gap_end - gap_start > limit) & (overlap > 0.5 * limit)))
 
 
+def _gaps(rx: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end [s] of each gap longer than ``limit`` [s] in the receive times ``rx``."""
+    late = np.flatnonzero(np.diff(rx) > limit)
+    return rx[late], rx[late + 1]
+
+
+def _firmware_pauses(data: RunData, limit: float, plant: tuple[np.ndarray, np.ndarray]) -> list[str]:
+    """A line per car whose MotorCommand frames paused longer than ``limit`` [s] while the plant ran on
+    (no gap of the plant's overlaps it), and one that says why a firmware pauses."""
+    from sim_plant.nodes import WATCHDOG_S
+
+    t_ref = data.imu_rx_s[0] if len(data.imu_rx_s) else None
+    lines = []
+    for rid, cmd in data.cmd_rx_s.items():
+        alone = [(a, b) for a, b in zip(*_gaps(cmd, limit))
+                 if not np.any((np.minimum(plant[1], b) - np.maximum(plant[0], a)) > 0)]
+        if not alone:
+            continue
+        a, b = max(alone, key=lambda g: g[1] - g[0])
+        dog = ("longer than the motor driver's watchdog: it cut the torque, and the car faulted" if b - a > WATCHDOG_S
+               else "within the motor driver's watchdog")
+        lines.append(f"firmware {rid}'s motor commands paused {len(alone)} time(s) for more than {limit * 1e3:g} ms "
+                     f"while the plant ran on; the longest, {(b - a) * 1e3:.0f} ms, ended "
+                     f"{b - (cmd[0] if t_ref is None else t_ref):.2f} s into the run ({dog}).")
+    if lines:
+        lines.append(f"A firmware pauses when its process does not get a CPU in time. Past the driver's "
+                     f"{WATCHDOG_S * 1e3:g} ms watchdog the car faults, by design (torque to zero). On shared or "
+                     "virtual CPUs a stall of the host is enough: rerun on a quieter machine, or use --lockstep.")
+    return lines
+
+
 def what_happened(data: RunData) -> list[str]:
     """One line per incident of a run: each car's first FAULT (with its cause) and its fall, and for a
-    real-time SITL run the pauses of the plant (gaps in its IMU frames' receive times)."""
+    real-time SITL run the pauses of the plant (gaps in its IMU frames' receive times) and those of each
+    firmware while the plant ran on (gaps in its MotorCommand frames' receive times)."""
     from firmware_py.safety import Mode
     from tools.runlog import cause_names
 
@@ -88,6 +120,7 @@ def what_happened(data: RunData) -> list[str]:
                          f"time a car faults when its sensor frames stop for {PAUSE_PERIODS} periods, and a pause of "
                          "the plant process or of the whole machine (shared or virtual CPUs) is enough: rerun on a "
                          "quieter machine, or use --lockstep.")
+        lines += _firmware_pauses(data, limit, _gaps(rx, limit))
     return lines
 
 
