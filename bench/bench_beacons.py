@@ -9,11 +9,16 @@ Figures
 - the beacon rate one process can publish and decode for 100 cars
   (100 publishers on one session, 100 validated subscriptions on another).
 
-Latency: the sender is a child process (as each car's firmware is its own
-process), the receiver is this one; both read CLOCK_MONOTONIC, which all
-processes of a host share, so no clock sync is involved. Messages are spaced
-(``GAP_S``) so the figure is latency, not queueing. Bare and BeaconLink blocks
-alternate, so machine load hits both alike. Both ends open their sessions with
+Latency: each method's sender is a long-lived child process (as each car's
+firmware is its own process), the receiver is this one; both read
+CLOCK_MONOTONIC, which all processes of a host share, so no clock sync is
+involved. Messages are spaced (``GAP_S``) so the figure is latency, not
+queueing. The methods take turns in blocks of ``PER_BLOCK`` messages, ``N_BLOCKS``
+rounds, in an order rotated every round, so machine load hits all alike.
+(Until session 12 each block was a new sender process, 6 blocks of 300: 1,800
+messages a method, and the p99 of two such sets moved by +-40 % from run to
+run with the machine's hiccups. Now 3,000 a method in 100-message turns, and no
+process start-ups inside the measurement.) Both ends open their sessions with
 :func:`comms.session.open_session`, so the bare baseline gets the same session
 settings (the 16-batch REAL_TIME queue) but otherwise is a plain ``put`` and a
 plain (zenoh-python default, indirect) subscriber callback.
@@ -57,6 +62,30 @@ measured in one process with a sleep between calls), on this VM whose two
 cores are shared. So the overhead is one thread hop (the hard requirement that
 Zenoh I/O never runs on the control thread) plus a handful of cold Python
 steps, each already one or two calls deep; no single step is left to remove.
+
+Session 12 (2026-12-14 02:40-03:20 UTC, a new and faster VM: bare Zenoh p50 80-110 us where it was
+230-290): the senders became long-lived (above). Five runs of this module, the old method in the
+first [%]:
+
+===========================  ====================  ==============================
+figure                       6 x 300, new process  30 x 100, long-lived senders
+                             per block (4 runs)    (5 runs)
+===========================  ====================  ==============================
+p50 overhead over bare       19.8 / 37.7 / 27.4 /  30.5 / 28.5 / 37.4 / 31.9 / 27.0
+                             24.0
+p99 overhead over bare       37.6 / -9.2 / 139 /   55.7 / 298 / 58.2 / 38.0 / 33.9
+                             1.7
+===========================  ====================  ==============================
+
+Where the overhead goes, split with the same long-lived senders (an ad-hoc script, 2 runs of 3,000
+beacons per path; a bare sender into a BeaconLink receiver and a BeaconLink sender into a bare
+receiver), p50 over bare [us]: the sender's publisher thread +16 / +26 (without it, the ``Beacon``
+and its encode +1 / +11), the receiver's decode, checks and table +8 / +16; both +28 / +41. So the
+thread hop (the requirement that Zenoh I/O never runs on the control thread: an eventfd write, the
+wake-up of a thread on the other vCPU, its GIL) is the larger share of what is left, at p50 and
+more so at p99, and bare Zenoh's own path is now short enough (80-110 us) that those ~30 us are
+about 30 %. Under SCHED_FIFO (both ends, as the firmware runs) every path was slower: bare p50
+115-154 us, the overhead +25 / +32 us.
 
 Session 7: the receive path was the
 larger share. Stamped in the receiver, BeaconLink's handler took p50 37 us
@@ -124,8 +153,8 @@ from tools.bench import Figure
 
 FLEET = "bench"
 BARE_KEY = "dualbeacon/benchbare/beacon/A"
-N_BLOCKS = 6          # interleaved blocks per method
-PER_BLOCK = 300       # messages per block
+N_BLOCKS = 30         # interleaved rounds: one block of each method per round
+PER_BLOCK = 100       # messages per block
 GAP_S = 0.0008        # spacing between messages [s]
 N_CARS = 100
 ROUNDS = 60           # beacons per car in the throughput run
@@ -143,12 +172,12 @@ def _wait_connected(check: Callable[[], bool], poke: Callable[[], object], timeo
 
 SENDER = r"""
 import sys, time, zenoh
-sys.path.insert(0, sys.argv[5])
+sys.path.insert(0, sys.argv[3])
 from comms import messages as m
 from comms.messages import Beacon
 from comms.link import BeaconLink
 from comms.session import ZenohConfig, open_session
-mode, ep, n, gap = sys.argv[1], sys.argv[2], int(sys.argv[3]), float(sys.argv[4])
+mode, ep, gap = sys.argv[1], sys.argv[2], float(sys.argv[4])
 cfg = ZenohConfig(listen=[], connect=[ep])
 
 def matched(pub):
@@ -168,83 +197,117 @@ if mode == "bare":
                               express=True, priority=zenoh.Priority.REAL_TIME)
     send = lambda k: pub.put(m.BEACON_STRUCT.pack(m.MAGIC, 1, 1, time.perf_counter(), k, b"A", 0., 0., 0., 0., 1))
 else:
-    link = BeaconLink(cfg, "bench", "A", [], False, publisher_thread=(mode == "link"))
+    rid = "A" if mode == "link" else "I"
+    link = BeaconLink(cfg, "bench", rid, [], False, publisher_thread=(mode == "link"))
     pub = link._pub
-    send = lambda k: link.publish_beacon(Beacon(time.perf_counter(), "A", k, 0., 0., 0., 0.))
+    send = lambda k: link.publish_beacon(Beacon(time.perf_counter(), rid, k, 0., 0., 0., 0.))
 end = time.monotonic() + 5
 while not matched(pub) and time.monotonic() < end:
     time.sleep(0.005)
 time.sleep(0.05)
-t = time.perf_counter()
-for k in range(n):
-    t += gap
-    pace(t)
-    send(k)
-time.sleep(0.1)
+print("ready", flush=True)
+k = 0
+for line in sys.stdin:           # "N": send N messages (seq continues), then say "sent"
+    n = int(line)
+    t = time.perf_counter()
+    for _ in range(n):
+        t += gap
+        pace(t)
+        send(k)
+        k += 1
+    print("sent", flush=True)
 if mode != "bare":
     link.flush(); link.close()
 """
 
+MODES = ("bare", "link", "inline")
+#: robot id each BeaconLink sender publishes as (the receiver hears both, so their seqs never mix)
+LINK_ROBOT = {"link": "A", "inline": "I"}
 
-def _block(mode: str, ep: str, rx: list[float], n: int) -> list[float]:
-    """Run one sender process of ``mode`` for ``n`` messages; return the latencies received [s]."""
-    rx.clear()
-    root = str(pathlib.Path(__file__).resolve().parent.parent)
-    subprocess.run([sys.executable, "-c", SENDER, mode, ep, str(n), str(GAP_S), root], check=True, timeout=20)
-    end = time.monotonic() + 0.5
-    while len(rx) < n and time.monotonic() < end:
-        time.sleep(0.005)
-    return list(rx)
+
+class _Sender:
+    """One long-lived sender process of one mode: sends a block of messages when asked."""
+
+    def __init__(self, mode: str, ep: str) -> None:
+        root = str(pathlib.Path(__file__).resolve().parent.parent)
+        self.proc = subprocess.Popen([sys.executable, "-c", SENDER, mode, ep, root, str(GAP_S)],
+                                     stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+        self.sent = 0
+
+    def expect(self, word: str) -> None:
+        line = self.proc.stdout.readline().strip()  # type: ignore[union-attr]
+        if line != word:
+            raise RuntimeError(f"bench sender said {line!r}, expected {word!r} (exit {self.proc.poll()})")
+
+    def block(self, n: int) -> None:
+        self.proc.stdin.write(f"{n}\n")  # type: ignore[union-attr]
+        self.proc.stdin.flush()  # type: ignore[union-attr]
+        self.expect("sent")
+        self.sent += n
+
+    def close(self) -> None:
+        if self.proc.stdin:
+            self.proc.stdin.close()
+        try:
+            self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
 
 
 def latency() -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
-    """Interleaved blocks, sender in a child process (as a car's firmware is), receiver here.
+    """Interleaved blocks, each sender a long-lived child process (as a car's firmware is), receiver here.
 
-    Both ends read CLOCK_MONOTONIC (``time.perf_counter`` on Linux), which is
-    shared by all processes of one host, so one-way latency needs no sync.
+    ``N_BLOCKS`` rounds of ``PER_BLOCK`` messages per method; each round runs the methods in a
+    rotated order, so no method always follows the same one. Both ends read CLOCK_MONOTONIC
+    (``time.perf_counter`` on Linux), which is shared by all processes of one host, so one-way
+    latency needs no sync.
 
     Returns
     -------
     (bare_s, link_s, inline_s, lost)
         Latencies [s] of bare Zenoh, BeaconLink (publisher thread) and
         BeaconLink with ``publisher_thread=False``; messages lost per method
-        (``bare``, ``link``, ``inline``: sent but not received within 0.5 s
-        of the sender's exit).
+        (``bare``, ``link``, ``inline``: sent, but not received by the end of the run).
     """
     # Two separate, unconnected receivers with distinct keys: a message must reach
     # exactly one subscriber, or the two would compete for the same delivery.
     cfg_bare, cfg_link = (ZenohConfig(listen=[f"tcp/127.0.0.1:{free_port()}"]) for _ in range(2))
     s_sub = open_session(cfg_bare)
-    bare_rx: list[float] = []
-    link_rx: list[float] = []
+    rx: dict[str, list[tuple[int, float]]] = {mode: [] for mode in MODES}
+    by_robot = {r: rx[mode] for mode, r in LINK_ROBOT.items()}
 
     def on_bare(sample: zenoh.Sample) -> None:
         now = time.perf_counter()
         raw = sample.payload.to_bytes()
-        bare_rx.append(now - struct.unpack_from("<d", raw, 4)[0])
+        ts, seq = struct.unpack_from("<dI", raw, 4)
+        rx["bare"].append((seq, now - ts))
 
     sub = s_sub.declare_subscriber(BARE_KEY, on_bare)
-    b = BeaconLink(cfg_link, FLEET, "B", ["A"], False,
-                   on_beacon=lambda bc, _rx: link_rx.append(time.perf_counter() - bc.timestamp_s))
-    bare: list[float] = []
-    link: list[float] = []
-    inline: list[float] = []
-    lost = {"bare": 0, "link": 0, "inline": 0}
+    b = BeaconLink(cfg_link, FLEET, "B", list(LINK_ROBOT.values()), False,
+                   on_beacon=lambda bc, _rx: by_robot[bc.robot_id].append((bc.seq, time.perf_counter() - bc.timestamp_s)))
+    senders: dict[str, _Sender] = {}
     try:
+        for mode in MODES:
+            senders[mode] = _Sender(mode, (cfg_bare if mode == "bare" else cfg_link).listen[0])
+        for s in senders.values():
+            s.expect("ready")
         t_end = time.monotonic() + TIME_LIMIT_S / 2
-        for _ in range(N_BLOCKS):
+        for r in range(N_BLOCKS):
             if time.monotonic() > t_end:
                 break
-            got = _block("bare", cfg_bare.listen[0], bare_rx, PER_BLOCK)
-            bare.extend(got)
-            lost["bare"] += PER_BLOCK - len(got)
-            for mode, out in (("link", link), ("inline", inline)):
-                b.validator.forget("A")  # each block is a new sender process starting at seq 0
-                got = _block(mode, cfg_link.listen[0], link_rx, PER_BLOCK)
-                out.extend(got)
-                lost[mode] += PER_BLOCK - len(got)
-        return np.array(bare), np.array(link), np.array(inline), lost
+            for mode in MODES[r % 3:] + MODES[:r % 3]:
+                s = senders[mode]
+                s.block(PER_BLOCK)
+                end = time.monotonic() + 0.2  # the block's last messages are in flight for < 1 ms
+                while len(rx[mode]) < s.sent and time.monotonic() < end:
+                    time.sleep(0.001)
+        time.sleep(0.2)
+        lat = {mode: np.array([d for _, d in rx[mode]]) for mode in MODES}
+        lost = {mode: s.sent - len({k for k, _ in rx[mode]}) for mode, s in senders.items()}
+        return lat["bare"], lat["link"], lat["inline"], lost
     finally:
+        for s in senders.values():
+            s.close()
         sub.undeclare()
         s_sub.close()
         b.close()
