@@ -106,21 +106,20 @@ def what_happened(data: RunData) -> list[str]:
     rx = data.imu_rx_s
     if data.mode == "realtime" and len(rx) > 1:
         limit = PAUSE_PERIODS / data.scenario.rates.control_hz
-        gap = np.diff(rx)
-        late = np.flatnonzero(gap > limit)
-        if len(late):
-            k = int(late[np.argmax(gap[late])])
-            t0, t1 = rx[k], rx[k + 1]
+        plant = _gaps(rx, limit)
+        if len(plant[0]):
+            k = int(np.argmax(plant[1] - plant[0]))
+            t0, t1 = plant[0][k], plant[1][k]
             with_it = [rid for rid, c in data.cmd_rx_s.items() if _paused_within(c, t0, t1, limit)]
             who = (f"firmware {', '.join(with_it)} paused with it, so the machine (or one of its CPUs) "
                    "stalled, not only the plant" if with_it else "no firmware's commands paused with it")
-            lines.append(f"the plant's IMU frames of {data.scenario.robot_ids[0]} paused {len(late)} time(s) for more "
+            lines.append(f"the plant's IMU frames of {data.scenario.robot_ids[0]} paused {len(plant[0])} time(s) for more "
                          f"than {limit * 1e3:g} ms ({PAUSE_PERIODS} control periods); the longest, "
                          f"{(t1 - t0) * 1e3:.0f} ms, ended {t1 - rx[0]:.2f} s into the run, and {who}. In real "
                          f"time a car faults when its sensor frames stop for {PAUSE_PERIODS} periods, and a pause of "
                          "the plant process or of the whole machine (shared or virtual CPUs) is enough: rerun on a "
                          "quieter machine, or use --lockstep.")
-        lines += _firmware_pauses(data, limit, _gaps(rx, limit))
+        lines += _firmware_pauses(data, limit, plant)
     return lines
 
 
