@@ -35,7 +35,7 @@ from hal.bus import PreparedFrame, open_bus
 from hal.car_io import CarIO, SensorSet
 from hal.frames import DriverState, FirmwareState, MotorCommand
 from sim_plant.params import load_car_params
-from tools.errors import BusOffError, DualbeaconError, LockstepTimeout
+from tools.errors import BusOffError, ConfigError, DualbeaconError, LockstepTimeout
 from tools.scenario import Scenario, add_process_arguments, can_config, load_scenario
 
 HEARTBEAT_HZ = 10.0
@@ -566,18 +566,12 @@ def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace, clock: Any)
 def main(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
     if args.robot not in sc.robot_ids:
-        from tools.errors import ConfigError
-
         raise ConfigError(sc.source, "robots", f"a robot with id {args.robot!r}", sc.robot_ids)
     period_ms = 1e3 / sc.rates.control_hz
     if not 0.0 <= args.sensor_phase_ms <= 0.8 * period_ms:
-        from tools.errors import ConfigError
-
         raise ConfigError("command line", "--sensor-phase-ms", f"0 to {0.8 * period_ms:g} ms (80 % of the "
                           f"{period_ms:g} ms control period)", args.sensor_phase_ms)
     if not 0.0 <= args.spin_us <= 1000.0:
-        from tools.errors import ConfigError
-
         raise ConfigError("command line", "--spin-us", "0 to 1000 us", args.spin_us)
     stop = [False]
     bus = open_bus(can_config(sc, args.bus))
