@@ -177,7 +177,7 @@ from comms import messages as m
 from comms.messages import Beacon
 from comms.link import BeaconLink
 from comms.session import ZenohConfig, open_session
-mode, ep, gap = sys.argv[1], sys.argv[2], float(sys.argv[4])
+mode, ep, gap, rid = sys.argv[1], sys.argv[2], float(sys.argv[4]), sys.argv[5]
 cfg = ZenohConfig(listen=[], connect=[ep])
 
 def matched(pub):
@@ -197,7 +197,6 @@ if mode == "bare":
                               express=True, priority=zenoh.Priority.REAL_TIME)
     send = lambda k: pub.put(m.BEACON_STRUCT.pack(m.MAGIC, 1, 1, time.perf_counter(), k, b"A", 0., 0., 0., 0., 1))
 else:
-    rid = "A" if mode == "link" else "I"
     link = BeaconLink(cfg, "bench", rid, [], False, publisher_thread=(mode == "link"))
     pub = link._pub
     send = lambda k: link.publish_beacon(Beacon(time.perf_counter(), rid, k, 0., 0., 0., 0.))
@@ -230,7 +229,8 @@ class _Sender:
 
     def __init__(self, mode: str, ep: str) -> None:
         root = str(pathlib.Path(__file__).resolve().parent.parent)
-        self.proc = subprocess.Popen([sys.executable, "-c", SENDER, mode, ep, root, str(GAP_S)],
+        self.proc = subprocess.Popen([sys.executable, "-c", SENDER, mode, ep, root, str(GAP_S),
+                                      LINK_ROBOT.get(mode, "A")],
                                      stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
         self.sent = 0
 
