@@ -87,6 +87,35 @@ more so at p99, and bare Zenoh's own path is now short enough (80-110 us) that t
 about 30 %. Under SCHED_FIFO (both ends, as the firmware runs) every path was slower: bare p50
 115-154 us, the overhead +25 / +32 us.
 
+Session 13 (2026-12-14 04:37-04:46 UTC, the same VM, load < 0.4): the Zenoh threads that run
+BeaconLink's direct callbacks keep their Python thread state (:mod:`comms.threadstate`). Before,
+PyO3 made and deleted a thread state for every callback on such a thread. Measured alone (a bare
+sender, receivers in one process, 4 alternating runs of 3,000 beacons a path), that cost 11-32 us
+of p50 on a raw direct callback, and a BeaconLink receiver went from +14 / +20 us over bare Zenoh
+(its indirect callback) to -13 / 0 us. Five interleaved pairs of this module with the previous
+revision (a ``git worktree``, the same bench code) [%]:
+
+=========================  ==============================  ==============================
+figure                     before (median)                 after (median)
+=========================  ==============================  ==============================
+p50 overhead over bare     32.2 / 33.2 / 42.8 / 27.5 /     16.7 / 11.5 / 23.1 / 28.7 /
+                           32.6 (32.6)                     21.2 (21.2)
+p99 overhead over bare     37.7 / 27.6 / -25.2 / 29.2 /    -20.7 / 25.7 / 41.1 / 16.7 /
+                           63.8 (29.2)                     49.4 (25.7)
+runs meeting both targets  1 of 5                          3 of 5
+=========================  ==============================  ==============================
+
+Three runs before the pairs: p50 overhead 27.2 / 24.9 / 17.3 %, p99 19.8 / -13.5 / 23.8 %. The p50
+target now holds in every run; the p99 overhead still moves by +-35 points from run to run (bare
+Zenoh's own p99 moved 274-493 us over these runs), so about one run in four misses it.
+
+Tried, not kept: all three senders running at once, their messages interleaved 0.8 ms apart
+(so a hiccup of the machine hits every method alike, where now it hits whichever block is
+running). Three runs each, with and without the senders' 0.2 ms spin before each send: everything
+slower (bare p50 109-131 us), p50 overhead 27.1-30.5 %, p99 -4 to +51 %. That measures latency
+under the bench's own load (three senders and the receiver on two cores, where the extra thread
+of the link's path waits longest), not the latency of one beacon, so the blocks stay.
+
 Session 7: the receive path was the
 larger share. Stamped in the receiver, BeaconLink's handler took p50 37 us
 before the beacon was in the table: ``str(sample.key_expr)`` 7.4,
