@@ -31,17 +31,16 @@ import threading
 #: and end threads for its callbacks); the rest go on creating one per call.
 MAX_THREADS = 64
 
-_kept: set[int] = set()
+#: Idents of the threads that keep their state. Read it, don't change it: callers on the beacon
+#: path inline ``if get_ident() not in kept: keep_thread_state()`` to skip even the call.
+kept: set[int] = set()
 _lock = threading.Lock()
 _pythonapi = getattr(ctypes, "pythonapi", None)  # CPython only
 _ensure = None if _pythonapi is None else _pythonapi.PyGILState_Ensure
 if _ensure is not None:
     _ensure.argtypes = []
     _ensure.restype = ctypes.c_int
-#: ``threading.get_ident`` (for the one-line check callers inline: ``if get_ident() not in kept``)
 get_ident = threading.get_ident
-#: Idents of the threads that keep their state (read-only for callers).
-kept: frozenset[int] | set[int] = _kept
 
 
 def keep_thread_state() -> bool:
@@ -58,15 +57,15 @@ def keep_thread_state() -> bool:
         when :data:`MAX_THREADS` threads already do, or this is not CPython.
     """
     t = get_ident()
-    if t in _kept:
+    if t in kept:
         return True
     if _ensure is None:
         return False
     with _lock:
-        if t in _kept:
+        if t in kept:
             return True
-        if len(_kept) >= MAX_THREADS:
+        if len(kept) >= MAX_THREADS:
             return False
         _ensure()  # the GIL is held: this only raises the nesting count of this thread's state
-        _kept.add(t)
+        kept.add(t)
     return True

@@ -72,7 +72,7 @@ def test_zenoh_direct_callbacks_get_a_new_thread_state_each_call_unless_kept(rep
 
 
 def test_keep_thread_state_is_idempotent_and_bounded(monkeypatch: pytest.MonkeyPatch) -> None:
-    monkeypatch.setattr(threadstate, "_kept", set())
+    monkeypatch.setattr(threadstate, "kept", set())
     monkeypatch.setattr(threadstate, "MAX_THREADS", 2)
     results: list[tuple[bool, bool]] = []
     gate = threading.Event()
@@ -89,7 +89,7 @@ def test_keep_thread_state_is_idempotent_and_bounded(monkeypatch: pytest.MonkeyP
     for t in ths:
         t.join(5)
     assert results == [(True, True), (True, True), (False, False)]
-    assert len(threadstate._kept) == 2
+    assert len(threadstate.kept) == 2
 
 
 @pytest.mark.parametrize("direct", [True, False])
