@@ -114,7 +114,10 @@ Tried, not kept: all three senders running at once, their messages interleaved 0
 running). Three runs each, with and without the senders' 0.2 ms spin before each send: everything
 slower (bare p50 109-131 us), p50 overhead 27.1-30.5 %, p99 -4 to +51 %. That measures latency
 under the bench's own load (three senders and the receiver on two cores, where the extra thread
-of the link's path waits longest), not the latency of one beacon, so the blocks stay.
+of the link's path waits longest), not the latency of one beacon, so the blocks stay. Four
+interleaved pairs of that variant (with the spin) against the previous revision: p50 overhead
+35.6-44.1 % (median 42) before, 26.3-30.4 % (median 29.7) after; p99 overhead 27-92 % before,
+-18 to +19 % after. So the change holds under that load too, with the p50 at the target.
 
 Session 7: the receive path was the
 larger share. Stamped in the receiver, BeaconLink's handler took p50 37 us
