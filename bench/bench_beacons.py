@@ -119,6 +119,25 @@ interleaved pairs of that variant (with the spin) against the previous revision:
 35.6-44.1 % (median 42) before, 26.3-30.4 % (median 29.7) after; p99 overhead 27-92 % before,
 -18 to +19 % after. So the change holds under that load too, with the p50 at the target.
 
+Where the p99 overhead comes from: the publisher thread's hop, whose wake-up has a tail of its own.
+One run of :func:`latency` (3,000 a method), quantiles [us]:
+
+=========  ===  ===  ===  ===  ===  ====
+path       p50  p90  p95  p98  p99  99.5
+=========  ===  ===  ===  ===  ===  ====
+bare        91  146  173  216  252   356
+link       109  174  206  264  312   473
+inline      94  154  183  222  257   333
+=========  ===  ===  ===  ===  ===  ====
+
+The link's excess grows from 18 us at p50 to 60 at p99, while ``publisher_thread=False`` stays
+within 3-5 us of bare throughout. Twice the samples (60 rounds, four runs) did not steady the
+figure: p99 overhead 33.9 / 26.1 / 44.6 / 15.0 %, p50 25.1 / 23.2 / 21.5 / 21.2 %. Pinning the
+publisher thread to its caller's CPU, or making it follow the caller's CPU (``sched_getcpu`` at
+each publish), moved the p99 excess within the same run-to-run spread (6,000 beacons a path, 5 runs:
+unpinned +105 / +78 / +87 / +55 / -7 us, pinned +54 / +57 / +103 / +46 / +54, following +45 / +72
+/ +11), so neither was kept. The p99 overhead is at its target, not under it.
+
 Session 7: the receive path was the
 larger share. Stamped in the receiver, BeaconLink's handler took p50 37 us
 before the beacon was in the table: ``str(sample.key_expr)`` 7.4,
