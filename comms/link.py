@@ -104,7 +104,9 @@ class BeaconLink:
         without it, each call creates and deletes one). The handlers are short and
         never block on I/O; the price is that Zenoh's thread waits for the GIL
         while another thread of the process holds it (the control cycle holds
-        it for ~0.5 ms; Zenoh's leases are seconds). False: Zenoh's default.
+        it for ~0.5 ms; Zenoh's leases are seconds). The presence subscriber's handler
+        runs there too. False: Zenoh's default, whose callback threads are not
+        daemons: a process must then close the link before it can exit.
     publisher_thread : bool, optional
         True (default): beacons go through the bounded queue and this link's
         publisher thread, so the caller never enters Zenoh. False: the
@@ -177,8 +179,11 @@ class BeaconLink:
             if self.hears_reference:
                 self._subs.append(self.session.declare_subscriber(msg.reference_key(fleet),
                                                                   self._handler(self._on_reference)))
+            # Direct too: zenoh-python's indirect callback runs on a non-daemon Python thread that ends only
+            # when its subscriber is undeclared, so a process that raised before close() hung at exit
+            # (eclipse-zenoh/zenoh-python#434). Now the link starts no thread that outlives the process.
             self._alive_sub = self.session.liveliness().declare_subscriber(
-                msg.alive_wildcard(fleet), self._on_alive, history=True)
+                msg.alive_wildcard(fleet), self._handler(self._on_alive), history=True)
             self._token = self.session.liveliness().declare_token(msg.alive_key(fleet, robot_id))
         except Exception as exc:
             self.session.close()

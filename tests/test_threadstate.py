@@ -115,3 +115,49 @@ def test_beacon_link_keeps_the_state_of_the_zenoh_threads_that_run_its_handlers(
     finally:
         a.close()
         b.close()
+
+
+EXIT_CHILD = textwrap.dedent(r"""
+    import sys, threading, time
+    sys.path.insert(0, sys.argv[1])
+    from comms import threadstate
+    from comms.link import BeaconLink
+    from comms.messages import Beacon
+    from comms.session import loopback_mesh
+
+    cfg_a, cfg_b = loopback_mesh(2)
+    a = BeaconLink(cfg_a, "exitfleet", "A", [], False)
+    b = BeaconLink(cfg_b, "exitfleet", "B", ["A"], False)
+
+    def flood():                      # beacons keep arriving while the interpreter finalises
+        k = 0
+        while True:
+            a.publish_beacon(Beacon(time.time(), "A", k, 0.0, 0.0, 0.0, 0.0))
+            k += 1
+            time.sleep(0.0005)
+
+    threading.Thread(target=flood, daemon=True).start()
+    end = time.monotonic() + 10
+    while b.validator.accepted < 100 and time.monotonic() < end:
+        time.sleep(0.01)
+    print(b.validator.accepted, len(threadstate.kept), flush=True)
+    if sys.argv[2] == "raise":
+        raise RuntimeError("a failure after the links were opened")
+    sys.exit(0)                       # neither link closed
+""")
+
+
+@pytest.mark.parametrize("how", ["exit", "raise"])
+def test_a_process_that_never_closes_its_links_still_exits(repo_root: object, how: str) -> None:
+    """With beacons arriving on Zenoh threads that keep their Python thread state, and neither link
+    closed: the process ends, with its own exit code. Before, BeaconLink's presence subscriber ran on
+    zenoh-python's non-daemon callback thread, and such a process hung at exit for ever."""
+    for _ in range(3):
+        out = subprocess.run([sys.executable, "-c", EXIT_CHILD, str(repo_root), how], capture_output=True,
+                             text=True, timeout=30)
+        accepted, kept = map(int, out.stdout.split())
+        assert accepted >= 100 and kept >= 1, out
+        if how == "raise":
+            assert out.returncode == 1 and "a failure after the links were opened" in out.stderr, out
+        else:
+            assert out.returncode == 0, out
