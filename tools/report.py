@@ -60,16 +60,16 @@ def _gaps(rx: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
     return rx[late], rx[late + 1]
 
 
-def _firmware_pauses(data: RunData, limit: float, plant: tuple[np.ndarray, np.ndarray]) -> list[str]:
+def _firmware_pauses(data: RunData, limit: float) -> list[str]:
     """A line per car whose MotorCommand frames paused longer than ``limit`` [s] while the plant ran on
-    (no gap of the plant's overlaps it), and one that says why a firmware pauses."""
+    (no gap of the plant's overlaps it by half of ``limit``, the test the plant's line names its firmwares
+    by), and one that says why a firmware pauses."""
     from sim_plant.nodes import WATCHDOG_S
 
     t_ref = data.imu_rx_s[0] if len(data.imu_rx_s) else None
     lines = []
     for rid, cmd in data.cmd_rx_s.items():
-        alone = [(a, b) for a, b in zip(*_gaps(cmd, limit))
-                 if not np.any((np.minimum(plant[1], b) - np.maximum(plant[0], a)) > 0)]
+        alone = [(a, b) for a, b in zip(*_gaps(cmd, limit)) if not _paused_within(data.imu_rx_s, a, b, limit)]
         if not alone:
             continue
         a, b = max(alone, key=lambda g: g[1] - g[0])
@@ -119,7 +119,7 @@ def what_happened(data: RunData) -> list[str]:
                          f"time a car faults when its sensor frames stop for {PAUSE_PERIODS} periods, and a pause of "
                          "the plant process or of the whole machine (shared or virtual CPUs) is enough: rerun on a "
                          "quieter machine, or use --lockstep.")
-        lines += _firmware_pauses(data, limit, plant)
+        lines += _firmware_pauses(data, limit)
     return lines
 
 
