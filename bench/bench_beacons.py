@@ -346,7 +346,8 @@ def latency() -> tuple[np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
         for r in range(N_BLOCKS):
             if time.monotonic() > t_end:
                 break
-            for mode in MODES[r % 3:] + MODES[:r % 3]:
+            k = r % len(MODES)
+            for mode in MODES[k:] + MODES[:k]:
                 s = senders[mode]
                 s.block(PER_BLOCK)
                 end = time.monotonic() + 0.2  # the block's last messages are in flight for < 1 ms

@@ -63,7 +63,9 @@ def test_zenoh_direct_callbacks_get_a_new_thread_state_each_call_unless_kept(rep
     r = json.loads(out.stdout)
     plain, keep = r["plain"], r["keep"]
     assert plain["calls"] == 40 and keep["calls"] == 40, r
-    assert plain["fresh"] == plain["calls"], r  # every call a new state
+    assert plain["fresh"] == plain["calls"], (  # every call a new state
+        f"zenoh-python/PyO3 now keep a thread state between direct callbacks themselves, so "
+        f"comms.threadstate may no longer be needed: {r}")
     assert not plain["kept"]
     # the warm-up call (before the 40 counted) already kept each thread it ran on, so at most the
     # threads it did not run on are fresh once
