@@ -65,7 +65,7 @@ BARE_LOOP = r"""
 import json, os, sys, time
 n, period, prio, nice, slice_s = int(sys.argv[1]), float(sys.argv[2]), int(sys.argv[3]), int(sys.argv[4]), float(sys.argv[5])
 sys.path.insert(0, sys.argv[6])
-from firmware_py.sched import set_realtime_priority
+from base.realtime import set_realtime_priority
 set_realtime_priority(prio, nice, slice_s)   # as the firmware does (it falls back as the firmware would)
 starts = []
 nxt = time.monotonic() + period

@@ -39,7 +39,7 @@ from comms.neighbours import BeaconValidator, NeighbourTable
 from comms.pubthread import Doorbell
 from comms.session import ZenohConfig, open_session
 from comms.threadstate import get_ident, keep_thread_state, kept
-from tools.errors import BeaconRejected, CommsError
+from base.errors import BeaconRejected, CommsError
 
 #: Beacons kept per neighbour for :meth:`BeaconLink.beacons_at` (lockstep).
 HISTORY = 16
@@ -72,7 +72,7 @@ class BeaconLink:
     robot_id : str
         This car.
     hears : iterable of str
-        Neighbours this car hears (:func:`comms.topology.hears`).
+        Neighbours this car hears (:func:`base.topology.hears`).
     hears_reference : bool
         Whether to subscribe to the remote-control reference.
     beacon_period_s : float, optional

@@ -23,7 +23,7 @@ Key expressions::
     dualbeacon/<fleet>/plant               PlantTruthBatch, the SITL plant's ground truth of every car
     dualbeacon/<fleet>/alive/<robot>       liveliness token of a car's session
 
-Decoders are pure and raise :class:`tools.errors.BeaconRejected` with a
+Decoders are pure and raise :class:`base.errors.BeaconRejected` with a
 ``reason`` from :data:`REJECT_REASONS`; the sequence check is stateful and
 lives in :class:`comms.neighbours.BeaconValidator`.
 """
@@ -36,7 +36,7 @@ import re
 import struct
 from dataclasses import dataclass, field
 
-from tools.errors import BeaconRejected, ProtocolError
+from base.errors import BeaconRejected, ProtocolError
 
 #: First two bytes of every payload.
 MAGIC = b"DB"

@@ -15,7 +15,7 @@ from __future__ import annotations
 from collections.abc import Iterable
 
 from comms.messages import REJECT_REASONS, Beacon, decode_beacon
-from tools.errors import BeaconRejected
+from base.errors import BeaconRejected
 
 
 class NeighbourTable:

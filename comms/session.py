@@ -22,7 +22,7 @@ from typing import Any
 
 import zenoh
 
-from tools.errors import CommsError
+from base.errors import CommsError
 
 MODES = ("peer", "client", "router")
 

@@ -30,12 +30,12 @@ from comms.remote import integrate_reference
 from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
 from firmware_py.safety import Mode, describe_causes
-from firmware_py.sched import normal_scheduling, pin_cpus, set_realtime_priority
+from base.realtime import freeze_heap, normal_scheduling, pin_cpus, set_realtime_priority, sleep_until
 from hal.bus import PreparedFrame, open_bus
 from hal.car_io import CarIO, SensorSet
 from hal.frames import DriverState, FirmwareState, MotorCommand
 from sim_plant.params import load_car_params
-from tools.errors import BusOffError, ConfigError, DualbeaconError, LockstepTimeout
+from base.errors import BusOffError, ConfigError, DualbeaconError, LockstepTimeout
 from tools.scenario import Scenario, add_process_arguments, can_config, load_scenario
 
 HEARTBEAT_HZ = 10.0
@@ -452,16 +452,6 @@ def run_timer(shell: CarShell, steps: int, speed: float, stop: list[bool], first
     return False
 
 
-def sleep_until(t: float, spin_s: float = 0.0) -> None:
-    """Sleep to ``t`` [s of ``time.monotonic()``], spinning its last ``spin_s`` [s] (none when late).
-
-    Keep ``spin_s`` short: a spin holds the GIL, and the Zenoh threads wait for it that long.
-    """
-    wait = t - time.monotonic()
-    if wait > spin_s:
-        time.sleep(wait - spin_s)
-    while time.monotonic() < t:
-        pass
 
 
 def due_sensors(io: CarIO, deadline: float, lag: int, cycles: int, first: SensorSet | None = None) -> SensorSet | None:
@@ -539,17 +529,6 @@ def run_lockstep(shell: CarShell, steps: int, timeout_s: float, stop: list[bool]
         shell.compute_s = time.monotonic() - start
 
 
-def freeze_heap() -> None:
-    """Collect once, then hide every start-up object from the garbage collector (``gc.freeze``).
-
-    A full collection otherwise walks the whole heap (numpy, numba, zenoh: ~120,000 objects, 36 ms
-    here on a quiet machine, ~100 ms on a busy one: enough for a sensor timeout). After the freeze it
-    walks only what the loop allocated since (microseconds). Call it once, before the loop.
-    """
-    import gc
-
-    gc.collect()
-    gc.freeze()
 
 
 def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace, clock: Any) -> Any:
@@ -600,7 +579,7 @@ def main(args: argparse.Namespace) -> int:
     steps = int(round(sc.duration_s * sc.rates.control_hz))
     freeze_heap()
     # real-time scheduling only now, for every thread: the start-up above (CarShell's warm-up, the
-    # collection) must not run under SCHED_FIFO beside other real-time loops (firmware_py/sched.py)
+    # collection) must not run under SCHED_FIFO beside other real-time loops (base/realtime.py)
     sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6, args.batch) + pin_cpus(args.cpus)
     print(f"firmware {args.robot}: node {shell.node_id}, bus {bus.interface}:{bus.channel} ({bus.reason}; node filter "
           f"{'in the kernel' if bus.kernel_filtered else 'in the HAL'}), hears "

@@ -17,8 +17,8 @@ Semantics common to every backend
       adapter tags and drops them).
     * :meth:`CanBus.recv` returns error frames (``is_error_frame=True``) after
       counting them in :meth:`CanBus.health`; a bus-off error frame raises
-      :class:`tools.errors.BusOffError` instead. A send or receive failure of
-      the interface raises :class:`tools.errors.BusError` (``BusOffError`` when
+      :class:`base.errors.BusOffError` instead. A send or receive failure of
+      the interface raises :class:`base.errors.BusError` (``BusOffError`` when
       the interface is down). Nothing is swallowed.
     * Timestamps are the interface's receive timestamps, epoch seconds.
 
@@ -68,7 +68,7 @@ import can
 from hal import netns
 from hal.datagram import MalformedDatagram, decode_datagram, encode_datagram
 from hal.frames import MAX_ARBITRATION_ID, MAX_CLASSIC_DATA, Frame
-from tools.errors import BusError, BusOffError, ConfigError
+from base.errors import BusError, BusOffError, ConfigError
 
 log = logging.getLogger(__name__)
 

@@ -12,7 +12,7 @@ CRCs, repeated/skipped counters, wrong lengths and unknown ids of *this*
 car's node are dropped and counted (``rejected``). Frames of other nodes are
 ignored before decoding (cheap: one shift) and counted in ``foreign_frames``.
 Error frames are counted by the bus (:meth:`CarIO.health`); a bus-off raises
-:class:`tools.errors.BusOffError` out of the read call.
+:class:`base.errors.BusOffError` out of the read call.
 """
 from __future__ import annotations
 
@@ -32,7 +32,7 @@ from hal.frames import (
     MotorStatus,
     NodeRole,
 )
-from tools.errors import ProtocolError
+from base.errors import ProtocolError
 
 _SHIFT = codec.NODE_SHIFT
 

@@ -17,7 +17,7 @@ Encoding rules
       cantools does (``round((value - offset) / scale)``).
     * Wrapping signals (DBC signal attribute ``Wrapping = 1``: the encoder
       counts) are wrapped modulo ``2**length`` into the signed range instead.
-    * NaN is rejected with :class:`tools.errors.ProtocolError`.
+    * NaN is rejected with :class:`base.errors.ProtocolError`.
 
 End-to-end protection (safety frames: the messages with ``crc`` and ``counter`` signals)
     AUTOSAR E2E profile 1 layout: CRC in byte 0, 4-bit rolling counter in the
@@ -53,7 +53,7 @@ from hal.frames import (
     NodeRole,
     SensorNodeState,
 )
-from tools.errors import FrameRejected, ProtocolError
+from base.errors import FrameRejected, ProtocolError
 
 DBC_PATH = pathlib.Path(__file__).resolve().with_name("protocol.dbc")
 NODE_SHIFT = 5

@@ -17,7 +17,7 @@ import pathlib
 import shutil
 import subprocess
 
-from tools.errors import EnvironmentUnavailable
+from base.errors import EnvironmentUnavailable
 
 CLONE_NEWNET = 0x40000000
 MULTICAST_ROUTE = "224.0.0.0/4"

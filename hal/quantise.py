@@ -8,7 +8,7 @@ the DBC range, the same round-half-to-even of ``(value - offset) / scale``,
 the same ``raw * scale + offset`` back, the same 24-bit wrap of encoder
 counts. All scales and ranges come from the DBC through :mod:`hal.codec`.
 
-NaN is rejected with :class:`tools.errors.ProtocolError`, as the encoder does.
+NaN is rejected with :class:`base.errors.ProtocolError`, as the encoder does.
 """
 from __future__ import annotations
 
@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from hal.codec import ENCODERS, IMU, MOTOR_COMMAND, SignalInfo, signal_info
-from tools.errors import ProtocolError
+from base.errors import ProtocolError
 
 
 @numba.njit(cache=True)

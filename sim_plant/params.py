@@ -8,7 +8,7 @@ from typing import Any
 
 import yaml
 
-from tools.errors import ConfigError
+from base.errors import ConfigError
 
 DEFAULT_PATH = pathlib.Path(__file__).with_name("car_default.yaml")
 

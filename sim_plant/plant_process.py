@@ -30,7 +30,7 @@ from sim_plant.nodes import MotorDriver, applied_torques, sensor_samples
 from sim_plant.params import load_car_params
 from sim_plant.physics import rk4_advance
 from sim_plant.plant import Plant
-from tools.errors import LockstepTimeout
+from base.errors import LockstepTimeout
 from tools.scenario import Scenario, add_process_arguments, can_config, load_scenario
 
 HEARTBEAT_HZ = 10.0
@@ -318,8 +318,7 @@ def main(args: argparse.Namespace) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     signal.signal(signal.SIGINT, on_signal)
-    from firmware_py.firmware import freeze_heap
-    from firmware_py.sched import normal_scheduling, pin_cpus, set_realtime_priority
+    from base.realtime import freeze_heap, normal_scheduling, pin_cpus, set_realtime_priority
 
     publish, pub = make_truth_publisher(sc, args)
     bus = open_bus(can_config(sc, args.bus))
@@ -330,7 +329,7 @@ def main(args: argparse.Namespace) -> int:
         nodes = PlantNodes(sc, io, publish)
         freeze_heap()
         # real-time scheduling only now, for every thread: the start-up must not run under SCHED_FIFO
-        # beside other real-time loops (firmware_py/sched.py)
+        # beside other real-time loops (base/realtime.py)
         sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6, args.batch) + pin_cpus(args.cpus)
         print(f"plant: {len(sc.robots)} car(s), bus {bus.interface}:{bus.channel} ({bus.reason}), "
               f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}, {sched}", file=sys.stderr, flush=True)

@@ -47,7 +47,7 @@ from hal.frames import (
     NodeRole,
     SensorNodeState,
 )
-from tools.errors import BusError, BusOffError
+from base.errors import BusError, BusOffError
 
 HAVE_VCAN0 = vcan0_available()
 if HAVE_VCAN0 or not pathlib.Path("/sys/class/net/vcan0").exists():
@@ -425,7 +425,7 @@ def test_udp_multicast_raises_the_membership_limit_or_says_how(private_netns, mo
 def test_unknown_interface_and_bad_config() -> None:
     with pytest.raises(BusError, match="unknown CAN interface"):
         open_bus({"interface": "no_such_interface"})
-    from tools.errors import ConfigError
+    from base.errors import ConfigError
 
     with pytest.raises(ConfigError, match="can.bitrate"):
         CanConfig.from_mapping({"interface": "socketcan", "bitrate": -5})

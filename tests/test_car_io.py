@@ -21,7 +21,7 @@ from hal.frames import (
     MotorStatus,
     NodeRole,
 )
-from tools.errors import BusOffError, ProtocolError
+from base.errors import BusOffError, ProtocolError
 
 _UNIQUE = itertools.count()
 

@@ -22,7 +22,7 @@ from hal.frames import (
     NodeRole,
     SensorNodeState,
 )
-from tools.errors import FrameRejected, ProtocolError
+from base.errors import FrameRejected, ProtocolError
 
 # database=None: nothing is written into the checkout (the vcan VM sees it read-only).
 FUZZ = settings(max_examples=400, deadline=None, database=None,

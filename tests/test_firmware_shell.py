@@ -38,7 +38,7 @@ def test_freeze_heap_makes_a_full_collection_cheap() -> None:
     """After ``freeze_heap`` the start-up objects are in the permanent generation: not walked."""
     import gc
 
-    from firmware_py.firmware import freeze_heap
+    from base.realtime import freeze_heap
 
     before = gc.get_freeze_count()
     try:
@@ -351,16 +351,16 @@ def test_the_spin_is_at_most_a_tenth_of_the_period(monkeypatch, speed: float, sp
 def test_set_realtime_priority_sets_the_nice_value_and_says_so() -> None:
     """In a child process (nice is per thread on Linux and would stay with the test run): a nice value
     is applied and reported; one the process may not take is refused, said, and it runs on."""
-    code = ("import os; from firmware_py.sched import set_realtime_priority as s; "
+    code = ("import os; from base.realtime import set_realtime_priority as s; "
             "print(s(0, 7)); print(os.getpriority(os.PRIO_PROCESS, 0)); print(s(0, 0))")
     out = run_child(code)
     assert out.stdout.split("\n")[:3] == ["normal scheduling, nice 7", "7", "normal scheduling"], out.stdout
-    lower = ("import os; os.setpriority(os.PRIO_PROCESS, 0, 5); from firmware_py.sched import "
+    lower = ("import os; os.setpriority(os.PRIO_PROCESS, 0, 5); from base.realtime import "
              "set_realtime_priority as s; os.setuid(65534) if os.geteuid() == 0 else None; print(s(0, -5))")
     out = run_child(lower)
     assert out.stdout.startswith("normal scheduling (nice -5 refused"), out.stdout
     # SCHED_FIFO refused: the process falls back to the nice value and the slice, and says so
-    fifo = ("import os; from firmware_py.sched import set_realtime_priority as s; "
+    fifo = ("import os; from base.realtime import set_realtime_priority as s; "
             "os.setuid(65534) if os.geteuid() == 0 else None; print(s(20, 0, 100e-6)); "
             "print(os.sched_getscheduler(0) == os.SCHED_OTHER)")
     out = run_child(fifo)
@@ -369,7 +369,7 @@ def test_set_realtime_priority_sets_the_nice_value_and_says_so() -> None:
     assert said.endswith(", slice 0.1 ms)") or "slice ignored" in said, said
     assert other == "True"
     if os.geteuid() == 0:   # and granted where it may: SCHED_FIFO, every later thread too
-        code = ("import os, threading; from firmware_py.sched import set_realtime_priority as s; "
+        code = ("import os, threading; from base.realtime import set_realtime_priority as s; "
                 "print(s(20, -5, 100e-6)); t = threading.Thread(target=lambda: print(os.sched_getscheduler(0) "
                 "== os.SCHED_FIFO, os.sched_getparam(0).sched_priority)); t.start(); t.join()")
         out = run_child(code)
@@ -451,7 +451,7 @@ def test_the_launcher_runs_every_lockstep_process_as_sched_batch(tmp_path) -> No
 def test_batch_scheduling_reaches_every_thread_and_keeps_the_nice_value() -> None:
     """In a child process: a thread started before the call and one started after both run under
     SCHED_BATCH, at the nice value asked for; no privilege is needed."""
-    code = ("import os, threading; from firmware_py.sched import set_realtime_priority as s; "
+    code = ("import os, threading; from base.realtime import set_realtime_priority as s; "
             "e = threading.Event(); t = threading.Thread(target=e.wait); t.start(); print(s(0, 4, batch=True)); "
             "u = threading.Thread(target=lambda: print(os.sched_getscheduler(0) == os.SCHED_BATCH)); u.start(); "
             "u.join(); print(os.sched_getscheduler(0) == os.SCHED_BATCH, "
@@ -464,7 +464,7 @@ def test_batch_scheduling_reaches_every_thread_and_keeps_the_nice_value() -> Non
 def test_a_refused_sched_batch_is_said_and_the_process_runs_on() -> None:
     """A sandbox (seccomp) may refuse sched_setscheduler. MOCK: the refusal is a stand-in raising EPERM,
     as no refusing sandbox is at hand; the nice value still applies, and the line says what happened."""
-    code = ("import os, errno; from firmware_py.sched import set_realtime_priority as s\n"
+    code = ("import os, errno; from base.realtime import set_realtime_priority as s\n"
             "def refuse(*a): raise PermissionError(errno.EPERM, 'Operation not permitted')\n"
             "os.sched_setscheduler = refuse\n"
             "print(s(0, 2, batch=True)); print(os.sched_getscheduler(0) == os.SCHED_OTHER, os.getpriority(os.PRIO_PROCESS, 0))")
@@ -477,7 +477,7 @@ def test_set_realtime_priority_sets_the_slice_and_threads_inherit_it() -> None:
     """In a child process: the slice is set through sched_setattr, read back, and inherited by a thread
     started afterwards (the Zenoh and publisher threads start after it); a slice out of range is refused,
     said, and the process runs on."""
-    code = ("import os, threading, time; from firmware_py.sched import set_realtime_priority as s; "
+    code = ("import os, threading, time; from base.realtime import set_realtime_priority as s; "
             "print(s(0, 0, 250e-6)); t = threading.Thread(target=time.sleep, args=(0.5,)); t.start(); "
             "print(sorted({l.split()[-1] for tid in os.listdir('/proc/self/task') "
             "for l in open(f'/proc/self/task/{tid}/sched') if l.startswith('se.slice')})); "
@@ -496,7 +496,7 @@ def test_scheduling_reaches_the_threads_started_before_it() -> None:
     the publisher threads already run: every thread gets it (nice, slice, the CPU affinity, and as root
     SCHED_FIFO, one priority below the calling thread's: I/O must not delay the control loop; the tests
     above show that threads started later inherit it). In a child process."""
-    code = ("import os, threading; from firmware_py.sched import set_realtime_priority as s, pin_cpus as p; "
+    code = ("import os, threading; from base.realtime import set_realtime_priority as s, pin_cpus as p; "
             "e = threading.Event(); t = threading.Thread(target=e.wait); t.start(); "
             "print(s(0, 3, 250e-6)); print(os.getpriority(os.PRIO_PROCESS, t.native_id)); "
             "print([l.split()[-1] for l in open(f'/proc/self/task/{t.native_id}/sched') if l.startswith('se.slice')]); "
@@ -507,7 +507,7 @@ def test_scheduling_reaches_the_threads_started_before_it() -> None:
     if "ignored by this kernel" not in said:
         assert said == "normal scheduling, nice 3, slice 0.25 ms" and slices == "['250000']", (said, slices)
     if os.geteuid() == 0:
-        code = ("import os, threading; from firmware_py.sched import set_realtime_priority as s; "
+        code = ("import os, threading; from base.realtime import set_realtime_priority as s; "
                 "e = threading.Event(); t = threading.Thread(target=e.wait); t.start(); print(s(20)); "
                 "print(os.sched_getscheduler(t.native_id) == os.SCHED_FIFO, "
                 "os.sched_getparam(t.native_id).sched_priority); e.set(); t.join()")
@@ -669,7 +669,7 @@ def test_the_launcher_pins_firmwares_and_plant_only_when_asked(tmp_path) -> None
 
 
 def test_cpu_lists_are_checked_and_pinning_is_inherited_by_later_threads() -> None:
-    from firmware_py.sched import parse_cpus
+    from base.realtime import parse_cpus
 
     allowed = sorted(os.sched_getaffinity(0))
     assert parse_cpus(",".join(map(str, allowed))) == frozenset(allowed)
@@ -679,7 +679,7 @@ def test_cpu_lists_are_checked_and_pinning_is_inherited_by_later_threads() -> No
         with pytest.raises(ValueError, match=why):
             parse_cpus(bad)
     cpu = allowed[-1]
-    code = ("import os, threading; from firmware_py.sched import pin_cpus; "
+    code = ("import os, threading; from base.realtime import pin_cpus; "
             f"print(pin_cpus(frozenset({{{cpu}}}))); t = threading.Thread(target=lambda: "
             "print(sorted(os.sched_getaffinity(0)))); t.start(); t.join()")
     out = run_child(code)

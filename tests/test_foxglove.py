@@ -172,7 +172,7 @@ def test_studio1_layout_is_the_same_panels_in_the_old_format():
 
 
 def test_studio1_layout_rejects_an_unknown_panel():
-    from tools.errors import LogError
+    from base.errors import LogError
     from tools.layout_studio1 import studio1_layout
 
     with pytest.raises(LogError, match="'Teleop' has no Studio 1.x equivalent"):
@@ -274,7 +274,7 @@ def test_live_view_serves_the_same_messages():
 
 def test_live_view_refuses_non_loopback():
     pytest.importorskip("foxglove", reason="foxglove-sdk (the 'live' extra) is not installed")
-    from tools.errors import ConfigError
+    from base.errors import ConfigError
     from tools.foxglove import LiveView
 
     with pytest.raises(ConfigError, match="loopback"):

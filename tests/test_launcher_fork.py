@@ -88,7 +88,7 @@ def test_fork_after_a_zenoh_session_is_refused_clearly() -> None:
     code = ("import io\n"
             "from comms.session import ZenohConfig, open_session, zenoh_started_here\n"
             "from tools.cmd_sitl import ForkedProcess\n"
-            "from tools.errors import EnvironmentUnavailable\n"
+            "from base.errors import EnvironmentUnavailable\n"
             "print(zenoh_started_here())\n"
             "open_session(ZenohConfig(listen=['tcp/127.0.0.1:0'])).close()\n"
             "print(zenoh_started_here())\n"

@@ -17,7 +17,7 @@ from mcap.reader import make_reader
 
 from tools import cmd_log, schemas
 from tools.cli import main as cli_main
-from tools.errors import LogError
+from base.errors import LogError
 from tools.mcaplog import McapLog
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -15,7 +15,7 @@ import pytest
 from mcap.reader import make_reader
 
 from tools import schemas
-from tools.errors import LogError
+from base.errors import LogError
 from tools.mcaplog import AsyncMcapLog, McapLog, encode_json
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))

@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 
 from comms import messages as m
 from comms.messages import Beacon, Reference, SafetyMode, Telemetry
-from tools.errors import BeaconRejected, ProtocolError
+from base.errors import BeaconRejected, ProtocolError
 
 BEACON = Beacon(1.5, "A", 7, 1.25, -0.5, 2.0, 0.25, SafetyMode.DEGRADED)
 BEACON_HEX = ("44420101" "000000000000f83f" "07000000" "41000000000000000000000000000000"

@@ -12,7 +12,7 @@ import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings, strategies as st
 
-from tools.errors import ConfigError
+from base.errors import ConfigError
 from tools.scenario import MAX_ROBOTS, load_scenario, parse_scenario
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent

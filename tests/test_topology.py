@@ -1,10 +1,10 @@
-"""comms.topology: who hears whom, adjacency, reference, validation."""
+"""base.topology: who hears whom, adjacency, reference, validation."""
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from comms.topology import adjacency_matrix, check_reference_to, hears, hears_reference
+from base.topology import adjacency_matrix, check_reference_to, hears, hears_reference
 
 IDS = ["A", "B", "C"]
 

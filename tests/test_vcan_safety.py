@@ -4,7 +4,7 @@
   (can-utils), is rejected by the HAL's E2E receiver and counted as
   ``bad_crc``; good frames around it are accepted.
 * Bus errors reach the HAL: ``ip link set vcan0 down`` under an open bus makes
-  sending fail with :class:`tools.errors.BusError` (not a hang, not silence).
+  sending fail with :class:`base.errors.BusError` (not a hang, not silence).
 
 They need a real ``vcan0``: the QEMU guest of ``make test-vcan`` has one; on a
 host whose kernel has vcan, the fixture makes one in the test session's own
@@ -135,7 +135,7 @@ def test_repeated_counter_unknown_id_and_wrong_length_are_counted(car) -> None:
 
 def test_bus_off_error_frame_reaches_the_hal(car) -> None:
     """A bus-off error frame (CAN_ERR_FLAG | CAN_ERR_BUSOFF) on the socket raises BusOffError from the read."""
-    from tools.errors import BusOffError
+    from base.errors import BusOffError
 
     _cansend(0x20000000 | 0x040, bytes(8), extended=True)
     with pytest.raises(BusOffError):
@@ -150,7 +150,7 @@ def test_kernel_node_filter_drops_other_cars_frames_but_not_errors(car) -> None:
     bus-off error frame still reaches the HAL."""
     from hal import codec
     from hal.frames import ImuSample
-    from tools.errors import BusOffError
+    from base.errors import BusOffError
 
     car.filter_own_node()
     assert car.bus.kernel_filtered
@@ -170,7 +170,7 @@ def test_kernel_node_filter_drops_other_cars_frames_but_not_errors(car) -> None:
 def test_link_down_reaches_the_hal_on_send(car) -> None:
     """``ip link set vcan0 down`` under the HAL's open bus: writing the motor command raises, fast."""
     from hal.frames import MotorCommand
-    from tools.errors import BusError
+    from base.errors import BusError
 
     car.write_motor(MotorCommand(3, 0.0, 0.0, False))
     _link("down")
@@ -184,7 +184,7 @@ def test_link_down_reaches_the_hal_on_send(car) -> None:
 
 def test_link_down_reaches_the_hal_on_receive(car) -> None:
     """Waiting for sensors while vcan0 goes down: BusError out of read_sensors, not a silent timeout."""
-    from tools.errors import BusError
+    from base.errors import BusError
 
     _link("down")
     t = time.monotonic()

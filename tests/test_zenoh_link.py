@@ -23,8 +23,8 @@ from comms import messages as m
 from comms.link import BeaconLink
 from comms.messages import Beacon, SafetyMode, Telemetry
 from comms.session import ZenohConfig, free_port, loopback_mesh, open_session
-from comms.topology import hears, hears_reference
-from tools.errors import CommsError
+from base.topology import hears, hears_reference
+from base.errors import CommsError
 
 pytestmark = pytest.mark.timeout(30)
 
@@ -180,7 +180,7 @@ def test_a_zenoh_runtime_zenoh_cannot_parse_is_a_clear_error(repo_root: object) 
     env = {**os.environ, "PYTHONPATH": str(repo_root), "ZENOH_RUNTIME": "(bogus: (worker_threads: 1))"}
     code = textwrap.dedent("""
         from comms.session import loopback_mesh, open_session
-        from tools.errors import CommsError
+        from base.errors import CommsError
         try:
             open_session(loopback_mesh(1)[0]).close()
             print("OPENED")

@@ -12,7 +12,7 @@ from tools import single_threaded_blas
 
 single_threaded_blas()  # before any command imports numpy
 
-from tools.errors import DualbeaconError  # noqa: E402
+from base.errors import DualbeaconError  # noqa: E402
 
 #: subcommand -> (module, one-line help). Modules are imported only when their command runs.
 COMMANDS: dict[str, tuple[str, str]] = {

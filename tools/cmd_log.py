@@ -27,7 +27,7 @@ from mcap.stream_reader import StreamReader, breakup_chunk
 from mcap.writer import CompressionType, Writer
 
 from hal.frames import Frame
-from tools.errors import LogError
+from base.errors import LogError
 
 CAN_FRAME_SCHEMA = "dualbeacon.CanFrame"
 
@@ -372,7 +372,7 @@ def export_can(path: str, out_path: str) -> int:
         Bad log, unsupported suffix, or the output cannot be created.
     """
     from hal.bus import FrameLogWriter
-    from tools.errors import BusError
+    from base.errors import BusError
 
     frames = iter_can_frames(path)
     first = next(frames, None)  # open the log (and fail) before creating the output

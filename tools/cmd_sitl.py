@@ -25,7 +25,7 @@ import time
 from dataclasses import dataclass, field
 from typing import IO
 
-from tools.errors import ChildProcessFailed, EnvironmentUnavailable
+from base.errors import ChildProcessFailed, EnvironmentUnavailable
 from tools.scenario import Scenario, cpu_list, load_scenario, nice_value, slice_us
 
 POLL_S = 0.1
@@ -274,7 +274,7 @@ RECORDER_NICE = 10
 CONTROL_RT_PRIORITY = 20
 #: Real time, normal scheduling: the firmwares' nice value; the plant's is twice it (see --control-nice).
 CONTROL_NICE = -5
-#: Real time: the firmwares' and the plant's scheduling slice [us] (see firmware_py/sched.py).
+#: Real time: the firmwares' and the plant's scheduling slice [us] (see base/realtime.py).
 CONTROL_SLICE_US = 100.0
 
 
@@ -334,7 +334,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     slice_arg = ["--slice-us", repr(args.control_slice_us)] if not args.lockstep else []
     pins = {who: ["--cpus", ",".join(map(str, sorted(cpus)))] if cpus and not args.lockstep else []
             for who, cpus in (("firmware", args.firmware_cpus), ("plant", args.plant_cpus))}
-    # lockstep: throughput only; no process preempts another on waking (firmware_py/sched.py)
+    # lockstep: throughput only; no process preempts another on waking (base/realtime.py)
     batch = ["--batch"] if args.lockstep else []
     kids = []
     if not args.no_record:
@@ -403,7 +403,7 @@ def preload_process_modules(no_record: bool) -> None:
 def main(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
     if len(sc.robots) > 63:
-        from tools.errors import ConfigError
+        from base.errors import ConfigError
 
         raise ConfigError(sc.source, "robots", "at most 63 cars for a SITL (CAN node ids 1..63 on one bus); "
                           "`dualbeacon sim` runs up to 1000", f"{len(sc.robots)} cars")

@@ -310,14 +310,14 @@ class LiveView:
 
     Raises
     ------
-    tools.errors.ConfigError
+    base.errors.ConfigError
         For a non-loopback host.
     ImportError
         Without ``foxglove-sdk`` (``pip install -e '.[live]'``).
     """
 
     def __init__(self, port: int = 8765, host: str = "127.0.0.1", name: str = "dualbeacon") -> None:
-        from tools.errors import ConfigError
+        from base.errors import ConfigError
 
         if not host.startswith(_LOOPBACK):
             raise ConfigError("--foxglove-ws", "host", "a loopback address (127.0.0.1, localhost, ::1)", host)

@@ -16,7 +16,7 @@ from __future__ import annotations
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from tools.errors import LogError
+from base.errors import LogError
 
 #: Panel type in the foxglove-sdk layout -> panel id prefix in Studio 1.x.
 PANEL_TYPES = {"ThreeDee": "3D", "Log": "RosOut", "Plot": "Plot", "StateTransitions": "StateTransitions",

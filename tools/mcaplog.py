@@ -53,7 +53,7 @@ from typing import Any, Callable, Iterable, Mapping
 
 from mcap.writer import CompressionType, Writer
 
-from tools.errors import LogError
+from base.errors import LogError
 from tools.mcapfast import fast_add
 
 try:  # orjson: ~0.5 us per telemetry message instead of ~6 us with json

@@ -63,7 +63,7 @@ from hal import codec
 from hal.frames import Frame
 from tools import foxglove as fx
 from tools import schemas
-from tools.errors import BeaconRejected, DualbeaconError, EnvironmentUnavailable, FrameRejected, ProtocolError
+from base.errors import BeaconRejected, DualbeaconError, EnvironmentUnavailable, FrameRejected, ProtocolError
 from tools.mcaplog import AsyncMcapLog
 
 KIND_BY_MESSAGE = schemas.KIND_BY_MESSAGE
@@ -790,7 +790,7 @@ def main(args: argparse.Namespace) -> int:
     if args.nice:
         os.nice(args.nice)
     if args.rt_priority or args.batch:
-        from firmware_py.sched import set_realtime_priority
+        from base.realtime import set_realtime_priority
 
         print(f"dualbeacon record: {set_realtime_priority(args.rt_priority, batch=args.batch)}", flush=True)
     log: Any = AsyncMcapLog(args.out)

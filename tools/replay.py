@@ -21,7 +21,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 from hal.frames import Frame
 from tools.cmd_log import iter_can_frames, logged_frame
-from tools.errors import ConfigError, LogError
+from base.errors import ConfigError, LogError
 
 
 @dataclass

@@ -44,7 +44,7 @@ from hal import codec
 from hal.bus import BusHealth, PreparedFrame
 from hal.car_io import CarIO
 from hal.frames import Frame, MotorCommand, NodeRole
-from tools.errors import DualbeaconError, FrameRejected, LockstepTimeout, LogError
+from base.errors import DualbeaconError, FrameRejected, LockstepTimeout, LogError
 from tools.scenario import Scenario
 
 #: Arbitration-id command numbers of the frames a car's firmware sends itself.

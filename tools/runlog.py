@@ -25,7 +25,7 @@ from mcap.reader import make_reader
 from firmware_py.safety import FaultCause, Mode
 from tools import foxglove
 from tools.claims import Series
-from tools.errors import LogError
+from base.errors import LogError
 from tools.mcaplog import McapLog
 from tools.schemas import formation_gaps, formation_gaps_message
 from tools.scenario import Scenario, parse_scenario

@@ -2,7 +2,7 @@
 
 A scenario names the fleet, its communication graph, the remote-control
 reference and the rates. Every field is checked on load; a wrong one raises
-:class:`tools.errors.ConfigError` naming the file, the field and what was
+:class:`base.errors.ConfigError` naming the file, the field and what was
 expected. The full schema is in ``docs/scenarios.md``.
 """
 from __future__ import annotations
@@ -15,7 +15,7 @@ from typing import Any
 
 import yaml
 
-from tools.errors import ConfigError
+from base.errors import ConfigError
 
 OBSERVERS = ("position_sync", "speed_sync", "first_order", "second_order")
 ID_RE = re.compile(r"^[A-Za-z0-9_]{1,16}$")
@@ -93,8 +93,8 @@ class Topology:
     reference_to: tuple[str, ...]
 
     def hears(self, robot_ids: list[str]) -> dict[str, list[str]]:
-        """Whom each car hears, in robot order (:func:`comms.topology.hears`)."""
-        from comms.topology import hears
+        """Whom each car hears, in robot order (:func:`base.topology.hears`)."""
+        from base.topology import hears
 
         return hears(robot_ids, self.edges, self.directed)
 
@@ -430,7 +430,7 @@ def slice_us(text: str) -> float:
     """``--slice-us``: a scheduling slice in microseconds, 0 (the kernel's) or the range the kernel takes."""
     import argparse
 
-    from firmware_py.sched import SLICE_MAX_S, SLICE_MIN_S
+    from base.realtime import SLICE_MAX_S, SLICE_MIN_S
 
     lo, hi = round(SLICE_MIN_S * 1e6), round(SLICE_MAX_S * 1e6)
     try:
@@ -446,7 +446,7 @@ def cpu_list(text: str) -> frozenset[int]:
     """``--cpus``, ``--firmware-cpus``, ``--plant-cpus``: a CPU list this process may run on."""
     import argparse
 
-    from firmware_py.sched import parse_cpus
+    from base.realtime import parse_cpus
 
     try:
         return parse_cpus(text)

@@ -46,7 +46,7 @@ import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
-from tools.errors import LogError
+from base.errors import LogError
 
 Schema = dict[str, Any] | bytes
 

@@ -31,7 +31,7 @@ import threading
 import time
 from dataclasses import dataclass, field
 
-from tools.errors import ConfigError, DualbeaconError, EnvironmentUnavailable
+from base.errors import ConfigError, DualbeaconError, EnvironmentUnavailable
 
 CHECKOUT = pathlib.Path(__file__).resolve().parent.parent
 GUEST_DIR = pathlib.Path(__file__).resolve().parent / "vcan_guest"

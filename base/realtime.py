@@ -22,10 +22,12 @@ running firmwares, busy with a peer that joins, held both CPUs from every contro
 from __future__ import annotations
 
 import ctypes
+import gc
 import os
 import platform
 import struct
 import threading
+import time
 
 #: ``sched_setattr`` / ``sched_getattr`` system call numbers by machine (asm-generic on arm64 and riscv).
 _SYSCALLS = {"x86_64": (314, 315), "aarch64": (274, 275), "arm64": (274, 275), "riscv64": (274, 275)}
@@ -210,3 +212,25 @@ def pin_cpus(cpus: frozenset[int] | None) -> str:
     _each_thread(os.sched_setaffinity, cpus)
     return f", CPU {','.join(map(str, sorted(cpus)))}"
 
+
+def freeze_heap() -> None:
+    """Collect once, then hide every start-up object from the garbage collector (``gc.freeze``).
+
+    A full collection otherwise walks the whole heap (numpy, numba, zenoh: ~120,000 objects, 36 ms
+    here on a quiet machine, ~100 ms on a busy one: enough for a sensor timeout). After the freeze it
+    walks only what the loop allocated since (microseconds). Call it once, before the loop.
+    """
+    gc.collect()
+    gc.freeze()
+
+
+def sleep_until(t: float, spin_s: float = 0.0) -> None:
+    """Sleep to ``t`` [s of ``time.monotonic()``], spinning its last ``spin_s`` [s] (none when late).
+
+    Keep ``spin_s`` short: a spin holds the GIL, and the Zenoh threads wait for it that long.
+    """
+    wait = t - time.monotonic()
+    if wait > spin_s:
+        time.sleep(wait - spin_s)
+    while time.monotonic() < t:
+        pass
