@@ -31,12 +31,12 @@ from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
 from firmware_py.safety import Mode, describe_causes
 from base.realtime import freeze_heap, normal_scheduling, pin_cpus, set_realtime_priority, sleep_until
-from hal.bus import PreparedFrame, open_bus
+from hal.bus import CanConfig, PreparedFrame, open_bus
 from hal.car_io import CarIO, SensorSet
 from hal.frames import DriverState, FirmwareState, MotorCommand
 from sim_plant.params import load_car_params
 from base.errors import BusOffError, ConfigError, DualbeaconError, LockstepTimeout
-from tools.scenario import Scenario, add_process_arguments, can_config, load_scenario
+from tools.scenario import Scenario, add_process_arguments, load_scenario
 
 HEARTBEAT_HZ = 10.0
 SENSOR_PHASE_S = 0.001   # timer mode: a cycle starts this long after its sensor set is due (default)
@@ -553,7 +553,7 @@ def main(args: argparse.Namespace) -> int:
     if not 0.0 <= args.spin_us <= 1000.0:
         raise ConfigError("command line", "--spin-us", "0 to 1000 us", args.spin_us)
     stop = [False]
-    bus = open_bus(can_config(sc, args.bus))
+    bus = open_bus(CanConfig.resolve(sc.can or None, sc.source, args.bus))
     t_ref = time.monotonic()
     shell: CarShell | None = None
     # lockstep: staleness on the simulated clock; timer mode: on the (scaled) wall clock

@@ -133,6 +133,14 @@ class CanConfig:
             raise ConfigError(path, "can.options", "a mapping", options)
         return cls(iface, None if channel is None else str(channel), bitrate, dict(options))
 
+    @classmethod
+    def resolve(cls, data: Mapping[str, Any] | None, path: str = "<config>", bus_arg: str | None = None) -> "CanConfig":
+        """``--bus INTERFACE[:CHANNEL]`` when given, else the config's ``can:`` block (:meth:`from_mapping`)."""
+        if bus_arg:
+            iface, _, chan = bus_arg.partition(":")
+            return cls(iface, chan or None, None, {})
+        return cls.from_mapping(data, path)
+
 
 @dataclass(frozen=True)
 class BusHealth:

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from hal.bus import open_bus
+from hal.bus import CanConfig, open_bus
 from hal.car_io import PlantBusIO
 from hal.frames import DriverState, NodeRole, SensorNodeState
 from sim_plant.nodes import MotorDriver, applied_torques, sensor_samples
@@ -31,7 +31,7 @@ from sim_plant.params import load_car_params
 from sim_plant.physics import rk4_advance
 from sim_plant.plant import Plant
 from base.errors import LockstepTimeout
-from tools.scenario import Scenario, add_process_arguments, can_config, load_scenario
+from tools.scenario import Scenario, add_process_arguments, load_scenario
 
 HEARTBEAT_HZ = 10.0
 STATUS_HZ = 50.0
@@ -321,7 +321,7 @@ def main(args: argparse.Namespace) -> int:
     from base.realtime import freeze_heap, normal_scheduling, pin_cpus, set_realtime_priority
 
     publish, pub = make_truth_publisher(sc, args)
-    bus = open_bus(can_config(sc, args.bus))
+    bus = open_bus(CanConfig.resolve(sc.can or None, sc.source, args.bus))
     token = None
     try:
         io = PlantBusIO(bus, [r.node_id for r in sc.robots])

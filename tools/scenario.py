@@ -487,19 +487,6 @@ def add_process_arguments(p: Any, *, lockstep_timeout_s: float) -> None:
                    help="also wait for this liveliness token (e.g. recorder) before starting")
 
 
-def can_config(sc: Scenario, bus_arg: str | None = None) -> Any:
-    """The CAN bus config: ``--bus INTERFACE[:CHANNEL]`` when given, else the scenario's ``can:`` block.
-
-    Returns
-    -------
-    hal.bus.CanConfig
-    """
-    from hal.bus import CanConfig
-
-    if bus_arg:
-        iface, _, chan = bus_arg.partition(":")
-        return CanConfig(iface, chan or None, None, {})
-    return CanConfig.from_mapping(sc.can or None, sc.source)
 
 
 def load_scenario(path: str | pathlib.Path) -> Scenario:
