@@ -43,7 +43,7 @@ from sim_plant import physics  # noqa: E402
 from sim_plant.plant import Plant  # noqa: E402
 from tools import simulate  # noqa: E402
 from tools.bench import Figure  # noqa: E402
-from tools.scenario import parse_scenario  # noqa: E402
+from base.config import parse_scenario  # noqa: E402
 
 SCENARIO = ROOT / "scenarios" / "paper" / "first_order_undirected.yaml"
 REF_PLANT_HZ = 64_000.0          # reference: RK4 with 64x finer steps (320 per 5 ms interval)

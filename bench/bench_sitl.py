@@ -328,7 +328,7 @@ def _realtime(tmp: pathlib.Path) -> list[Figure]:
 
 def _lockstep(tmp: pathlib.Path) -> list[Figure]:
     from tools import simulate
-    from tools.scenario import load_scenario
+    from base.config import load_scenario
 
     out = tmp / "ls"
     wall, samples = _run_sitl(out, ["--lockstep", "--duration", repr(LOCKSTEP_SECONDS)], LOCKSTEP_SECONDS + 70.0)

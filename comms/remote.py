@@ -381,7 +381,7 @@ def run_interactive(pub: _Publisher, v_max_m_s: float, seed: int) -> int:
 
 
 def _load(path: str) -> Any:
-    from tools.scenario import load_scenario
+    from base.config import load_scenario
 
     return load_scenario(path)
 

@@ -28,6 +28,9 @@ from dataclasses import dataclass, field, replace
 import numba
 import numpy as np
 
+from base.car import CarModel
+from base.config import Scenario
+
 from firmware_py.csi import CsiDesign, csi_car, design_csi, foh_matrices
 from firmware_py.estimator import EstimatorParams, EstimatorState, estimate_car
 from firmware_py.model import LinearModel, model_from_params
@@ -72,37 +75,37 @@ class CoreConfig:
         object.__setattr__(self, "kernel", _kernel_args(self))
 
 
-def make_config(scenario: object, car: object, robot_ids: list[str] | None = None) -> CoreConfig:
+def make_config(scenario: Scenario, car: CarModel, robot_ids: list[str] | None = None) -> CoreConfig:
     """Build the core's configuration for some of a scenario's cars.
 
     Parameters
     ----------
-    scenario : tools.scenario.Scenario
-    car : sim_plant.params.CarParams
-        The controller's knowledge of the car (nominal parameters).
+    scenario : base.config.Scenario
+    car : base.car.CarModel
+        The controller's knowledge of the car: its nominal parameters.
     robot_ids : list of str, optional
         The cars this core runs (default: all, in scenario order).
     """
     sc = scenario
-    ids = robot_ids or [r.id for r in sc.robots]  # type: ignore[attr-defined]
-    by_id = {r.id: r for r in sc.robots}  # type: ignore[attr-defined]
+    ids = robot_ids or [r.id for r in sc.robots]
+    by_id = {r.id: r for r in sc.robots}
     m = model_from_params(car)
-    ctl = sc.controller  # type: ignore[attr-defined]
-    dt = 1.0 / sc.rates.control_hz  # type: ignore[attr-defined]
+    ctl = sc.controller
+    dt = 1.0 / sc.rates.control_hz
     k_i = k_u = 0.0
     if ctl.method == "place":  # on the sampled loop with its command delay, like the LQR
         K, k_u = delayed_placement_gain(m.A, m.B, ctl.poles, dt)
     else:  # discrete LQR with the loop's one-sample command delay (and the integral when weighted)
         K, k_i, k_u = delayed_lqi_gain(m.A, m.B, ctl.q, ctl.integral_weight, ctl.r, dt)
-    g = sc.gains  # type: ignore[attr-defined]
-    lim = sc.limits  # type: ignore[attr-defined]
+    g = sc.gains
+    lim = sc.limits
     return CoreConfig(
         model=m, K=K, k_i=k_i, k_u=k_u, integral_limit_m_s=ctl.integral_limit_m_s, csi=design_csi(m.D, m.G, g.csi_poles),
-        est=EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev),  # type: ignore[attr-defined]
-        observer=sc.observer,  # type: ignore[attr-defined]
+        est=EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev),
+        observer=sc.observer,
         gains=ObserverGains.from_attrs(g, stop_decel_m_s2=0.5 * lim.a_max_m_s2),
         offsets_m=np.array([by_id[i].offset_m for i in ids]),
-        torque_max_nm=car.torque_max_nm,  # type: ignore[attr-defined]
+        torque_max_nm=car.torque_max_nm,
         v_max_m_s=lim.v_max_m_s, a_max_m_s2=lim.a_max_m_s2, j_max_m_s3=lim.j_max_m_s3, shaper_wn_rad_s=lim.shaper_wn_rad_s,
         heading_kp_nm_rad=ctl.heading_kp_nm_rad, heading_kd_nm_s_rad=ctl.heading_kd_nm_s_rad,
         feedforward=ctl.feedforward, fault_pitch_rad=lim.fault_pitch_rad,

@@ -34,9 +34,9 @@ from base.realtime import freeze_heap, normal_scheduling, pin_cpus, set_realtime
 from hal.bus import CanConfig, PreparedFrame, open_bus
 from hal.car_io import CarIO, SensorSet
 from hal.frames import DriverState, FirmwareState, MotorCommand
-from sim_plant.params import load_car_params
 from base.errors import BusOffError, ConfigError, DualbeaconError, LockstepTimeout
-from tools.scenario import Scenario, add_process_arguments, load_scenario
+from base.config import Scenario, load_scenario
+from base.procargs import add_process_arguments
 
 HEARTBEAT_HZ = 10.0
 SENSOR_PHASE_S = 0.001   # timer mode: a cycle starts this long after its sensor set is due (default)
@@ -103,7 +103,7 @@ class CarShell:
         self.lockstep, self.timeout_s = lockstep, lockstep_timeout_s
         robot = next(r for r in sc.robots if r.id == robot_id)
         self.node_id = robot.node_id
-        self.cfg = core.make_config(sc, load_car_params(sc.car, sc.source), [robot_id])
+        self.cfg = core.make_config(sc, sc.car, [robot_id])
         self.state = core.init_state(np.array([robot.x0_m]))
         self.dt = 1.0 / sc.rates.control_hz
         self.beacon_div = int(round(sc.rates.control_hz / sc.rates.beacon_hz))

@@ -10,6 +10,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from base.car import CarModel
+
 
 @dataclass(frozen=True)
 class LinearModel:
@@ -84,7 +86,7 @@ def linear_model(body_mass_kg: float, wheel_mass_kg: float, wheel_radius_m: floa
     return LinearModel(A, B, D, G, a1, b1, a2, b2, float(np.sqrt(d / (c + b * r))))
 
 
-def model_from_params(p: object) -> LinearModel:
-    """:func:`linear_model` from an object with :class:`sim_plant.params.CarParams` fields."""
-    return linear_model(p.body_mass_kg, p.wheel_mass_kg, p.wheel_radius_m, p.wheel_inertia_kg_m2,  # type: ignore[attr-defined]
-                        p.com_height_m, p.body_inertia_kg_m2, p.gravity_m_s2)  # type: ignore[attr-defined]
+def model_from_params(p: CarModel) -> LinearModel:
+    """:func:`linear_model` from a car's nominal parameters."""
+    return linear_model(p.body_mass_kg, p.wheel_mass_kg, p.wheel_radius_m, p.wheel_inertia_kg_m2,
+                        p.com_height_m, p.body_inertia_kg_m2, p.gravity_m_s2)

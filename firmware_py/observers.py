@@ -22,7 +22,7 @@ POSITION_SYNC, SPEED_SYNC, FIRST_ORDER, SECOND_ORDER = range(4)   # codes of KIN
 
 @dataclass(frozen=True)
 class ObserverGains:
-    """Gains, named as in the paper (see :class:`tools.scenario.Gains`).
+    """Gains, named as in the paper (see :class:`base.config.Gains`).
 
     The core's own copy, so that it imports nothing of the config layer; build it from any
     object with these attribute names with :meth:`from_attrs`.

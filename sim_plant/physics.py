@@ -23,15 +23,15 @@ import math
 import numba
 import numpy as np
 
-from sim_plant.params import CarParams
+from sim_plant.params import CarTruth
 
 NSTATE = 8
 # index of each parameter in the packed float64 vector the kernels take
 P_A, P_B, P_C, P_D, P_R, P_JYAW, P_W, P_TMAX, P_TLAG, P_FRIC, P_GL, P_GR, P_FALL, P_H, P_G = range(15)
 
 
-def pack_params(p: CarParams) -> np.ndarray:
-    """The parameter vector of the kernels, from :class:`CarParams`."""
+def pack_params(p: CarTruth) -> np.ndarray:
+    """The parameter vector of the kernels, from :class:`CarTruth`."""
     r = p.wheel_radius_m
     a = p.body_mass_kg + 2 * p.wheel_mass_kg + 2 * p.wheel_inertia_kg_m2 / r**2
     b = p.body_mass_kg * p.com_height_m

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim_plant.params import CarParams
+from sim_plant.params import CarTruth
 from sim_plant.physics import NSTATE, pack_params, rk4_advance, sample_sensors
 
 
@@ -42,7 +42,7 @@ class Plant:
 
     Parameters
     ----------
-    car : CarParams
+    car : CarTruth
     x0_m : ndarray
         Start positions (N,) [m]; cars start upright and at rest.
     seed : int
@@ -53,7 +53,7 @@ class Plant:
         RK4 rate and the rate at which :meth:`advance` is called.
     """
 
-    def __init__(self, car: CarParams, x0_m: np.ndarray, seed: int, noise: bool, plant_hz: float,
+    def __init__(self, car: CarTruth, x0_m: np.ndarray, seed: int, noise: bool, plant_hz: float,
                  control_hz: float) -> None:
         self.car = car
         self.n = len(x0_m)

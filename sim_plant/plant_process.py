@@ -27,11 +27,12 @@ from hal.bus import CanConfig, open_bus
 from hal.car_io import PlantBusIO
 from hal.frames import DriverState, NodeRole, SensorNodeState
 from sim_plant.nodes import MotorDriver, applied_torques, sensor_samples
-from sim_plant.params import load_car_params
+from sim_plant.params import truth_for
 from sim_plant.physics import rk4_advance
 from sim_plant.plant import Plant
 from base.errors import LockstepTimeout
-from tools.scenario import Scenario, add_process_arguments, load_scenario
+from base.config import Scenario, load_scenario
+from base.procargs import add_process_arguments
 
 HEARTBEAT_HZ = 10.0
 STATUS_HZ = 50.0
@@ -50,7 +51,7 @@ class PlantNodes:
         self.sc = sc
         self.io = io
         self.publish = publish
-        car = load_car_params(sc.car, sc.source)
+        car = truth_for(sc)
         self.plant = Plant(car, np.array([r.x0_m for r in sc.robots]), sc.seed, sc.noise, sc.rates.plant_hz,
                            sc.rates.control_hz)
         self.ids = sc.robot_ids

@@ -72,7 +72,7 @@ class Fleet:
     def __init__(self, scenario: pathlib.Path, out: pathlib.Path, bus: str, *, lockstep: bool = False,
                  duration_s: float | None = None, rt_priority: int | None = None) -> None:
         from tools.cmd_sitl import build_children
-        from tools.scenario import load_scenario
+        from base.config import load_scenario
 
         self.sc = load_scenario(str(scenario)).with_overrides(duration_s, None)
         self.out = out

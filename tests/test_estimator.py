@@ -127,7 +127,7 @@ def test_first_encoder_reading_defines_the_zero(params):
 def test_core_first_encoder_reading_is_the_zero():
     from firmware_py import core
     from firmware_py.observers import Neighbours, RefInput
-    from tools.scenario import parse_scenario
+    from base.config import parse_scenario
     sc = parse_scenario({"name": "t", "duration": 1.0, "robots": [{"id": "A", "x0": 2.0}]})
     cfg = core.make_config(sc, load_car_params())
     st = core.init_state(np.array([2.0]))

@@ -8,6 +8,7 @@ import time
 import numpy as np
 import pytest
 
+from base import realtime
 from firmware_py.firmware import predict_position
 from hal import codec
 from hal.car_io import CarIO, SensorSet
@@ -137,7 +138,7 @@ def test_a_cycle_after_skipped_ones_steps_their_time_and_keeps_the_heartbeat(tmp
     from hal.bus import CanConfig, open_bus
     from hal.frames import Heartbeat
     from tests.sitl_helpers import one_car
-    from tools.scenario import load_scenario
+    from base.config import load_scenario
 
     sc = load_scenario(one_car(tmp_path, "skips"))
     cfg = CanConfig("virtual", f"skips-{id(tmp_path)}")
@@ -279,6 +280,7 @@ def test_timer_deadlines_follow_a_drifting_sensor_clock(monkeypatch, drift: floa
     def run(gain: float):
         clock = _FakeClockTime()
         monkeypatch.setattr(fw, "time", clock)
+        monkeypatch.setattr(realtime, "time", clock)  # sleep_until
         monkeypatch.setattr(fw, "PHASE_GAIN", gain)
         io = _DriftingSensorIO(clock, 0.005, drift, t0=clock.now)
         shell_io.append(io)
@@ -312,6 +314,7 @@ def test_the_core_steps_ahead_and_the_command_leaves_at_the_deadline(monkeypatch
     def run(spin_s: float) -> tuple[np.ndarray, np.ndarray]:
         clock = _FakeClockTime(oversleep_s=1e-3 * oversleep_ms)
         monkeypatch.setattr(fw, "time", clock)
+        monkeypatch.setattr(realtime, "time", clock)  # sleep_until
         io = _DriftingSensorIO(clock, 0.005, 0.0, t0=clock.now)
         shell = _RecordingShell(io, clock)
         first = io.read_sensors(0.0)
@@ -337,6 +340,7 @@ def test_the_spin_is_at_most_a_tenth_of_the_period(monkeypatch, speed: float, sp
 
     clock = _FakeClockTime()
     monkeypatch.setattr(fw, "time", clock)
+    monkeypatch.setattr(realtime, "time", clock)  # sleep_until
     io = _DriftingSensorIO(clock, 0.005 / speed, 0.0, t0=clock.now)
     shell = _RecordingShell(io, clock)
     shell.step_time_s = 1e-5
@@ -381,7 +385,7 @@ def _launcher_option(tmp_path, option: str):
     recorder's command lines as ``dualbeacon sitl`` builds them (None where it is not passed)."""
     from tests.sitl_helpers import one_car, sitl_args
     from tools.cmd_sitl import build_children
-    from tools.scenario import load_scenario
+    from base.config import load_scenario
 
     scen = one_car(tmp_path, option.strip("-"))
     sc = load_scenario(scen)
@@ -434,7 +438,7 @@ def test_the_launcher_gives_the_control_processes_a_short_slice_in_real_time(tmp
 def test_the_launcher_runs_every_lockstep_process_as_sched_batch(tmp_path) -> None:
     from tests.sitl_helpers import one_car, sitl_args
     from tools.cmd_sitl import build_children
-    from tools.scenario import load_scenario
+    from base.config import load_scenario
 
     scen = one_car(tmp_path, "batch")
     sc = load_scenario(scen)
@@ -577,6 +581,7 @@ def test_a_lag_count_gone_wrong_is_resynchronised(monkeypatch) -> None:
     def ages(resync: int) -> list[float]:
         clock = _FakeClockTime()
         monkeypatch.setattr(fw, "time", clock)
+        monkeypatch.setattr(realtime, "time", clock)  # sleep_until
         monkeypatch.setattr(fw, "LAG_RESYNC_CYCLES", resync)
         io = _AliasingSensorIO(clock, 0.005, clock.now, lose_from=100)
         shell = _RecordingShell(io, clock)
@@ -625,6 +630,7 @@ def test_a_late_set_is_sent_on_at_once_and_the_next_cycle_waits_for_its_own(monk
     def run() -> _RecordingShell:
         clock = _FakeClockTime()
         monkeypatch.setattr(fw, "time", clock)
+        monkeypatch.setattr(realtime, "time", clock)  # sleep_until
         io = _LateSetIO(clock, 0.005, clock.now, {50: 0.0015, 51: 0.0003})
         shell = _RecordingShell(io, clock)
         first = io.read_sensors(0.0)

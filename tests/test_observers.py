@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from firmware_py.observers import Neighbours, ObserverGains, RefInput, observer_equilibrium_residual, observer_step
-from tools.scenario import load_scenario
+from base.config import load_scenario
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 PAPER = ROOT / "scenarios" / "paper"
@@ -207,7 +207,7 @@ def test_isolated_car_stops_at_stop_deceleration(kind):
 
 
 def test_observer_gains_from_a_scenario_take_every_paper_gain_by_name() -> None:
-    from tools.scenario import Gains
+    from base.config import Gains
 
     g = Gains(k=2.0, k_bx=3.0, k_bv=4.0, k_b=5.0, gamma=6.0, k_B=7.0, k_BX=8.0, k_BV=9.0)
     og = ObserverGains.from_attrs(g, stop_decel_m_s2=0.25)

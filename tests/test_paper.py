@@ -9,7 +9,7 @@ import pytest
 
 from firmware_py.safety import Mode
 from tools.claims import PITCH_LIMIT_RAD, Series, compare, evaluate
-from tools.scenario import load_scenario, parse_scenario
+from base.config import load_scenario, parse_scenario
 from tools.simulate import run_simulation
 
 pytestmark = pytest.mark.slow
@@ -135,7 +135,7 @@ def test_pole_placement_also_balances_the_fleet():
     """``controller.method: place`` (default poles) keeps every car upright through the formation transient."""
     import yaml
 
-    from tools.scenario import parse_scenario
+    from base.config import parse_scenario
 
     doc = yaml.safe_load((ROOT / "scenarios" / "paper" / "first_order_undirected.yaml").read_text())
     doc["controller"] = {"method": "place"}

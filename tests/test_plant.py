@@ -231,7 +231,7 @@ def test_real_time_plant_applies_each_command_from_the_substep_after_its_receive
     from hal.frames import MotorCommand
     from sim_plant.plant_process import PlantNodes
     from tests.sitl_helpers import one_car
-    from tools.scenario import load_scenario
+    from base.config import load_scenario
 
     sc = load_scenario(one_car(tmp_path, "live"))
     node = sc.robots[0].node_id

@@ -8,7 +8,7 @@ from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
 from firmware_py.safety import FaultCause, Mode, safety_step
 from sim_plant.params import load_car_params
-from tools.scenario import parse_scenario
+from base.config import parse_scenario
 
 LIMIT = 0.6
 TIMEOUT = 3

@@ -13,7 +13,7 @@ import yaml
 from hypothesis import HealthCheck, given, settings, strategies as st
 
 from base.errors import ConfigError
-from tools.scenario import MAX_ROBOTS, load_scenario, parse_scenario
+from base.config import MAX_ROBOTS, load_scenario, parse_scenario
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 PAPER = sorted((ROOT / "scenarios" / "paper").glob("*.yaml"))
@@ -140,7 +140,7 @@ def mutation(draw):
         override, field = draw(st.sampled_from([
             ({"body_mass_kg": math.nan}, "car.body_mass_kg"), ({"com_height_m": -0.1}, "car.com_height_m"),
             ({"motor": {"current_lag_s": 0.0}}, "car.current_lag_s"), ({"motor": {"bogus": 1}}, "car.motor.bogus"),
-            ({"imu": {"gyro_noise_rad_s": "low"}}, "car.gyro_noise_rad_s"), ({"wheels": 2}, "car.wheels"),
+            ({"imu": {"gyro_noise_rad_s": 0.1}}, "car.imu.gyro_noise_rad_s"), ({"wheels": 2}, "car.wheels"),
             ({"encoder": 5}, "car.encoder"), ({"fall_pitch_rad": math.inf}, "car.fall_pitch_rad")]))
         doc["car"] = copy.deepcopy(override)
         return doc, field
@@ -234,24 +234,52 @@ def test_cli_bad_scenario_one_line_exit_2(tmp_path, case):
     assert not (out / "run.mcap").exists()
 
 
-# ------------------------------------------------------------------ the car block (sim_plant/params.py)
+# ------------------------------------------------------------------ the car block (base/car.py)
 @pytest.mark.parametrize("override,field", [({"body_mass_kg": -0.5}, "car.body_mass_kg"),
                                             ({"motor": {"torque_max_nm": "lots"}}, "car.torque_max_nm"),
                                             ({"motor": {"bogus": 1}}, "car.motor.bogus"),
                                             ({"imu": 3}, "car.imu"),
-                                            ({"wheel_size": 1}, "car.wheel_size")])
+                                            ({"wheel_size": 1}, "car.wheel_size"),
+                                            ({"motor": {"gain_mismatch": 0.1}}, "car.motor.gain_mismatch"),
+                                            ({"encoder": {"counts_per_rev": 100.5}}, "car.counts_per_rev")])
 def test_car_overrides_validated(override, field):
+    """The car block holds what a controller may know; the simulator's own parameters are refused there."""
+    from base.car import load_car_model
+    with pytest.raises(ConfigError) as ei:
+        load_car_model(override, "s.yaml")
+    assert ei.value.field == field and "s.yaml" in str(ei.value)
+
+
+@pytest.mark.parametrize("override,field", [({"imu": {"gyro_noise_rad_s": -1.0}}, "truth.gyro_noise_rad_s"),
+                                            ({"fall_pitch_rad": 0.0}, "truth.fall_pitch_rad"),
+                                            ({"imu": {"bogus": 1}}, "truth.imu.bogus"),
+                                            ({"wheel_radius_m": 0.0}, "truth.wheel_radius_m")])
+def test_truth_overrides_validated(override, field):
     from sim_plant.params import load_car_params
     with pytest.raises(ConfigError) as ei:
         load_car_params(override, "s.yaml")
     assert ei.value.field == field and "s.yaml" in str(ei.value)
 
 
+def test_truth_extends_the_nominal_car_and_defaults_to_it():
+    """The plant's car is the controller's car plus the simulator's parameters, unless truth says otherwise."""
+    from dataclasses import asdict
+    from sim_plant.params import truth_for
+    sc = parse_scenario({**copy.deepcopy(BASE), "car": {"body_mass_kg": 1.2}})
+    truth = truth_for(sc)
+    assert sc.car.body_mass_kg == truth.body_mass_kg == 1.2
+    assert {k: v for k, v in asdict(truth).items() if k in asdict(sc.car)} == asdict(sc.car)
+    assert truth.gyro_noise_rad_s > 0 and not hasattr(sc.car, "gyro_noise_rad_s")
+    sc2 = parse_scenario({**copy.deepcopy(BASE), "truth": {"wheel_radius_m": 0.034, "imu": {"gyro_noise_rad_s": 0}}})
+    t2 = truth_for(sc2)
+    assert (t2.wheel_radius_m, t2.gyro_noise_rad_s, sc2.car.wheel_radius_m) == (0.034, 0.0, 0.0335)
+
+
 # (found as a bug at 8f8a67a: NaN/inf passed the `v < 0` and `<= 0` checks; fixed in eafc5f6)
-@pytest.mark.parametrize("override,field", [({"body_mass_kg": math.nan}, "car.body_mass_kg"),
-                                            ({"com_height_m": math.inf}, "car.com_height_m"),
-                                            ({"imu": {"gyro_noise_rad_s": math.nan}}, "car.gyro_noise_rad_s"),
-                                            ({"motor": {"current_lag_s": 0.0}}, "car.current_lag_s")])
+@pytest.mark.parametrize("override,field", [({"body_mass_kg": math.nan}, "truth.body_mass_kg"),
+                                            ({"com_height_m": math.inf}, "truth.com_height_m"),
+                                            ({"imu": {"gyro_noise_rad_s": math.nan}}, "truth.gyro_noise_rad_s"),
+                                            ({"motor": {"current_lag_s": 0.0}}, "truth.current_lag_s")])
 def test_car_overrides_reject_non_finite_and_zero_lag(override, field):
     from sim_plant.params import load_car_params
     with pytest.raises(ConfigError) as ei:
@@ -299,3 +327,16 @@ def test_negative_reference_start_time_is_a_config_error():
     with pytest.raises(ConfigError) as ei:
         load_scenario(_write(doc, "negref.yaml"))
     assert ei.value.field == "reference.velocity[0][0]"
+
+
+@pytest.mark.parametrize("command", ["sim", "sitl"])
+def test_bad_truth_block_rejected_before_a_run(tmp_path, command):
+    """A wrong truth: block (what only the plant knows) names its file and field before anything runs."""
+    doc = copy.deepcopy(BASE)
+    doc["truth"] = {"imu": {"gyro_noise_rad_s": "lots"}}
+    p = _write(doc, "badtruth.yaml")
+    r = subprocess.run([sys.executable, "-m", "tools.cli", command, str(p), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2, r.stderr
+    assert "truth.gyro_noise_rad_s" in r.stderr and str(p) in r.stderr
+    assert not (tmp_path / "o" / "run.mcap").exists()

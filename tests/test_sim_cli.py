@@ -161,7 +161,7 @@ def test_report_names_a_pause_of_the_plant_in_real_time():
     from tools.claims import Series
     from tools.report import what_happened
     from tools.runlog import RunData
-    from tools.scenario import load_scenario
+    from base.config import load_scenario
 
     sc = load_scenario(str(SCEN))
     rx = np.concatenate([np.arange(0, 1.0, 0.005), 1.03 + np.arange(0, 1.0, 0.005), 2.05 + np.arange(0, 1.0, 0.005)])
@@ -192,7 +192,7 @@ def test_report_names_a_pause_of_one_firmware_while_the_plant_ran_on():
     from tools.claims import Series
     from tools.report import what_happened
     from tools.runlog import RunData
-    from tools.scenario import load_scenario
+    from base.config import load_scenario
 
     sc = load_scenario(str(SCEN))
     t0 = 1.7e9

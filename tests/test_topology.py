@@ -50,6 +50,6 @@ def test_reference() -> None:
 
 
 def test_matches_scenario_topology_if_present() -> None:
-    scenario = pytest.importorskip("tools.scenario")
+    scenario = pytest.importorskip("base.config")
     t = scenario.Topology(True, (("C", "A"), ("A", "B"), ("B", "C")), ("A",))
     assert t.hears(IDS) == hears(IDS, t.edges, t.directed)

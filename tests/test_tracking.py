@@ -13,7 +13,7 @@ from firmware_py.tracking import (closed_loop_eigenvalues, delayed_closed_loop_e
                                   tracking_torque)
 from sim_plant.params import load_car_params
 from sim_plant.physics import _accels, pack_params, NSTATE
-from tools.scenario import load_scenario
+from base.config import load_scenario
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 PAPER = sorted((ROOT / "scenarios" / "paper").glob("*.yaml"))
@@ -152,7 +152,7 @@ def test_paper_scenario_core_config_discrete_closed_loop_stable(path):
 
 
 def test_core_config_honours_controller_method():
-    from tools.scenario import parse_scenario
+    from base.config import parse_scenario
     base = {"name": "t", "duration": 1.0, "robots": [{"id": "A"}]}
     poles = [-2.0, -3.0, -12.0, -14.0]
     cfg = core.make_config(parse_scenario({**base, "controller": {"method": "place", "poles": poles}}),
@@ -178,7 +178,7 @@ def test_core_config_honours_controller_method():
 def test_core_n_cars_bit_identical_to_single_cars():
     """The core works on arrays of cars; car i of an N-car step equals a 1-car step on car i's inputs, bit for bit."""
     from firmware_py.observers import Neighbours, RefInput
-    from tools.scenario import parse_scenario
+    from base.config import parse_scenario
     sc = parse_scenario({"name": "t", "duration": 1.0, "observer": "second_order",
                          "topology": {"edges": [["A", "B"], ["B", "C"]], "reference_to": ["A"]},
                          "robots": [{"id": "A", "offset": 0.0, "x0": 0.0}, {"id": "B", "offset": 1.0, "x0": 0.3},

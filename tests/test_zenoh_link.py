@@ -617,7 +617,7 @@ def test_remote_scripted_publishes_aperiodic_reference(fleet: Callable[..., dict
         # the 0.2-0.5 s keep-alive bound itself is checked in the pure test; here only load-proof bounds
         assert max(gaps) < 1.5 and len({round(g, 3) for g in gaps}) > 1
         ref = a.reference_received()
-        from tools.scenario import load_scenario
+        from base.config import load_scenario
 
         x0 = load_scenario(scen).reference.x0_m
         assert ref is not None and ref[0].v_m_s == 0.5 and 0.0 < ref[0].x_m - x0 <= 0.5 * 1.5 + 1e-9
@@ -734,7 +734,7 @@ def test_lockstep_fetches_each_beacon_seq_once_and_steps_on_exactly_those_beacon
     from hal.car_io import CarIO, SensorSet
     from hal.frames import EncoderSample, ImuSample
     from tests.sitl_helpers import write_scenario
-    from tools.scenario import load_scenario
+    from base.config import load_scenario
 
     sc = load_scenario(write_scenario(tmp_path, "first_order_undirected", "two", topology={
         "directed": False, "edges": [["A", "B"]], "reference_to": []},

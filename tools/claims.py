@@ -11,7 +11,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from tools.scenario import Scenario
+from base.config import Scenario
 
 PITCH_LIMIT_RAD = 0.35
 SATURATION_LIMIT = 0.05

@@ -26,7 +26,9 @@ from dataclasses import dataclass, field
 from typing import IO
 
 from base.errors import ChildProcessFailed, EnvironmentUnavailable
-from tools.scenario import Scenario, cpu_list, load_scenario, nice_value, slice_us
+from base.config import Scenario, load_scenario
+from sim_plant.params import truth_for
+from base.procargs import cpu_list, nice_value, slice_us
 
 POLL_S = 0.1
 STOP_GRACE_S = 10.0
@@ -371,11 +373,11 @@ def warm_compiled_code(sc: Scenario) -> None:
 
     from firmware_py import core
     from firmware_py.observers import Neighbours, RefInput
-    from sim_plant.params import load_car_params
+    from sim_plant.params import truth_for
     from sim_plant.plant import Plant
 
-    car = load_car_params(sc.car, sc.source)
-    cfg = core.make_config(sc, car, sc.robot_ids[:1])
+    car = truth_for(sc)
+    cfg = core.make_config(sc, sc.car, sc.robot_ids[:1])
     z = np.zeros(1)
     nb = Neighbours(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)))
     core.step(cfg, core.init_state(z), core.CoreInputs(z, z, z, z + 9.81, np.zeros((1, 2), np.int64),
@@ -402,6 +404,7 @@ def preload_process_modules(no_record: bool) -> None:
 
 def main(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
+    truth_for(sc)  # the plant's truth: block is checked before any process starts
     if len(sc.robots) > 63:
         from base.errors import ConfigError
 

@@ -15,7 +15,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from tools.claims import Series  # noqa: E402
-from tools.scenario import Scenario  # noqa: E402
+from base.config import Scenario  # noqa: E402
 
 MAX_LINES = 12
 

@@ -772,7 +772,7 @@ def main(args: argparse.Namespace) -> int:
     zenoh_block: dict[str, Any] = {}
     scen = None
     if args.scenario:
-        from tools.scenario import load_scenario
+        from base.config import load_scenario
 
         scen = load_scenario(args.scenario).with_overrides(args.run_duration, args.run_seed)
         robots = {r.node_id: r.id for r in scen.robots}

@@ -45,7 +45,7 @@ from hal.bus import BusHealth, PreparedFrame
 from hal.car_io import CarIO
 from hal.frames import Frame, MotorCommand, NodeRole
 from base.errors import DualbeaconError, FrameRejected, LockstepTimeout, LogError
-from tools.scenario import Scenario
+from base.config import Scenario
 
 #: Arbitration-id command numbers of the frames a car's firmware sends itself.
 MOTOR_COMMAND_CMD = codec.message_info(codec.MOTOR_COMMAND).command
@@ -105,7 +105,7 @@ class ResimLog:
 def _scenario_from_metadata(path: str, meta: Mapping[str, str] | None) -> Scenario:
     import yaml
 
-    from tools.scenario import parse_scenario
+    from base.config import parse_scenario
 
     if not meta or not meta.get("yaml"):
         raise LogError(f"{path}: no 'scenario' metadata: not a dualbeacon run log (resim needs the scenario)")

@@ -28,7 +28,7 @@ from tools.claims import Series
 from base.errors import LogError
 from tools.mcaplog import McapLog
 from tools.schemas import formation_gaps, formation_gaps_message
-from tools.scenario import Scenario, parse_scenario
+from base.config import Scenario, parse_scenario
 
 SCENE_HZ = 20.0
 

@@ -22,9 +22,9 @@ from comms.remote import ReferenceScript
 from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
 from hal import quantise
-from sim_plant.params import load_car_params
+from sim_plant.params import truth_for
 from sim_plant.plant import Plant
-from tools.scenario import Scenario
+from base.config import Scenario
 
 
 @dataclass
@@ -83,13 +83,13 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
         ``saturated_fraction`` per car.
     """
     sc = scenario
-    car = load_car_params(sc.car, sc.source)
+    car = truth_for(sc)
     n = len(sc.robots)
     x0 = np.array([r.x0_m for r in sc.robots])
     dt = 1.0 / sc.rates.control_hz
     steps = int(round(sc.duration_s * sc.rates.control_hz))
     beacon_div = int(round(sc.rates.control_hz / sc.rates.beacon_hz))
-    cfg = core.make_config(sc, car)
+    cfg = core.make_config(sc, sc.car)
     state = core.init_state(x0)
     plant = Plant(car, x0, sc.seed, sc.noise, sc.rates.plant_hz, sc.rates.control_hz)
     idx, mask = neighbour_index(sc)

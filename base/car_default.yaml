@@ -1,11 +1,12 @@
-# Default parameters of a small real two-wheeled balancing car.
+# Nominal parameters of a small real two-wheeled balancing car: what the firmware designs on.
 #
 # Class of car: the common 12 V "balance car" kits (STM32 or ESP32 board, MPU-6050 IMU,
 # two JGB37-520 / MG513-type geared DC motors with Hall encoders, 65-68 mm wheels,
 # 2S-3S Li-ion pack), total mass about 1 kg. Values are nominal figures from such kits'
 # published specifications and motor/IMU datasheets, rounded; measure your own car
 # (mass on a scale, COM height by balancing on an edge, inertia by a pendulum test).
-# SI units throughout.
+# SI units throughout. What only a simulator knows (noise, mismatch) is in
+# sim_plant/truth_default.yaml.
 
 body_mass_kg: 0.90            # chassis + board + battery (kit spec sheets: 0.8-1.1 kg)
 wheel_mass_kg: 0.040          # each wheel with tyre
@@ -21,15 +22,9 @@ motor:
   torque_max_nm: 0.40         # per wheel at the output shaft (JGB37-520 1:30 class, current-limited)
   current_lag_s: 0.002        # first-order torque (current) lag: L/R of a small brushed motor
   friction_nm_s_rad: 0.0015   # viscous friction of gearbox + tyre, per wheel
-  gain_mismatch: 0.03         # right motor is this fraction stronger than commanded (yaw disturbance)
 
 imu:
   height_m: 0.050             # IMU above the axle
-  gyro_noise_rad_s: 0.002     # per sample, MPU-6050 with 98 Hz DLPF (0.005 deg/s/sqrt(Hz) datasheet)
-  gyro_bias_rad_s: 0.010      # bias drawn uniformly in +/- this per axis and car (after factory trim)
-  accel_noise_m_s2: 0.04      # per sample (400 ug/sqrt(Hz) datasheet, ~100 Hz bandwidth)
 
 encoder:
   counts_per_rev: 1560        # 13-pole Hall x 30:1 gearbox x 4 (quadrature)
-
-fall_pitch_rad: 1.2           # past this the car is down and stays down

@@ -3,7 +3,9 @@
 A scenario names the fleet, its communication graph, the remote-control
 reference and the rates. Every field is checked on load; a wrong one raises
 :class:`base.errors.ConfigError` naming the file, the field and what was
-expected. The full schema is in ``docs/scenarios.md``.
+expected. The full schema is in ``docs/scenarios.md``. The scenario's ``car:`` block is the nominal
+car its firmware knows (:mod:`base.car`); its ``truth:`` block, what only the plant simulates, is
+kept as written here and checked by :func:`sim_plant.params.truth_for`.
 """
 from __future__ import annotations
 
@@ -15,7 +17,9 @@ from typing import Any
 
 import yaml
 
+from base.car import CarModel, load_car_model
 from base.errors import ConfigError
+from base.topology import hears
 
 OBSERVERS = ("position_sync", "speed_sync", "first_order", "second_order")
 ID_RE = re.compile(r"^[A-Za-z0-9_]{1,16}$")
@@ -94,8 +98,6 @@ class Topology:
 
     def hears(self, robot_ids: list[str]) -> dict[str, list[str]]:
         """Whom each car hears, in robot order (:func:`base.topology.hears`)."""
-        from base.topology import hears
-
         return hears(robot_ids, self.edges, self.directed)
 
 
@@ -123,7 +125,8 @@ class Scenario:
     robots: tuple[Robot, ...]
     reference: Reference
     noise: bool = True
-    car: dict[str, Any] = field(default_factory=dict)
+    car: CarModel = field(default_factory=load_car_model)
+    truth: dict[str, Any] = field(default_factory=dict)
     fleet: str = "fleet0"
     can: dict[str, Any] = field(default_factory=dict)
     zenoh: dict[str, Any] = field(default_factory=dict)
@@ -219,7 +222,7 @@ class _V:
 
 
 TOP_KEYS = ("name", "duration", "seed", "rates", "observer", "gains", "controller", "limits", "topology",
-            "robots", "reference", "noise", "car", "fleet", "can", "zenoh", "description")
+            "robots", "reference", "noise", "car", "truth", "fleet", "can", "zenoh", "description")
 
 
 def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
@@ -378,12 +381,11 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
     reference = Reference(tuple(profile), v.number(ref, "x0", "reference.x0", 0.0))
 
     noise = v.boolean(d, "noise", "noise", True)
-    car = d.get("car", {})
-    if not isinstance(car, dict):
-        raise v.err("car", "a mapping of car parameter overrides (see sim_plant/car_default.yaml)", car)
-    from sim_plant.params import load_car_params
-
-    load_car_params(car, path)  # every car parameter is checked now, not when a run starts
+    car = load_car_model(d.get("car"), path)
+    truth = d.get("truth", {})
+    if not isinstance(truth, dict):
+        raise v.err("truth", "a mapping of what the plant simulates, in the car's layout (see docs/scenarios.md)",
+                    truth)
     fleet = d.get("fleet", "fleet0")
     if not isinstance(fleet, str) or not ID_RE.match(fleet):
         raise v.err("fleet", "a fleet name: 1-16 letters, digits or _", fleet)
@@ -409,83 +411,8 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
         raise v.err("zenoh.lease_ms", "a positive number of milliseconds", zenoh["lease_ms"])
     return Scenario(name=name, duration_s=duration, seed=seed, rates=rates, observer=observer, gains=gains,
                     controller=controller, limits=limits, topology=topology, robots=tuple(robots),
-                    reference=reference, noise=noise, car=dict(car), fleet=fleet, can=dict(can),
+                    reference=reference, noise=noise, car=car, truth=dict(truth), fleet=fleet, can=dict(can),
                     zenoh=dict(zenoh), source=path)
-
-
-def nice_value(text: str) -> int:
-    """``--nice``: an int in -20..19."""
-    import argparse
-
-    try:
-        n = int(text)
-    except ValueError:
-        n = None
-    if n is None or not -20 <= n <= 19:
-        raise argparse.ArgumentTypeError(f"expected an integer nice value in -20..19, got {text!r}")
-    return n
-
-
-def slice_us(text: str) -> float:
-    """``--slice-us``: a scheduling slice in microseconds, 0 (the kernel's) or the range the kernel takes."""
-    import argparse
-
-    from base.realtime import SLICE_MAX_S, SLICE_MIN_S
-
-    lo, hi = round(SLICE_MIN_S * 1e6), round(SLICE_MAX_S * 1e6)
-    try:
-        v = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a slice in microseconds, got {text!r}") from None
-    if v != 0 and not lo <= v <= hi:
-        raise argparse.ArgumentTypeError(f"a slice is 0 (the kernel's) or {lo}..{hi} us, got {text}")
-    return v
-
-
-def cpu_list(text: str) -> frozenset[int]:
-    """``--cpus``, ``--firmware-cpus``, ``--plant-cpus``: a CPU list this process may run on."""
-    import argparse
-
-    from base.realtime import parse_cpus
-
-    try:
-        return parse_cpus(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
-
-
-def add_process_arguments(p: Any, *, lockstep_timeout_s: float) -> None:
-    """The command-line options every SITL process (``firmware``, ``plant``) takes, defined once."""
-    p.add_argument("--scenario", required=True, help="scenario YAML")
-    p.add_argument("--lockstep", action="store_true", help="lockstep: deterministic, the plant paces the run")
-    p.add_argument("--bus", default=None, metavar="INTERFACE[:CHANNEL]", help="CAN bus (default: scenario's can block)")
-    p.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
-    p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
-    p.add_argument("--speed", type=float, default=1.0, help="real-time mode: run this many times faster than real time")
-    p.add_argument("--lockstep-timeout", type=float, default=lockstep_timeout_s,
-                   help="lockstep: longest wait for the other side [s]")
-    p.add_argument("--ready-timeout", type=float, default=60.0, help="start-up: longest wait for the peers [s]")
-    p.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
-    p.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT")
-    p.add_argument("--no-zenoh", action="store_true", help="no Zenoh (a firmware then hears no one)")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                   help="run the loop under SCHED_FIFO priority N (1-99; needs root), set after the start-up, "
-                        "its I/O threads (Zenoh) at N-1; 0: normal scheduling")
-    p.add_argument("--nice", type=nice_value, default=0, metavar="N",
-                   help="normal scheduling: run at this nice value, -20..19 (below 0 needs root; refused, "
-                        "the process says so and runs at 0)")
-    p.add_argument("--slice-us", type=slice_us, default=0.0, metavar="US",
-                   help="normal scheduling: ask the kernel (EEVDF, Linux 6.12+) for this scheduling slice, "
-                        "100..100000 us, so the loop preempts longer-running processes when it wakes; "
-                        "0 (default): the kernel's own")
-    p.add_argument("--batch", action="store_true",
-                   help="normal scheduling as SCHED_BATCH: waking does not preempt a running process (for "
-                        "lockstep, where throughput is all that counts; the sitl launcher sets it there)")
-    p.add_argument("--cpus", type=cpu_list, default=None, metavar="LIST",
-                   help="run on these CPUs only, as taskset -c takes them (e.g. 1 or 0,2-3); default: any")
-    p.add_argument("--wait-peer", action="append", default=None, metavar="NAME",
-                   help="also wait for this liveliness token (e.g. recorder) before starting")
-
 
 
 
