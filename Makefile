@@ -8,12 +8,12 @@ STAMP   := $(VENV)/.installed
 SCENARIO ?= scenarios/paper/first_order_undirected.yaml
 OUT     ?= runs/latest
 
-.PHONY: venv run sim test bench test-vcan clean
+.PHONY: venv run sim test lint bench test-vcan clean
 
 $(STAMP): pyproject.toml
 	$(PY) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q -e '.[dev]'
+	$(BIN)/pip install -q -e '.[desktop,dev]'
 	touch $(STAMP)
 
 venv: $(STAMP)
@@ -26,7 +26,17 @@ sim: $(STAMP)
 	$(BIN)/dualbeacon sim $(SCENARIO) --out $(OUT)
 	$(BIN)/dualbeacon report $(OUT)
 
-test: $(STAMP)
+# The wheels a car's install needs, fetched once (from pip's cache when it has them), so that the
+# firmware-alone test installs a car's tree inside the test session, which has no network.
+WHEELS  := $(VENV)/wheelhouse
+$(WHEELS)/.done: pyproject.toml $(STAMP)
+	$(BIN)/pip download -q -d $(WHEELS) setuptools wheel $$($(BIN)/python tests/car_tree.py --requirements) \
+	  && touch $@ || echo "no wheelhouse (offline?): tests/test_car_install.py will skip"
+
+lint: $(STAMP)
+	$(BIN)/lint-imports
+
+test: $(STAMP) $(WHEELS)/.done lint
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 bench: $(STAMP)

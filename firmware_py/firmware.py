@@ -18,6 +18,7 @@ SIGUSR1). On SIGINT/SIGTERM the firmware sends a disable command and exits.
 from __future__ import annotations
 
 import argparse
+import pathlib
 import signal
 import sys
 import time
@@ -585,6 +586,8 @@ def main(args: argparse.Namespace) -> int:
           f"{'in the kernel' if bus.kernel_filtered else 'in the HAL'}), hears "
           f"{shell.hears or 'no one'}{' + reference' if shell.hears_ref else ''}, "
           f"{'lockstep' if args.lockstep else 'timer'}, {sched}", file=sys.stderr, flush=True)
+    print(f"firmware {args.robot}: code in {pathlib.Path(__file__).parent}, python {sys.executable}",
+          file=sys.stderr, flush=True)
     code = 0
     plant_ended = False
     try:

@@ -44,6 +44,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--no-record", action="store_true", help="do not start the recorder (no run.mcap)")
+    p.add_argument("--firmware-python", default=None, metavar="PYTHON",
+                   help="run each firmware as `PYTHON -P -m firmware_py` (e.g. a car's own install, "
+                        "pip install '.[car]'), not from this checkout; with --spawn exec")
     p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
     p.add_argument("--lockstep-timeout", type=float, default=3.0, help="lockstep wait bound [s]")
     p.add_argument("--ready-timeout", type=float, default=60.0,
@@ -353,7 +356,8 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     for r, phase in zip(sc.robot_ids, phases):
         n = f"firmware-{r}"
         stagger = [] if args.lockstep else ["--sensor-phase-ms", repr(phase)]
-        kids.append(Child(n, [*py, "firmware", "--scenario", scenario_path, "--robot", r, "--arm", "--bus", bus,
+        fw = [args.firmware_python, "-P", "-m", "firmware_py"] if args.firmware_python else [*py, "firmware"]
+        kids.append(Child(n, [*fw, "--scenario", scenario_path, "--robot", r, "--arm", "--bus", bus,
                               *common, *mode, *stagger, *wait, *zen[n]], logs / f"{n}.log"))
     remote_mode = ["--lockstep"] if args.lockstep else ["--wait-peer", "plant"]
     kids.append(Child("remote", [*py, "remote", "--scenario", scenario_path, "--duration", repr(sc.duration_s + 5.0),
@@ -402,6 +406,30 @@ def preload_process_modules(no_record: bool) -> None:
         importlib.import_module(mod)
 
 
+def check_firmware_python(python: str, spawn: str) -> None:
+    """``--firmware-python``: an interpreter that runs ``-m firmware_py``, and children that are exec'd.
+
+    Raises
+    ------
+    ConfigError
+        When the interpreter is missing, cannot import the firmware, or ``--spawn fork`` was asked for.
+    """
+    from base.errors import ConfigError
+
+    if spawn == "fork":
+        raise ConfigError("command line", "--firmware-python", "--spawn exec (a forked child is this interpreter)",
+                          "--spawn fork")
+    try:
+        r = subprocess.run([python, "-P", "-m", "firmware_py", "--help"], capture_output=True, text=True, timeout=120,
+                           cwd="/")
+    except OSError as exc:
+        raise ConfigError("command line", "--firmware-python", "a Python interpreter", f"{python}: {exc.strerror}") \
+            from None
+    if r.returncode:
+        raise ConfigError("command line", "--firmware-python", "an interpreter with firmware_py installed "
+                          "(pip install '.[car]')", (r.stderr.strip().splitlines() or [python])[-1])
+
+
 def main(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
     truth_for(sc)  # the plant's truth: block is checked before any process starts
@@ -410,6 +438,8 @@ def main(args: argparse.Namespace) -> int:
 
         raise ConfigError(sc.source, "robots", "at most 63 cars for a SITL (CAN node ids 1..63 on one bus); "
                           "`dualbeacon sim` runs up to 1000", f"{len(sc.robots)} cars")
+    if args.firmware_python:
+        check_firmware_python(args.firmware_python, args.spawn)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     warm_compiled_code(sc)
