@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 import pathlib
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass, fields
 from typing import Any, Mapping
 
 import yaml
@@ -126,14 +126,14 @@ def default_car_document() -> dict[str, Any]:
 
 
 def load_car_model(overrides: Mapping[str, Any] | None = None, source: str = "<scenario>",
-                   prefix: str = "car.") -> CarModel:
-    """The default car with ``overrides`` (a config's ``car:`` block) applied.
+                   prefix: str = "car.", base: CarModel | None = None) -> CarModel:
+    """The default car (or ``base``) with ``overrides`` (a config's ``car:`` block) applied.
 
     Raises
     ------
     ConfigError
         On an unknown parameter, or a value that is not finite, negative, or zero where it must be positive.
     """
-    flat = default_car_document()
+    flat = asdict(base) if base is not None else default_car_document()
     flat.update(flatten(overrides or {}, source, prefix, {f.name for f in fields(CarModel)}, SECTIONS))
     return CarModel(**checked_values(CarModel, flat, source, prefix, POSITIVE))

@@ -5,7 +5,7 @@ reference and the rates. Every field is checked on load; a wrong one raises
 :class:`base.errors.ConfigError` naming the file, the field and what was
 expected. The full schema is in ``docs/scenarios.md``. The scenario's ``car:`` block is the nominal
 car its firmware knows (:mod:`base.car`); its ``truth:`` block, what only the plant simulates, is
-kept as written here and checked by :func:`sim_plant.params.truth_for`.
+kept as written here and checked by :func:`sim_plant.params.truths_for`.
 """
 from __future__ import annotations
 
@@ -80,12 +80,18 @@ class Limits:
 
 @dataclass(frozen=True)
 class Robot:
-    """One car: id, formation offset Delta_i [m] and start position [m]."""
+    """One car: id, formation offset Delta_i [m], start position [m], CAN node, its car and its truth.
+
+    ``car`` is the nominal car its firmware knows (the scenario's ``car:`` with the robot's own on top);
+    ``truth`` holds the robot's ``truth:`` overrides, which the plant puts on the scenario's.
+    """
 
     id: str
     offset_m: float
     x0_m: float
     node_id: int
+    car: CarModel = field(default_factory=load_car_model)
+    truth: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -127,6 +133,7 @@ class Scenario:
     noise: bool = True
     car: CarModel = field(default_factory=load_car_model)
     truth: dict[str, Any] = field(default_factory=dict)
+    truth_spread: dict[str, float] = field(default_factory=dict)
     fleet: str = "fleet0"
     can: dict[str, Any] = field(default_factory=dict)
     zenoh: dict[str, Any] = field(default_factory=dict)
@@ -135,6 +142,10 @@ class Scenario:
     @property
     def robot_ids(self) -> list[str]:
         return [r.id for r in self.robots]
+
+    def car_of(self, robot_id: str) -> CarModel:
+        """The nominal car robot ``robot_id``'s firmware knows."""
+        return next(r.car for r in self.robots if r.id == robot_id)
 
     def with_overrides(self, duration_s: float | None = None, seed: int | None = None) -> "Scenario":
         """A copy with the command line's ``--duration`` / ``--seed`` applied.
@@ -222,7 +233,16 @@ class _V:
 
 
 TOP_KEYS = ("name", "duration", "seed", "rates", "observer", "gains", "controller", "limits", "topology",
-            "robots", "reference", "noise", "car", "truth", "fleet", "can", "zenoh", "description")
+            "robots", "reference", "noise", "car", "truth", "truth_spread", "fleet", "can", "zenoh", "description")
+
+
+def _truth_block(v: _V, doc: object, name: str) -> dict[str, Any]:
+    """A ``truth:`` block, kept as written (:func:`sim_plant.params.truths_for` checks its keys)."""
+    if doc is None:
+        return {}
+    if not isinstance(doc, dict):
+        raise v.err(name, "a mapping of what the plant simulates, in the car's layout (see docs/scenarios.md)", doc)
+    return dict(doc)
 
 
 def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
@@ -317,6 +337,11 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
                                          ld.sensor_timeout_periods, lo=1),
     )
 
+    car = load_car_model(d.get("car"), path)
+    truth = _truth_block(v, d.get("truth"), "truth")
+    spread = v.mapping(d.get("truth_spread"), "truth_spread", tuple(d.get("truth_spread") or ()))
+    for k in spread:
+        v.number(spread, k, f"truth_spread.{k}", lo=0.0, hi=0.5)
     robots_doc = d.get("robots")
     if not isinstance(robots_doc, list) or not (1 <= len(robots_doc) <= MAX_ROBOTS):
         raise v.err("robots", f"a list of 1 to {MAX_ROBOTS} robots", type(robots_doc).__name__
@@ -325,7 +350,7 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
     seen: set[str] = set()
     for i, rd in enumerate(robots_doc):
         nm = f"robots[{i}]"
-        rd = v.mapping(rd, nm, ("id", "offset", "x0", "node_id"))
+        rd = v.mapping(rd, nm, ("id", "offset", "x0", "node_id", "car", "truth"))
         rid = v.robot_id(rd.get("id"), f"{nm}.id")
         if rid in seen:
             raise v.err(f"{nm}.id", "a unique robot id", rid)
@@ -334,7 +359,9 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
         if len(robots_doc) <= 63 and not 1 <= node_id <= 63:
             raise v.err(f"{nm}.node_id", "a CAN node id from 1 to 63", node_id)
         robots.append(Robot(rid, v.number(rd, "offset", f"{nm}.offset", 0.0),
-                            v.number(rd, "x0", f"{nm}.x0", 0.0), node_id))
+                            v.number(rd, "x0", f"{nm}.x0", 0.0), node_id,
+                            load_car_model(rd.get("car"), path, f"{nm}.car.", base=car),
+                            _truth_block(v, rd.get("truth"), f"{nm}.truth")))
     if len(robots) <= 63 and len({r.node_id for r in robots}) != len(robots):
         raise v.err("robots", "distinct node_id values (they share one CAN bus)")
 
@@ -381,11 +408,6 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
     reference = Reference(tuple(profile), v.number(ref, "x0", "reference.x0", 0.0))
 
     noise = v.boolean(d, "noise", "noise", True)
-    car = load_car_model(d.get("car"), path)
-    truth = d.get("truth", {})
-    if not isinstance(truth, dict):
-        raise v.err("truth", "a mapping of what the plant simulates, in the car's layout (see docs/scenarios.md)",
-                    truth)
     fleet = d.get("fleet", "fleet0")
     if not isinstance(fleet, str) or not ID_RE.match(fleet):
         raise v.err("fleet", "a fleet name: 1-16 letters, digits or _", fleet)
@@ -411,7 +433,8 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
         raise v.err("zenoh.lease_ms", "a positive number of milliseconds", zenoh["lease_ms"])
     return Scenario(name=name, duration_s=duration, seed=seed, rates=rates, observer=observer, gains=gains,
                     controller=controller, limits=limits, topology=topology, robots=tuple(robots),
-                    reference=reference, noise=noise, car=car, truth=dict(truth), fleet=fleet, can=dict(can),
+                    reference=reference, noise=noise, car=car, truth=truth,
+                    truth_spread={k: float(x) for k, x in spread.items()}, fleet=fleet, can=dict(can),
                     zenoh=dict(zenoh), source=path)
 
 

@@ -19,6 +19,7 @@ The kernels are compiled with numba; they loop over cars and substeps.
 from __future__ import annotations
 
 import math
+from typing import Sequence
 
 import numba
 import numpy as np
@@ -26,12 +27,17 @@ import numpy as np
 from sim_plant.params import CarTruth
 
 NSTATE = 8
-# index of each parameter in the packed float64 vector the kernels take
-P_A, P_B, P_C, P_D, P_R, P_JYAW, P_W, P_TMAX, P_TLAG, P_FRIC, P_GL, P_GR, P_FALL, P_H, P_G = range(15)
+# index of each parameter in a car's packed float64 row, as the kernels take it
+P_A, P_B, P_C, P_D, P_R, P_JYAW, P_W, P_TMAX, P_TLAG, P_FRIC, P_GL, P_GR, P_FALL, P_H, P_G, P_CPRAD = range(16)
+
+
+def pack_fleet(cars: Sequence[CarTruth]) -> np.ndarray:
+    """The kernels' (N, P) parameter rows, one :func:`pack_params` row per car."""
+    return np.ascontiguousarray(np.stack([pack_params(c) for c in cars]))
 
 
 def pack_params(p: CarTruth) -> np.ndarray:
-    """The parameter vector of the kernels, from :class:`CarTruth`."""
+    """One car's parameter row of the kernels, from :class:`CarTruth`."""
     r = p.wheel_radius_m
     a = p.body_mass_kg + 2 * p.wheel_mass_kg + 2 * p.wheel_inertia_kg_m2 / r**2
     b = p.body_mass_kg * p.com_height_m
@@ -39,7 +45,8 @@ def pack_params(p: CarTruth) -> np.ndarray:
     d = p.body_mass_kg * p.gravity_m_s2 * p.com_height_m
     jyaw = p.yaw_inertia_kg_m2 + 2 * (p.wheel_mass_kg + p.wheel_inertia_kg_m2 / r**2) * (p.track_width_m / 2) ** 2
     return np.array([a, b, c, d, r, jyaw, p.track_width_m, p.torque_max_nm, p.current_lag_s, p.friction_nm_s_rad,
-                     1.0, 1.0 + p.gain_mismatch, p.fall_pitch_rad, p.imu_height_m, p.gravity_m_s2])
+                     1.0, 1.0 + p.gain_mismatch, p.fall_pitch_rad, p.imu_height_m, p.gravity_m_s2,
+                     p.counts_per_rev / (2.0 * math.pi)])
 
 
 @numba.njit(cache=True, inline="always")
@@ -85,7 +92,7 @@ def rk4_advance(state: np.ndarray, fallen: np.ndarray, cmd_l: np.ndarray, cmd_r:
     cmd_l, cmd_r : ndarray
         Commanded wheel torques (N,) [N m] (already zero for a disabled driver).
     pp : ndarray
-        :func:`pack_params` vector.
+        (N, P) parameter rows (:func:`pack_fleet`).
     dt : float
         Plant step [s].
     nsub : int
@@ -97,14 +104,15 @@ def rk4_advance(state: np.ndarray, fallen: np.ndarray, cmd_l: np.ndarray, cmd_r:
     k3 = np.empty(NSTATE)
     k4 = np.empty(NSTATE)
     tmp = np.empty(NSTATE)
-    tmax = pp[P_TMAX]
     for i in range(n):
         if fallen[i]:
             continue
-        tl = min(max(cmd_l[i] * pp[P_GL], -tmax), tmax)
-        tr = min(max(cmd_r[i] * pp[P_GR], -tmax), tmax)
+        p = pp[i]
+        tmax = p[P_TMAX]
+        tl = min(max(cmd_l[i] * p[P_GL], -tmax), tmax)
+        tr = min(max(cmd_r[i] * p[P_GR], -tmax), tmax)
         s = state[i]
-        lag = pp[P_TLAG]
+        lag = p[P_TLAG]
         e_half, e_full = math.exp(-0.5 * dt / lag), math.exp(-dt / lag)
         for _ in range(nsub):
             # the motor torques follow their first-order lag exactly (constant target over the step);
@@ -112,22 +120,22 @@ def rk4_advance(state: np.ndarray, fallen: np.ndarray, cmd_l: np.ndarray, cmd_r:
             l0, r0 = s[6], s[7]
             lh, rh = tl + (l0 - tl) * e_half, tr + (r0 - tr) * e_half
             l1, r1 = tl + (l0 - tl) * e_full, tr + (r0 - tr) * e_full
-            _deriv(s, tl, tr, pp, k1)
+            _deriv(s, tl, tr, p, k1)
             for j in range(6):
                 tmp[j] = s[j] + 0.5 * dt * k1[j]
             tmp[6], tmp[7] = lh, rh
-            _deriv(tmp, tl, tr, pp, k2)
+            _deriv(tmp, tl, tr, p, k2)
             for j in range(6):
                 tmp[j] = s[j] + 0.5 * dt * k2[j]
-            _deriv(tmp, tl, tr, pp, k3)
+            _deriv(tmp, tl, tr, p, k3)
             for j in range(6):
                 tmp[j] = s[j] + dt * k3[j]
             tmp[6], tmp[7] = l1, r1
-            _deriv(tmp, tl, tr, pp, k4)
+            _deriv(tmp, tl, tr, p, k4)
             for j in range(6):
                 s[j] += dt / 6.0 * (k1[j] + 2.0 * k2[j] + 2.0 * k3[j] + k4[j])
             s[6], s[7] = l1, r1
-            if abs(s[2]) > pp[P_FALL]:
+            if abs(s[2]) > p[P_FALL]:
                 fallen[i] = True
                 s[2] = math.copysign(0.5 * math.pi, s[2])
                 s[1] = 0.0
@@ -141,14 +149,14 @@ def rk4_advance(state: np.ndarray, fallen: np.ndarray, cmd_l: np.ndarray, cmd_r:
 @numba.njit(cache=True)
 def specific_force(state: np.ndarray, fallen: np.ndarray, pp: np.ndarray, out: np.ndarray) -> None:
     """Body-frame accelerometer reading (a_x, a_z) [m/s^2] of every car, noise-free, into out (N, 2)."""
-    h, g = pp[P_H], pp[P_G]
     for i in range(state.shape[0]):
         s = state[i]
+        h, g = pp[i, P_H], pp[i, P_G]
         psi, dpsi = s[2], s[3]
         if fallen[i]:
             xdd, pdd = 0.0, 0.0
         else:
-            xdd, pdd, _ = _accels(s, pp)
+            xdd, pdd, _ = _accels(s, pp[i])
         cp, sp = math.cos(psi), math.sin(psi)
         px = xdd + h * (pdd * cp - dpsi * dpsi * sp)
         pz = -h * (pdd * sp + dpsi * dpsi * cp)
@@ -159,8 +167,7 @@ def specific_force(state: np.ndarray, fallen: np.ndarray, pp: np.ndarray, out: n
 
 @numba.njit(cache=True)
 def sample_sensors(state: np.ndarray, fallen: np.ndarray, pp: np.ndarray, x0_m: np.ndarray, bias: np.ndarray,
-                   noise: np.ndarray, half_track_m: float, counts_per_rad: float, imu_out: np.ndarray,
-                   enc_out: np.ndarray) -> None:
+                   noise: np.ndarray, imu_out: np.ndarray, enc_out: np.ndarray) -> None:
     """Every car's IMU and encoder reading now, before the CAN quantisation.
 
     Parameters
@@ -173,10 +180,6 @@ def sample_sensors(state: np.ndarray, fallen: np.ndarray, pp: np.ndarray, x0_m: 
         (N, 2) gyro biases (pitch, yaw) [rad/s].
     noise : ndarray
         (N, 4) noise already scaled: gyro pitch, gyro yaw [rad/s], accel x, accel z [m/s^2].
-    half_track_m : float
-        Half the track width [m].
-    counts_per_rad : float
-        Encoder counts per wheel radian.
     imu_out : ndarray
         (4, N) out, a row each (contiguous): gyro pitch, gyro yaw [rad/s], accel x, accel z [m/s^2].
     enc_out : ndarray
@@ -184,9 +187,9 @@ def sample_sensors(state: np.ndarray, fallen: np.ndarray, pp: np.ndarray, x0_m: 
     """
     f = np.empty((state.shape[0], 2))
     specific_force(state, fallen, pp, f)
-    r = pp[P_R]
     for i in range(state.shape[0]):
         s = state[i]
+        r, half_track_m, counts_per_rad = pp[i, P_R], 0.5 * pp[i, P_W], pp[i, P_CPRAD]
         imu_out[0, i] = s[3] + bias[i, 0] + noise[i, 0]
         imu_out[1, i] = s[5] + bias[i, 1] + noise[i, 1]
         imu_out[2, i] = f[i, 0] + noise[i, 2]

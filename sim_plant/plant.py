@@ -7,13 +7,13 @@ then :meth:`Plant.advance` integrates one control period with the command held.
 """
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 
 from sim_plant.params import CarTruth
-from sim_plant.physics import NSTATE, pack_params, rk4_advance, sample_sensors
+from sim_plant.physics import NSTATE, pack_fleet, rk4_advance, sample_sensors
 
 
 @dataclass(frozen=True)
@@ -38,11 +38,12 @@ class RawSensors:
 
 
 class Plant:
-    """N cars on one straight track.
+    """N cars on one straight track, each with its own truth.
 
     Parameters
     ----------
-    car : CarTruth
+    cars : sequence of CarTruth
+        One per car, in robot order.
     x0_m : ndarray
         Start positions (N,) [m]; cars start upright and at rest.
     seed : int
@@ -53,11 +54,13 @@ class Plant:
         RK4 rate and the rate at which :meth:`advance` is called.
     """
 
-    def __init__(self, car: CarTruth, x0_m: np.ndarray, seed: int, noise: bool, plant_hz: float,
+    def __init__(self, cars: Sequence[CarTruth], x0_m: np.ndarray, seed: int, noise: bool, plant_hz: float,
                  control_hz: float) -> None:
-        self.car = car
+        if len(cars) != len(x0_m):
+            raise ValueError(f"{len(cars)} cars for {len(x0_m)} start positions")
+        self.cars = tuple(cars)
         self.n = len(x0_m)
-        self.pp = pack_params(car)
+        self.pp = pack_fleet(self.cars)
         self.x0_m = np.asarray(x0_m, dtype=float).copy()
         self.state = np.zeros((self.n, NSTATE))
         self.state[:, 0] = self.x0_m
@@ -66,10 +69,17 @@ class Plant:
         self.dt_plant = 1.0 / plant_hz
         self.noise = noise
         self.rng = np.random.Generator(np.random.PCG64(seed))
-        bias = car.gyro_bias_rad_s
+        bias = np.array([[c.gyro_bias_rad_s] for c in self.cars])
         self.gyro_bias = self.rng.uniform(-bias, bias, size=(self.n, 2)) if noise else np.zeros((self.n, 2))
+        self._noise_scale = np.array([[c.gyro_noise_rad_s] * 2 + [c.accel_noise_m_s2] * 2 for c in self.cars])
         self._no_noise = np.zeros((self.n, 4))
         self.steps = 0
+
+    @classmethod
+    def uniform(cls, car: CarTruth, x0_m: np.ndarray, seed: int, noise: bool, plant_hz: float,
+                control_hz: float) -> "Plant":
+        """A fleet of identical cars (``car`` for each start position)."""
+        return cls([car] * len(x0_m), x0_m, seed, noise, plant_hz, control_hz)
 
     @property
     def t_s(self) -> float:
@@ -78,16 +88,13 @@ class Plant:
 
     def sample(self) -> RawSensors:
         """Read every car's IMU and encoders now (one draw of noise per call)."""
-        c = self.car
         if self.noise:
             w = self.rng.standard_normal((self.n, 4))
-            w[:, 0:2] *= c.gyro_noise_rad_s
-            w[:, 2:4] *= c.accel_noise_m_s2
+            w *= self._noise_scale
         else:
             w = self._no_noise
         imu, enc = np.empty((4, self.n)), np.empty((self.n, 2), dtype=np.int64)
-        sample_sensors(self.state, self.fallen, self.pp, self.x0_m, self.gyro_bias, w, 0.5 * c.track_width_m,
-                       c.counts_per_rev / (2.0 * math.pi), imu, enc)
+        sample_sensors(self.state, self.fallen, self.pp, self.x0_m, self.gyro_bias, w, imu, enc)
         return RawSensors(imu[0], imu[1], imu[2], imu[3], enc)
 
     def advance(self, torque_left_nm: np.ndarray, torque_right_nm: np.ndarray) -> None:

@@ -27,7 +27,7 @@ from hal.bus import CanConfig, open_bus
 from hal.car_io import PlantBusIO
 from hal.frames import DriverState, NodeRole, SensorNodeState
 from sim_plant.nodes import MotorDriver, applied_torques, sensor_samples
-from sim_plant.params import truth_for
+from sim_plant.params import CarTruth, truths_for
 from sim_plant.physics import rk4_advance
 from sim_plant.plant import Plant
 from base.errors import LockstepTimeout
@@ -51,8 +51,8 @@ class PlantNodes:
         self.sc = sc
         self.io = io
         self.publish = publish
-        car = truth_for(sc)
-        self.plant = Plant(car, np.array([r.x0_m for r in sc.robots]), sc.seed, sc.noise, sc.rates.plant_hz,
+        cars = truths_for(sc)
+        self.plant = Plant(cars, np.array([r.x0_m for r in sc.robots]), sc.seed, sc.noise, sc.rates.plant_hz,
                            sc.rates.control_hz)
         self.ids = sc.robot_ids
         self.nodes = [r.node_id for r in sc.robots]
@@ -64,11 +64,11 @@ class PlantNodes:
         self.k = 0
         self.seq = 0
         self.off_clock_commands = 0   # real time: commands whose receive time was not on the wall clock
-        self.warm_up(car)
+        self.warm_up(cars[0])
 
-    def warm_up(self, car: Any) -> None:
+    def warm_up(self, car: CarTruth) -> None:
         """Load the compiled physics before the first real step (a throw-away copy of the fleet)."""
-        spare = Plant(car, np.zeros(1), 0, False, self.sc.rates.plant_hz, self.sc.rates.control_hz)
+        spare = Plant([car], np.zeros(1), 0, False, self.sc.rates.plant_hz, self.sc.rates.control_hz)
         spare.sample()
         spare.advance(np.zeros(1), np.zeros(1))
 

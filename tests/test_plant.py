@@ -10,7 +10,7 @@ import scipy.integrate
 from firmware_py.model import model_from_params
 from firmware_py.tracking import lqr_gain
 from sim_plant.params import load_car_params
-from sim_plant.physics import NSTATE, pack_params, rk4_advance
+from sim_plant.physics import NSTATE, pack_fleet, rk4_advance
 from sim_plant.plant import Plant
 
 
@@ -20,7 +20,7 @@ def car():
 
 
 def test_big_constant_torque_falls_and_stays_frozen(car):
-    pl = Plant(car, np.array([0.0, 1.0]), seed=1, noise=False, plant_hz=1000, control_hz=200)
+    pl = Plant.uniform(car, np.array([0.0, 1.0]), seed=1, noise=False, plant_hz=1000, control_hz=200)
     big = np.array([car.torque_max_nm, 0.0])  # car 0 gets full torque on both wheels, car 1 none
     fell_at = None
     for k in range(400):
@@ -39,7 +39,7 @@ def test_big_constant_torque_falls_and_stays_frozen(car):
     assert not pl.fallen[1]
     np.testing.assert_array_equal(pl.state[1], [1.0, 0, 0, 0, 0, 0, 0, 0])
     # falling the other way too, and a fallen car never gets up
-    pl2 = Plant(car, np.zeros(1), seed=1, noise=False, plant_hz=1000, control_hz=200)
+    pl2 = Plant.uniform(car, np.zeros(1), seed=1, noise=False, plant_hz=1000, control_hz=200)
     for _ in range(300):
         pl2.advance(-big[:1], -big[:1])
     assert pl2.fallen[0] and pl2.state[0, 2] == pytest.approx(math.pi / 2)
@@ -106,7 +106,7 @@ def ivp_reference(car):
 def _rk4_errors(car, ref, nsub):
     """The plant's RK4 (nsub steps per 1 ms) under the same feedback: max abs error of each state vs ``ref``."""
     command = _feedback(car)
-    pp = pack_params(car)
+    pp = pack_fleet([car])
     rk = S0.reshape(1, NSTATE).copy()
     fallen = np.zeros(1, dtype=np.bool_)
     err = np.zeros(NSTATE)
@@ -138,7 +138,7 @@ def test_rk4_at_1khz_matches_solve_ivp(car, ivp_reference):
 
 def test_same_seed_same_noise_different_seed_different(car):
     def draw(seed):
-        pl = Plant(car, np.array([0.0, 0.5, 1.0]), seed=seed, noise=True, plant_hz=1000, control_hz=200)
+        pl = Plant.uniform(car, np.array([0.0, 0.5, 1.0]), seed=seed, noise=True, plant_hz=1000, control_hz=200)
         out = []
         for _ in range(20):
             s = pl.sample()
@@ -156,14 +156,14 @@ def test_same_seed_same_noise_different_seed_different(car):
     assert np.std(np.diff(a[:, 0])) > 0
     assert np.all(np.abs(ba) <= car.gyro_bias_rad_s)
     # noise off: no bias and no noise
-    pl = Plant(car, np.zeros(1), seed=1, noise=False, plant_hz=1000, control_hz=200)
+    pl = Plant.uniform(car, np.zeros(1), seed=1, noise=False, plant_hz=1000, control_hz=200)
     s = pl.sample()
     assert s.gyro_pitch_rad_s[0] == 0.0 and s.accel_x_m_s2[0] == 0.0
     assert s.accel_z_m_s2[0] == pytest.approx(car.gravity_m_s2)
 
 
 def test_encoder_counts_integer_and_floor_of_rotation(car):
-    pl = Plant(car, np.array([0.3, -2.0, 5.0, 0.0]), seed=3, noise=True, plant_hz=1000, control_hz=200)
+    pl = Plant.uniform(car, np.array([0.3, -2.0, 5.0, 0.0]), seed=3, noise=True, plant_hz=1000, control_hz=200)
     rng = np.random.default_rng(5)
     k = car.counts_per_rev / (2 * math.pi)
     for trial in range(50):
@@ -178,7 +178,7 @@ def test_encoder_counts_integer_and_floor_of_rotation(car):
             rot_r = (x + 0.5 * car.track_width_m * yaw) / car.wheel_radius_m - psi
             assert enc[i, 0] == math.floor(rot_l * k) and enc[i, 1] == math.floor(rot_r * k)
     # at the start (x = x0, upright) the count is 0, and one count is 2 pi / CPR of wheel rotation
-    pl = Plant(car, np.array([1.0]), seed=3, noise=False, plant_hz=1000, control_hz=200)
+    pl = Plant.uniform(car, np.array([1.0]), seed=3, noise=False, plant_hz=1000, control_hz=200)
     assert pl.sample().enc_counts.tolist() == [[0, 0]]
     pl.state[0, 0] = 1.0 + car.wheel_radius_m * 2 * math.pi / car.counts_per_rev * 10.5
     assert pl.sample().enc_counts.tolist() == [[10, 10]]
@@ -189,7 +189,7 @@ def _sample_reference(pl: Plant, w: np.ndarray | None) -> tuple[np.ndarray, ...]
     accel = specific force + noise, encoders = floor of the wheel angle relative to the body in counts."""
     from sim_plant.physics import specific_force
 
-    c, s = pl.car, pl.state
+    c, s = pl.cars[0], pl.state   # a uniform fleet
     f = np.empty((pl.n, 2))
     specific_force(s, pl.fallen, pl.pp, f)
     ng = np.zeros((pl.n, 2)) if w is None else w[:, 0:2] * c.gyro_noise_rad_s
@@ -207,7 +207,7 @@ def test_compiled_sensor_sample_equals_the_numpy_model_bit_for_bit(car, noise):
     """Plant.sample runs one compiled kernel; on random states (some cars fallen, wheels far from the start,
     negative angles) it gives exactly what the sensor model written with numpy gives, noise draws included."""
     rng = np.random.default_rng(3)
-    pl = Plant(car, np.array([0.0, 0.5, -1.0, 2.0, 7.5]), seed=11, noise=noise, plant_hz=1000, control_hz=200)
+    pl = Plant.uniform(car, np.array([0.0, 0.5, -1.0, 2.0, 7.5]), seed=11, noise=noise, plant_hz=1000, control_hz=200)
     for _ in range(50):
         pl.state[:] = rng.normal(0.0, [5.0, 1.0, 0.4, 2.0, 3.0, 1.0, 0.5, 0.5], size=pl.state.shape)
         pl.fallen[:] = rng.random(pl.n) < 0.3

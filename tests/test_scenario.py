@@ -8,6 +8,7 @@ import subprocess
 import sys
 import tempfile
 
+import numpy as np
 import pytest
 import yaml
 from hypothesis import HealthCheck, given, settings, strategies as st
@@ -264,15 +265,59 @@ def test_truth_overrides_validated(override, field):
 def test_truth_extends_the_nominal_car_and_defaults_to_it():
     """The plant's car is the controller's car plus the simulator's parameters, unless truth says otherwise."""
     from dataclasses import asdict
-    from sim_plant.params import truth_for
+    from sim_plant.params import truths_for
     sc = parse_scenario({**copy.deepcopy(BASE), "car": {"body_mass_kg": 1.2}})
-    truth = truth_for(sc)
+    truth = truths_for(sc)[0]
     assert sc.car.body_mass_kg == truth.body_mass_kg == 1.2
     assert {k: v for k, v in asdict(truth).items() if k in asdict(sc.car)} == asdict(sc.car)
     assert truth.gyro_noise_rad_s > 0 and not hasattr(sc.car, "gyro_noise_rad_s")
     sc2 = parse_scenario({**copy.deepcopy(BASE), "truth": {"wheel_radius_m": 0.034, "imu": {"gyro_noise_rad_s": 0}}})
-    t2 = truth_for(sc2)
+    t2 = truths_for(sc2)[2]
     assert (t2.wheel_radius_m, t2.gyro_noise_rad_s, sc2.car.wheel_radius_m) == (0.034, 0.0, 0.0335)
+
+
+def test_each_robot_has_its_own_car_and_truth():
+    """robots[].car (what that car's firmware knows) and robots[].truth (what the plant simulates of it)
+    go on top of the scenario's blocks; a car without its own takes the scenario's."""
+    from sim_plant.params import truths_for
+    doc = copy.deepcopy(BASE)
+    doc["car"] = {"body_mass_kg": 1.0}
+    doc["truth"] = {"com_height_m": 0.08}
+    doc["robots"][1]["car"] = {"wheel_radius_m": 0.04, "motor": {"torque_max_nm": 0.5}}
+    doc["robots"][2]["truth"] = {"wheel_radius_m": 0.0338}
+    sc = parse_scenario(doc)
+    a, b, c = (sc.car_of(i) for i in ("A", "B", "C"))
+    assert a == c == sc.car and a.body_mass_kg == 1.0
+    assert (b.body_mass_kg, b.wheel_radius_m, b.torque_max_nm) == (1.0, 0.04, 0.5)
+    ta, tb, tc = truths_for(sc)
+    assert (ta.com_height_m, tb.com_height_m, tc.com_height_m) == (0.08, 0.08, 0.08)
+    assert (ta.wheel_radius_m, tb.wheel_radius_m, tc.wheel_radius_m) == (0.0335, 0.04, 0.0338)
+    doc["robots"][1]["car"] = {"wheel_radius_m": -1}
+    with pytest.raises(ConfigError) as ei:
+        parse_scenario(doc, "mixed.yaml")
+    assert ei.value.field == "robots[1].car.wheel_radius_m" and "mixed.yaml" in str(ei.value)
+    doc["robots"][1]["car"] = {}
+    doc["robots"][2]["truth"] = {"imu": {"gyro_noise_rad_s": "x"}}
+    with pytest.raises(ConfigError) as ei:
+        truths_for(parse_scenario(doc, "mixed.yaml"))
+    assert ei.value.field == "robots[2].truth.gyro_noise_rad_s"
+
+
+def test_truth_spread_is_seeded_per_car_and_bounded():
+    from sim_plant.params import truths_for
+    doc = {**copy.deepcopy(BASE), "truth_spread": {"body_mass_kg": 0.1, "wheel_radius_m": 0.01}}
+    t1, t2 = truths_for(parse_scenario(doc)), truths_for(parse_scenario(doc))
+    assert t1 == t2
+    m = np.array([t.body_mass_kg for t in t1]) / 0.9
+    r = np.array([t.wheel_radius_m for t in t1]) / 0.0335
+    assert np.all(np.abs(m - 1) <= 0.1) and np.all(np.abs(r - 1) <= 0.01) and len(set(m)) == 3
+    assert np.all(m != 1) and all(t.com_height_m == 0.07 for t in t1)
+    t3 = truths_for(parse_scenario({**doc, "seed": 2}))
+    assert [t.body_mass_kg for t in t3] != [t.body_mass_kg for t in t1]
+    for bad, field in (({"wheels": 0.1}, "truth_spread.wheels"), ({"body_mass_kg": 0.9}, "truth_spread.body_mass_kg")):
+        with pytest.raises(ConfigError) as ei:
+            truths_for(parse_scenario({**doc, "truth_spread": bad}))
+        assert ei.value.field == field
 
 
 # (found as a bug at 8f8a67a: NaN/inf passed the `v < 0` and `<= 0` checks; fixed in eafc5f6)

@@ -20,7 +20,7 @@ from tools.claims import Series, evaluate
 from tools.mcaplog import McapLog
 from tools.runlog import RunLogWriter
 from base.config import Scenario, load_scenario
-from sim_plant.params import truth_for
+from sim_plant.params import truths_for
 from tools.simulate import run_simulation
 
 
@@ -120,7 +120,7 @@ def write_summary(sc: Scenario, series: Series, out: pathlib.Path, wall: float, 
 
 def main(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
-    truth_for(sc)  # the plant's truth: block is checked before anything is written
+    truths_for(sc)  # the plant's truth: block is checked before anything is written
     out = pathlib.Path(args.out)
     summary = run_to_dir(sc, out, figures=not args.no_figures, quiet=args.quiet)
     if not args.quiet:

@@ -27,7 +27,7 @@ from typing import IO
 
 from base.errors import ChildProcessFailed, EnvironmentUnavailable
 from base.config import Scenario, load_scenario
-from sim_plant.params import truth_for
+from sim_plant.params import truths_for
 from base.procargs import cpu_list, nice_value, slice_us
 
 POLL_S = 0.1
@@ -377,18 +377,18 @@ def warm_compiled_code(sc: Scenario) -> None:
 
     from firmware_py import core
     from firmware_py.observers import Neighbours, RefInput
-    from sim_plant.params import truth_for
+    from sim_plant.params import truths_for
     from sim_plant.plant import Plant
 
-    car = truth_for(sc)
-    cfg = core.make_config(sc, sc.car, sc.robot_ids[:1])
+    car = truths_for(sc)[0]
+    cfg = core.make_config(sc, sc.robots[0].car, sc.robot_ids[:1])
     z = np.zeros(1)
     nb = Neighbours(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)))
     core.step(cfg, core.init_state(z), core.CoreInputs(z, z, z, z + 9.81, np.zeros((1, 2), np.int64),
                                                        np.ones(1, bool), nb, RefInput(z, z, z), np.zeros(1, bool),
                                                        np.zeros(1, bool), np.ones(1, bool), np.zeros(1, bool)),
               1.0 / sc.rates.control_hz)
-    plant = Plant(car, z, 0, False, sc.rates.plant_hz, sc.rates.control_hz)
+    plant = Plant([car], z, 0, False, sc.rates.plant_hz, sc.rates.control_hz)
     plant.sample()
     plant.advance(z, z)
 
@@ -432,7 +432,7 @@ def check_firmware_python(python: str, spawn: str) -> None:
 
 def main(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
-    truth_for(sc)  # the plant's truth: block is checked before any process starts
+    truths_for(sc)  # the plant's truth: block is checked before any process starts
     if len(sc.robots) > 63:
         from base.errors import ConfigError
 

@@ -22,7 +22,7 @@ from comms.remote import ReferenceScript
 from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
 from hal import quantise
-from sim_plant.params import truth_for
+from sim_plant.params import truths_for
 from sim_plant.plant import Plant
 from base.config import Scenario
 
@@ -83,7 +83,7 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
         ``saturated_fraction`` per car.
     """
     sc = scenario
-    car = truth_for(sc)
+    cars = truths_for(sc)
     n = len(sc.robots)
     x0 = np.array([r.x0_m for r in sc.robots])
     dt = 1.0 / sc.rates.control_hz
@@ -91,7 +91,7 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
     beacon_div = int(round(sc.rates.control_hz / sc.rates.beacon_hz))
     cfg = core.make_config(sc, sc.car)
     state = core.init_state(x0)
-    plant = Plant(car, x0, sc.seed, sc.noise, sc.rates.plant_hz, sc.rates.control_hz)
+    plant = Plant(cars, x0, sc.seed, sc.noise, sc.rates.plant_hz, sc.rates.control_hz)
     idx, mask = neighbour_index(sc)
     offsets = cfg.offsets_m
     nb_offsets = offsets[idx]
