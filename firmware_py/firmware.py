@@ -104,7 +104,7 @@ class CarShell:
         self.lockstep, self.timeout_s = lockstep, lockstep_timeout_s
         robot = next(r for r in sc.robots if r.id == robot_id)
         self.node_id = robot.node_id
-        self.cfg = core.make_config(sc, sc.car, [robot_id])
+        self.cfg = core.make_config(sc, sc.car_of(robot_id), [robot_id])
         self.state = core.init_state(np.array([robot.x0_m]))
         self.dt = 1.0 / sc.rates.control_hz
         self.beacon_div = int(round(sc.rates.control_hz / sc.rates.beacon_hz))
