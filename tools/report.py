@@ -16,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from tools.claims import Claim, compare, evaluate
+from tools.truthtable import format_model_vs_truth, model_vs_truth
 from tools.runlog import RunData, read_run
 
 
@@ -134,6 +135,8 @@ def main(args: argparse.Namespace) -> int:
         failed += sum(c.ok is False for c in claims)
         out[str(d)] = [c.as_dict() for c in claims]
         incidents = what_happened(data)
+        out.setdefault("model_vs_truth", {})[str(d)] = [dict(zip(("robot", "parameter", "model", "truth"), r))
+                                                        for r in model_vs_truth(data.scenario)]
         if incidents:
             out.setdefault("incidents", {})[str(d)] = incidents
         if not args.json:
@@ -144,6 +147,10 @@ def main(args: argparse.Namespace) -> int:
                 print("\nwhat happened:")
                 for line in incidents:
                     print(textwrap.fill(line, 110, initial_indent="  ", subsequent_indent="    "))
+            differs = format_model_vs_truth(model_vs_truth(data.scenario))
+            if differs:
+                print("\nthe simulated cars (truth) beside the cars their firmwares know (model):")
+                print("\n".join(differs))
         if args.figures:
             from tools.figures import draw_figures
 
