@@ -835,7 +835,9 @@ def resolve_auto(cfg: CanConfig | None = None) -> tuple[str, str, str]:
     2. else ``udp_multicast`` when this process is in a private network
        namespace, or one can be made (the caller must then enter it with
        :func:`hal.netns.enter_private_netns` before opening, and before
-       starting the processes that share the bus);
+       starting the processes that share the bus): as root, or, for any
+       user, in a private user namespace where the kernel allows one (the
+       caller re-runs itself with :func:`hal.netns.reexec_in_user_netns`);
     3. else ``virtual`` (all nodes in one process).
 
     Parameters
@@ -858,8 +860,13 @@ def resolve_auto(cfg: CanConfig | None = None) -> tuple[str, str, str]:
     if why_not is None:
         return ("udp_multicast", chan or DEFAULT_CHANNELS["udp_multicast"],
                 "udp_multicast: no vcan0, and a private network namespace can be made")
+    why_not_user = netns.userns_unavailable_reason()
+    if why_not_user is None:
+        return ("udp_multicast", chan or DEFAULT_CHANNELS["udp_multicast"],
+                "udp_multicast: no vcan0 and not root, but a private user and network namespace can be made")
     return ("virtual", chan or DEFAULT_CHANNELS["virtual"],
-            f"virtual: no vcan0 and no private network namespace ({why_not}); all nodes must share one process")
+            f"virtual: no vcan0 and no private network namespace ({why_not}; {why_not_user}); "
+            "all nodes must share one process")
 
 
 def open_bus(cfg: CanConfig | Mapping[str, Any] | None = None) -> CanBus:

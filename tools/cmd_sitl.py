@@ -205,10 +205,14 @@ class Child:
 def resolve_bus(arg: str) -> tuple[str, str]:
     """``(interface, channel)`` every process will use; enters a private netns for udp_multicast.
 
+    As root that is a network namespace made in place; as another user, a user and network namespace
+    made by re-running this ``dualbeacon sitl`` command under ``unshare`` (:mod:`hal.netns`): then this
+    call does not return in this process, and returns in the re-run one.
+
     Raises
     ------
     EnvironmentUnavailable
-        When no bus can be shared between processes here.
+        When no bus can be shared between processes here (the message names the three ways to get one).
     """
     from hal import netns
     from hal.bus import CanConfig, resolve_auto
@@ -222,14 +226,30 @@ def resolve_bus(arg: str) -> tuple[str, str]:
 
         chan = chan or DEFAULT_CHANNELS.get(iface, "")
     if iface == "virtual":
-        raise EnvironmentUnavailable("the virtual bus cannot connect separate processes: use socketcan (vcan0, "
-                                     "see `dualbeacon vcan up`) or udp_multicast (needs root for a private network "
-                                     "namespace); `dualbeacon sim` runs everything in one process")
-    if iface == "udp_multicast" and not netns.in_private_netns():
+        raise EnvironmentUnavailable(
+            "the virtual bus cannot connect separate processes. "
+            + netns.no_shared_bus_message(netns.netns_unavailable_reason(), netns.userns_unavailable_reason()))
+    if iface != "udp_multicast":
+        return iface, chan
+    if netns.in_user_netns():
         netns.enter_private_netns()
-        print("dualbeacon sitl: entered a private network namespace for udp_multicast (loopback only; nothing "
-              "reaches the host's network)",
-              file=sys.stderr, flush=True)
+        print("dualbeacon sitl: entered a private user and network namespace for udp_multicast (unprivileged; "
+              "loopback only; nothing reaches the host's network)", file=sys.stderr, flush=True)
+    elif not netns.in_private_netns():
+        root_reason = netns.netns_unavailable_reason()
+        if root_reason is None:
+            netns.enter_private_netns()
+            print("dualbeacon sitl: entered a private network namespace for udp_multicast (loopback only; "
+                  "nothing reaches the host's network)", file=sys.stderr, flush=True)
+        else:
+            user_reason = netns.userns_unavailable_reason()
+            if user_reason is not None or sys.argv[1:2] != ["sitl"]:
+                raise EnvironmentUnavailable(
+                    "udp_multicast needs a private network namespace. "
+                    + netns.no_shared_bus_message(root_reason, user_reason or "only `dualbeacon sitl` re-runs itself"))
+            print("dualbeacon sitl: not root: re-running in a private user and network namespace "
+                  "(unshare --user --map-root-user --net)", file=sys.stderr, flush=True)
+            netns.reexec_in_user_netns([*CLI, *sys.argv[1:]])
     return iface, chan
 
 
