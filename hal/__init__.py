@@ -1,1 +1,4 @@
 """Hardware abstraction: the DBC protocol, pure codecs and the python-can bus adapter."""
+from base.numba_cache import use_writable_cache as _use_writable_cache
+
+_use_writable_cache(__path__[0])   # before any module here imports numba (cache=True)
