@@ -112,6 +112,14 @@ def set_slice(slice_s: float, nice: int, tid: int = 0, policy: int = SCHED_OTHER
     return _ATTR.unpack(back.raw)[5] * 1e-9
 
 
+def _rtprio_limit() -> str:
+    """This process's soft RLIMIT_RTPRIO, for a refusal message."""
+    import resource
+
+    soft = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+    return "unlimited" if soft == resource.RLIM_INFINITY else str(soft)
+
+
 def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0, batch: bool = False) -> str:
     """Run this process under SCHED_FIFO: the calling thread (the control loop) at ``priority``, every
     other thread it has (Zenoh's, the publisher threads: I/O) one below, so a burst of their work never
@@ -133,7 +141,8 @@ def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0, ba
             _each_thread(os.sched_setscheduler, os.SCHED_FIFO, os.sched_param(io), calling=False)
             return f"SCHED_FIFO priority {priority} (I/O threads {io})"
         except (PermissionError, OSError) as exc:
-            said.append(f"SCHED_FIFO {priority} refused: {exc.strerror or exc}")
+            said.append(f"SCHED_FIFO {priority} refused: {exc.strerror or exc} [rtprio limit {_rtprio_limit()}; "
+                        f"it takes {priority} or CAP_SYS_NICE: docs/sitl.md, 'Without root']")
             refused = True
     if nice != 0:
         try:

@@ -99,7 +99,7 @@ def _sysctl_name(path: str) -> str:
     return path.removeprefix("/proc/sys/").replace("/", ".")
 
 
-def _forbidding_sysctls() -> list[str]:
+def forbidding_sysctls() -> list[str]:
     """``name = value (whose)`` for each of :data:`USERNS_SYSCTLS` set to forbid user namespaces."""
     out = []
     for path, forbids, whose in USERNS_SYSCTLS:
@@ -140,7 +140,7 @@ def userns_unavailable_reason() -> str | None:
         except (OSError, subprocess.TimeoutExpired) as exc:
             failed, detail = True, str(exc)
         if failed:
-            sysctls = _forbidding_sysctls()
+            sysctls = forbidding_sysctls()
             reason = f"the kernel refused an unprivileged user namespace ({detail})" + \
                 (f"; forbidden by {', '.join(sysctls)}" if sysctls else "")
     _USERNS_REASON.append(reason)
@@ -188,14 +188,14 @@ def reexec_in_user_netns(argv: list[str]) -> NoReturn:
 
 
 def no_shared_bus_message(netns_reason: str | None, userns_reason: str | None) -> str:
-    """The error for a machine with no bus separate processes can share: the three ways to get one.
+    """The end of the error for a machine with no bus separate processes can share: the three ways to get one.
 
     Parameters
     ----------
     netns_reason, userns_reason : str or None
         Why a private network namespace (root) and a private user namespace (unprivileged) cannot be made.
     """
-    return ("no CAN bus that separate processes can share here; any one of these gives one: "
+    return ("any one of these gives a bus they can share: "
             "(1) vcan0: `sudo .venv/bin/dualbeacon vcan up` (docs/vcan.md); "
             f"(2) run as root, for a private network namespace ({netns_reason or 'not tried'}); "
             f"(3) allow unprivileged user namespaces ({userns_reason or 'not tried'}): "

@@ -227,7 +227,7 @@ def resolve_bus(arg: str) -> tuple[str, str]:
         chan = chan or DEFAULT_CHANNELS.get(iface, "")
     if iface == "virtual":
         raise EnvironmentUnavailable(
-            "the virtual bus cannot connect separate processes. "
+            "the virtual bus cannot connect separate processes; "
             + netns.no_shared_bus_message(netns.netns_unavailable_reason(), netns.userns_unavailable_reason()))
     if iface != "udp_multicast":
         return iface, chan
@@ -245,12 +245,62 @@ def resolve_bus(arg: str) -> tuple[str, str]:
             user_reason = netns.userns_unavailable_reason()
             if user_reason is not None or sys.argv[1:2] != ["sitl"]:
                 raise EnvironmentUnavailable(
-                    "udp_multicast needs a private network namespace. "
+                    "udp_multicast needs a private network namespace; "
                     + netns.no_shared_bus_message(root_reason, user_reason or "only `dualbeacon sitl` re-runs itself"))
             print("dualbeacon sitl: not root: re-running in a private user and network namespace "
                   "(unshare --user --map-root-user --net)", file=sys.stderr, flush=True)
             netns.reexec_in_user_netns([*CLI, *sys.argv[1:]])
     return iface, chan
+
+
+def _host_user() -> str:
+    """The name of the user running this, as the host knows it (inside a user namespace this process is
+    root, mapped from that user: ``/proc/self/uid_map``)."""
+    import pwd
+
+    uid = os.getuid()
+    try:
+        inner, outer, _ = pathlib.Path("/proc/self/uid_map").read_text().split()[:3]
+        uid = int(outer) + uid - int(inner)
+    except (OSError, ValueError):
+        pass
+    try:
+        return pwd.getpwuid(uid).pw_name
+    except KeyError:
+        return str(uid)
+
+
+def scheduling_notice(args: argparse.Namespace) -> str | None:
+    """Real time without SCHED_FIFO: what the run loses and how to grant it (None when it is permitted).
+
+    Probed on the calling thread at the plant's priority (the highest the run asks for), then put
+    back to normal scheduling at once.
+    """
+    from hal import netns
+
+    if args.lockstep or args.rt_priority <= 0:
+        return None
+    wanted = args.rt_priority + 10
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(wanted))
+    except OSError as exc:
+        why = exc.strerror or str(exc)
+    else:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        return None
+    import resource
+
+    soft = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+    limit = "unlimited" if soft == resource.RLIM_INFINITY else str(soft)
+    py = os.path.realpath(sys.executable)
+    cap = ("(a capability does not reach the host's scheduler from the user namespace this run is in: "
+           "with vcan0 it does)" if netns.in_user_netns() else "(every user of that interpreter gets it)")
+    return (f"no SCHED_FIFO here ({why}; rtprio limit {limit}, the plant asks for {wanted}): the firmwares and "
+            "the plant run under normal scheduling (a raised nice value where permitted, and a short slice), so a "
+            "busy machine can hold a control cycle past its deadline, and 3 missed periods fault a car. To grant "
+            "it: a line "
+            f"`{_host_user()} - rtprio {wanted}` in /etc/security/limits.d/dualbeacon.conf (then log in again; "
+            f"`ulimit -r` shows it), or `sudo setcap cap_sys_nice+ep {py}` {cap}; or run as root")
 
 
 class Supervisor:
@@ -431,6 +481,8 @@ def main(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     warm_compiled_code(sc)
     iface, chan = resolve_bus(args.bus)
+    if (notice := scheduling_notice(args)) is not None:
+        print(f"dualbeacon sitl: {notice}", file=sys.stderr, flush=True)
     kids = build_children(sc, args.scenario, out, args, iface, chan)
     sup = Supervisor(kids)
     interrupted = [0]

@@ -1,0 +1,189 @@
+"""A user who is not root (issue 26), run for real: CI runs as root, so each test drops to an unused uid.
+
+- from the test session's private network namespace, that user can make a user + network namespace
+  and route multicast to its loopback (else every test here skips, saying which sysctl forbids it);
+- ``dualbeacon sitl`` as that user, on a stand-in for a host network (:mod:`tests.as_user`), re-runs
+  itself in a user namespace, says so, and the short run's claims hold;
+- where the kernel forbids user namespaces, the error names vcan0, root and the sysctls;
+- the control core imports and steps from a read-only copy of the code, as a user with no home.
+"""
+from __future__ import annotations
+
+import os
+import pathlib
+import pwd
+import shutil
+import subprocess
+import sys
+import tempfile
+from collections.abc import Iterator
+
+import pytest
+
+from hal import netns
+from tests.sitl_helpers import PAPER, mcap_metadata, xfail_if_the_machine_stalled
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+AS_USER = ROOT / "tests" / "as_user.py"
+PY = ROOT / ".venv" / "bin" / "python" if (ROOT / ".venv" / "bin" / "python").exists() else pathlib.Path(sys.executable)
+
+pytestmark = [pytest.mark.skipif(os.geteuid() != 0, reason="drops from root to an unprivileged user (CI runs as root)"),
+              pytest.mark.skipif(shutil.which("setpriv") is None or shutil.which("unshare") is None,
+                                 reason="needs setpriv and unshare (util-linux)"),
+              pytest.mark.timeout(600)]
+
+
+def unused_uid(start: int = 61000) -> int:
+    """A uid no account has (and, the same number, a gid no group has: setpriv uses both)."""
+    import grp
+
+    for uid in range(start, start + 1000):
+        try:
+            pwd.getpwuid(uid)
+            continue
+        except KeyError:
+            pass
+        try:
+            grp.getgrgid(uid)
+            continue
+        except KeyError:
+            return uid
+    raise RuntimeError("no unused uid")
+
+
+@pytest.fixture(scope="module")
+def user() -> int:
+    return unused_uid()
+
+
+@pytest.fixture(scope="module")
+def user_tmp(user: int) -> Iterator[pathlib.Path]:
+    """A temporary directory the user owns (its TMPDIR: numba's cache, the run's output), removed after."""
+    d = pathlib.Path(tempfile.mkdtemp(prefix="dualbeacon-nonroot-"))
+    os.chown(d, user, user)
+    d.chmod(0o755)
+    yield d
+    shutil.rmtree(d, ignore_errors=True)
+
+
+def as_user(uid: int, tmp: pathlib.Path, *cmd: str | os.PathLike[str], forbid_userns: bool = False,
+            cwd: pathlib.Path = ROOT, timeout: float = 420) -> subprocess.CompletedProcess[str]:
+    """``cmd`` as ``uid`` with no home, ``TMPDIR=tmp``, on a stand-in for a host network (tests/as_user.py)."""
+    argv = [sys.executable, str(AS_USER), str(uid), "--cwd", str(cwd), "--env", f"TMPDIR={tmp}",
+            *(["--forbid-userns"] if forbid_userns else []), "--", *map(str, cmd)]
+    return subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
+
+
+@pytest.fixture(scope="module")
+def userns_allowed(user: int, user_tmp: pathlib.Path) -> None:
+    """Skip unless the user can make a user + network namespace here and route multicast to its loopback."""
+    r = as_user(user, user_tmp, "unshare", "--user", "--map-root-user", "--net", "sh", "-c",
+                f"ip link set lo up && ip route add {netns.MULTICAST_ROUTE} dev lo && ip route show {netns.MULTICAST_ROUTE}",
+                timeout=30)
+    if r.returncode != 0:
+        sysctls = netns.forbidding_sysctls()
+        pytest.skip(f"this kernel makes no unprivileged user namespace: {(r.stderr or r.stdout).strip()[-300:]}"
+                    + (f" (forbidden by {', '.join(sysctls)})" if sysctls else ""))
+    assert r.stdout.startswith(f"{netns.MULTICAST_ROUTE} dev lo"), r.stdout
+
+
+def test_a_user_namespace_from_the_test_namespace_routes_multicast_to_its_loopback(userns_allowed) -> None:
+    """The fixture's check is the test: made from inside the session's private namespace, it worked."""
+
+
+@pytest.mark.slow
+@pytest.mark.netns
+def test_sitl_as_an_unprivileged_user(user: int, user_tmp: pathlib.Path, userns_allowed) -> None:
+    """A short real-time SITL of a paper scenario as a user with no home, who cannot write the checkout."""
+    out = user_tmp / "run"
+    r = as_user(user, user_tmp, PY, "-m", "tools.cli", "sitl", PAPER / "first_order_undirected.yaml", "--out", out,
+                "--duration", "5", "--no-figures")
+    print(r.stderr[-4000:])
+    assert r.returncode == 0, r.stderr[-4000:]
+    lines = r.stderr.splitlines()
+    assert any("not root: re-running in a private user and network namespace" in ln for ln in lines)
+    assert any("entered a private user and network namespace for udp_multicast" in ln for ln in lines)
+    # the run was the user's: its files are theirs, its compiled kernels in its own cache under TMPDIR
+    assert (out / "run.mcap").stat().st_uid == user
+    assert list((user_tmp / f"dualbeacon-numba-{user}").rglob("*.nbi")), "no numba cache index written"
+    # no SCHED_FIFO for this user: the launcher says what that costs and how to grant it, each process
+    # names its rtprio limit
+    notice = next((ln for ln in lines if "no SCHED_FIFO here" in ln), None)
+    assert notice is not None and "/etc/security/limits.d" in notice and "cap_sys_nice" in notice, r.stderr[-2000:]
+    assert "rtprio limit" in (out / "logs" / "plant.log").read_text()
+    loss = mcap_metadata(out / "run.mcap", "loss_summary")
+    assert loss is not None and loss["can_counter_gaps_total"] == "0" and loss["beacon_gaps_total"] == "0", loss
+
+    from tools.claims import evaluate
+    from tools.runlog import read_run
+
+    run = read_run(out)
+    assert run.series.t_s[-1] >= 4.9
+    claims = {c.key: c for c in evaluate(run.scenario, run.series)}
+    with xfail_if_the_machine_stalled(out / "run.mcap"):
+        for key in ("max_pitch", "fallen_cars", "torque_saturated_share"):   # the ones 5 s can show
+            assert claims[key].ok, claims[key]
+
+
+def test_where_user_namespaces_are_forbidden_the_error_names_the_three_ways(user: int,
+                                                                            user_tmp: pathlib.Path) -> None:
+    r = as_user(user, user_tmp, PY, "-m", "tools.cli", "sitl", PAPER / "first_order_undirected.yaml", "--out",
+                user_tmp / "forbidden", "--duration", "1", forbid_userns=True)
+    print(r.stderr)
+    assert r.returncode != 0
+    err = next(ln for ln in r.stderr.splitlines() if "error:" in ln)
+    assert "the virtual bus cannot connect separate processes" in err
+    for way in ("vcan0", "run as root", "user.max_user_namespaces = 0", "kernel.apparmor_restrict_unprivileged_userns",
+                "kernel.unprivileged_userns_clone", "dualbeacon sim"):
+        assert way in err, way
+
+
+CORE_STEP = """
+import os, sys
+import numpy as np
+from firmware_py import core
+from firmware_py.observers import Neighbours, RefInput
+from sim_plant.params import load_car_params
+from sim_plant.plant import Plant
+from tools.scenario import load_scenario
+
+assert core.__file__.startswith(os.getcwd()), core.__file__
+sc = load_scenario("scenarios/paper/first_order_undirected.yaml")
+car = load_car_params(sc.car, sc.source)
+cfg = core.make_config(sc, car, sc.robot_ids[:1])
+z = np.zeros(1)
+nb = Neighbours(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)))
+state = core.init_state(z)
+plant = Plant(car, z, 0, False, sc.rates.plant_hz, sc.rates.control_hz)
+for _ in range(20):
+    s = plant.sample()
+    inp = core.CoreInputs(z, z, z, z + 9.81, np.zeros((1, 2), np.int64), np.ones(1, bool), nb, RefInput(z, z, z),
+                          np.zeros(1, bool), np.zeros(1, bool), np.ones(1, bool), np.zeros(1, bool))
+    state, outs = core.step(cfg, state, inp, 1.0 / sc.rates.control_hz)
+    plant.advance(z, z)
+print("HOME", os.environ.get("HOME"), "NUMBA_CACHE_DIR", os.environ.get("NUMBA_CACHE_DIR"))
+print("stepped", type(outs).__name__)
+"""
+
+
+def test_the_control_core_steps_from_a_read_only_tree_without_home(user: int, tmp_path: pathlib.Path) -> None:
+    """A copy of the code, ``chmod -R a-w``, imported and stepped by a user with no home directory."""
+    tree = tmp_path / "tree"
+    for part in ("base", "hal", "comms", "firmware_py", "sim_plant", "tools", "scenarios"):
+        shutil.copytree(ROOT / part, tree / part, ignore=shutil.ignore_patterns("__pycache__"))
+    subprocess.run(["chmod", "-R", "a-w", str(tree)], check=True)
+    tmp = tmp_path / "user-tmp"
+    tmp.mkdir()
+    os.chown(tmp, user, user)
+    tmp_path.chmod(0o755)
+    try:
+        r = as_user(user, tmp, PY, "-c", CORE_STEP, cwd=tree, timeout=300)
+        print(r.stdout, r.stderr[-3000:])
+        assert r.returncode == 0, r.stderr[-3000:]
+        assert "no locator available" not in r.stderr
+        assert f"HOME None NUMBA_CACHE_DIR {tmp}/dualbeacon-numba-{user}" in r.stdout
+        assert "stepped" in r.stdout
+        assert list((tmp / f"dualbeacon-numba-{user}").rglob("*.nbi")), "nothing cached"
+        assert not list(tree.rglob("__pycache__")), "wrote into the read-only tree"
+    finally:
+        subprocess.run(["chmod", "-R", "u+w", str(tree)], check=False)
