@@ -113,11 +113,16 @@ def set_slice(slice_s: float, nice: int, tid: int = 0, policy: int = SCHED_OTHER
 
 
 def _rtprio_limit() -> str:
-    """This process's soft RLIMIT_RTPRIO, for a refusal message."""
-    import resource
-
-    soft = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
-    return "unlimited" if soft == resource.RLIM_INFINITY else str(soft)
+    """This process's soft RLIMIT_RTPRIO, for a refusal message (from ``/proc/self/limits``: no import
+    needed, which a process that dropped its privileges may no longer be able to do)."""
+    try:
+        with open("/proc/self/limits") as f:
+            for line in f:
+                if line.startswith("Max realtime priority"):
+                    return line.split()[3]
+    except OSError:
+        pass
+    return "unknown"
 
 
 def set_realtime_priority(priority: int, nice: int = 0, slice_s: float = 0.0, batch: bool = False) -> str:

@@ -254,8 +254,8 @@ def resolve_bus(arg: str) -> tuple[str, str]:
 
 
 def _host_user() -> str:
-    """The name of the user running this, as the host knows it (inside a user namespace this process is
-    root, mapped from that user: ``/proc/self/uid_map``)."""
+    """The user running this, as a limits.conf domain: the host's name for it, else ``uid:uid`` (inside a
+    user namespace this process is root, mapped from that user: ``/proc/self/uid_map``)."""
     import pwd
 
     uid = os.getuid()
@@ -267,7 +267,7 @@ def _host_user() -> str:
     try:
         return pwd.getpwuid(uid).pw_name
     except KeyError:
-        return str(uid)
+        return f"{uid}:{uid}"
 
 
 def scheduling_notice(args: argparse.Namespace) -> str | None:
