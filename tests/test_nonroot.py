@@ -75,11 +75,13 @@ def as_user(uid: int, tmp: pathlib.Path, *cmd: str | os.PathLike[str], forbid_us
 
 
 @pytest.fixture(scope="module")
-def userns_allowed(user: int, user_tmp: pathlib.Path) -> None:
-    """Skip unless the user can make a user + network namespace here and route multicast to its loopback."""
-    r = as_user(user, user_tmp, "unshare", "--user", "--map-root-user", "--net", "sh", "-c",
-                f"ip link set lo up && ip route add {netns.MULTICAST_ROUTE} dev lo && ip route show {netns.MULTICAST_ROUTE}",
-                timeout=30)
+def userns_allowed(user: int) -> None:
+    """Skip unless the user, dropped to from this test session's namespace (private, as conftest.py made
+    it, or the host's), can make a user + network namespace and route multicast to its loopback."""
+    script = f"ip link set lo up && ip route add {netns.MULTICAST_ROUTE} dev lo && ip route show {netns.MULTICAST_ROUTE}"
+    r = subprocess.run(["setpriv", f"--reuid={user}", f"--regid={user}", "--clear-groups", "--inh-caps=-all",
+                        "unshare", "--user", "--map-root-user", "--net", "sh", "-c", script],
+                       capture_output=True, text=True, timeout=30, cwd="/", env={"PATH": "/usr/bin:/bin:/usr/sbin:/sbin"})
     if r.returncode != 0:
         sysctls = netns.forbidding_sysctls()
         pytest.skip(f"this kernel makes no unprivileged user namespace: {(r.stderr or r.stdout).strip()[-300:]}"

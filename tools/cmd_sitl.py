@@ -281,12 +281,13 @@ def scheduling_notice(args: argparse.Namespace) -> str | None:
     if args.lockstep or args.rt_priority <= 0:
         return None
     wanted = args.rt_priority + 10
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
     try:
         os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(wanted))
     except OSError as exc:
         why = exc.strerror or str(exc)
     else:
-        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+        os.sched_setscheduler(0, policy, param)
         return None
     import resource
 
