@@ -141,30 +141,15 @@ def test_where_user_namespaces_are_forbidden_the_error_names_the_three_ways(user
 
 
 CORE_STEP = """
-import os, sys
-import numpy as np
+import os
 from firmware_py import core
-from firmware_py.observers import Neighbours, RefInput
-from sim_plant.params import load_car_params
-from sim_plant.plant import Plant
+from tools.cmd_sitl import warm_compiled_code
 from tools.scenario import load_scenario
 
 assert core.__file__.startswith(os.getcwd()), core.__file__
-sc = load_scenario("scenarios/paper/first_order_undirected.yaml")
-car = load_car_params(sc.car, sc.source)
-cfg = core.make_config(sc, car, sc.robot_ids[:1])
-z = np.zeros(1)
-nb = Neighbours(np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)), np.zeros((1, 1)))
-state = core.init_state(z)
-plant = Plant(car, z, 0, False, sc.rates.plant_hz, sc.rates.control_hz)
-for _ in range(20):
-    s = plant.sample()
-    inp = core.CoreInputs(z, z, z, z + 9.81, np.zeros((1, 2), np.int64), np.ones(1, bool), nb, RefInput(z, z, z),
-                          np.zeros(1, bool), np.zeros(1, bool), np.ones(1, bool), np.zeros(1, bool))
-    state, outs = core.step(cfg, state, inp, 1.0 / sc.rates.control_hz)
-    plant.advance(z, z)
+warm_compiled_code(load_scenario("scenarios/paper/first_order_undirected.yaml"))   # a core step, a plant step
 print("HOME", os.environ.get("HOME"), "NUMBA_CACHE_DIR", os.environ.get("NUMBA_CACHE_DIR"))
-print("stepped", type(outs).__name__)
+print("stepped")
 """
 
 
