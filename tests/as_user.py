@@ -5,9 +5,10 @@
 1. a private mount and network namespace for the command (nothing here touches the machine's);
 2. in that network namespace a veth pair (down, its peer in the same namespace): the command sees an
    interface besides ``lo``, as on a host, so it must make its own namespace before any multicast;
-3. every directory on the way to the interpreter that other users may not search (``/root`` is 0700
-   where the interpreter is under ``/root/.pyenv``) is replaced, in this mount namespace only, by a
-   0755 tmpfs holding bind mounts of the entries the command needs;
+3. every directory on the way to the interpreter, ``--cwd`` and each existing path given in ``--env``
+   that other users may not search (``/root`` is 0700 where the interpreter is under ``/root/.pyenv``;
+   pytest's ``/tmp/pytest-of-root``) is replaced, in this mount namespace only, by a 0755 tmpfs
+   holding bind mounts of the entries the command needs;
 4. ``--forbid-userns``: the command runs in a user namespace (UID mapped to itself, root to root) whose
    ``user.max_user_namespaces`` is 0, so it may make no user namespace of its own (what a distribution's
    sysctl does);
@@ -94,7 +95,9 @@ def main() -> None:
     _unshare(CLONE_NEWNS | CLONE_NEWNET)
     subprocess.run(["mount", "--make-rprivate", "/"], check=True)
     subprocess.run(["ip", "link", "add", "asuser0", "type", "veth", "peer", "name", "asuser1"], check=True)
-    open_up(blocked_dirs([*NEEDED, pathlib.Path(a.cwd).resolve()]))
+    given = [pathlib.Path(kv.split("=", 1)[1]) for kv in a.env if "=/" in kv]
+    reach = [*NEEDED, pathlib.Path(a.cwd), *given]
+    open_up(blocked_dirs([q.resolve() for q in reach if q.exists()]))
     if a.forbid_userns:
         forbid_user_namespaces(a.uid)
     env = {"PATH": "/usr/local/bin:/usr/bin:/bin:/usr/sbin:/sbin", "LANG": "C.UTF-8",

@@ -174,3 +174,37 @@ def test_the_control_core_steps_from_a_read_only_tree_without_home(user: int, tm
         assert not list(tree.rglob("__pycache__")), "wrote into the read-only tree"
     finally:
         subprocess.run(["chmod", "-R", "u+w", str(tree)], check=False)
+
+
+CACHE_CHOICE = """
+import os, pathlib, sys
+from base.numba_cache import cache_dir_for
+print(repr(cache_dir_for(pathlib.Path("firmware_py"))))
+"""
+
+
+def test_numba_cache_choice_as_a_user_who_cannot_write_the_tree(user: int, tmp_path: pathlib.Path) -> None:
+    """XDG_CACHE_HOME first; else a per-uid directory in TMPDIR; one another user owns is never used (its
+    pickles would run as this user): then a fresh one, with the one-line warning of what it costs."""
+    tmp_path.chmod(0o755)
+    mine, planted = tmp_path / "mine", tmp_path / "planted"
+    for d in (mine, planted):
+        d.mkdir()
+        os.chown(d, user, user)
+    (planted / f"dualbeacon-numba-{user}").mkdir(mode=0o777)   # root's, open to everyone
+    (planted / f"dualbeacon-numba-{user}").chmod(0o777)
+
+    def choice(tmp: pathlib.Path, *env: str) -> tuple[str | None, str | None]:
+        argv = [sys.executable, str(AS_USER), str(user), "--cwd", str(ROOT), "--env", f"TMPDIR={tmp}",
+                *(x for kv in env for x in ("--env", kv)), "--", str(PY), "-c", CACHE_CHOICE]
+        r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0, r.stderr
+        return eval(r.stdout.strip().splitlines()[-1])   # noqa: S307 - the repr of a tuple of str/None
+
+    assert choice(mine, f"XDG_CACHE_HOME={mine}/xdg") == (f"{mine}/xdg/dualbeacon/numba", None)
+    assert choice(mine) == (f"{mine}/dualbeacon-numba-{user}", None)
+    assert choice(mine, f"NUMBA_CACHE_DIR={mine}/given") == (f"{mine}/given", None)
+    fresh, warning = choice(planted)
+    assert fresh is not None and fresh.startswith(f"{planted}/dualbeacon-numba-") and \
+        fresh != f"{planted}/dualbeacon-numba-{user}", fresh
+    assert warning is not None and "compile every kernel again at each start" in warning and "NUMBA_CACHE_DIR" in warning
