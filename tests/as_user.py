@@ -26,6 +26,8 @@ import subprocess
 import sys
 
 CLONE_NEWNS, CLONE_NEWUSER, CLONE_NEWNET = 0x00020000, 0x10000000, 0x40000000
+#: Exit code when this machine cannot set the namespaces up (the tests then skip, quoting the message).
+UNAVAILABLE = 77
 NEEDED = [pathlib.Path(os.path.realpath(sys.executable)), pathlib.Path(sys.base_prefix).resolve(),
           pathlib.Path(sys.prefix).resolve()]
 
@@ -56,11 +58,14 @@ def open_up(blocked: dict[pathlib.Path, set[str]]) -> None:
         for name in sorted(blocked[d]):
             s = stage / name
             s.mkdir(parents=True, exist_ok=True)
-            subprocess.run(["mount", "--bind", str(d / name), str(s)], check=True)
-        subprocess.run(["mount", "-t", "tmpfs", "-o", "mode=0755", "as_user", str(d)], check=True)
+            subprocess.run(["mount", "--bind", str(d / name), str(s)], check=True, capture_output=True)
+        subprocess.run(["mount", "-t", "tmpfs", "-o", "mode=0755", "as_user", str(d)], check=True, capture_output=True)
         for name in sorted(blocked[d]):
             (d / name).mkdir()
-            subprocess.run(["mount", "--move", str(stage / name), str(d / name)], check=True)
+            subprocess.run(["mount", "--move", str(stage / name), str(d / name)], check=True, capture_output=True)
+            (stage / name).rmdir()   # empty once moved (rmdir, never a recursive delete: it held a bind mount)
+    if stage.exists():
+        stage.rmdir()
 
 
 def forbid_user_namespaces(uid: int) -> None:
@@ -92,14 +97,20 @@ def main() -> None:
     p.add_argument("cmd", nargs="+")
     a = p.parse_args()
     cmd = a.cmd
-    _unshare(CLONE_NEWNS | CLONE_NEWNET)
-    subprocess.run(["mount", "--make-rprivate", "/"], check=True)
-    subprocess.run(["ip", "link", "add", "asuser0", "type", "veth", "peer", "name", "asuser1"], check=True)
     given = [pathlib.Path(kv.split("=", 1)[1]) for kv in a.env if "=/" in kv]
     reach = [*NEEDED, pathlib.Path(a.cwd), *given]
-    open_up(blocked_dirs([q.resolve() for q in reach if q.exists()]))
-    if a.forbid_userns:
-        forbid_user_namespaces(a.uid)
+    try:
+        _unshare(CLONE_NEWNS | CLONE_NEWNET)
+        subprocess.run(["mount", "--make-rprivate", "/"], check=True, capture_output=True)
+        subprocess.run(["ip", "link", "add", "asuser0", "type", "veth", "peer", "name", "asuser1"], check=True,
+                       capture_output=True)
+        open_up(blocked_dirs([q.resolve() for q in reach if q.exists()]))
+        if a.forbid_userns:
+            forbid_user_namespaces(a.uid)
+    except (OSError, subprocess.CalledProcessError) as exc:
+        said = exc.stderr.decode(errors="replace").strip() if isinstance(exc, subprocess.CalledProcessError) else ""
+        print(f"as_user: cannot set up the user's namespaces here: {exc} {said}", file=sys.stderr)
+        sys.exit(UNAVAILABLE)
     env = {"PATH": "/usr/local/bin:/usr/bin:/bin:/usr/sbin:/sbin", "LANG": "C.UTF-8",
            "TMPDIR": os.environ.get("TMPDIR", "/tmp")}
     env.update(kv.split("=", 1) for kv in a.env)

@@ -21,6 +21,7 @@ from collections.abc import Iterator
 import pytest
 
 from hal import netns
+from tests.as_user import UNAVAILABLE
 from tests.sitl_helpers import PAPER, mcap_metadata, xfail_if_the_machine_stalled
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -71,7 +72,10 @@ def as_user(uid: int, tmp: pathlib.Path, *cmd: str | os.PathLike[str], forbid_us
     """``cmd`` as ``uid`` with no home, ``TMPDIR=tmp``, on a stand-in for a host network (tests/as_user.py)."""
     argv = [sys.executable, str(AS_USER), str(uid), "--cwd", str(cwd), "--env", f"TMPDIR={tmp}",
             *(["--forbid-userns"] if forbid_userns else []), "--", *map(str, cmd)]
-    return subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
+    r = subprocess.run(argv, capture_output=True, text=True, timeout=timeout)
+    if r.returncode == UNAVAILABLE and r.stderr.startswith("as_user:"):
+        pytest.skip(r.stderr.strip())
+    return r
 
 
 @pytest.fixture(scope="module")
@@ -198,6 +202,8 @@ def test_numba_cache_choice_as_a_user_who_cannot_write_the_tree(user: int, tmp_p
         argv = [sys.executable, str(AS_USER), str(user), "--cwd", str(ROOT), "--env", f"TMPDIR={tmp}",
                 *(x for kv in env for x in ("--env", kv)), "--", str(PY), "-c", CACHE_CHOICE]
         r = subprocess.run(argv, capture_output=True, text=True, timeout=120)
+        if r.returncode == UNAVAILABLE and r.stderr.startswith("as_user:"):
+            pytest.skip(r.stderr.strip())
         assert r.returncode == 0, r.stderr
         return eval(r.stdout.strip().splitlines()[-1])   # noqa: S307 - the repr of a tuple of str/None
 
