@@ -193,12 +193,14 @@ def no_shared_bus_message(netns_reason: str | None, userns_reason: str | None) -
     Parameters
     ----------
     netns_reason, userns_reason : str or None
-        Why a private network namespace (root) and a private user namespace (unprivileged) cannot be made.
+        Why a private network namespace (root) and a private user namespace (unprivileged) cannot be
+        made; None where it can.
     """
+    possible = "possible here: `--bus auto` makes it"
     return ("any one of these gives a bus they can share: "
             "(1) vcan0: `sudo .venv/bin/dualbeacon vcan up` (docs/vcan.md); "
-            f"(2) run as root, for a private network namespace ({netns_reason or 'not tried'}); "
-            f"(3) allow unprivileged user namespaces ({userns_reason or 'not tried'}): "
+            f"(2) run as root, for a private network namespace ({netns_reason or possible}); "
+            f"(3) allow unprivileged user namespaces ({userns_reason or possible}): "
             "`sudo sysctl kernel.apparmor_restrict_unprivileged_userns=0` (Ubuntu), "
             "`sudo sysctl kernel.unprivileged_userns_clone=1` (Debian), "
             "`sudo sysctl user.max_user_namespaces=15000` (where it is 0). "

@@ -246,7 +246,8 @@ def resolve_bus(arg: str) -> tuple[str, str]:
             if user_reason is not None or sys.argv[1:2] != ["sitl"]:
                 raise EnvironmentUnavailable(
                     "udp_multicast needs a private network namespace; "
-                    + netns.no_shared_bus_message(root_reason, user_reason or "only `dualbeacon sitl` re-runs itself"))
+                    + netns.no_shared_bus_message(root_reason, user_reason or "only `dualbeacon sitl` can re-run "
+                                                  "itself in one"))
             print("dualbeacon sitl: not root: re-running in a private user and network namespace "
                   "(unshare --user --map-root-user --net)", file=sys.stderr, flush=True)
             netns.reexec_in_user_netns([*CLI, *sys.argv[1:]])
@@ -274,7 +275,7 @@ def scheduling_notice(args: argparse.Namespace) -> str | None:
     """Real time without SCHED_FIFO: what the run loses and how to grant it (None when it is permitted).
 
     Probed on the calling thread at the plant's priority (the highest the run asks for), then put
-    back to normal scheduling at once.
+    back as it was at once.
     """
     from hal import netns
 
