@@ -14,9 +14,10 @@ Two ways to get one:
   :func:`reexec_in_user_netns` replaces the process by the same command run
   under ``unshare --user --map-root-user --net`` (a user namespace in which it
   is root, and a network namespace owned by it); there the command calls
-  :func:`enter_private_netns`, which then only sets up loopback. A process
-  with threads (numpy's BLAS pool) cannot ``unshare(CLONE_NEWUSER)`` itself,
-  hence the re-exec. Root in a user namespace is no root on the host: it
+  :func:`enter_private_netns`, which then only sets up loopback. The kernel
+  lets only a single-threaded process ``unshare(CLONE_NEWUSER)``, which a
+  command past its imports need not be (numpy's BLAS pool where
+  ``OPENBLAS_NUM_THREADS`` allows one), hence the re-exec. Root in a user namespace is no root on the host: it
   cannot raise a scheduling priority (see :func:`base.realtime.set_realtime_priority`).
 """
 from __future__ import annotations
