@@ -1,10 +1,12 @@
 """A user who is not root (issue 26), run for real: CI runs as root, so each test drops to an unused uid.
 
 - from the test session's private network namespace, that user can make a user + network namespace
-  and route multicast to its loopback (else every test here skips, saying which sysctl forbids it);
+  and route multicast to its loopback (else the tests that need one skip, saying which sysctl forbids it);
 - ``dualbeacon sitl`` as that user, on a stand-in for a host network (:mod:`tests.as_user`), re-runs
-  itself in a user namespace, says so, and the short run's claims hold;
+  itself in a user namespace, says so and what it loses without SCHED_FIFO, loses nothing, and the
+  claims a 5 s run can show hold (an xfail naming the stall where the shared machine stalled);
 - where the kernel forbids user namespaces, the error names vcan0, root and the sysctls;
+- the numba cache goes where that user may write, and never into another user's directory;
 - the control core imports and steps from a read-only copy of the code, as a user with no home.
 """
 from __future__ import annotations
@@ -26,7 +28,7 @@ from tests.sitl_helpers import PAPER, mcap_metadata, xfail_if_the_machine_stalle
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 AS_USER = ROOT / "tests" / "as_user.py"
-PY = ROOT / ".venv" / "bin" / "python" if (ROOT / ".venv" / "bin" / "python").exists() else pathlib.Path(sys.executable)
+PY = pathlib.Path(sys.executable)
 
 pytestmark = [pytest.mark.skipif(os.geteuid() != 0, reason="drops from root to an unprivileged user (CI runs as root)"),
               pytest.mark.skipif(shutil.which("setpriv") is None or shutil.which("unshare") is None,
