@@ -210,10 +210,14 @@ class Child:
 def resolve_bus(arg: str) -> tuple[str, str]:
     """``(interface, channel)`` every process will use; enters a private netns for udp_multicast.
 
+    As root that is a network namespace made in place; as another user, a user and network namespace
+    made by re-running this ``dualbeacon sitl`` command under ``unshare`` (:mod:`hal.netns`): then this
+    call does not return in this process, and returns in the re-run one.
+
     Raises
     ------
     EnvironmentUnavailable
-        When no bus can be shared between processes here.
+        When no bus can be shared between processes here (the message names the three ways to get one).
     """
     from hal import netns
     from hal.bus import CanConfig, resolve_auto
@@ -227,15 +231,83 @@ def resolve_bus(arg: str) -> tuple[str, str]:
 
         chan = chan or DEFAULT_CHANNELS.get(iface, "")
     if iface == "virtual":
-        raise EnvironmentUnavailable("the virtual bus cannot connect separate processes: use socketcan (vcan0, "
-                                     "see `dualbeacon vcan up`) or udp_multicast (needs root for a private network "
-                                     "namespace); `dualbeacon sim` runs everything in one process")
-    if iface == "udp_multicast" and not netns.in_private_netns():
+        raise EnvironmentUnavailable(
+            "the virtual bus cannot connect separate processes; "
+            + netns.no_shared_bus_message(netns.netns_unavailable_reason(), netns.userns_unavailable_reason()))
+    if iface != "udp_multicast":
+        return iface, chan
+    if netns.in_user_netns():
         netns.enter_private_netns()
-        print("dualbeacon sitl: entered a private network namespace for udp_multicast (loopback only; nothing "
-              "reaches the host's network)",
-              file=sys.stderr, flush=True)
+        print("dualbeacon sitl: entered a private user and network namespace for udp_multicast (unprivileged; "
+              "loopback only; nothing reaches the host's network)", file=sys.stderr, flush=True)
+    elif not netns.in_private_netns():
+        root_reason = netns.netns_unavailable_reason()
+        if root_reason is None:
+            netns.enter_private_netns()
+            print("dualbeacon sitl: entered a private network namespace for udp_multicast (loopback only; "
+                  "nothing reaches the host's network)", file=sys.stderr, flush=True)
+        else:
+            user_reason = netns.userns_unavailable_reason()
+            if user_reason is not None or sys.argv[1:2] != ["sitl"]:
+                raise EnvironmentUnavailable(
+                    "udp_multicast needs a private network namespace; "
+                    + netns.no_shared_bus_message(root_reason, user_reason or "only `dualbeacon sitl` can re-run "
+                                                  "itself in one"))
+            print("dualbeacon sitl: not root: re-running in a private user and network namespace "
+                  "(unshare --user --map-root-user --net)", file=sys.stderr, flush=True)
+            netns.reexec_in_user_netns([*CLI, *sys.argv[1:]])
     return iface, chan
+
+
+def _host_user() -> str:
+    """The user running this, as a limits.conf domain: the host's name for it, else ``uid:uid`` (inside a
+    user namespace this process is root, mapped from that user: ``/proc/self/uid_map``)."""
+    import pwd
+
+    uid = os.getuid()
+    try:
+        inner, outer, _ = pathlib.Path("/proc/self/uid_map").read_text().split()[:3]
+        uid = int(outer) + uid - int(inner)
+    except (OSError, ValueError):
+        pass
+    try:
+        return pwd.getpwuid(uid).pw_name
+    except KeyError:
+        return f"{uid}:{uid}"
+
+
+def scheduling_notice(args: argparse.Namespace) -> str | None:
+    """Real time without SCHED_FIFO: what the run loses and how to grant it (None when it is permitted).
+
+    Probed on the calling thread at the plant's priority (the highest the run asks for), then put
+    back as it was at once.
+    """
+    from hal import netns
+
+    if args.lockstep or args.rt_priority <= 0:
+        return None
+    wanted = args.rt_priority + 10
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(wanted))
+    except OSError as exc:
+        why = exc.strerror or str(exc)
+    else:
+        os.sched_setscheduler(0, policy, param)
+        return None
+    import resource
+
+    soft = resource.getrlimit(resource.RLIMIT_RTPRIO)[0]
+    limit = "unlimited" if soft == resource.RLIM_INFINITY else str(soft)
+    py = os.path.realpath(sys.executable)
+    cap = ("(a capability does not reach the host's scheduler from the user namespace this run is in: "
+           "with vcan0 it does)" if netns.in_user_netns() else "(every user of that interpreter gets it)")
+    return (f"no SCHED_FIFO here ({why}; rtprio limit {limit}, the plant asks for {wanted}): the firmwares and "
+            "the plant run under normal scheduling (a raised nice value where permitted, and a short slice), so a "
+            "busy machine can hold a control cycle past its deadline, and 3 missed periods fault a car. To grant "
+            "it: a line "
+            f"`{_host_user()} - rtprio {wanted}` in /etc/security/limits.d/dualbeacon.conf (then log in again; "
+            f"`ulimit -r` shows it), or `sudo setcap cap_sys_nice+ep {py}` {cap}; or run as root")
 
 
 class Supervisor:
@@ -444,6 +516,8 @@ def main(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     warm_compiled_code(sc)
     iface, chan = resolve_bus(args.bus)
+    if (notice := scheduling_notice(args)) is not None:
+        print(f"dualbeacon sitl: {notice}", file=sys.stderr, flush=True)
     kids = build_children(sc, args.scenario, out, args, iface, chan)
     sup = Supervisor(kids)
     interrupted = [0]
