@@ -150,7 +150,7 @@ CORE_STEP = """
 import os
 from firmware_py import core
 from tools.cmd_sitl import warm_compiled_code
-from tools.scenario import load_scenario
+from base.config import load_scenario
 
 assert core.__file__.startswith(os.getcwd()), core.__file__
 warm_compiled_code(load_scenario("scenarios/paper/first_order_undirected.yaml"))   # a core step, a plant step

@@ -514,8 +514,8 @@ def main(args: argparse.Namespace) -> int:
         check_firmware_python(args.firmware_python, args.spawn)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    iface, chan = resolve_bus(args.bus)   # may re-run this command in a user namespace: before the warm-up
     warm_compiled_code(sc)
-    iface, chan = resolve_bus(args.bus)
     if (notice := scheduling_notice(args)) is not None:
         print(f"dualbeacon sitl: {notice}", file=sys.stderr, flush=True)
     kids = build_children(sc, args.scenario, out, args, iface, chan)
