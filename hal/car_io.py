@@ -2,10 +2,13 @@
 
 In the spirit of ArduPilot's AP_HAL, each device has one small interface
 with a stated timing contract (:class:`SensorSource`, :class:`MotorSink`,
-:class:`HeartbeatSink`, :class:`BusMonitor`). :class:`CarIO` implements all
-of them over a :class:`hal.bus.CanBus` for one car; :class:`PlantBusIO` is
-the other end: it emulates the IMU, encoder and motor-driver nodes of many
-cars on one bus.
+:class:`HeartbeatSink`, :class:`BusMonitor`, :class:`DriverMonitor`);
+:class:`FirmwareIO` is all of them, the firmware shell's parameter type.
+:class:`CarIO` implements it over any :class:`FrameBus` (a
+:class:`hal.bus.CanBus`, or the re-simulation's log) for one car;
+:class:`PlantBusIO` is the other end: it emulates the IMU, encoder and
+motor-driver nodes of many cars on one bus. The interfaces are
+``runtime_checkable``, so a stand-in is checked against them.
 
 Every received frame goes through a :class:`hal.codec.E2EReceiver`, so bad
 CRCs, repeated/skipped counters, wrong lengths and unknown ids of *this*
@@ -19,12 +22,13 @@ from __future__ import annotations
 import time
 from collections import deque
 from dataclasses import dataclass
-from typing import Callable, Iterable, Protocol
+from typing import Callable, Iterable, Protocol, Sequence, runtime_checkable
 
 from hal import codec
-from hal.bus import BusHealth, CanBus, PreparedFrame
+from hal.bus import BusHealth, PreparedFrame
 from hal.frames import (
     EncoderSample,
+    Frame,
     FirmwareState,
     Heartbeat,
     ImuSample,
@@ -58,7 +62,7 @@ class SensorSet:
     periods : int
         Sample periods since the previous set this reader returned, from the IMU frames' rolling
         counters (1..16; 1 for the first set): 2 when a frame was lost on the bus in between.
-        ``firmware_py.firmware.latest_sensors`` adds those of the sets it drops.
+        ``firmware_py.sensor_stream.latest_sensors`` adds those of the sets it drops.
     """
 
     imu: ImuSample
@@ -68,6 +72,7 @@ class SensorSet:
 
 
 # ------------------------------------------------------------------ interfaces
+@runtime_checkable
 class SensorSource(Protocol):
     """Sensors of one car.
 
@@ -80,6 +85,7 @@ class SensorSource(Protocol):
     def read_sensors(self, timeout_s: float | None) -> SensorSet | None: ...
 
 
+@runtime_checkable
 class MotorSink(Protocol):
     """The motor driver of one car.
 
@@ -96,14 +102,49 @@ class MotorSink(Protocol):
     def send_motor(self, prepared: PreparedFrame) -> None: ...
 
 
+@runtime_checkable
 class HeartbeatSink(Protocol):
     """Heartbeat of one node. Timing contract: call at 10 Hz (the DBC cycle time); never blocks."""
 
     def send_heartbeat(self, state: FirmwareState) -> None: ...
 
 
+@runtime_checkable
 class BusMonitor(Protocol):
     """Bus health. Timing contract: a cheap snapshot, callable every cycle."""
+
+    def health(self) -> BusHealth: ...
+
+
+@runtime_checkable
+class DriverMonitor(Protocol):
+    """The motor driver's newest status (None before the first). Timing contract: an attribute read."""
+
+    last_status: MotorStatus | None
+
+
+@runtime_checkable
+class FirmwareIO(SensorSource, MotorSink, HeartbeatSink, BusMonitor, DriverMonitor, Protocol):
+    """Everything the firmware shell does with its car: each interface's timing contract holds."""
+
+
+@runtime_checkable
+class FrameBus(Protocol):
+    """What :class:`CarIO` and :class:`PlantBusIO` need of a CAN bus (:class:`hal.bus.CanBus` is one).
+
+    Timing contract: :meth:`recv` returns a queued frame at once, else waits up to ``timeout_s``
+    (None: forever); the sends queue one frame and never block; :meth:`health` is a cheap snapshot.
+    """
+
+    def recv(self, timeout_s: float | None = 0.0) -> Frame | None: ...
+
+    def send(self, frame: Frame) -> None: ...
+
+    def prepare(self, frame: Frame) -> PreparedFrame: ...
+
+    def send_prepared(self, prepared: PreparedFrame) -> None: ...
+
+    def set_filters(self, filters: Sequence[tuple[int, int]] | None) -> None: ...
 
     def health(self) -> BusHealth: ...
 
@@ -138,7 +179,7 @@ class CarIO:
 
     Parameters
     ----------
-    bus : CanBus
+    bus : FrameBus
         An open bus (shared with nothing else in this process that reads it).
     node_id : int
         This car's node id, 1..63.
@@ -163,7 +204,7 @@ class CarIO:
         Frames of other nodes, ignored.
     """
 
-    def __init__(self, bus: CanBus, node_id: int, clock: Callable[[], float] = time.monotonic,
+    def __init__(self, bus: FrameBus, node_id: int, clock: Callable[[], float] = time.monotonic,
                  sample_period_s: float | None = None) -> None:
         if not (isinstance(node_id, int) and codec.MIN_NODE_ID <= node_id <= codec.MAX_NODE_ID):
             raise ProtocolError(f"node_id must be an int in 1..63, got {node_id!r}")
@@ -327,7 +368,7 @@ class PlantBusIO:
 
     Parameters
     ----------
-    bus : CanBus
+    bus : FrameBus
         An open bus.
     node_ids : iterable of int
         The cars' node ids, 1..63.
@@ -348,7 +389,7 @@ class PlantBusIO:
         Frames of nodes not in ``node_ids`` (ignored).
     """
 
-    def __init__(self, bus: CanBus, node_ids: Iterable[int], clock: Callable[[], float] = time.monotonic) -> None:
+    def __init__(self, bus: FrameBus, node_ids: Iterable[int], clock: Callable[[], float] = time.monotonic) -> None:
         self.bus = bus
         self.node_ids = tuple(node_ids)
         for n in self.node_ids:

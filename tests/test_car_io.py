@@ -303,7 +303,7 @@ def test_sensor_set_periods_count_lost_and_unread_samples(buses) -> None:
     """``SensorSet.periods`` counts sample periods from the IMU counters: 1 per set, 3 after a lost IMU
     frame (the next one is dropped as a skipped counter, the one after resynchronises), and
     ``latest_sensors`` adds the periods of the sets it drops."""
-    from firmware_py.firmware import latest_sensors
+    from firmware_py.sensor_stream import latest_sensors
 
     plant_bus, car_bus, *_ = buses
     car = CarIO(car_bus, 5)

@@ -1,4 +1,4 @@
-"""firmware_py.firmware: the shell's small pure helpers."""
+"""The firmware shell: its pure helpers, the timer loop over a fake clock, scheduling and the launcher's options."""
 from __future__ import annotations
 
 import os
@@ -8,7 +8,8 @@ import time
 import numpy as np
 import pytest
 
-from firmware_py.firmware import predict_position
+from firmware_py import deadline as dl, loops, sensor_stream as ss
+from firmware_py.inputs import predict_position
 from hal import codec
 from hal.car_io import CarIO, SensorSet
 from hal.frames import EncoderSample, ImuSample
@@ -85,7 +86,7 @@ class _StandInShell:
 def test_timer_loop_ends_when_the_plant_stops_after_the_duration() -> None:
     """Past ``end_step``, two periods without sensors end the loop before the core sees a timeout; before it,
     missing sensors go to the core (which faults on them)."""
-    from firmware_py.firmware import run_timer
+    run_timer = loops.run_timer
 
     shell = _StandInShell(_StandInIO(n_sets=30))
     assert run_timer(shell, steps=200, speed=1.0, stop=[False], end_step=20, end_after_missing=2) is True
@@ -98,7 +99,7 @@ def test_timer_loop_ends_when_the_plant_stops_after_the_duration() -> None:
 
 
 def test_newest_of_two_reads_keeps_the_later_set_and_counts_both() -> None:
-    from firmware_py.firmware import newest_of
+    newest_of = ss.newest_of
 
     def s(periods: int, t: float) -> SensorSet:
         return SensorSet(ImuSample(1, t, 0.0, 0.0, 9.81), EncoderSample(1, 0, 0), t, periods)
@@ -122,7 +123,7 @@ def test_newest_of_two_reads_keeps_the_later_set_and_counts_both() -> None:
     (17, 5, None, 20),  # clipped
 ])
 def test_sensor_lag(lag: int, cycles: int, periods: int | None, want: int) -> None:
-    from firmware_py.firmware import sensor_lag
+    sensor_lag = ss.sensor_lag
 
     s = None if periods is None else SensorSet(ImuSample(1, 0.0, 0.0, 0.0, 9.81), EncoderSample(1, 0, 0), 0.0, periods)
     assert sensor_lag(lag, cycles, s) == want
@@ -133,7 +134,8 @@ def test_a_cycle_after_skipped_ones_steps_their_time_and_keeps_the_heartbeat(tmp
     the next cycle steps the core over all of them (dt and the CSI's configuration for it), and the
     10 Hz heartbeat due in the skipped cycles still goes out."""
     from firmware_py import core
-    from firmware_py.firmware import MAX_STEP_PERIODS, CarShell
+    from firmware_py.sensor_stream import MAX_STEP_PERIODS
+    from firmware_py.shell import CarShell
     from hal.bus import CanConfig, open_bus
     from hal.frames import Heartbeat
     from tests.sitl_helpers import one_car
@@ -199,7 +201,7 @@ def test_firmware_rejects_a_sensor_phase_or_spin_out_of_range(tmp_path, option: 
 
 
 class _FakeClockTime:
-    """FAKE CLOCK standing in for the ``time`` module inside ``firmware_py.firmware``: ``sleep`` advances a
+    """FAKE CLOCK standing in for the ``time`` module (the loop's ``clock``): ``sleep`` advances a
     virtual clock at once, so a drifting sensor stream can run for minutes of virtual time in milliseconds
     (a real sensor node with its own crystal is out of reach here)."""
 
@@ -272,22 +274,19 @@ def test_timer_deadlines_follow_a_drifting_sensor_clock(monkeypatch, drift: floa
     every cycle steps on its own set, fresh (age 0), as it arrives, and sends within 0.5 ms of the phase
     after it. The negative control (no phase correction) slips: cycles without a set, and sets read as a
     period old or new."""
-    import firmware_py.firmware as fw
-
     shell_io: list = []
 
     def run(gain: float):
         clock = _FakeClockTime()
-        monkeypatch.setattr(fw, "time", clock)
-        monkeypatch.setattr(fw, "PHASE_GAIN", gain)
+        monkeypatch.setattr(dl, "PHASE_GAIN", gain)
         io = _DriftingSensorIO(clock, 0.005, drift, t0=clock.now)
         shell_io.append(io)
         shell = _RecordingShell(io, clock)
         first = io.read_sensors(0.0)
-        fw.run_timer(shell, steps=4000, speed=1.0, stop=[False], first=first, first_rx_s=clock.now)
+        loops.run_timer(shell, steps=4000, speed=1.0, stop=[False], first=first, first_rx_s=clock.now, clock=clock)
         return shell.rows[200:], shell.sent[200:]
 
-    rows, sent = run(fw.PHASE_GAIN)
+    rows, sent = run(dl.PHASE_GAIN)
     assert all(got for _, _, got, _ in rows)
     assert all(age == 0.0 for *_, age in rows)
     # the command of each step is sent at its deadline, the phase after the set
@@ -297,7 +296,7 @@ def test_timer_deadlines_follow_a_drifting_sensor_clock(monkeypatch, drift: floa
     assert phase.min() > 0.00055 and phase.max() < 0.00145, (phase.min(), phase.max())
     # the core steps COMPUTE_LEAD_S before that deadline, on a set that arrived by then (or as it arrives)
     ahead = np.array([t - t_step for (t_step, _, _, _), (_, t) in zip(rows, sent)])
-    assert np.all(np.abs(ahead - np.minimum(fw.COMPUTE_LEAD_S, phase)) < 2e-5), ahead
+    assert np.all(np.abs(ahead - np.minimum(dl.COMPUTE_LEAD_S, phase)) < 2e-5), ahead
     slipped, _ = run(0.0)
     assert any(not got for _, _, got, _ in slipped) or any(age != 0.0 for *_, age in slipped)
 
@@ -307,22 +306,19 @@ def test_the_core_steps_ahead_and_the_command_leaves_at_the_deadline(monkeypatch
     """Sets arrive 1 ms before their deadline. The loop sleeps to COMPUTE_LEAD_S before it, steps, then
     sleeps to ``spin_s`` before it and spins the rest: each command leaves at its deadline, also when every
     sleep wakes 0.2 ms late (a VM's timer). The negative control (no spin) sends 0.2 ms late."""
-    import firmware_py.firmware as fw
-
     def run(spin_s: float) -> tuple[np.ndarray, np.ndarray]:
         clock = _FakeClockTime(oversleep_s=1e-3 * oversleep_ms)
-        monkeypatch.setattr(fw, "time", clock)
         io = _DriftingSensorIO(clock, 0.005, 0.0, t0=clock.now)
         shell = _RecordingShell(io, clock)
         first = io.read_sensors(0.0)
-        fw.run_timer(shell, steps=400, speed=1.0, stop=[False], first=first, first_rx_s=clock.now, spin_s=spin_s)
-        deadlines = np.array([rx for _, rx, _, _ in shell.rows[100:]]) + fw.SENSOR_PHASE_S
+        loops.run_timer(shell, steps=400, speed=1.0, stop=[False], first=first, first_rx_s=clock.now, spin_s=spin_s, clock=clock)
+        deadlines = np.array([rx for _, rx, _, _ in shell.rows[100:]]) + loops.SENSOR_PHASE_S
         steps = np.array([t for t, *_ in shell.rows[100:]]) - deadlines
         sends = np.array([t for _, t in shell.sent[100:]]) - deadlines
         return steps, sends
 
     steps, sends = run(3e-4)
-    assert np.all(np.abs(steps + fw.COMPUTE_LEAD_S - 1e-3 * oversleep_ms) < 1e-5), steps[:5]
+    assert np.all(np.abs(steps + dl.COMPUTE_LEAD_S - 1e-3 * oversleep_ms) < 1e-5), steps[:5]
     assert np.all((sends >= 0.0) & (sends < 1e-5)), sends[:5]   # spun to the deadline (a few clock ticks)
     if oversleep_ms:
         _, slept = run(0.0)
@@ -333,15 +329,12 @@ def test_the_core_steps_ahead_and_the_command_leaves_at_the_deadline(monkeypatch
 def test_the_spin_is_at_most_a_tenth_of_the_period(monkeypatch, speed: float, spun_s: float) -> None:
     """A 0.3 ms spin before each deadline; at --speed 10 (a 0.5 ms period) it is cut to a tenth of the
     period, 0.05 ms, rather than spinning through most of it."""
-    import firmware_py.firmware as fw
-
     clock = _FakeClockTime()
-    monkeypatch.setattr(fw, "time", clock)
     io = _DriftingSensorIO(clock, 0.005 / speed, 0.0, t0=clock.now)
     shell = _RecordingShell(io, clock)
     shell.step_time_s = 1e-5
     first = io.read_sensors(0.0)
-    fw.run_timer(shell, steps=300, speed=speed, stop=[False], first=first, first_rx_s=clock.now, spin_s=3e-4)
+    loops.run_timer(shell, steps=300, speed=speed, stop=[False], first=first, first_rx_s=clock.now, spin_s=3e-4, clock=clock)
     woke = np.array(clock.woke)
     spins = [t - woke[woke < t][-1] for _, t in shell.sent[100:]]   # from the last wake-up to the send
     assert len(spins) == 200 and np.allclose(spins, spun_s, atol=2e-6), (min(spins), max(spins))
@@ -572,20 +565,17 @@ def test_a_lag_count_gone_wrong_is_resynchronised(monkeypatch) -> None:
     """16 frames lost in a row look like none to the counter, so the count says the newest set is 16
     periods old for ever. The timer takes the stream as it is after LAG_RESYNC_CYCLES cycles; the
     negative control (no resync) keeps the wrong age to the end."""
-    import firmware_py.firmware as fw
-
     def ages(resync: int) -> list[float]:
         clock = _FakeClockTime()
-        monkeypatch.setattr(fw, "time", clock)
-        monkeypatch.setattr(fw, "LAG_RESYNC_CYCLES", resync)
+        monkeypatch.setattr(ss, "LAG_RESYNC_CYCLES", resync)
         io = _AliasingSensorIO(clock, 0.005, clock.now, lose_from=100)
         shell = _RecordingShell(io, clock)
         first = io.read_sensors(0.0)
-        fw.run_timer(shell, steps=300, speed=1.0, stop=[False], first=first, first_rx_s=clock.now)
+        loops.run_timer(shell, steps=300, speed=1.0, stop=[False], first=first, first_rx_s=clock.now, clock=clock)
         return [age for *_, age in shell.rows]
 
-    back = 116 + fw.LAG_RESYNC_CYCLES                  # sets again from cycle 116 on
-    a = ages(fw.LAG_RESYNC_CYCLES)
+    back = 116 + ss.LAG_RESYNC_CYCLES                  # sets again from cycle 116 on
+    a = ages(ss.LAG_RESYNC_CYCLES)
     assert all(age == 0.0 for age in a[back:]), [(i, age) for i, age in enumerate(a) if age and i >= back][:5]
     b = ages(10 ** 6)
     assert all(age == 16 * 0.005 for age in b[back:]), b[back:back + 5]   # 16 periods "old" to the end
@@ -602,15 +592,13 @@ class _LateSetIO(_DriftingSensorIO):
         return super().arrival(n) + self.late_s.get(n, 0.0)
 
 
-def _first_set_ends_the_wait(io, deadline: float, lag: int, cycles: int, first=None):
-    """NEGATIVE CONTROL for ``due_sensors``: returns on the first set to arrive, due or not."""
-    import firmware_py.firmware as fw
-
-    s = fw.newest_of(first, fw.latest_sensors(io))
-    wait = deadline - fw.time.monotonic()
-    if s is None and first is None and wait > 0:
-        got = io.read_sensors(wait)
-        s = fw.newest_of(got, fw.latest_sensors(io)) if got is not None else None
+def _first_set_ends_the_wait(self: ss.SensorStream, deadline_s: float) -> SensorSet | None:
+    """NEGATIVE CONTROL for ``SensorStream.wait_for_due``: returns on the first set to arrive, due or not."""
+    s = ss.latest_sensors(self.io)
+    wait = deadline_s - self.clock.monotonic()
+    if s is None and wait > 0:
+        got = self.io.read_sensors(wait)
+        s = ss.newest_of(got, ss.latest_sensors(self.io)) if got is not None else None
     return s
 
 
@@ -620,15 +608,12 @@ def test_a_late_set_is_sent_on_at_once_and_the_next_cycle_waits_for_its_own(monk
     waits on for its own set (51, 0.3 ms late: after that step time, before the deadline) and steps on
     it fresh; so does every cycle after. The negative control returns on the queued set: that cycle
     steps on a set a period old."""
-    import firmware_py.firmware as fw
-
     def run() -> _RecordingShell:
         clock = _FakeClockTime()
-        monkeypatch.setattr(fw, "time", clock)
         io = _LateSetIO(clock, 0.005, clock.now, {50: 0.0015, 51: 0.0003})
         shell = _RecordingShell(io, clock)
         first = io.read_sensors(0.0)
-        fw.run_timer(shell, steps=120, speed=1.0, stop=[False], first=first, first_rx_s=clock.now)
+        loops.run_timer(shell, steps=120, speed=1.0, stop=[False], first=first, first_rx_s=clock.now, clock=clock)
         return shell
 
     shell = run()
@@ -637,9 +622,9 @@ def test_a_late_set_is_sent_on_at_once_and_the_next_cycle_waits_for_its_own(monk
     assert shell.sent[50][1] == pytest.approx(rows[50][0] + 0.0004, abs=1e-5)                 # sent on at once
     assert all(got and age == 0.0 for _, _, got, age in rows[51:]), rows[51:55]
     assert rows[51][:2] == (pytest.approx(t0 + 51 * 0.005 + 0.0003, abs=1e-5), t0 + 51 * 0.005 + 0.0003)
-    assert rows[52][0] == pytest.approx(t0 + 52 * 0.005 + 0.001 - fw.COMPUTE_LEAD_S, abs=1e-5)   # lead ahead
+    assert rows[52][0] == pytest.approx(t0 + 52 * 0.005 + 0.001 - dl.COMPUTE_LEAD_S, abs=1e-5)   # lead ahead
     assert all(t == pytest.approx(t0 + (k - 1) * 0.005 + 0.001, abs=1e-5) for k, t in shell.sent[51:])
-    monkeypatch.setattr(fw, "due_sensors", _first_set_ends_the_wait)
+    monkeypatch.setattr(ss.SensorStream, "wait_for_due", _first_set_ends_the_wait)
     behind = run().rows[51]
     assert behind[1] == t0 + 50 * 0.005 + 0.0015 and behind[3] == 0.005, behind   # set 50, a period old
 
