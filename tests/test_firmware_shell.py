@@ -13,6 +13,7 @@ from firmware_py.inputs import predict_position
 from hal import codec
 from hal.car_io import CarIO, SensorSet
 from hal.frames import EncoderSample, ImuSample
+from tests.fake_clock import FakeClock as _FakeClockTime
 
 
 def run_child(code: str) -> "subprocess.CompletedProcess[str]":
@@ -198,31 +199,6 @@ def test_firmware_rejects_a_sensor_phase_or_spin_out_of_range(tmp_path, option: 
             option, value, timeout=60)
     assert r.returncode == 2, (r.returncode, r.stderr[-500:])
     assert option in r.stderr and want in r.stderr, r.stderr[-500:]
-
-
-class _FakeClockTime:
-    """FAKE CLOCK standing in for the ``time`` module (the loop's ``clock``): ``sleep`` advances a
-    virtual clock at once, so a drifting sensor stream can run for minutes of virtual time in milliseconds
-    (a real sensor node with its own crystal is out of reach here)."""
-
-    EPOCH = 1.8e9
-
-    def __init__(self, oversleep_s: float = 0.0, tick_s: float = 1e-7) -> None:
-        self.now = 100.0
-        self.oversleep_s = oversleep_s   # each sleep wakes this much late (a VM's timer wake-up)
-        self.tick_s = tick_s             # each reading of the clock takes this long (so a spin ends)
-        self.woke: list[float] = []      # the clock when each sleep ended
-
-    def monotonic(self) -> float:
-        self.now += self.tick_s
-        return self.now
-
-    def time(self) -> float:
-        return self.now + self.EPOCH
-
-    def sleep(self, s: float) -> None:
-        self.now += max(0.0, s) + self.oversleep_s
-        self.woke.append(self.now)
 
 
 class _DriftingSensorIO:
