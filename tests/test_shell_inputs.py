@@ -1,0 +1,75 @@
+"""The shell's pure part: one cycle's readings (CycleInputs) packed into the core's inputs."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from comms.messages import Beacon, Reference, SafetyMode
+from comms.remote import integrate_reference
+from firmware_py import core
+from firmware_py.inputs import CoreInputPack, CycleInputs
+from hal.car_io import SensorSet
+from hal.frames import EncoderSample, ImuSample
+
+
+def sensors(gyro: float = 0.1, left: int = 7) -> SensorSet:
+    return SensorSet(ImuSample(1, gyro, 0.2, 0.3, 9.7), EncoderSample(1, left, left + 1), 0.0)
+
+
+def beacon(sender: str, obs_x: float, obs_v: float, mode: SafetyMode = SafetyMode.BALANCING) -> Beacon:
+    return Beacon(0.0, sender, 0, obs_x - 0.1, obs_v, obs_x, obs_v, mode)
+
+
+def reading(**kw) -> CycleInputs:
+    base = dict(sensors=sensors(), sensor_age_s=0.0, bus_off=False, driver_fault=False, arm=False, beacons={},
+                beacon_ages_s={}, reference=None, reference_age_s=0.0)
+    return CycleInputs(**(base | kw))
+
+
+def test_the_same_readings_give_the_same_inputs() -> None:
+    got = reading(beacons={"B": beacon("B", 1.0, 0.5)}, beacon_ages_s={"B": 0.02},
+                  reference=Reference(1.0, 3, 0.5, 0.5, 0.0), reference_age_s=0.01)
+    a, b = CoreInputPack(["B", "C"], [1.0, 2.0]), CoreInputPack(["B", "C"], [1.0, 2.0])
+    a.fill(got, True)
+    a.fill(got, True)        # filling twice changes nothing: no state carried but the arrays
+    b.fill(got, True)
+    for x, y in ((a.inp, b.inp), (a.enc, b.enc), (a.nb_x, b.nb_x), (a.nb_v, b.nb_v), (a.nb_w, b.nb_w)):
+        assert np.array_equal(x, y)
+    assert a.inp[0, core.N_GP] == 0.1 and a.enc.tolist() == [[7, 8]] and a.inp[0, core.N_VALID] == 1.0
+    assert a.nb_x[0, 0] == pytest.approx(1.01) and a.nb_w.tolist() == [[1.0, 0.0]] and a.missing == ["C"]
+    xr, vr = integrate_reference(got.reference, 0.01)
+    assert a.inp[0, core.N_REF_X] == xr and a.inp[0, core.N_REF_V] == vr and a.inp[0, core.N_REF_W] == 1.0
+
+
+def test_a_missing_set_keeps_the_previous_values_and_says_invalid() -> None:
+    p = CoreInputPack([], [])
+    p.fill(reading(sensors=sensors(gyro=0.4, left=9)), True)
+    p.fill(reading(sensors=None, sensor_age_s=0.005), True)
+    assert p.inp[0, core.N_GP] == 0.4 and p.enc.tolist() == [[9, 10]]
+    assert p.inp[0, core.N_VALID] == 0.0 and p.inp[0, core.N_AGE] == 0.005
+
+
+@pytest.mark.parametrize("mode", [SafetyMode.STANDBY, SafetyMode.FAULT])
+def test_a_neighbour_that_is_not_steering_leaves_the_consensus(mode: SafetyMode) -> None:
+    p = CoreInputPack(["B", "C"], [1.0, 2.0])
+    p.fill(reading(beacons={"B": beacon("B", 1.0, 0.5, mode), "C": beacon("C", 2.0, 0.5)}), True)
+    assert p.nb_w.tolist() == [[0.0, 1.0]] and p.missing == ["B"]
+
+
+def test_lockstep_keeps_the_previous_beacons_when_told_so() -> None:
+    p = CoreInputPack(["B"], [1.0])
+    p.fill(reading(beacons={"B": beacon("B", 1.5, 0.3)}), True)
+    p.fill(reading(beacons=None), True)
+    assert p.nb_x.tolist() == [[1.5]] and p.nb_w.tolist() == [[1.0]]
+    p.fill(reading(beacons={}), True)
+    assert p.nb_w.tolist() == [[0.0]] and p.missing == ["B"]
+
+
+def test_a_driver_fault_is_an_input_only_while_balancing() -> None:
+    p = CoreInputPack([], [])
+    p.fill(reading(driver_fault=True), False)
+    assert p.inp[0, core.N_DRV] == 0.0
+    p.fill(reading(driver_fault=True, bus_off=True, arm=True), True)
+    assert p.inp[0, core.N_DRV] == 1.0 and p.inp[0, core.N_BUS_OFF] == 1.0 and p.inp[0, core.N_ARM] == 1.0
+    p.fill(reading(reference=None), True)
+    assert p.inp[0, core.N_REF_W] == 0.0
