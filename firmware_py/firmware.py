@@ -10,6 +10,12 @@ command; beacons and telemetry are queued for the Zenoh thread. Two schedulers:
   uses its neighbours' beacons of step k-1 (sequence number k // beacon_div),
   waited for with a bound, so runs are deterministic.
 
+The pieces: :mod:`firmware_py.shell` (``CarShell``: one cycle), :mod:`firmware_py.inputs` (a
+cycle's readings packed for the core, pure), :mod:`firmware_py.loops` (the two schedulers and the
+start-up), :mod:`firmware_py.deadline` and :mod:`firmware_py.sensor_stream` (the timer's deadlines and
+sensor sets), :mod:`firmware_py.link_port` (what the shell needs of its beacon link). This module
+is the command: its options and ``main``; ``python -m firmware_py`` runs it without the dualbeacon CLI.
+
 Safety: the core's state machine (STANDBY, BALANCING, FAULT) cuts torque on pitch
 beyond the limit, on sensor frames missing for 3 periods, on bus-off and on a
 motor-driver fault; FAULT needs an explicit re-arm (``--arm`` at start, then
@@ -137,9 +143,9 @@ def main(args: argparse.Namespace) -> int:
         why = "; the plant ended the run" if plant_ended else ""
         print(f"firmware {args.robot}: stopped at step {shell.k} in {mode}{why}; overruns {shell.overruns}; "
               f"rejected CAN "
-              f"{ {k: v for k, v in (shell.io.rejected | {'malformed': bus.health().rx_malformed}).items() if v} or 'none'}; "
+              f"{ {k: v for k, v in (io.rejected | {'malformed': bus.health().rx_malformed}).items() if v} or 'none'}; "
               f"unpaired sensor samples "
-              f"{shell.io.unpaired_samples}; beacons "
+              f"{io.unpaired_samples}; beacons "
               f"{ {k: v for k, v in counters.get('rejected', {}).items() if v} or 'none rejected'}",
               file=sys.stderr, flush=True)
         if link is not None:
