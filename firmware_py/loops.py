@@ -24,12 +24,16 @@ SENSOR_PHASE_S = 0.001   #: timer mode: a cycle's command is sent this long afte
 class TimedShell(Protocol):
     """What :func:`run_timer` drives (:class:`CarShell` is one)."""
 
-    io: SensorSource
-    dt: float
-    k: int
-    overruns: int
-    compute_s: float
-    loop_period_s: float
+    k: int                 #: steps taken (the loop adds the skipped ones)
+    overruns: int          #: periods skipped
+    compute_s: float       #: the last step's compute time, s
+    loop_period_s: float   #: time between the last two sends, s
+
+    @property
+    def io(self) -> SensorSource: ...
+
+    @property
+    def dt(self) -> float: ...
 
     def step(self, sensors: SensorSet | None, sensor_age_s: float = 0.0) -> PreparedFrame: ...
 

@@ -7,7 +7,7 @@ beacon, telemetry and heartbeat when due). The schedulers that call them are in
 """
 from __future__ import annotations
 
-from typing import cast
+from typing import Mapping, cast
 
 import numpy as np
 
@@ -158,7 +158,7 @@ class CarShell:
         return CycleInputs(sensors, sensor_age_s, bus_off, status is not None and status.state in DRIVER_FAULTS,
                            arm, beacons, ages, ref, ref_age)
 
-    def read_neighbours(self) -> tuple[dict[str, Beacon] | None, dict[str, float]]:
+    def read_neighbours(self) -> tuple[Mapping[str, Beacon] | None, Mapping[str, float]]:
         """The neighbours' beacons for step ``k`` and their ages [s]: exact step k-1 beacons in lockstep,
         the freshest otherwise; None when lockstep keeps the previous step's.
 

@@ -94,3 +94,44 @@ def test_the_zenoh_beacon_link_is_both_link_types() -> None:
     out = subprocess.run([sys.executable, "-c", BEACON_LINK_CHILD], capture_output=True, text=True, timeout=60)
     assert out.returncode == 0, out.stderr[-1000:]
     assert out.stdout.split("\n")[0] == "True True", (out.stdout, out.stderr[-500:])
+
+
+STATIC_CHECK = textwrap.dedent("""
+    from comms.link import BeaconLink
+    from firmware_py.link_port import LockstepLink, RealTimeLink
+    from firmware_py.loops import TimedShell
+    from firmware_py.shell import CarShell
+    from hal.bus import CanBus
+    from hal.car_io import CarIO, FirmwareIO, FrameBus
+    from tools.resim.standins import LogBus, LogCarIO, LogLink
+
+
+    def check(cio: CarIO, lcio: LogCarIO, cb: CanBus, lb: LogBus, bl: BeaconLink, ll: LogLink, sh: CarShell) -> None:
+        a: FirmwareIO = cio
+        b: FirmwareIO = lcio
+        c: FrameBus = cb
+        d: FrameBus = lb
+        e: LockstepLink = bl
+        f: RealTimeLink = bl
+        g: LockstepLink = ll
+        h: TimedShell = sh
+        i: RealTimeLink = ll   # NEGATIVE CONTROL: no snapshot
+""")
+
+
+def test_the_parameter_types_hold_with_their_signatures(tmp_path) -> None:
+    """mypy checks what runtime_checkable cannot: the members' signatures. Every implementation matches
+    its Protocol; the one assignment that must not (LogLink as a RealTimeLink) is the only error."""
+    pytest.importorskip("mypy")
+    import os
+    import pathlib
+
+    root = pathlib.Path(__file__).resolve().parent.parent
+    src = tmp_path / "static_check.py"
+    src.write_text(STATIC_CHECK)
+    out = subprocess.run([sys.executable, "-m", "mypy", "--ignore-missing-imports", "--follow-imports=silent",
+                          "--cache-dir", str(tmp_path / "cache"), str(src)], capture_output=True, text=True,
+                         timeout=300, env=os.environ | {"MYPYPATH": str(root)})
+    errors = [line for line in out.stdout.splitlines() if ": error:" in line]
+    assert len(errors) == 1 and 'type "LogLink", variable has type "RealTimeLink"' in errors[0], out.stdout[-2000:]
+    assert "snapshot" in out.stdout
