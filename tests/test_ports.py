@@ -55,11 +55,11 @@ def test_a_part_missing_one_member_is_not_the_type(bus) -> None:
     hal = Delegate(CarIO(bus, 1), ("read_sensors", "write_motor", "prepare_motor", "send_motor", "send_heartbeat",
                                    "health"))
     assert not isinstance(hal, FirmwareIO)
-    hal.last_status = None
+    setattr(hal, "last_status", None)
     assert isinstance(hal, FirmwareIO)
     frames = Delegate(bus, ("recv", "send", "prepare", "send_prepared", "health"))
     assert not isinstance(frames, FrameBus)
-    frames.set_filters = bus.set_filters
+    setattr(frames, "set_filters", bus.set_filters)
     assert isinstance(frames, FrameBus)
 
 

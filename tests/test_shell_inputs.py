@@ -1,6 +1,9 @@
 """The shell's pure part: one cycle's readings (CycleInputs) packed into the core's inputs."""
 from __future__ import annotations
 
+import dataclasses
+from typing import Any
+
 import numpy as np
 import pytest
 
@@ -20,15 +23,14 @@ def beacon(sender: str, obs_x: float, obs_v: float, mode: SafetyMode = SafetyMod
     return Beacon(0.0, sender, 0, obs_x - 0.1, obs_v, obs_x, obs_v, mode)
 
 
-def reading(**kw) -> CycleInputs:
-    base = dict(sensors=sensors(), sensor_age_s=0.0, bus_off=False, driver_fault=False, arm=False, beacons={},
-                beacon_ages_s={}, reference=None, reference_age_s=0.0)
-    return CycleInputs(**(base | kw))
+def reading(**kw: Any) -> CycleInputs:
+    """A quiet cycle's readings (a fresh set, no beacons, no reference), with ``kw`` replaced."""
+    return dataclasses.replace(CycleInputs(sensors(), 0.0, False, False, False, {}, {}, None), **kw)
 
 
 def test_the_same_readings_give_the_same_inputs() -> None:
-    got = reading(beacons={"B": beacon("B", 1.0, 0.5)}, beacon_ages_s={"B": 0.02},
-                  reference=Reference(1.0, 3, 0.5, 0.5, 0.0), reference_age_s=0.01)
+    ref = Reference(1.0, 3, 0.5, 0.5, 0.0)
+    got = reading(beacons={"B": beacon("B", 1.0, 0.5)}, beacon_ages_s={"B": 0.02}, reference=ref, reference_age_s=0.01)
     a, b = CoreInputPack(["B", "C"], [1.0, 2.0]), CoreInputPack(["B", "C"], [1.0, 2.0])
     a.fill(got, True)
     a.fill(got, True)        # filling twice changes nothing: no state carried but the arrays
@@ -37,7 +39,7 @@ def test_the_same_readings_give_the_same_inputs() -> None:
         assert np.array_equal(x, y)
     assert a.inp[0, core.N_GP] == 0.1 and a.enc.tolist() == [[7, 8]] and a.inp[0, core.N_VALID] == 1.0
     assert a.nb_x[0, 0] == pytest.approx(1.01) and a.nb_w.tolist() == [[1.0, 0.0]] and a.missing == ["C"]
-    xr, vr = integrate_reference(got.reference, 0.01)
+    xr, vr = integrate_reference(ref, 0.01)
     assert a.inp[0, core.N_REF_X] == xr and a.inp[0, core.N_REF_V] == vr and a.inp[0, core.N_REF_W] == 1.0
 
 

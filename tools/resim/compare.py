@@ -36,6 +36,13 @@ class CommandValue:
         assert isinstance(msg, MotorCommand)
         return cls(data.hex(), msg.torque_left_nm, msg.torque_right_nm, msg.enable, codec.frame_counter(frame))
 
+    def max_dtorque_nm(self, other: "CommandValue") -> float | None:
+        """The larger wheel's torque difference to ``other``, N·m; None when either did not decode."""
+        if (self.torque_left_nm is None or self.torque_right_nm is None or other.torque_left_nm is None
+                or other.torque_right_nm is None):
+            return None
+        return max(abs(self.torque_left_nm - other.torque_left_nm), abs(self.torque_right_nm - other.torque_right_nm))
+
     def values(self) -> tuple[Any, Any, Any]:
         return self.torque_left_nm, self.torque_right_nm, self.enable
 
@@ -89,8 +96,8 @@ def compare_commands(logged: Sequence[tuple[Frame, int, int]], resim: Sequence[t
     else:
         pos = [p for _, p, _ in logged]
         for i, (_, p) in enumerate(resim):
-            j = bisect.bisect_right(pos, p)
-            pairs.append((i, j if j < len(logged) else None))
+            after = bisect.bisect_right(pos, p)
+            pairs.append((i, after if after < len(logged) else None))
     compared = same_bytes = same_values = enable_diff = 0
     enabled = sum(1 for f, _, _ in logged if CommandValue.of(f).enable)
     first: Mismatch | None = None
@@ -108,8 +115,9 @@ def compare_commands(logged: Sequence[tuple[Frame, int, int]], resim: Sequence[t
         v_same = lv.error is None and lv.values() == r.values()
         same_bytes += b_same
         same_values += v_same
-        if lv.error is None and r.error is None:
-            dts.append(max(abs(lv.torque_left_nm - r.torque_left_nm), abs(lv.torque_right_nm - r.torque_right_nm)))
+        dt = lv.max_dtorque_nm(r)
+        if dt is not None:
+            dts.append(dt)
             enable_diff += lv.enable != r.enable
         if first is None and not (b_same and v_same):
             first = Mismatch(i, i * dt_s, t_ns, lv, r, not b_same, not v_same)
