@@ -50,18 +50,20 @@ def run_timer(shell: TimedShell, steps: int, speed: float, stop: list[bool], fir
     and its command reaches the driver before the next period: the one-sample delay the controller is
     designed for. The core steps ``lead_s`` before the deadline on the set in by then, or as the
     period's set comes in when it is later; the command is sent at the deadline, so its timing on the
-    bus is the loop's wake-up alone. Each due set's arrival pulls the deadlines towards its phase, so a
+    bus is the loop's wake-up alone, not a decode, a step and an encode, each slow just after a wake-up
+    (docs/sitl.md). Each due set's arrival pulls the deadlines towards its phase, so a
     sensor clock that drifts from ours never slips a period. The core is told how many periods older
     than due its set is, and a cycle after skipped ones steps the time they took.
 
     From ``end_step`` on (the scenario's duration; the steps after it are the grace period in which the
     plant, which ends the run, finishes), ``end_after_missing`` periods in a row without sensors end
-    the loop: the plant has stopped. Returns True when the loop ended that way.
+    the loop: the plant has stopped. The caller passes one period fewer than the sensor timeout, so a
+    normal end is not reported as a FAULT. Returns True when the loop ended that way.
     """
     deadline = Deadline(shell.dt / speed, phase_s / speed, spin_s, first_rx_s, clock)
     stream = SensorStream(shell.io, first, clock)
     while shell.k < steps and not stop[0]:
-        if stream.first is None:                  # the start-up's set is in hand: step on it at once
+        if stream.first is None:                  # else the start-up's set is in hand: step on it at once
             deadline.sleep_to_step()
         sensors = stream.due(deadline.next_s)
         if end_step is not None and shell.k >= end_step and stream.missing >= end_after_missing:
