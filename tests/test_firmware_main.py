@@ -16,7 +16,7 @@ def firmware(*argv: str) -> subprocess.CompletedProcess[str]:
 def test_help_lists_the_firmware_options() -> None:
     r = firmware("--help")
     assert r.returncode == 0, r.stderr[-500:]
-    assert r.stdout.startswith("usage: python -m firmware_py"), r.stdout[:200]
+    assert r.stdout.startswith("usage: dualbeacon-firmware"), r.stdout[:200]
     for option in ("--scenario", "--robot", "--arm", "--sensor-phase-ms", "--spin-us", "--lockstep"):
         assert option in r.stdout, option
 
@@ -27,5 +27,5 @@ def test_a_bad_option_value_is_one_line_and_exit_code_2(tmp_path) -> None:
 
     r = firmware("--scenario", str(one_car(tmp_path, "main")), "--robot", "Z", "--no-zenoh", "--bus", "virtual:m")
     assert r.returncode == 2, (r.returncode, r.stderr[-500:])
-    assert "firmware Z: error:" in r.stderr and "'Z'" in r.stderr, r.stderr[-500:]
+    assert "dualbeacon-firmware: error:" in r.stderr and "'Z'" in r.stderr, r.stderr[-500:]
     assert "Traceback" not in r.stderr, r.stderr[-800:]
