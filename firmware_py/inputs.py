@@ -15,6 +15,7 @@ import numpy as np
 from comms.messages import Beacon, Reference, SafetyMode
 from comms.remote import integrate_reference
 from firmware_py import core
+from firmware_py.safety import Mode
 from hal.car_io import SensorSet
 
 #: A neighbour in these modes is not steering (torque off): it leaves the consensus, as a stale one does.
@@ -101,14 +102,15 @@ class CoreInputPack:
         self.enc = np.zeros((1, 2), dtype=np.int64)
         self.missing: list[str] = list(self.hears)
 
-    def fill(self, got: CycleInputs, balancing: bool) -> None:
+    def fill(self, got: CycleInputs, mode: int) -> None:
         """Pack one cycle's readings (pure: no clock, no I/O).
 
         Parameters
         ----------
         got : CycleInputs
-        balancing : bool
-            The car is BALANCING: only then is a driver fault an input (in STANDBY the driver is off).
+        mode : int
+            The car's :class:`firmware_py.safety.Mode`: a driver fault is an input only in BALANCING
+            (in STANDBY the driver is off).
         """
         inp, s = self.inp, got.sensors
         if s is not None:
@@ -119,7 +121,7 @@ class CoreInputPack:
         inp[0, core.N_VALID] = s is not None
         inp[0, core.N_AGE] = got.sensor_age_s
         inp[0, core.N_BUS_OFF] = got.bus_off
-        inp[0, core.N_DRV] = got.driver_fault and balancing
+        inp[0, core.N_DRV] = got.driver_fault and mode == Mode.BALANCING
         inp[0, core.N_ARM] = got.arm
         if got.beacons is not None:
             self.neighbours(got.beacons, got.beacon_ages_s)

@@ -123,7 +123,7 @@ class CarShell:
         periods = min(self.k - self.k_end + 1, MAX_STEP_PERIODS)
         self.k_before = self.k_end
         p = self.pack
-        p.fill(got, self.state.mode[0] == Mode.BALANCING)
+        p.fill(got, int(self.state.mode[0]))   # an int: numpy's int8 == IntEnum takes ~20 us
         self.sensor_age_s = got.sensor_age_s
         self.state, out = core.step_packed(self.step_configs[periods - 1], self.state, p.inp, p.enc, p.nb_x,
                                            p.nb_v, p.nb_offsets, p.nb_w, periods * self.dt)

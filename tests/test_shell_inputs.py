@@ -11,6 +11,7 @@ from comms.messages import Beacon, Reference, SafetyMode
 from comms.remote import integrate_reference
 from firmware_py import core
 from firmware_py.inputs import CoreInputPack, CycleInputs
+from firmware_py.safety import Mode
 from hal.car_io import SensorSet
 from hal.frames import EncoderSample, ImuSample
 
@@ -32,9 +33,9 @@ def test_the_same_readings_give_the_same_inputs() -> None:
     ref = Reference(1.0, 3, 0.5, 0.5, 0.0)
     got = reading(beacons={"B": beacon("B", 1.0, 0.5)}, beacon_ages_s={"B": 0.02}, reference=ref, reference_age_s=0.01)
     a, b = CoreInputPack(["B", "C"], [1.0, 2.0]), CoreInputPack(["B", "C"], [1.0, 2.0])
-    a.fill(got, True)
-    a.fill(got, True)        # filling twice changes nothing: no state carried but the arrays
-    b.fill(got, True)
+    a.fill(got, Mode.BALANCING)
+    a.fill(got, Mode.BALANCING)        # filling twice changes nothing: no state carried but the arrays
+    b.fill(got, Mode.BALANCING)
     for x, y in ((a.inp, b.inp), (a.enc, b.enc), (a.nb_x, b.nb_x), (a.nb_v, b.nb_v), (a.nb_w, b.nb_w)):
         assert np.array_equal(x, y)
     assert a.inp[0, core.N_GP] == 0.1 and a.enc.tolist() == [[7, 8]] and a.inp[0, core.N_VALID] == 1.0
@@ -45,8 +46,8 @@ def test_the_same_readings_give_the_same_inputs() -> None:
 
 def test_a_missing_set_keeps_the_previous_values_and_says_invalid() -> None:
     p = CoreInputPack([], [])
-    p.fill(reading(sensors=sensors(gyro=0.4, left=9)), True)
-    p.fill(reading(sensors=None, sensor_age_s=0.005), True)
+    p.fill(reading(sensors=sensors(gyro=0.4, left=9)), Mode.BALANCING)
+    p.fill(reading(sensors=None, sensor_age_s=0.005), Mode.BALANCING)
     assert p.inp[0, core.N_GP] == 0.4 and p.enc.tolist() == [[9, 10]]
     assert p.inp[0, core.N_VALID] == 0.0 and p.inp[0, core.N_AGE] == 0.005
 
@@ -54,24 +55,24 @@ def test_a_missing_set_keeps_the_previous_values_and_says_invalid() -> None:
 @pytest.mark.parametrize("mode", [SafetyMode.STANDBY, SafetyMode.FAULT])
 def test_a_neighbour_that_is_not_steering_leaves_the_consensus(mode: SafetyMode) -> None:
     p = CoreInputPack(["B", "C"], [1.0, 2.0])
-    p.fill(reading(beacons={"B": beacon("B", 1.0, 0.5, mode), "C": beacon("C", 2.0, 0.5)}), True)
+    p.fill(reading(beacons={"B": beacon("B", 1.0, 0.5, mode), "C": beacon("C", 2.0, 0.5)}), Mode.BALANCING)
     assert p.nb_w.tolist() == [[0.0, 1.0]] and p.missing == ["B"]
 
 
 def test_lockstep_keeps_the_previous_beacons_when_told_so() -> None:
     p = CoreInputPack(["B"], [1.0])
-    p.fill(reading(beacons={"B": beacon("B", 1.5, 0.3)}), True)
-    p.fill(reading(beacons=None), True)
+    p.fill(reading(beacons={"B": beacon("B", 1.5, 0.3)}), Mode.BALANCING)
+    p.fill(reading(beacons=None), Mode.BALANCING)
     assert p.nb_x.tolist() == [[1.5]] and p.nb_w.tolist() == [[1.0]]
-    p.fill(reading(beacons={}), True)
+    p.fill(reading(beacons={}), Mode.BALANCING)
     assert p.nb_w.tolist() == [[0.0]] and p.missing == ["B"]
 
 
 def test_a_driver_fault_is_an_input_only_while_balancing() -> None:
     p = CoreInputPack([], [])
-    p.fill(reading(driver_fault=True), False)
+    p.fill(reading(driver_fault=True), Mode.STANDBY)
     assert p.inp[0, core.N_DRV] == 0.0
-    p.fill(reading(driver_fault=True, bus_off=True, arm=True), True)
+    p.fill(reading(driver_fault=True, bus_off=True, arm=True), Mode.BALANCING)
     assert p.inp[0, core.N_DRV] == 1.0 and p.inp[0, core.N_BUS_OFF] == 1.0 and p.inp[0, core.N_ARM] == 1.0
-    p.fill(reading(reference=None), True)
+    p.fill(reading(reference=None), Mode.BALANCING)
     assert p.inp[0, core.N_REF_W] == 0.0
