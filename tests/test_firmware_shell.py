@@ -278,7 +278,7 @@ def test_timer_deadlines_follow_a_drifting_sensor_clock(monkeypatch, drift: floa
 
 
 @pytest.mark.parametrize("oversleep_ms", [0.0, 0.2])
-def test_the_core_steps_ahead_and_the_command_leaves_at_the_deadline(monkeypatch, oversleep_ms: float) -> None:
+def test_the_core_steps_ahead_and_the_command_leaves_at_the_deadline(oversleep_ms: float) -> None:
     """Sets arrive 1 ms before their deadline. The loop sleeps to COMPUTE_LEAD_S before it, steps, then
     sleeps to ``spin_s`` before it and spins the rest: each command leaves at its deadline, also when every
     sleep wakes 0.2 ms late (a VM's timer). The negative control (no spin) sends 0.2 ms late."""
@@ -302,7 +302,7 @@ def test_the_core_steps_ahead_and_the_command_leaves_at_the_deadline(monkeypatch
 
 
 @pytest.mark.parametrize("speed, spun_s", [(1.0, 3e-4), (10.0, 5e-5)])
-def test_the_spin_is_at_most_a_tenth_of_the_period(monkeypatch, speed: float, spun_s: float) -> None:
+def test_the_spin_is_at_most_a_tenth_of_the_period(speed: float, spun_s: float) -> None:
     """A 0.3 ms spin before each deadline; at --speed 10 (a 0.5 ms period) it is cut to a tenth of the
     period, 0.05 ms, rather than spinning through most of it."""
     clock = _FakeClockTime()
