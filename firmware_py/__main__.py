@@ -6,10 +6,14 @@ has no desktop tools, so this is how it starts its firmware (also as ``dualbeaco
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
-from base.errors import DualbeaconError
-from firmware_py import firmware
+# the core's matrices are a few rows each: OpenBLAS's extra threads would only spin (before numpy loads)
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+from base.errors import DualbeaconError  # noqa: E402
+from firmware_py import firmware  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
