@@ -75,54 +75,52 @@ def test_round_trip(tmp_path, cls):
         assert meta["mcaplog"]["messages_dropped"] == "0"
 
 
-def _write_mix(path, fast: bool, chunk_size: int, compression: str = "zstd") -> None:
-    """The same messages, through tools.mcapfast or through mcap's own Writer.add_message."""
-    with McapLog(path, chunk_size=chunk_size, compression=compression) as log:
-        if not fast:
-            log._add = log._add_message
-        for i in range(4):
-            log.add_channel(f"/t{i}", "dualbeacon.PlantState", schemas.plant_state()[1])
-        for k in range(3000):
-            # log times out of order, repeated, and 0; publish time given or not; empty and large payloads
-            t = 0 if k == 5 else 10_000 + 37 * k - (k % 7) * 50
-            data = b"" if k % 500 == 3 else (b"x" * 70_000 if k % 997 == 1 else None)
-            if data is None:
-                log.write(f"/t{k % 4}", t, _state(k), None if k % 3 else t + 11)
-            else:
-                log.write_encoded(f"/t{(k * 7) % 4}", t, data, 2**64 - 1 if k % 2 else None)
-            if k % 1000 == 999:
-                log.flush()
-        log.metadata("m", {"a": "1"})
+def _write_mix(log) -> list[tuple[str, int, int, bytes]]:
+    """Odd messages through ``log``; returns what was written as (topic, log time, publish time, data)."""
+    out = []
+    for i in range(4):
+        log.add_channel(f"/t{i}", "dualbeacon.PlantState", schemas.plant_state()[1])
+    for k in range(3000):
+        # log times out of order, repeated, and 0; publish time given or not; empty and large payloads
+        t = 0 if k == 5 else 10_000 + 37 * k - (k % 7) * 50
+        data = b"" if k % 500 == 3 else (b"x" * 70_000 if k % 997 == 1 else None)
+        if data is None:
+            pub = None if k % 3 else t + 11
+            log.write(f"/t{k % 4}", t, _state(k), pub)
+            out.append((f"/t{k % 4}", t, t if pub is None else pub, encode_json(_state(k))))
+        else:
+            pub = 2**64 - 1 if k % 2 else None
+            log.write_encoded(f"/t{(k * 7) % 4}", t, data, pub)
+            out.append((f"/t{(k * 7) % 4}", t, t if pub is None else pub, data))
+        if k % 1000 == 999:
+            log.flush()
+        if k == 1500:
+            log.metadata("m", {"a": "1"})  # a record between messages (AsyncMcapLog: in queue order)
+    return out
 
 
-@pytest.mark.parametrize("chunk_size,compression", [(512 * 1024, "zstd"), (4096, "zstd"), (1, "none"), (2000, "none")])
-def test_fast_add_writes_the_same_bytes_as_mcap(tmp_path, chunk_size, compression):
-    """tools.mcapfast reaches into mcap's Writer: the file must be byte for byte the one Writer.add_message makes."""
-    from tools.mcapfast import FastAdd
-
-    probe = McapLog(tmp_path / "probe.mcap")
-    assert isinstance(getattr(probe._add, "__self__", None), FastAdd)  # the fast path is in use with this mcap
-    probe.close()
-    _write_mix(tmp_path / "fast.mcap", True, chunk_size, compression)
-    _write_mix(tmp_path / "slow.mcap", False, chunk_size, compression)
-    assert (tmp_path / "fast.mcap").read_bytes() == (tmp_path / "slow.mcap").read_bytes()
-    with open(tmp_path / "fast.mcap", "rb") as f:
+@pytest.mark.parametrize("cls", [McapLog, AsyncMcapLog])
+@pytest.mark.parametrize("chunk_size,compression", [(512 * 1024, "zstd"), (4096, "lz4"), (1, "none"), (2000, "none")])
+def test_odd_messages_read_back_with_their_times_and_statistics(tmp_path, cls, chunk_size, compression):
+    """Out-of-order, repeated and zero log times, the largest publish time, empty and 70 kB payloads,
+    chunks of every size: each message reads back as written, and the summary counts them all."""
+    path = tmp_path / "mix.mcap"
+    with cls(path, chunk_size=chunk_size, compression=compression) as log:
+        sent = _write_mix(log)
+    with open(path, "rb") as f:
         reader = make_reader(f)
-        n = sum(1 for _ in reader.iter_messages(log_time_order=False))
-        stats = reader.get_summary().statistics
-    assert n == stats.message_count == 3000 and stats.message_start_time == 0
-
-
-def test_fast_add_declines_a_writer_it_does_not_know(tmp_path):
-    from mcap.writer import Writer
-
-    from tools.mcapfast import fast_add
-
-    with open(tmp_path / "plain.mcap", "wb") as f:
-        w = Writer(f, use_chunking=False)
-        w.start()
-        assert fast_add(w) is None  # no chunk builder: McapLog then keeps Writer.add_message
-        w.finish()
+        got = [(c.topic, m.log_time, m.publish_time, m.data) for _s, c, m in reader.iter_messages(log_time_order=False)]
+        summary = reader.get_summary()
+        meta = {m.name: m.metadata for m in reader.iter_metadata()}
+    assert got == sent
+    st = summary.statistics
+    assert st.message_count == 3000 and st.message_start_time == 0
+    assert st.message_end_time == max(t for _, t, _, _ in sent)
+    assert sum(st.channel_message_counts.values()) == 3000
+    assert meta["m"] == {"a": "1"}
+    with open(path, "rb") as f:  # a time-ordered read goes through the chunk indexes
+        ordered = [m.log_time for _s, _c, m in make_reader(f).iter_messages(log_time_order=True)]
+    assert ordered == sorted(t for _, t, _, _ in sent)
 
 
 def test_nan_becomes_null_and_numpy_encodes():

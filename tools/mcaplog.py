@@ -18,9 +18,9 @@ and lists.
 
 Speed
 -----
-Messages go into the file through :mod:`tools.mcapfast` (the mcap writer's
-own bookkeeping, without most of its per-message Python cost; the same bytes),
-and fall back to ``Writer.add_message`` when that does not apply.
+Messages go into the file through mcap's public ``Writer.add_message``
+(about 3-5 us of Python a message). :class:`AsyncMcapLog` moves that cost
+to its writer thread, which drains its queue in batches.
 
 Crash safety
 ------------
@@ -54,7 +54,6 @@ from typing import Any, Callable, Iterable, Mapping
 from mcap.writer import CompressionType, Writer
 
 from base.errors import LogError
-from tools.mcapfast import fast_add
 
 try:  # orjson: ~0.5 us per telemetry message instead of ~6 us with json
     import orjson as _orjson
@@ -221,8 +220,7 @@ class McapLog:
             raise LogError(f"cannot create MCAP log {self.path}: {exc.strerror or exc}") from exc
         self._writer = Writer(self._file, chunk_size=int(chunk_size), compression=_COMPRESSION[compression])
         self._writer.start(profile=profile, library=LIBRARY)
-        fast = fast_add(self._writer)  # same bytes as Writer.add_message, a fraction of its cost
-        self._add: Callable[[int, int, bytes, int], None] = fast.add if fast is not None else self._add_message
+        self._add: Callable[[int, int, bytes, int], None] = self._writer.add_message  # (channel, log, data, publish)
         self._schemas: dict[str, tuple[int, bytes]] = {}
         self._channels: dict[str, int] = {}
         self._closed = False
@@ -349,15 +347,13 @@ class McapLog:
         if self._pending_signal is not None:
             _close_and_exit(self._pending_logs or self, self._pending_signal)
 
-    def _add_message(self, channel_id: int, log_time_ns: int, data: bytes, publish_time_ns: int) -> None:
-        """``Writer.add_message``: the path when :func:`tools.mcapfast.fast_add` does not apply."""
-        self._writer.add_message(channel_id=channel_id, log_time=log_time_ns, data=data, publish_time=publish_time_ns)
-
-    def _write_queued(self, channel_id: int, log_time_ns: int, data: bytes, publish_time_ns: int | None) -> None:
-        """Write one message to a registered channel id (:class:`AsyncMcapLog`'s writer thread only)."""
-        t = int(log_time_ns)
-        self._add(channel_id, t, data, t if publish_time_ns is None else int(publish_time_ns))
-        self.message_count += 1
+    def _write_batch(self, messages: list[tuple[int, int, bytes, int]]) -> None:
+        """Write ``(channel id, log time ns, data, publish time ns)`` messages to registered channels
+        (:class:`AsyncMcapLog`'s writer thread only)."""
+        add = self._add
+        for cid, t, data, pub in messages:
+            add(cid, t, data, pub)
+        self.message_count += len(messages)
 
     def metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Write a metadata record; values that are not strings are JSON-encoded.
@@ -421,11 +417,17 @@ class McapLog:
 
 
 # --------------------------------------------------------------------------- async log
-_MSG, _CHANNEL, _META, _ATTACH, _FLUSH = range(5)
+_CHANNEL, _META, _ATTACH, _FLUSH = range(4)
+
+
+class _Record(tuple):
+    """A queued record that is not a message: ``(kind, *arguments)``. Messages are plain
+    ``(channel id, log time ns, data, publish time ns)`` tuples, told apart by type."""
+
+
 #: How long :class:`AsyncMcapLog`'s writer thread sleeps when its queue is empty, s. Each wake-up
-#: drains everything queued, so a longer sleep means fewer wake-ups (and GIL hand-overs): 20 ms
-#: (50 a second, ~130 messages each at the 3-car SITL rate) took ~0.8 % of a core off the recorder
-#: against 5 ms. It only delays writes: the chunk flush (``flush_interval_s``) bounds what a crash loses.
+#: drains everything queued, so a longer sleep means fewer wake-ups and GIL hand-overs. It only
+#: delays writes: the chunk flush (``flush_interval_s``) bounds what a crash loses.
 IDLE_POLL_S = 0.02
 
 
@@ -499,7 +501,7 @@ class AsyncMcapLog:
             cid = len(self._channels) + 1
             # queue the record before publishing the id: a thread that sees the topic in
             # self._channels then always queues its messages after the channel record
-            self._q.append((_CHANNEL, topic, schema_name, data, dict(metadata or {}), cid))
+            self._q.append(_Record((_CHANNEL, topic, schema_name, data, dict(metadata or {}), cid)))
             self._channels[topic] = cid
             return cid
 
@@ -541,22 +543,23 @@ class AsyncMcapLog:
             return False
         if n > self.max_depth:
             self.max_depth = n
-        q.append((_MSG, cid, log_time_ns, data, publish_time_ns))
+        t = int(log_time_ns)
+        q.append((cid, t, data, t if publish_time_ns is None else int(publish_time_ns)))
         self.enqueued += 1
         return True
 
     def metadata(self, name: str, data: Mapping[str, Any]) -> None:
         """Queue a metadata record (never dropped); see :meth:`McapLog.metadata`."""
-        self._q.append((_META, name, dict(data)))
+        self._q.append(_Record((_META, name, dict(data))))
 
     def attachment(self, name: str, data: bytes, media_type: str = "application/octet-stream",
                    log_time_ns: int | None = None) -> None:
         """Queue an attachment (never dropped); see :meth:`McapLog.attachment`."""
-        self._q.append((_ATTACH, name, bytes(data), media_type, log_time_ns))
+        self._q.append(_Record((_ATTACH, name, bytes(data), media_type, log_time_ns)))
 
     def flush(self) -> None:
         """Ask the writer thread to close the chunk in progress."""
-        self._q.append((_FLUSH,))
+        self._q.append(_Record((_FLUSH,)))
 
     @property
     def topics(self) -> list[str]:
@@ -597,12 +600,10 @@ class AsyncMcapLog:
             raise LogError(f"{self.path}: MCAP writer thread failed: {self.error}") from self.error
 
     # -- writer thread ------------------------------------------------------------------
-    def _handle(self, item: tuple) -> None:
+    def _handle(self, item: _Record) -> None:
         log = self._log
         kind = item[0]
-        if kind == _MSG:
-            log._write_queued(item[1], item[2], item[3], item[4])
-        elif kind == _CHANNEL:
+        if kind == _CHANNEL:
             _, topic, schema_name, data, meta, cid = item
             got = log.add_channel(topic, schema_name, data, meta)
             if got != cid:  # pragma: no cover - ids are assigned in the same order
@@ -618,17 +619,21 @@ class AsyncMcapLog:
         q = self._q
         log = self._log
         pop = q.popleft
-        write = log._write_queued
+        batch: list[tuple[int, int, bytes, int]] = []
         try:
             while True:
                 if q:
                     # drain in a tight loop; bounded so the flush timer is still checked
                     for _ in range(min(len(q), 4096)):
                         item = pop()
-                        if item[0] == _MSG:
-                            write(item[1], item[2], item[3], item[4])
-                        else:
+                        if type(item) is tuple:
+                            batch.append(item)
+                        else:  # records in queue order: the messages before it first
+                            log._write_batch(batch)
+                            batch.clear()
                             self._handle(item)
+                    log._write_batch(batch)
+                    batch.clear()
                 elif self._stop:
                     break
                 else:
