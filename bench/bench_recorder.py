@@ -8,7 +8,7 @@ raw and DBC-decoded; plus the recorder's own 20 Hz scene, tf and gaps.
 Figures (all measured in this run):
 
 - ``recorder sustained``: messages/s through the whole recorder path
-  (:class:`tools.record.Recorder`: CAN decode + E2E check, Zenoh decode,
+  (:class:`tools.recorder.Recorder`: CAN decode + E2E check, Zenoh decode,
   JSON encode, :class:`tools.mcaplog.AsyncMcapLog` queue and writer thread,
   zstd chunks) until the file is closed, fed as fast as possible;
   baseline: a bare ``mcap.writer.Writer`` writing the same pre-encoded
@@ -37,7 +37,7 @@ from hal import codec
 from hal.frames import DriverState, EncoderSample, Heartbeat, ImuSample, MotorCommand, MotorStatus, NodeRole
 from tools.bench import Figure
 from tools.mcaplog import AsyncMcapLog
-from tools.record import Recorder
+from tools.recorder import Recorder
 
 CARS = ("A", "B", "C")
 CONTROL_HZ = 200

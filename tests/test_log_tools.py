@@ -305,7 +305,7 @@ def test_recorder_logs_each_ground_truth_step_when_the_plant_sampled_it(tmp_path
     (up to a batch before the message arrived), never after the arrival (a clock that is ahead)."""
     from comms import messages as zm
     from tools.mcaplog import AsyncMcapLog
-    from tools.record import Recorder
+    from tools.recorder import Recorder
 
     path = tmp_path / "truth.mcap"
     log = AsyncMcapLog(path)
@@ -337,7 +337,7 @@ def test_recorder_logs_decodes_and_counts_losses(tmp_path):
     from hal.frames import (EncoderSample, FaultFlags, DriverState, Heartbeat, ImuSample, MotorCommand,
                             MotorStatus, NodeRole)
     from tools.mcaplog import AsyncMcapLog
-    from tools.record import CanTap, Recorder
+    from tools.recorder import CanTap, Recorder
 
     path = tmp_path / "rec.mcap"
     log = AsyncMcapLog(path)
@@ -434,7 +434,7 @@ def test_recorder_tap_survives_a_malformed_datagram(tmp_path, private_netns):
     from hal.bus import CanConfig, id_group, open_bus
     from hal.frames import ImuSample
     from tools.mcaplog import AsyncMcapLog
-    from tools.record import CanTap, Recorder
+    from tools.recorder import CanTap, Recorder
 
     cfg = CanConfig("udp_multicast", "239.74.163.2", options={"port": 44100 + os.getpid() % 1000})
     log = AsyncMcapLog(tmp_path / "rec.mcap")
@@ -470,7 +470,7 @@ def test_recorder_decoded_frames_are_cantools_values(tmp_path, poll_s):
     from hal.bus import CanConfig, open_bus
     from hal.frames import DriverState, EncoderSample, FaultFlags, Heartbeat, ImuSample, MotorCommand, MotorStatus, NodeRole
     from tools.mcaplog import AsyncMcapLog
-    from tools.record import CanTap, Recorder
+    from tools.recorder import CanTap, Recorder
 
     path = tmp_path / "dec.mcap"
     log = AsyncMcapLog(path)
@@ -510,7 +510,7 @@ def test_zenoh_tap_takes_every_sample(poll_s):
     """ZenohTap, batched (FIFO + its own thread) or in Zenoh's callback: every sample, in order, nothing lost."""
     from comms import messages as zm
     from comms.session import ZenohConfig, free_port, open_session
-    from tools.record import Recorder, ZenohTap
+    from tools.recorder import Recorder, ZenohTap
 
     class _Log:  # the recorder's log API, keeping the messages
         dropped = 0
@@ -551,7 +551,7 @@ def test_zenoh_tap_logs_each_sample_at_its_receive_time_not_at_its_poll():
     its put, not up to the 50 ms the tap's thread sleeps between drains (the tap stamped at the drain)."""
     from comms import messages as zm
     from comms.session import ZenohConfig, free_port, open_session
-    from tools.record import Recorder, ZenohTap
+    from tools.recorder import Recorder, ZenohTap
 
     class _Log:  # the recorder's log API, keeping the log times
         dropped = 0
@@ -676,7 +676,7 @@ def test_can_tap_stop_logs_its_backlog(tmp_path) -> None:
     from hal.bus import CanConfig, open_bus
     from hal.frames import ImuSample
     from tools.mcaplog import AsyncMcapLog
-    from tools.record import CanTap, Recorder
+    from tools.recorder import CanTap, Recorder
 
     log = AsyncMcapLog(tmp_path / "drain.mcap")
     rec = Recorder(log, robots={1: "A"})

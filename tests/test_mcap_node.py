@@ -122,10 +122,10 @@ def test_node_catches_invalid_foxglove_message(tmp_path):
 
 
 def test_node_reads_a_recorder_log(tmp_path):
-    """A file written by the real recorder path (tools.record.Recorder) with the SITL mix of bench_recorder."""
+    """A file written by the real recorder path (tools.recorder.Recorder) with the SITL mix of bench_recorder."""
     import importlib.util
 
-    from tools.record import Recorder
+    from tools.recorder import Recorder
 
     _need_node()
     spec = importlib.util.spec_from_file_location("bench_recorder", ROOT / "bench" / "bench_recorder.py")

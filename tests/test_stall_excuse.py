@@ -13,7 +13,7 @@ from hal import codec
 from hal.frames import ImuSample, MotorCommand
 from tests.sitl_helpers import STALL_S, longest_pause, xfail_if_the_machine_stalled
 from tools.mcaplog import AsyncMcapLog
-from tools.record import Recorder
+from tools.recorder import Recorder
 
 T0 = 1_765_600_000.0
 
