@@ -143,6 +143,12 @@ def test_recover_at_every_kind_of_cut(tmp_path):
         got = [m["x_m"] for m in _messages(out)]
         assert got == expected, cut
         assert res.complete == (cut > len(data) - 8)  # the footer record is whole (magic may be torn)
+        assert res.bytes_in == cut and res.bytes_used <= cut
+        if res.bytes_used >= 8:  # bytes_used ends the last whole record: a file cut there recovers the same
+            again = tmp_path / f"again{cut}.mcap"
+            again.write_bytes(data[:res.bytes_used])
+            res2 = cmd_log.recover(str(again), str(tmp_path / f"fixed_again{cut}.mcap"))
+            assert (res2.messages, res2.bytes_used) == (res.messages, res.bytes_used), cut
 
 
 def test_recover_errors(tmp_path):
@@ -698,3 +704,54 @@ def test_can_tap_stop_logs_its_backlog(tmp_path) -> None:
     with open(tmp_path / "drain.mcap", "rb") as f:
         raw = [json.loads(m.data) for _s, _c, m in make_reader(f).iter_messages(topics=[f"/can/{chan}"])]
     assert [bytes(r["data"]) for r in raw] == [f.data for f in frames]
+
+
+def test_recorder_goes_on_in_a_new_part_file_with_its_channels_and_metadata(tmp_path):
+    """A recorder handed the next file (tools.recorder.output.open_recording) registers its channels there
+    with the same schemas, and its loss accounting and fleet state carry on across the parts."""
+    from comms import messages as zm
+    from hal import codec
+    from hal.frames import ImuSample
+    from tools.recorder import Recorder, RecordingInfo, open_recording
+
+    info = RecordingInfo("fleet0", {1: "A", 2: "B"}, "", "realtime")
+    parts = [tmp_path / "part1.mcap", tmp_path / "part2.mcap"]
+    first = open_recording(parts[0], info)
+    rec = Recorder(first, robots={1: "A", 2: "B"}, offsets_m={"A": 0.0, "B": -1.0}, order=["A", "B"])
+    t0 = 1_800_000_000.0
+
+    def feed(k: int) -> None:
+        t = t0 + 0.005 * k
+        f = codec.encode(ImuSample(1, 0.01, 0.0, 0.1, 9.8), k % 16)
+        f.timestamp_s, f.channel = t, "vcan0"
+        rec.on_can_frame(f)
+        rec.on_zenoh(zm.beacon_key("fleet0", "A"), zm.encode_beacon(zm.Beacon(t, "A", k, 0.1 * k, 0.5, 0.1 * k, 0.5)),
+                     int(t * 1e9))
+        for car, x in (("A", 0.1 * k), ("B", 0.1 * k - 1.0)):
+            rec.on_plant_state(car, {"timestamp_s": t, "x_m": x, "pitch_rad": 0.0, "fallen": False}, int(t * 1e9))
+        rec.tick(int(t * 1e9))
+
+    for k in range(5):
+        feed(k)
+    rec.log = open_recording(parts[1], info)
+    first.close()
+    for k in range(5, 20):  # counters 5..15, then 0..3: no gap across the parts
+        feed(k)
+    s = rec.finish()
+    rec.log.close()
+    assert s["lost_total"] == 0 and s["can_frames_total"] == 20 and s["zenoh_received_total"] == 20
+    seen = []
+    # the first beacon's mode is an /events entry; the second part has none: the fleet state carried over
+    for path, n, events in zip(parts, (5, 15), ({"/events": 1}, {})):
+        with open(path, "rb") as f:
+            reader = make_reader(f)
+            summary = reader.get_summary()
+            counts = {summary.channels[c].topic: k for c, k in summary.statistics.channel_message_counts.items()}
+            seen.append({ch.topic: (summary.schemas[ch.schema_id].name, summary.schemas[ch.schema_id].data)
+                         for ch in summary.channels.values()})
+            meta = {m.name: m.metadata for m in reader.iter_metadata()}
+        assert counts == {"/can/vcan0": n, "/robot/A/imu": n, "/robot/A/beacon": n, "/plant/A/state": n,
+                          "/plant/B/state": n, "/viz/scene": n, "/tf": n, "/formation/gaps": n, **events}, path
+        assert meta["recording"]["fleet"] == "fleet0" and meta["recording"]["mode"] == "realtime"
+    assert {t: v for t, v in seen[0].items() if t != "/events"} == seen[1]  # /formation/gaps: its ids' schema
+    assert "loss_summary" in meta  # written once, at the end, into the file then open

@@ -118,7 +118,7 @@ def _records_until_broken(path: str, result: RecoverResult) -> Iterator[Any]:
             except Exception as exc:  # EndOfFile, struct.error, a torn record...
                 result.stop_reason = f"{type(exc).__name__} {exc}".strip() or "truncated"
                 return
-            result.bytes_used = stream._stream.count  # after the record
+            result.bytes_used = f.tell()  # after the record: the reader reads exactly what each record holds
             if isinstance(record, Chunk):
                 try:
                     inner = breakup_chunk(record, validate_crc=True)

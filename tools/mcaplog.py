@@ -7,8 +7,8 @@ Encoding
 --------
 Messages are JSON (``message_encoding="json"``) described by a JSON Schema
 (``schema_encoding="jsonschema"``), so Foxglove plots any field with no
-configuration. Encoding uses :mod:`orjson` when it is installed (about 10x
-faster than :mod:`json`) and falls back to :mod:`json` otherwise.
+configuration. Encoding uses :mod:`orjson` when it is installed (it is on
+every producer's path) and falls back to :mod:`json` otherwise.
 
 **NaN and infinities are written as JSON ``null``** (both encoders): JSON has
 no NaN, and ``NaN`` tokens make the file unreadable for strict readers such as
@@ -18,9 +18,9 @@ and lists.
 
 Speed
 -----
-Messages go into the file through mcap's public ``Writer.add_message``
-(about 3-5 us of Python a message). :class:`AsyncMcapLog` moves that cost
-to its writer thread, which drains its queue in batches.
+Messages go into the file through mcap's public ``Writer.add_message``, whose
+per-message Python is most of the writing. :class:`AsyncMcapLog` moves it off
+the producers' threads to its writer thread, which drains its queue in batches.
 
 Crash safety
 ------------
@@ -55,7 +55,7 @@ from mcap.writer import CompressionType, Writer
 
 from base.errors import LogError
 
-try:  # orjson: ~0.5 us per telemetry message instead of ~6 us with json
+try:  # orjson when installed: every message is encoded on its producer's thread
     import orjson as _orjson
 except ImportError:  # pragma: no cover - exercised only without orjson
     _orjson = None
@@ -434,7 +434,7 @@ IDLE_POLL_S = 0.02
 class AsyncMcapLog:
     """:class:`McapLog` with the disk work on a writer thread.
 
-    ``write`` encodes the message (about 1 us) and appends it to a bounded
+    ``write`` encodes the message and appends it to a bounded
     lock-free queue; it never blocks. When the queue is full the message is
     dropped and counted in :attr:`dropped` (reported at close and written to
     the ``mcaplog`` metadata record). Channel, metadata and attachment records

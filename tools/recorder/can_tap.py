@@ -30,13 +30,13 @@ class CanTap(threading.Thread):
         Where frames go.
     poll_s : float, optional
         Batch the receive (default :data:`CAN_POLL_S`, 20 ms): take every frame
-        the socket holds, then sleep ``poll_s``. The socket buffer (16 MB) keeps
-        what arrives meanwhile, so nothing is lost, and the thread wakes ~50 times
-        a second instead of once per frame (a 3-car SITL sends ~2500 frames/s;
-        each wake-up cost more CPU than the frame). Batching does not move a
-        frame in time: its log time and ``timestamp_s`` are both the
-        interface's receive time (SO_TIMESTAMP on socketcan and udp_multicast).
-        0 waits for each frame.
+        the socket holds, then sleep ``poll_s``. The socket's receive buffer
+        (:data:`hal.bus.RCVBUF_BYTES`) keeps what arrives meanwhile, so nothing
+        is lost, and the thread wakes once a poll rather than once a frame (a
+        wake-up costs more CPU than the frame). Batching does not move a frame
+        in time: its log time and ``timestamp_s`` are both the interface's
+        receive time (kernel timestamps on socketcan and udp_multicast). 0
+        waits for each frame.
 
     :meth:`stop` drains: every frame received before it is logged, so a tap
     that fell behind (its process starved of CPU) loses none of its backlog.

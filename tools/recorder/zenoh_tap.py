@@ -35,9 +35,9 @@ class ZenohTap:
         Batch the samples (default :data:`ZENOH_POLL_S`, 5 ms): Zenoh's
         callback only stamps each sample with its receive time and queues it,
         and a thread of the tap's own takes all it holds, then sleeps
-        ``poll_s``; as for :class:`CanTap`, that is ~200 wake-ups a second
-        instead of one per sample. The log time is the receive time either
-        way. 0 handles each sample in Zenoh's callback instead.
+        ``poll_s``; as for :class:`CanTap`, the thread wakes once a poll,
+        not once a sample. The log time is the receive time either way. 0
+        handles each sample in Zenoh's callback instead.
     capacity : int, optional
         Queue size, samples (default :data:`ZENOH_FIFO`). When it is full,
         Zenoh's callback waits for the tap to drain it (so Zenoh holds back
