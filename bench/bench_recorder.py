@@ -5,27 +5,34 @@ Mix per car and second (what the recorder sees in SITL): 200 Hz telemetry
 MotorCommand, MotorStatus at 200 Hz, four heartbeats at 10 Hz), each logged
 raw and DBC-decoded; plus the recorder's own 20 Hz scene, tf and gaps.
 
-Figures (all measured in this run):
+Figures (each beside a baseline from the same run):
 
 - ``recorder sustained``: messages/s through the whole recorder path
   (:class:`tools.recorder.Recorder`: CAN decode + E2E check, Zenoh decode,
   JSON encode, :class:`tools.mcaplog.AsyncMcapLog` queue and writer thread,
-  zstd chunks) until the file is closed, fed as fast as possible;
-  baseline: a bare ``mcap.writer.Writer`` writing the same pre-encoded
-  messages (what MCAP itself costs in Python).
+  mcap's public ``Writer``, zstd chunks) until the file is closed, fed as
+  fast as possible; baseline: a bare ``mcap.writer.Writer`` writing the same
+  pre-encoded messages (what MCAP itself costs in Python). Target >= 20 000.
 - ``recorder CPU at 3-car SITL load``: process CPU time / wall time while the
   same mix is fed paced in real time, one 5 ms batch per control step (as the
-  taps hand over what their 5 ms polls found); includes the pacing loop itself.
+  taps hand over what their polls found); includes the pacing loop itself.
+  Target < 25 % of one core.
+- ``CAN receive + recorder``: the CAN part of the mix sent by another
+  process over ``udp_multicast`` (in a private network namespace; skipped
+  without root), received by :class:`tools.recorder.CanTap` (batched drain
+  of the HAL bus) into a Recorder; process CPU / wall. Baseline: python-can's
+  ``Notifier`` with a ``Listener`` feeding the same Recorder (a wake-up and
+  python-can's receive path per frame). Both must receive every frame sent,
+  with kernel receive timestamps.
 
-What this leaves out: receiving. The taps' own cost (python-can's
-``udp_multicast`` receive of each frame, Zenoh's threads, the wake-ups) comes on
-top in the real process, about as much again. The issue 5 target (< 25 % of a
-core) is for the whole ``dualbeacon record`` process in a real-time 3-car SITL:
-``bench_sitl``'s ``RT SITL CPU record`` row (docs/benchmarks.md, "Recorder").
+What this leaves out: Zenoh's receive (its threads and wake-ups). The target
+for the whole ``dualbeacon record`` process in a real-time 3-car SITL (< 25 %
+of a core) is ``bench_sitl``'s ``RT SITL CPU record`` row.
 """
 from __future__ import annotations
 
 import os
+import statistics
 import tempfile
 import time
 
@@ -37,12 +44,14 @@ from hal import codec
 from hal.frames import DriverState, EncoderSample, Heartbeat, ImuSample, MotorCommand, MotorStatus, NodeRole
 from tools.bench import Figure
 from tools.mcaplog import AsyncMcapLog
-from tools.recorder import Recorder
+from tools.recorder import CanTap, Recorder
 
 CARS = ("A", "B", "C")
 CONTROL_HZ = 200
 SITL_SECONDS = 10.0   # data fed in the sustained test
 PACED_SECONDS = 4.0   # real-time run for the CPU share
+RECEIVE_SECONDS = 4.0  # CAN sent over udp_multicast for the receive comparison, per run
+RECEIVE_CHANNEL = "239.74.163.2"
 
 
 def _tick(k: int, t0: float) -> list[tuple]:
@@ -155,17 +164,154 @@ def _paced(tmp: str) -> tuple[float, float, int]:
     return cpu / wall, log.message_count / wall, log.dropped
 
 
+def _can_mix(k: int) -> list[list]:
+    """The CAN frames of control step ``k`` in the order of a SITL period: the plant's sensor frames of
+    the three cars at its start, each firmware's command (and the plant's motor status) 1 ms apart."""
+    c = k % 16
+    sensors = [codec.encode(m, c) for node in (1, 2, 3)
+               for m in (ImuSample(node, 0.01, 0.0, 0.1, 9.8), EncoderSample(node, 10 * k, 10 * k))]
+    out = [sensors]
+    for node in (1, 2, 3):
+        burst = [codec.encode(MotorCommand(node, 0.2, 0.2, True), c),
+                 codec.encode(MotorStatus(node, DriverState.ARMED, torque_left_measured_nm=0.2,
+                                          torque_right_measured_nm=0.2, bus_voltage_v=12.0))]
+        if k % 20 == node:
+            burst += [codec.encode(Heartbeat(node, role, 1, k * 5)) for role in NodeRole]
+        out.append(burst)
+    return out
+
+
+def _send_can(port: int, python_can: bool, conn) -> None:
+    """Another process: send RECEIVE_SECONDS of the CAN mix, paced, through the HAL or bare python-can."""
+    import can
+
+    from hal.bus import CanConfig, open_bus
+
+    if python_can:
+        bus = can.Bus(interface="udp_multicast", channel=RECEIVE_CHANNEL, port=port, receive_own_messages=False)
+        send = lambda f: bus.send(can.Message(arbitration_id=f.arbitration_id, data=f.data,  # noqa: E731
+                                              is_extended_id=False))
+    else:
+        hal = open_bus(CanConfig("udp_multicast", RECEIVE_CHANNEL, options={"port": port}))
+        send, bus = hal.send, hal
+    n = sent = 0
+    conn.send("ready")
+    conn.recv()
+    t0 = time.monotonic()
+    for k in range(int(RECEIVE_SECONDS * CONTROL_HZ)):
+        for j, burst in enumerate(_can_mix(k)):
+            delay = t0 + k / CONTROL_HZ + 0.001 * j - time.monotonic()
+            if delay > 0:
+                time.sleep(delay)
+            for f in burst:
+                send(f)
+                sent += 1
+        n += 1
+    conn.send(sent)
+    time.sleep(0.2)
+    bus.shutdown() if python_can else bus.close()
+
+
+def _grow_receive_buffer(fd: int) -> None:
+    """Give a socket (by its descriptor) the receive buffer the HAL asks for its own."""
+    import socket
+
+    from hal.bus import RCVBUF_BYTES
+
+    sock = socket.socket(fileno=os.dup(fd))
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, getattr(socket, "SO_RCVBUFFORCE", 33), RCVBUF_BYTES)
+    finally:
+        sock.close()
+
+
+def _receive_run(tmp: str, port: int, notifier: bool) -> tuple[float, int, int, bool]:
+    """(process CPU / wall, frames logged, frames sent, all with kernel timestamps) of one receive run."""
+    import multiprocessing as mp
+
+    import can
+
+    from hal.bus import CanConfig, open_bus
+    from hal.frames import Frame
+
+    log, rec = _new_recorder(os.path.join(tmp, f"recv{port}.mcap"))
+    stamps: list[float] = []
+    if notifier:
+        class RecorderListener(can.Listener):  # python-can's way: one call per message, on its thread
+            def on_message_received(self, msg: can.Message) -> None:
+                stamps.append(msg.timestamp)
+                rec.on_can_frame(Frame(msg.arbitration_id, bytes(msg.data), msg.timestamp, msg.is_extended_id,
+                                       msg.is_error_frame, msg.is_remote_frame, msg.dlc, RECEIVE_CHANNEL))
+
+        bus = can.Bus(interface="udp_multicast", channel=RECEIVE_CHANNEL, port=port, receive_own_messages=False)
+        _grow_receive_buffer(bus.fileno())  # as the HAL does for its own socket: the same buffer either way
+        rx = can.Notifier(bus, [RecorderListener()], timeout=0.1)
+    else:
+        tap = CanTap(open_bus(CanConfig("udp_multicast", RECEIVE_CHANNEL, options={"port": port})), rec)
+        tap.start()
+    here, there = mp.get_context("fork").Pipe()
+    sender = mp.get_context("fork").Process(target=_send_can, args=(port, notifier, there), daemon=True)
+    sender.start()
+    try:
+        if not here.poll(30) or here.recv() != "ready":
+            raise RuntimeError("the CAN sender did not start")
+        wall0, cpu0 = time.perf_counter(), time.process_time()
+        here.send("go")
+        if not here.poll(RECEIVE_SECONDS + 30):
+            raise RuntimeError("the CAN sender did not finish")
+        sent = here.recv()
+        time.sleep(0.1)  # the last frames in flight
+        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    finally:
+        sender.join(5)
+        if sender.is_alive():
+            sender.kill()
+        if notifier:
+            rx.stop()
+            bus.shutdown()
+        else:
+            tap.stop()
+    rec.finish()
+    log.close()
+    got = sum(rec.loss.can_frames.values())
+    kernel = all(t > 1e9 for t in stamps) if notifier else got > 0
+    return cpu / wall, got, sent, kernel
+
+
+def _can_receive(tmp: str) -> list[Figure]:
+    try:
+        from hal import netns
+
+        netns.enter_private_netns()
+    except Exception as exc:  # noqa: BLE001 - any failure means: skip, and say why
+        return [Figure(f"CAN receive + recorder skipped: no private network namespace ({exc})", float("nan"), "-")]
+    tap, lib = [], []
+    try:
+        for i in range(2):  # interleaved
+            tap.append(_receive_run(tmp, 44100 + 2 * i, notifier=False))
+            lib.append(_receive_run(tmp, 44101 + 2 * i, notifier=True))
+    except Exception as exc:  # noqa: BLE001 - report it and go on with the other figures
+        return [Figure(f"CAN receive + recorder failed: {str(exc)[:200]}", float("nan"), "-")]
+    lossless = all(got == sent and kernel for _, got, sent, kernel in tap + lib)
+    return [Figure(f"CAN receive + recorder, 3-car SITL frame mix over udp_multicast ({tap[0][2]} frames a run, "
+                   f"{'all' if lossless else 'NOT all'} received; median of 2)", 100 * statistics.median(c for c, *_ in tap),
+                   "% of one core", "python-can Notifier + Listener into the same Recorder",
+                   100 * statistics.median(c for c, *_ in lib), "every frame", lossless)]
+
+
 def run() -> list[Figure]:
     with tempfile.TemporaryDirectory() as tmp:
         rate, n, path, dropped = _sustained(tmp)
         bare = _bare(path, tmp)
         share, load_rate, dropped_paced = _paced(tmp)
+        receive = _can_receive(tmp)
     return [
         Figure(f"recorder sustained, 3-car SITL mix ({n} msgs, {dropped} dropped)", rate, "msg/s",
                "bare mcap Writer, same pre-encoded msgs", bare, ">= 20000", rate >= 20_000 and dropped == 0),
         Figure(f"recorder CPU at 3-car SITL load, Recorder + log only, no receive ({load_rate:.0f} msg/s, "
                f"{dropped_paced} dropped)", 100 * share, "% of one core", "", None, "< 25",
                share < 0.25 and dropped_paced == 0),
+        *receive,
     ]
 
 
