@@ -7,7 +7,8 @@
 - :mod:`~tools.recorder.can_tap`, :mod:`~tools.recorder.zenoh_tap`: the taps,
   each on a thread of its own, working in batches (a wake-up per message costs
   more CPU than the message); log times are receive times all the same.
-- :mod:`~tools.recorder.viz_timer`: the 3D view's clock.
+- :mod:`~tools.recorder.fleet_view`, :mod:`~tools.recorder.viz_timer`: what the 3D view draws, and
+  its clock.
 - :mod:`~tools.recorder.tee`: a log that also serves Foxglove live.
 - :mod:`~tools.recorder.output`: the file a recording goes to, and what each
   file starts with.

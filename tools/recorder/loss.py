@@ -21,7 +21,6 @@ __all__ = ["SeqTrack", "LossAccounting", "lost_total", "print_loss_summary"]
 class SeqTrack:
     """One sender's sequence numbers: how many arrived, how many are missing, how many came again."""
 
-
     received: int = 0
     gaps: int = 0          # missing sequence numbers
     repeats: int = 0       # same or older number again

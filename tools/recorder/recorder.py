@@ -32,6 +32,7 @@ from hal import codec
 from hal.frames import Frame
 from tools import foxglove as fx
 from tools import schemas
+from tools.recorder.fleet_view import FleetView
 from tools.recorder.loss import LossAccounting, SeqTrack, lost_total
 
 if TYPE_CHECKING:
@@ -67,7 +68,7 @@ class Recorder:
     offsets_m : mapping of str to float, optional
         Robot id -> formation offset, m (for ``error_<A>_<B>_m`` in ``/formation/gaps``).
     order : list of str, optional
-        Robot order for the gaps (default: as first seen).
+        Robot order for the 3D view and the gaps (default: as first seen); see :class:`FleetView`.
     clock_ns : callable, optional
         Log-time source, ns (default ``time.time_ns``).
     """
@@ -76,15 +77,11 @@ class Recorder:
                  offsets_m: Mapping[str, float] | None = None, order: list[str] | None = None,
                  clock_ns: Callable[[], int] = time.time_ns) -> None:
         self.robots = dict(robots or {})
-        self.offsets_m = dict(offsets_m or {})
-        self.order = list(order or [])
+        self.view = FleetView(order, offsets_m)
         self.clock_ns = clock_ns
         self.loss = LossAccounting()
         # CAN accounting is updated without a lock: feed on_can_frame from one thread (one CanTap).
         self._zen_lock = threading.Lock()
-        self._plant: dict[str, dict[str, Any]] = {}
-        self._beacon: dict[str, dict[str, Any]] = {}
-        self._telemetry: dict[str, dict[str, Any]] = {}
         self._mode: dict[str, str] = {}
         self._missing: dict[str, tuple[str, ...]] = {}
         self._driver_state: dict[tuple[str, str], tuple] = {}
@@ -248,7 +245,7 @@ class Recorder:
                 self._seq(t_ns, f"telemetry/{rid}", t.seq)
                 topic = self._topics.get(("telemetry", rid)) or self._zenoh_topic("telemetry", rid)
                 self.log.write(topic, t_ns, d, publish_ns(t.timestamp_s))
-                self._telemetry[rid] = d
+                self.view.telemetry[rid] = d
                 self._mode_events(t_ns, rid, mode, tuple(missing))
             elif kind == "beacon":
                 b = zm.decode_beacon(payload, key)
@@ -260,7 +257,7 @@ class Recorder:
                 self._seq(t_ns, f"beacon/{rid}", b.seq)
                 topic = self._topics.get(("beacon", rid)) or self._zenoh_topic("beacon", rid)
                 self.log.write(topic, t_ns, d, publish_ns(b.timestamp_s))
-                self._beacon[rid] = d
+                self.view.beacon[rid] = d
                 self._mode_events(t_ns, rid, mode, None)
             elif kind == "reference":
                 r = zm.decode_reference(payload, key)
@@ -322,31 +319,13 @@ class Recorder:
         topic = f"/plant/{robot}/state"
         self._channel(topic, schemas.plant_state)
         self.log.write(topic, t, state)
-        self._plant[robot] = dict(state)
+        self.view.plant[robot] = dict(state)
 
     # -- viz --------------------------------------------------------------------------
-    def cars(self) -> list[dict[str, Any]]:
-        """The fleet as the 3D view draws it: plant truth when known, else beacons + telemetry."""
-        ids = list(self.order)
-        for src in (self._plant, self._beacon):
-            ids += [r for r in src if r not in ids]
-        out = []
-        for r in ids:
-            p, b, t = self._plant.get(r), self._beacon.get(r), self._telemetry.get(r, {})
-            if p is not None:
-                x, pitch, yaw, fallen = p.get("x_m"), p.get("pitch_rad"), p.get("yaw_rad", 0.0), p.get("fallen")
-            elif b is not None:
-                x, pitch, yaw, fallen = b.get("x_m"), t.get("est_pitch_rad", t.get("pitch_rad", 0.0)), 0.0, False
-            else:
-                continue
-            out.append({"id": r, "x_m": x, "pitch_rad": pitch, "yaw_rad": yaw, "fallen": bool(fallen),
-                        "slot_x_m": t.get("desired_x_m")})
-        return out
-
     def tick(self, t_ns: int | None = None) -> None:
         """Write ``/viz/scene``, ``/tf`` and ``/formation/gaps`` for the current fleet state."""
         t = t_ns if t_ns is not None else self.clock_ns()
-        cars = self.cars()
+        cars = self.view.cars()
         if not cars:
             return
         self._channel("/viz/scene", schemas.scene_update)
@@ -357,7 +336,7 @@ class Recorder:
             ids = [c["id"] for c in cars]
             self._channel("/formation/gaps", lambda: schemas.formation_gaps(ids))
             self.log.write("/formation/gaps", t, schemas.formation_gaps_message(
-                t / 1e9, ids, {c["id"]: c["x_m"] for c in cars}, self.offsets_m))
+                t / 1e9, ids, {c["id"]: c["x_m"] for c in cars}, self.view.offsets_m))
 
     # -- end ---------------------------------------------------------------------------
     def finish(self) -> dict[str, Any]:

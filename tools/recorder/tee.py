@@ -19,6 +19,7 @@ class TeeLog:
     def __init__(self, log: AsyncMcapLog, live: Any) -> None:
         self.log, self.live = log, live
         self.path = log.path
+        self._live_topics: set[str] = set()  # registered with the live view
 
     @property
     def dropped(self) -> int:
@@ -30,12 +31,14 @@ class TeeLog:
 
     def add_channel(self, topic: str, schema_name: str, json_schema: Any, metadata: Any = None) -> int:
         self.live.add_channel(topic, schema_name, json_schema)
+        self._live_topics.add(topic)
         return self.log.add_channel(topic, schema_name, json_schema, metadata)
 
     def write(self, topic: str, log_time_ns: int, message: Mapping[str, Any], publish_time_ns: int | None = None) -> bool:
         data = encode_json(message)
-        if topic not in self.live._channels:
+        if topic not in self._live_topics:
             self.live.add_channel(topic, *schemas.schema_for_topic(topic))
+            self._live_topics.add(topic)
         self.live.publish(topic, log_time_ns, data)
         return self.log.write_encoded(topic, log_time_ns, data, publish_time_ns)
 
