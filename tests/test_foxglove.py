@@ -279,3 +279,58 @@ def test_live_view_refuses_non_loopback():
 
     with pytest.raises(ConfigError, match="loopback"):
         LiveView(port=0, host="0.0.0.0")
+
+
+def test_tee_log_serves_live_the_bytes_it_writes(tmp_path):
+    """``dualbeacon record --foxglove-ws``: each message goes to the file and to the live view, the same bytes;
+    a topic the recorder never registered is advertised live from tools.schemas."""
+    pytest.importorskip("foxglove", reason="foxglove-sdk (the 'live' extra) is not installed")
+    from mcap.reader import make_reader
+
+    from tools.foxglove import LiveView
+    from tools.mcaplog import AsyncMcapLog, encode_json
+    from tools.recorder import TeeLog
+
+    live = LiveView(port=0)
+    tee = TeeLog(AsyncMcapLog(tmp_path / "tee.mcap"), live)
+    try:
+        tee.add_channel("/viz/scene", *schemas.scene_update())
+        state = {"timestamp_s": 0.5, "x_m": 1.25, "pitch_rad": 0.0, "fallen": False}
+        tee.write("/plant/A/state", 7, state)  # not registered: both get it from schema_for_topic
+        s = _ws_connect(live.port)
+        adverts = {}
+        deadline = time.monotonic() + 5
+        while len(adverts) < 2 and time.monotonic() < deadline:
+            op, payload = _ws_recv(s)
+            if op == 1:
+                m = json.loads(payload)
+                if m.get("op") == "advertise":
+                    adverts.update({c["topic"]: c for c in m["channels"]})
+        assert set(adverts) == {"/viz/scene", "/plant/A/state"}
+        assert adverts["/plant/A/state"]["schemaName"] == schemas.schema_for_topic("/plant/A/state")[0]
+        ch = adverts["/plant/A/state"]["id"]
+        _ws_send_text(s, json.dumps({"op": "subscribe", "subscriptions": [{"id": 3, "channelId": ch}]}))
+        got = None
+        deadline = time.monotonic() + 5
+        k = 8
+        while got is None and time.monotonic() < deadline:
+            tee.write("/plant/A/state", k, state)
+            k += 1
+            s.settimeout(0.2)
+            try:
+                while True:
+                    op, payload = _ws_recv(s)
+                    if op == 2 and payload[0] == 0x01:  # binary MessageData
+                        got = payload
+                        break
+            except OSError:
+                pass
+        assert got is not None and int.from_bytes(got[1:5], "little") == 3
+        assert got[13:] == encode_json(state)
+        s.close()
+    finally:
+        tee.close()
+    with open(tmp_path / "tee.mcap", "rb") as f:
+        msgs = [(c.topic, m.log_time, m.data) for _s, c, m in make_reader(f).iter_messages()]
+    assert msgs[0] == ("/plant/A/state", 7, encode_json(state)) and len(msgs) == k - 7
+    assert {t for t, _, _ in msgs} == {"/plant/A/state"}
