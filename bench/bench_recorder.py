@@ -22,8 +22,9 @@ Figures (each beside a baseline from the same run):
   without root), received by :class:`tools.recorder.CanTap` (batched drain
   of the HAL bus) into a Recorder; process CPU / wall. Baseline: python-can's
   ``Notifier`` with a ``Listener`` feeding the same Recorder (a wake-up and
-  python-can's receive path per frame). Both must receive every frame sent,
-  with kernel receive timestamps.
+  python-can's receive path per frame). CanTap must log every frame sent,
+  each at its kernel receive time; the Notifier's count is shown beside it
+  (its ``stop`` does not drain what a thread that fell behind left queued).
 
 What this leaves out: Zenoh's receive (its threads and wake-ups). The target
 for the whole ``dualbeacon record`` process in a real-time 3-car SITL (< 25 %
@@ -31,6 +32,7 @@ of a core) is ``bench_sitl``'s ``RT SITL CPU record`` row.
 """
 from __future__ import annotations
 
+import json
 import os
 import statistics
 import tempfile
@@ -235,11 +237,9 @@ def _receive_run(tmp: str, port: int, notifier: bool) -> tuple[float, int, int, 
     from hal.frames import Frame
 
     log, rec = _new_recorder(os.path.join(tmp, f"recv{port}.mcap"))
-    stamps: list[float] = []
     if notifier:
         class RecorderListener(can.Listener):  # python-can's way: one call per message, on its thread
             def on_message_received(self, msg: can.Message) -> None:
-                stamps.append(msg.timestamp)
                 rec.on_can_frame(Frame(msg.arbitration_id, bytes(msg.data), msg.timestamp, msg.is_extended_id,
                                        msg.is_error_frame, msg.is_remote_frame, msg.dlc, RECEIVE_CHANNEL))
 
@@ -274,7 +274,10 @@ def _receive_run(tmp: str, port: int, notifier: bool) -> tuple[float, int, int, 
     rec.finish()
     log.close()
     got = sum(rec.loss.can_frames.values())
-    kernel = all(t > 1e9 for t in stamps) if notifier else got > 0
+    with open(log.path, "rb") as f:  # each raw frame logged at the interface's (epoch) receive time
+        raw = [(m.log_time, json.loads(m.data)["timestamp_s"]) for _s, c, m in make_reader(f).iter_messages()
+               if c.topic == f"/can/{RECEIVE_CHANNEL}"]
+    kernel = len(raw) == got and all(ts > 1e9 and lt == int(ts * 1e9) for lt, ts in raw)
     return cpu / wall, got, sent, kernel
 
 
@@ -292,11 +295,16 @@ def _can_receive(tmp: str) -> list[Figure]:
             lib.append(_receive_run(tmp, 44101 + 2 * i, notifier=True))
     except Exception as exc:  # noqa: BLE001 - report it and go on with the other figures
         return [Figure(f"CAN receive + recorder failed: {str(exc)[:200]}", float("nan"), "-")]
-    lossless = all(got == sent and kernel for _, got, sent, kernel in tap + lib)
-    return [Figure(f"CAN receive + recorder, 3-car SITL frame mix over udp_multicast ({tap[0][2]} frames a run, "
-                   f"{'all' if lossless else 'NOT all'} received; median of 2)", 100 * statistics.median(c for c, *_ in tap),
-                   "% of one core", "python-can Notifier + Listener into the same Recorder",
-                   100 * statistics.median(c for c, *_ in lib), "every frame", lossless)]
+    def received(runs: list[tuple[float, int, int, bool]]) -> str:
+        return "/".join(f"{got}" for _, got, _, _ in runs) + ("" if all(k for *_, k in runs) else ", NO kernel stamps")
+
+    sent = tap[0][2]
+    tap_ok = all(got == n and kernel for _, got, n, kernel in tap)
+    return [Figure(f"CAN receive + recorder, 3-car SITL frame mix over udp_multicast, {sent} frames a run "
+                   f"(received: CanTap {received(tap)}, Notifier {received(lib)}; median of 2)",
+                   100 * statistics.median(c for c, *_ in tap), "% of one core",
+                   "python-can Notifier + Listener into the same Recorder", 100 * statistics.median(c for c, *_ in lib),
+                   "every frame, kernel stamps", tap_ok)]
 
 
 def run() -> list[Figure]:

@@ -3,11 +3,14 @@ from __future__ import annotations
 
 import threading
 import time
-from typing import Any
+from typing import TYPE_CHECKING
 
 from base.errors import DualbeaconError
 from tools import foxglove as fx
 from tools.recorder.recorder import Recorder
+
+if TYPE_CHECKING:
+    from hal.bus import CanBus
 
 __all__ = ["CanTap", "CAN_POLL_S", "DRAIN_LIMIT_S"]
 
@@ -42,7 +45,7 @@ class CanTap(threading.Thread):
     that fell behind (its process starved of CPU) loses none of its backlog.
     """
 
-    def __init__(self, bus: Any, recorder: Recorder, poll_s: float = CAN_POLL_S) -> None:
+    def __init__(self, bus: CanBus, recorder: Recorder, poll_s: float = CAN_POLL_S) -> None:
         super().__init__(name=f"can-tap:{getattr(bus, 'channel', '?')}", daemon=True)
         self.bus = bus
         self.recorder = recorder
