@@ -43,6 +43,11 @@ class CanTap(threading.Thread):
 
     :meth:`stop` drains: every frame received before it is logged, so a tap
     that fell behind (its process starved of CPU) loses none of its backlog.
+
+    Not python-can's ``Notifier``: it wakes its thread for every frame, reads
+    through python-can's own receive path rather than the HAL's (health,
+    malformed-datagram counts), and its ``stop`` leaves what is still queued
+    unread. ``bench/bench_recorder.py`` measures the two side by side.
     """
 
     def __init__(self, bus: CanBus, recorder: Recorder, poll_s: float = CAN_POLL_S) -> None:
