@@ -40,8 +40,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
     parser.add_argument("--no-zenoh", action="store_true", help="do not subscribe to Zenoh")
     parser.add_argument("--zenoh-poll-ms", type=float, default=ZENOH_POLL_S * 1e3, metavar="MS",
-                        help="batch Zenoh samples the same way (default %(default)g; their log times come up to MS "
-                             "after the receive); 0 handles each in Zenoh's callback")
+                        help="batch Zenoh samples the same way (default %(default)g; a sample's log time stays its "
+                             "receive time); 0 handles each in Zenoh's callback")
     parser.add_argument("--fleet", help="fleet name (default: the scenario's, else fleet0)")
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S seconds")
     parser.add_argument("--rt-priority", type=int, default=0, metavar="N",
