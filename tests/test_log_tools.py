@@ -554,7 +554,7 @@ def test_zenoh_tap_takes_every_sample(poll_s):
 
 def test_zenoh_tap_logs_each_sample_at_its_receive_time_not_at_its_poll():
     """Batched with a 50 ms poll, each beacon's log time is still its receive time: within a few ms of
-    its put, not up to the 50 ms the tap's thread sleeps between drains (the tap stamped at the drain)."""
+    its put, not up to the 50 ms the tap's thread sleeps between drains."""
     from comms import messages as zm
     from comms.session import ZenohConfig, free_port, open_session
     from tools.recorder import Recorder, ZenohTap
@@ -676,8 +676,8 @@ def test_record_sigkill_then_recover(tmp_path):
 
 def test_can_tap_stop_logs_its_backlog(tmp_path) -> None:
     """A tap that fell behind (here: asleep for 0.5 s between polls, as a starved recorder is) still has
-    frames in its socket when it is stopped. stop() logs every one of them; before, the tap left at its
-    next wake-up and the backlog was lost while the loss summary said nothing was."""
+    frames in its socket when it is stopped. stop() logs every one of them (a tap that left at its next
+    wake-up would lose the backlog while the loss summary said nothing was lost)."""
     from hal import codec
     from hal.bus import CanConfig, open_bus
     from hal.frames import ImuSample
