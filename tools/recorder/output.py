@@ -17,7 +17,7 @@ from tools.mcaplog import AsyncMcapLog
 from tools.recorder.tee import TeeLog
 
 if TYPE_CHECKING:
-    from tools.scenario import Scenario
+    from base.config import Scenario
 
 __all__ = ["RecordingInfo", "open_recording"]
 
