@@ -1,0 +1,289 @@
+"""End-to-end message authentication for Zenoh payloads: a signed trailer, and its stateful check. Pure.
+
+A signed payload is the message's own bytes (:mod:`comms.messages`) followed by a trailer:
+
+=======  ========  ==========================================================
+offset   type      field
+=======  ========  ==========================================================
+0        20s       ``sender``: the signer's member id (``car-A``, ``remote``), ASCII, NUL padded
+20       u64       ``ts_us``: the signer's clock [us since the Unix epoch], strictly increasing
+28       u8        ``scheme``: :data:`HMAC` or :data:`ED25519`
+29       8s / 64s  ``tag``
+=======  ========  ==========================================================
+
+The tag covers the key expression the payload is put on, the message and the trailer's
+first 29 bytes, so a message cannot be moved to another key, another sender or another time.
+
+- :data:`HMAC`: HMAC-SHA256 truncated to 64 bits with the sender's secret (MAVLink 2 signs
+  with 48). Every receiver of that sender holds the secret. Cars sign their beacons so:
+  ~1-4 us a tag, where Ed25519 costs ~70 us to sign and ~250 us to verify
+  (``bench/bench_auth.py``), which a 50 Hz beacon per neighbour cannot afford.
+- :data:`ED25519`: a 64-byte signature; receivers hold only the public key. The remote signs
+  the reference and fleet commands so: they are aperiodic (a few a second), and a car that
+  is stolen, which holds every key it verifies, still cannot forge them.
+
+:class:`Verifier` rejects, with a :class:`base.errors.BeaconRejected` whose ``reason`` is one
+of :data:`AUTH_REJECT_REASONS`, and only a payload whose tag verifies changes its state, so
+nothing an outsider sends can lock the real sender out.
+"""
+from __future__ import annotations
+
+import hashlib
+import hmac
+import re
+import struct
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+
+from base.errors import BeaconRejected, ProtocolError
+
+#: Tag schemes (the trailer's ``scheme`` byte).
+HMAC = 1
+ED25519 = 2
+TAG_LEN = {HMAC: 8, ED25519: 64}
+HEAD_STRUCT = struct.Struct("<20sQB")
+#: Signed trailer sizes by scheme [bytes].
+TRAILER_LEN = {s: HEAD_STRUCT.size + n for s, n in TAG_LEN.items()}
+
+#: Reasons a signed payload is rejected (``BeaconRejected.reason``), counted beside those of
+#: :data:`comms.messages.REJECT_REASONS`.
+AUTH_REJECT_REASONS = ("unsigned", "bad_tag", "unknown_sender", "key_mismatch", "replay", "future")
+
+#: Member ids: a role, or ``car-<robot id>``.
+MEMBER_RE = re.compile(r"^(remote|recorder|plant|car-[A-Za-z0-9_]{1,16})$")
+
+#: Default window [us] below a sender's newest timestamp in which a not-yet-seen one is still accepted
+#: (two paths to one receiver, e.g. a router and a direct link, may reorder).
+REORDER_WINDOW_US = 200_000
+#: Default bound [us] on how far a timestamp may lie ahead of the receiver's clock (hosts run NTP).
+MAX_FUTURE_US = 2_000_000
+#: Default bound [us] on how old the first message of a sender may be (older: a replay from an earlier run).
+MAX_AGE_US = 5_000_000
+#: Timestamps remembered per sender inside the reordering window (beyond it only newer ones pass).
+SEEN_MAX = 256
+
+
+def member_id(role: str, robot: str | None = None) -> str:
+    """The member id (the certificate's CN and the trailer's sender) of a role.
+
+    Parameters
+    ----------
+    role : str
+        ``car``, ``remote``, ``recorder`` or ``plant``.
+    robot : str or None
+        The car's robot id (``car`` only).
+
+    Raises
+    ------
+    ProtocolError
+        Unknown role, a car without a robot id, or an id that is not 1-16 letters, digits or ``_``.
+    """
+    mid = f"car-{robot}" if role == "car" else role
+    if (role == "car") != (robot is not None) or not MEMBER_RE.match(mid):
+        raise ProtocolError(f"member {role!r} {robot!r}: expected car + a robot id, or remote, recorder, plant")
+    return mid
+
+
+def expected_signer(key_expr: str) -> str | None:
+    """Who alone may sign a message on ``key_expr``: ``car-<id>`` for its beacon and telemetry,
+    ``remote`` for the reference and commands, ``plant`` for the plant's truth; None for another key.
+
+    Parameters
+    ----------
+    key_expr : str
+        e.g. ``dualbeacon/fleet0/beacon/A``.
+    """
+    parts = key_expr.split("/")
+    if len(parts) == 4 and parts[2] in ("beacon", "telemetry"):
+        return f"car-{parts[3]}"
+    if len(parts) == 3 and parts[2] == "reference" or len(parts) >= 4 and parts[2] == "command":
+        return "remote"
+    if len(parts) == 3 and parts[2] == "plant":
+        return "plant"
+    return None
+
+
+def hmac_tag(secret: bytes, key_expr: str, signed: bytes) -> bytes:
+    """The 64-bit truncated HMAC-SHA256 over ``key_expr``, a NUL, then ``signed`` (message + trailer head)."""
+    return hmac.digest(secret, key_expr.encode() + b"\0" + signed, hashlib.sha256)[:TAG_LEN[HMAC]]
+
+
+class Signer:
+    """Appends a signed trailer to each payload of one member.
+
+    Parameters
+    ----------
+    sender : str
+        This member's id (:func:`member_id`).
+    key : bytes or Ed25519PrivateKey
+        The HMAC secret (32 bytes), or the Ed25519 private key.
+    clock_us : callable
+        Wall clock [us since the epoch]; the signer keeps its timestamps strictly increasing
+        over it, so two messages in one microsecond still differ.
+    """
+
+    def __init__(self, sender: str, key: bytes | Ed25519PrivateKey, clock_us: Callable[[], int]) -> None:
+        if not MEMBER_RE.match(sender):
+            raise ProtocolError(f"signer {sender!r} is not a member id")
+        self.sender = sender
+        self._sender_raw = sender.encode("ascii")
+        if isinstance(key, Ed25519PrivateKey):
+            self.scheme, self._ed = ED25519, key
+        elif isinstance(key, bytes) and len(key) >= 16:
+            self.scheme, self._secret = HMAC, key
+        else:
+            raise ProtocolError(f"signing key of {sender}: expected an HMAC secret of >= 16 bytes or an "
+                                f"Ed25519 private key, got {type(key).__name__}")
+        self._clock_us = clock_us
+        self._last_us = 0
+
+    def sign(self, key_expr: str, payload: bytes) -> bytes:
+        """``payload`` + the trailer for ``key_expr``.
+
+        Parameters
+        ----------
+        key_expr : str
+            The exact key the payload is put on.
+        payload : bytes
+            An encoded message.
+        """
+        ts = max(int(self._clock_us()), self._last_us + 1)
+        self._last_us = ts
+        signed = payload + HEAD_STRUCT.pack(self._sender_raw, ts, self.scheme)
+        if self.scheme == HMAC:
+            return signed + hmac_tag(self._secret, key_expr, signed)
+        return signed + self._ed.sign(key_expr.encode() + b"\0" + signed)
+
+
+@dataclass(frozen=True)
+class Trailer:
+    """A payload split from its trailer (nothing verified yet)."""
+
+    message: bytes
+    sender: str
+    ts_us: int
+    scheme: int
+    signed: bytes
+    tag: bytes
+
+
+def split(payload: bytes) -> Trailer:
+    """Split a signed payload into the message and its trailer (no check of the tag).
+
+    Raises
+    ------
+    BeaconRejected
+        ``unsigned``: too short, an unknown scheme, or a sender that is not a member id.
+    """
+    payload = bytes(payload)
+    for scheme, n in TRAILER_LEN.items():
+        if len(payload) < n:
+            continue
+        head = payload[-n:-TAG_LEN[scheme]]
+        raw, ts, s = HEAD_STRUCT.unpack(head)
+        if s != scheme:
+            continue
+        try:
+            sender = raw.rstrip(b"\0").decode("ascii")
+        except UnicodeDecodeError:
+            break
+        if not MEMBER_RE.match(sender):
+            break
+        return Trailer(payload[:-n], sender, ts, scheme, payload[:-TAG_LEN[scheme]], payload[-TAG_LEN[scheme]:])
+    raise BeaconRejected("unsigned", f"{len(payload)} bytes carry no valid signed trailer")
+
+
+class Verifier:
+    """Checks signed payloads: tag, sender, key, freshness; counts nothing itself (the caller does).
+
+    Parameters
+    ----------
+    keys : mapping of str to bytes or Ed25519PublicKey
+        Member id -> its HMAC secret or Ed25519 public key: the senders this receiver trusts
+        (a revoked member is simply absent).
+    reorder_window_us, max_future_us, max_age_us : int
+        See :data:`REORDER_WINDOW_US`, :data:`MAX_FUTURE_US`, :data:`MAX_AGE_US` [us].
+    """
+
+    def __init__(self, keys: Mapping[str, bytes | Ed25519PublicKey], *, reorder_window_us: int = REORDER_WINDOW_US,
+                 max_future_us: int = MAX_FUTURE_US, max_age_us: int = MAX_AGE_US) -> None:
+        self.keys = dict(keys)
+        self.reorder_window_us = int(reorder_window_us)
+        self.max_future_us = int(max_future_us)
+        self.max_age_us = int(max_age_us)
+        self._newest: dict[str, int] = {}
+        self._seen: dict[str, set[int]] = {}
+
+    def verify(self, key_expr: str, payload: bytes, now_us: int) -> tuple[str, bytes]:
+        """Check one received payload.
+
+        Parameters
+        ----------
+        key_expr : str
+            The key it arrived on.
+        payload : bytes
+            Received bytes.
+        now_us : int
+            The receiver's wall clock [us since the epoch].
+
+        Returns
+        -------
+        tuple of (str, bytes)
+            The signer's member id and the message without its trailer.
+
+        Raises
+        ------
+        BeaconRejected
+            ``unsigned``, ``unknown_sender``, ``bad_tag``, ``key_mismatch`` (a valid tag by a member
+            who may not send on this key), ``replay`` (not newer than the sender's newest outside the
+            reordering window, seen before, or too old for a first message) or ``future``.
+        """
+        t = split(payload)
+        key = self.keys.get(t.sender)
+        if key is None:
+            raise BeaconRejected("unknown_sender", f"{t.sender!r} is not a trusted member")
+        if t.scheme == HMAC:
+            if not isinstance(key, bytes) or not hmac.compare_digest(hmac_tag(key, key_expr, t.signed), t.tag):
+                raise BeaconRejected("bad_tag", f"HMAC of {t.sender} on {key_expr}")
+        else:
+            if not isinstance(key, Ed25519PublicKey):
+                raise BeaconRejected("bad_tag", f"{t.sender} signs with HMAC, not Ed25519")
+            try:
+                key.verify(t.tag, key_expr.encode() + b"\0" + t.signed)
+            except InvalidSignature:
+                raise BeaconRejected("bad_tag", f"Ed25519 of {t.sender} on {key_expr}") from None
+        # authentic from here on: only now may the sender's state change
+        want = expected_signer(key_expr)
+        if want is not None and want != t.sender:
+            raise BeaconRejected("key_mismatch", f"{t.sender} signed a message on {key_expr} (only {want} may)")
+        self._fresh(t.sender, t.ts_us, int(now_us))
+        return t.sender, t.message
+
+    def _fresh(self, sender: str, ts: int, now: int) -> None:
+        if ts > now + self.max_future_us:
+            raise BeaconRejected("future", f"{sender}: timestamp {(ts - now) / 1e6:.3f} s ahead")
+        newest = self._newest.get(sender)
+        if newest is None:
+            if ts < now - self.max_age_us:
+                raise BeaconRejected("replay", f"{sender}: first message {(now - ts) / 1e6:.3f} s old")
+            self._newest[sender], self._seen[sender] = ts, {ts}
+            return
+        seen = self._seen[sender]
+        if ts > newest:
+            self._newest[sender] = ts
+            floor = ts - self.reorder_window_us
+            seen.add(ts)
+            if len(seen) > SEEN_MAX // 2:
+                seen.intersection_update({s for s in seen if s > floor})
+            return
+        if ts <= newest - self.reorder_window_us or ts in seen or len(seen) >= SEEN_MAX:
+            raise BeaconRejected("replay", f"{sender}: timestamp {ts} not newer than {newest}")
+        seen.add(ts)
+
+    def forget(self, sender: str) -> None:
+        """Drop a sender's freshness state (tests; never needed on a restart: timestamps are wall clock)."""
+        self._newest.pop(sender, None)
+        self._seen.pop(sender, None)

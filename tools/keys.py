@@ -1,0 +1,209 @@
+"""``dualbeacon keys``: a fleet's credentials (CA, certificates, signing keys, revocation list).
+
+- ``keys init DIR --scenario S`` (or ``--cars A,B,C``): a fleet CA, and for each car, the remote,
+  the recorder and the plant a certificate (CN = member id: ``car-A``, ``remote``, ``recorder``,
+  ``plant``; EC P-256; subjectAltName the ``--ip`` addresses) and a signing key
+  (:mod:`comms.keystore` has the layout).
+- ``keys add DIR MEMBER``: one more member (a new car), signed by the same CA.
+- ``keys revoke DIR MEMBER``: puts its certificate in ``crl.pem``; receivers drop its signing key, the
+  generated ACL gives it nothing, and its own processes refuse to start.
+
+Private keys are written 0600 through ``os.open`` (never readable by others, not even for a moment)
+and never printed.
+"""
+from __future__ import annotations
+
+import argparse
+import datetime as dt
+import ipaddress
+import os
+import pathlib
+import secrets
+
+from cryptography import x509
+from cryptography.hazmat.primitives import hashes, serialization
+from cryptography.hazmat.primitives.asymmetric import ec
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+from cryptography.x509.oid import NameOID
+
+from base.errors import ConfigError
+from comms import keystore as ks
+from comms.auth import MEMBER_RE, member_id
+
+#: Members every fleet has besides its cars.
+ROLES = ("remote", "recorder", "plant")
+DEFAULT_DAYS = 365
+
+
+def _write(path: pathlib.Path, data: bytes, private: bool) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if private:
+        if path.exists():
+            path.unlink()
+        fd = os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+    else:
+        path.write_bytes(data)
+
+
+def _pem_key(key: ec.EllipticCurvePrivateKey | Ed25519PrivateKey) -> bytes:
+    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                             serialization.NoEncryption())
+
+
+def _name(cn: str) -> x509.Name:
+    return x509.Name([x509.NameAttribute(NameOID.ORGANIZATION_NAME, "dualbeacon fleet"),
+                      x509.NameAttribute(NameOID.COMMON_NAME, cn)])
+
+
+def _now() -> dt.datetime:
+    return dt.datetime.now(dt.timezone.utc)
+
+
+def _load_ca(root: pathlib.Path) -> tuple[x509.Certificate, ec.EllipticCurvePrivateKey]:
+    ca = x509.load_pem_x509_certificate(ks._need(root / ks.CA_CERT, "CA certificate").read_bytes())
+    key = serialization.load_pem_private_key(ks._private(root / ks.CA_KEY, "CA private key"), password=None)
+    if not isinstance(key, ec.EllipticCurvePrivateKey):
+        raise ConfigError(str(root / ks.CA_KEY), "CA private key", "an EC private key", type(key).__name__)
+    return ca, key
+
+
+def make_ca(root: pathlib.Path, fleet: str, days: int) -> None:
+    """Write ``ca.pem``, ``ca.key`` (0600) and an empty ``crl.pem``."""
+    key = ec.generate_private_key(ec.SECP256R1())
+    name = _name(f"dualbeacon {fleet} CA")
+    now = _now()
+    cert = (x509.CertificateBuilder().subject_name(name).issuer_name(name).public_key(key.public_key())
+            .serial_number(x509.random_serial_number()).not_valid_before(now - dt.timedelta(minutes=5))
+            .not_valid_after(now + dt.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
+            .add_extension(x509.KeyUsage(digital_signature=True, key_cert_sign=True, crl_sign=True,
+                                         content_commitment=False, key_encipherment=False, data_encipherment=False,
+                                         key_agreement=False, encipher_only=False, decipher_only=False), critical=True)
+            .add_extension(x509.SubjectKeyIdentifier.from_public_key(key.public_key()), critical=False)
+            .sign(key, hashes.SHA256()))
+    _write(root / ks.CA_KEY, _pem_key(key), private=True)
+    _write(root / ks.CA_CERT, cert.public_bytes(serialization.Encoding.PEM), private=False)
+    write_crl(root, [])
+
+
+def write_crl(root: pathlib.Path, serials: list[int]) -> None:
+    """(Re)write ``crl.pem`` with these revoked serials, signed by the CA."""
+    ca, key = _load_ca(root)
+    now = _now()
+    b = (x509.CertificateRevocationListBuilder().issuer_name(ca.subject).last_update(now)
+         .next_update(now + dt.timedelta(days=DEFAULT_DAYS)))
+    for s in serials:
+        b = b.add_revoked_certificate(x509.RevokedCertificateBuilder().serial_number(s).revocation_date(now).build())
+    _write(root / ks.CRL, b.sign(key, hashes.SHA256()).public_bytes(serialization.Encoding.PEM), private=False)
+
+
+def add_member(root: pathlib.Path, member: str, ips: list[str], days: int) -> None:
+    """Write ``DIR/<member>/``: certificate, TLS key (0600), signing key (0600).
+
+    Raises
+    ------
+    ConfigError
+        A member id that is not ``car-<id>``, remote, recorder or plant; an IP that is not one.
+    """
+    if not MEMBER_RE.match(member):
+        raise ConfigError(str(root), "member", "car-<robot id (1-16 letters, digits, _)>, remote, recorder or plant",
+                          member)
+    try:
+        addrs = [ipaddress.ip_address(i) for i in ips]
+    except ValueError as exc:
+        raise ConfigError("--ip", "ip", "IP addresses, e.g. 127.0.0.1", str(exc)) from None
+    ca, ca_key = _load_ca(root)
+    key = ec.generate_private_key(ec.SECP256R1())
+    now = _now()
+    cert = (x509.CertificateBuilder().subject_name(_name(member)).issuer_name(ca.subject)
+            .public_key(key.public_key()).serial_number(x509.random_serial_number())
+            .not_valid_before(now - dt.timedelta(minutes=5)).not_valid_after(now + dt.timedelta(days=days))
+            .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
+            .add_extension(x509.SubjectAlternativeName([x509.IPAddress(a) for a in addrs]), critical=False)
+            .add_extension(x509.ExtendedKeyUsage([x509.oid.ExtendedKeyUsageOID.SERVER_AUTH,
+                                                  x509.oid.ExtendedKeyUsageOID.CLIENT_AUTH]), critical=False)
+            .add_extension(x509.AuthorityKeyIdentifier.from_issuer_public_key(ca_key.public_key()), critical=False)
+            .sign(ca_key, hashes.SHA256()))
+    d = root / member
+    _write(d / ks.KEY, _pem_key(key), private=True)
+    _write(d / ks.CERT, cert.public_bytes(serialization.Encoding.PEM), private=False)
+    if member in ks.ED25519_MEMBERS:
+        ed = Ed25519PrivateKey.generate()
+        _write(d / ks.ED_KEY, _pem_key(ed), private=True)
+        _write(d / ks.ED_PUB, ed.public_key().public_bytes(serialization.Encoding.PEM,
+                                                            serialization.PublicFormat.SubjectPublicKeyInfo), False)
+    else:
+        _write(d / ks.HMAC_KEY, (secrets.token_hex(32) + "\n").encode("ascii"), private=True)
+
+
+def revoke(root: pathlib.Path, member: str) -> int:
+    """Add the member's certificate to ``crl.pem``. Returns its serial."""
+    cert = x509.load_pem_x509_certificate(ks._need(root / member / ks.CERT, "certificate").read_bytes())
+    serials = sorted(ks.revoked_serials(root) | {cert.serial_number})
+    write_crl(root, serials)
+    return cert.serial_number
+
+
+def init(root: pathlib.Path, fleet: str, cars: list[str], ips: list[str], days: int = DEFAULT_DAYS) -> list[str]:
+    """A new key directory for a fleet. Returns the member ids made.
+
+    Raises
+    ------
+    ConfigError
+        ``root`` already holds a CA (never overwritten), or a bad car id.
+    """
+    if (root / ks.CA_CERT).exists() or (root / ks.CA_KEY).exists():
+        raise ConfigError(str(root / ks.CA_CERT), "CA", "a directory without a fleet CA (refusing to overwrite one)",
+                          "exists")
+    members = [member_id("car", c) for c in cars] + list(ROLES)
+    root.mkdir(parents=True, exist_ok=True)
+    os.chmod(root, 0o700)
+    make_ca(root, fleet, days)
+    for m in members:
+        add_member(root, m, ips, days)
+    return members
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="keys_command", metavar="ACTION")
+    sub.required = True
+    i = sub.add_parser("init", help="a fleet CA, and a certificate + signing key for every member")
+    i.add_argument("dir", metavar="DIR")
+    g = i.add_mutually_exclusive_group(required=True)
+    g.add_argument("--scenario", help="scenario YAML: its fleet name and robot ids")
+    g.add_argument("--cars", help="comma-separated robot ids, e.g. A,B,C")
+    i.add_argument("--fleet", default="fleet0", help="fleet name for the CA's CN (with --cars)")
+    for p in [i, a := sub.add_parser("add", help="one more member (car-<id>, remote, recorder, plant)")]:
+        p.add_argument("--ip", action="append", default=None,
+                       help="IP address for the certificates' subjectAltName (repeatable; default 127.0.0.1)")
+        p.add_argument("--days", type=int, default=DEFAULT_DAYS, help="validity [days]")
+    a.add_argument("dir", metavar="DIR")
+    a.add_argument("member", metavar="MEMBER")
+    r = sub.add_parser("revoke", help="put one member's certificate in the revocation list")
+    r.add_argument("dir", metavar="DIR")
+    r.add_argument("member", metavar="MEMBER")
+
+
+def main(args: argparse.Namespace) -> int:
+    root = pathlib.Path(args.dir)
+    if args.keys_command == "init":
+        if args.scenario:
+            from tools.scenario import load_scenario
+
+            sc = load_scenario(args.scenario)
+            fleet, cars = sc.fleet, sc.robot_ids
+        else:
+            fleet, cars = args.fleet, [c for c in args.cars.split(",") if c]
+        made = init(root, fleet, cars, args.ip or ["127.0.0.1"], args.days)
+        print(f"keys: fleet {fleet}: CA and {len(made)} members in {root}: {', '.join(made)}")
+    elif args.keys_command == "add":
+        if (root / args.member / ks.CERT).exists():
+            raise ConfigError(str(root / args.member / ks.CERT), "member", "a member not yet in the fleet", "exists")
+        add_member(root, args.member, args.ip or ["127.0.0.1"], args.days)
+        print(f"keys: added {args.member} in {root / args.member}")
+    else:
+        serial = revoke(root, args.member)
+        print(f"keys: revoked {args.member} (serial {serial:x}) in {root / ks.CRL}")
+    return 0
