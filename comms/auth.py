@@ -1,18 +1,19 @@
 """End-to-end message authentication for Zenoh payloads: a signed trailer, and its stateful check. Pure.
 
-A signed payload is the message's own bytes (:mod:`comms.messages`) followed by a trailer:
+A signed payload is the message's own bytes (:mod:`comms.messages`), then the tag, then a fixed
+29-byte head at the very end (so it is found without knowing the scheme):
 
-=======  ========  ==========================================================
-offset   type      field
-=======  ========  ==========================================================
-0        20s       ``sender``: the signer's member id (``car-A``, ``remote``), ASCII, NUL padded
-20       u64       ``ts_us``: the signer's clock [us since the Unix epoch], strictly increasing
-28       u8        ``scheme``: :data:`HMAC` or :data:`ED25519`
-29       8s / 64s  ``tag``
-=======  ========  ==========================================================
+=========  ========  ==========================================================
+from end   type      field
+=========  ========  ==========================================================
+-29-N      8s / 64s  ``tag`` (N = 8 for :data:`HMAC`, 64 for :data:`ED25519`)
+-29        20s       ``sender``: the signer's member id (``car-A``, ``remote``), ASCII, NUL padded
+-9         u64       ``ts_us``: the signer's clock [us since the Unix epoch], strictly increasing
+-1         u8        ``scheme``: :data:`HMAC` or :data:`ED25519`
+=========  ========  ==========================================================
 
-The tag covers the key expression the payload is put on, the message and the trailer's
-first 29 bytes, so a message cannot be moved to another key, another sender or another time.
+The tag covers the key expression the payload is put on, a NUL, the message and the 29-byte head,
+so a message cannot be moved to another key, another sender or another time.
 
 - :data:`HMAC`: HMAC-SHA256 truncated to 64 bits with the sender's secret (MAVLink 2 signs
   with 48). Every receiver of that sender holds the secret. Cars sign their beacons so:
@@ -32,6 +33,7 @@ import hashlib
 import hmac
 import re
 import struct
+from collections import deque
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 
@@ -62,7 +64,7 @@ REORDER_WINDOW_US = 200_000
 MAX_FUTURE_US = 2_000_000
 #: Default bound [us] on how old the first message of a sender may be (older: a replay from an earlier run).
 MAX_AGE_US = 5_000_000
-#: Timestamps remembered per sender inside the reordering window (beyond it only newer ones pass).
+#: Timestamps remembered per sender above its floor (more raise the floor: only newer ones then pass).
 SEEN_MAX = 256
 
 
@@ -107,7 +109,7 @@ def expected_signer(key_expr: str) -> str | None:
 
 
 def hmac_tag(secret: bytes, key_expr: str, signed: bytes) -> bytes:
-    """The 64-bit truncated HMAC-SHA256 over ``key_expr``, a NUL, then ``signed`` (message + trailer head)."""
+    """The 64-bit truncated HMAC-SHA256 over ``key_expr``, a NUL, then ``signed`` (message + 29-byte head)."""
     return hmac.digest(secret, key_expr.encode() + b"\0" + signed, hashlib.sha256)[:TAG_LEN[HMAC]]
 
 
@@ -152,10 +154,11 @@ class Signer:
         """
         ts = max(int(self._clock_us()), self._last_us + 1)
         self._last_us = ts
-        signed = payload + HEAD_STRUCT.pack(self._sender_raw, ts, self.scheme)
+        head = HEAD_STRUCT.pack(self._sender_raw, ts, self.scheme)
+        signed = payload + head
         if self.scheme == HMAC:
-            return signed + hmac_tag(self._secret, key_expr, signed)
-        return signed + self._ed.sign(key_expr.encode() + b"\0" + signed)
+            return payload + hmac_tag(self._secret, key_expr, signed) + head
+        return payload + self._ed.sign(key_expr.encode() + b"\0" + signed) + head
 
 
 @dataclass(frozen=True)
@@ -166,7 +169,7 @@ class Trailer:
     sender: str
     ts_us: int
     scheme: int
-    signed: bytes
+    signed: bytes  # what the tag covers after the key: message + head
     tag: bytes
 
 
@@ -179,21 +182,26 @@ def split(payload: bytes) -> Trailer:
         ``unsigned``: too short, an unknown scheme, or a sender that is not a member id.
     """
     payload = bytes(payload)
-    for scheme, n in TRAILER_LEN.items():
-        if len(payload) < n:
-            continue
-        head = payload[-n:-TAG_LEN[scheme]]
-        raw, ts, s = HEAD_STRUCT.unpack(head)
-        if s != scheme:
-            continue
-        try:
-            sender = raw.rstrip(b"\0").decode("ascii")
-        except UnicodeDecodeError:
-            break
-        if not MEMBER_RE.match(sender):
-            break
-        return Trailer(payload[:-n], sender, ts, scheme, payload[:-TAG_LEN[scheme]], payload[-TAG_LEN[scheme]:])
+    h = HEAD_STRUCT.size
+    if len(payload) >= h:
+        raw, ts, scheme = HEAD_STRUCT.unpack_from(payload, len(payload) - h)
+        n = TAG_LEN.get(scheme)
+        sender = raw.rstrip(b"\0").decode("ascii", "replace")
+        if n is not None and len(payload) >= h + n and MEMBER_RE.match(sender):
+            message = payload[:-h - n]
+            return Trailer(message, sender, ts, scheme, message + payload[-h:], payload[-h - n:-h])
     raise BeaconRejected("unsigned", f"{len(payload)} bytes carry no valid signed trailer")
+
+
+@dataclass
+class _Fresh:
+    """A sender's freshness: its newest timestamp, the floor at or below which all is refused, and the
+    timestamps accepted above the floor (in arrival order, and as a set) [us]."""
+
+    newest: int
+    floor: int
+    order: deque[int]
+    seen: set[int]
 
 
 class Verifier:
@@ -214,8 +222,7 @@ class Verifier:
         self.reorder_window_us = int(reorder_window_us)
         self.max_future_us = int(max_future_us)
         self.max_age_us = int(max_age_us)
-        self._newest: dict[str, int] = {}
-        self._seen: dict[str, set[int]] = {}
+        self._state: dict[str, _Fresh] = {}
 
     def verify(self, key_expr: str, payload: bytes, now_us: int) -> tuple[str, bytes]:
         """Check one received payload.
@@ -265,25 +272,25 @@ class Verifier:
     def _fresh(self, sender: str, ts: int, now: int) -> None:
         if ts > now + self.max_future_us:
             raise BeaconRejected("future", f"{sender}: timestamp {(ts - now) / 1e6:.3f} s ahead")
-        newest = self._newest.get(sender)
-        if newest is None:
+        st = self._state.get(sender)
+        if st is None:
             if ts < now - self.max_age_us:
                 raise BeaconRejected("replay", f"{sender}: first message {(now - ts) / 1e6:.3f} s old")
-            self._newest[sender], self._seen[sender] = ts, {ts}
+            self._state[sender] = _Fresh(ts, ts - 1, deque([ts]), {ts})
             return
-        seen = self._seen[sender]
-        if ts > newest:
-            self._newest[sender] = ts
-            floor = ts - self.reorder_window_us
-            seen.add(ts)
-            if len(seen) > SEEN_MAX // 2:
-                seen.intersection_update({s for s in seen if s > floor})
-            return
-        if ts <= newest - self.reorder_window_us or ts in seen or len(seen) >= SEEN_MAX:
-            raise BeaconRejected("replay", f"{sender}: timestamp {ts} not newer than {newest}")
-        seen.add(ts)
+        if ts <= st.newest and (ts <= st.floor or ts <= st.newest - self.reorder_window_us or ts in st.seen):
+            raise BeaconRejected("replay", f"{sender}: timestamp {ts} not newer than {st.newest}")
+        st.newest = max(st.newest, ts)
+        st.seen.add(ts)
+        st.order.append(ts)
+        # below the floor everything is refused, so what lies there need not be remembered
+        st.floor = max(st.floor, st.newest - self.reorder_window_us)
+        order, seen = st.order, st.seen
+        while order and (order[0] <= st.floor or len(order) > SEEN_MAX):
+            old = order.popleft()
+            seen.discard(old)
+            st.floor = max(st.floor, old)
 
     def forget(self, sender: str) -> None:
         """Drop a sender's freshness state (tests; never needed on a restart: timestamps are wall clock)."""
-        self._newest.pop(sender, None)
-        self._seen.pop(sender, None)
+        self._state.pop(sender, None)

@@ -36,11 +36,13 @@ class Clock:
 def test_golden_vector_hmac_trailer() -> None:
     s = auth.Signer("car-A", SECRET_A, Clock(T0))
     out = s.sign(KA, b"DB\x01\x01payload")
-    assert out.hex() == ("444201017061796c6f6164" "6361722d41" + "00" * 15 + "00401e18240a0600" "01"
-                         "1eecef133bc6758e")
-    head = out[:-8]
-    assert out[-8:] == _hmac_sha256_by_hand(SECRET_A, KA.encode() + b"\0" + head)[:8]
-    assert struct.unpack("<20sQB", head[-29:]) == (b"car-A".ljust(20, b"\0"), T0, auth.HMAC)
+    assert out.hex() == ("444201017061796c6f6164" "1eecef133bc6758e" "6361722d41" + "00" * 15 + "00401e18240a0600"
+                         "01")
+    message, tag, head = out[:-37], out[-37:-29], out[-29:]
+    assert tag == _hmac_sha256_by_hand(SECRET_A, KA.encode() + b"\0" + message + head)[:8]
+    assert struct.unpack("<20sQB", head) == (b"car-A".ljust(20, b"\0"), T0, auth.HMAC)
+    t = auth.split(out)
+    assert (t.message, t.sender, t.ts_us, t.scheme, t.tag) == (message, "car-A", T0, auth.HMAC, tag)
 
 
 def test_golden_vector_rfc4231_case_2() -> None:
@@ -83,7 +85,8 @@ def test_rejections_by_reason() -> None:
     a = auth.Signer("car-A", SECRET_A, Clock(T0))
     good = a.sign(KA, b"msg")
     assert _reason(v, KA, b"msg") == "unsigned"
-    assert _reason(v, KA, good[:-1] + bytes([good[-1] ^ 1])) == "bad_tag"
+    assert _reason(v, KA, good[:-30] + bytes([good[-30] ^ 1]) + good[-29:]) == "bad_tag"
+    assert _reason(v, KA, good[:-2] + bytes([good[-2] ^ 1]) + good[-1:]) == "bad_tag"  # timestamp altered
     assert _reason(v, KA, b"mXg" + good[3:]) == "bad_tag"  # message altered
     assert _reason(v, "dualbeacon/fleet0/beacon/B", good) == "bad_tag"  # moved to another key
     c = auth.Signer("car-C", SECRET_A, Clock(T0))
@@ -158,3 +161,20 @@ def test_member_ids_and_expected_signer() -> None:
     assert auth.expected_signer("dualbeacon/f/command/stop") == "remote"
     assert auth.expected_signer(msg.plant_key("f")) == "plant"
     assert auth.expected_signer(msg.alive_key("f", "A")) is None
+
+
+def test_memory_is_bounded_and_eviction_never_reopens_a_replay() -> None:
+    clock = Clock(T0)
+    s = auth.Signer("car-A", SECRET_A, clock)
+    v = auth.Verifier({"car-A": SECRET_A}, reorder_window_us=10**9, max_age_us=10**10)
+    sent = []
+    for i in range(auth.SEEN_MAX + 50):
+        clock.t = T0 + 10 * i
+        sent.append(s.sign(KA, b"m"))
+    skipped = sent.pop(3)  # never delivered: inside the window, so it could still arrive late
+    for p in sent:
+        v.verify(KA, p, clock.t)
+    assert len(v._state["car-A"].seen) <= auth.SEEN_MAX
+    for p in (sent[0], sent[100], sent[-1]):
+        assert _reason(v, KA, p, clock.t) == "replay"
+    assert _reason(v, KA, skipped, clock.t) == "replay"  # evicted below the raised floor: refused, not reopened
