@@ -33,8 +33,11 @@ import hashlib
 import hmac
 import re
 import struct
+import threading
+import time
 from collections import deque
 from collections.abc import Callable, Mapping
+from typing import Any
 from dataclasses import dataclass
 
 from cryptography.exceptions import InvalidSignature
@@ -294,3 +297,87 @@ class Verifier:
     def forget(self, sender: str) -> None:
         """Drop a sender's freshness state (tests; never needed on a restart: timestamps are wall clock)."""
         self._state.pop(sender, None)
+
+
+def wall_us() -> int:
+    """The wall clock [us since the Unix epoch]: what signers stamp and verifiers compare with."""
+    return time.time_ns() // 1000
+
+
+class Guard:
+    """One process's signer and verifier behind a lock: what :class:`comms.link.BeaconLink` and the remote call.
+
+    Parameters
+    ----------
+    signer : Signer or None
+        Signs what this process puts (None: it puts nothing signed).
+    verifier : Verifier or None
+        Checks what it receives (None: it verifies nothing).
+    clock_us : callable
+        Receive clock for the verifier [us since the epoch].
+    """
+
+    def __init__(self, signer: Signer | None, verifier: Verifier | None,
+                 clock_us: Callable[[], int] = wall_us) -> None:
+        self.signer, self.verifier, self._clock_us = signer, verifier, clock_us
+        self._lock = threading.Lock()
+
+    def sign(self, key_expr: str, payload: bytes) -> bytes:
+        """``payload`` signed for ``key_expr`` (called from one thread per signer)."""
+        if self.signer is None:
+            raise ProtocolError(f"no signing key to sign {key_expr}")
+        return self.signer.sign(key_expr, payload)
+
+    def open(self, key_expr: str, payload: bytes) -> bytes:
+        """The message inside a verified payload (thread-safe).
+
+        Raises
+        ------
+        BeaconRejected
+            As :meth:`Verifier.verify`; ``unknown_sender`` when this guard verifies nothing.
+        """
+        if self.verifier is None:
+            raise BeaconRejected("unknown_sender", "this process trusts no sender")
+        with self._lock:
+            return self.verifier.verify(key_expr, payload, self._clock_us())[1]
+
+    def wrap(self, validator: Any) -> "SignedValidator":
+        """A beacon validator that verifies first (:class:`SignedValidator`)."""
+        return SignedValidator(self, validator)
+
+
+class SignedValidator:
+    """:class:`comms.neighbours.BeaconValidator`'s interface, verifying each payload's tag before it.
+
+    Rejections are counted in the inner validator's ``counts`` under :data:`AUTH_REJECT_REASONS`.
+    """
+
+    def __init__(self, guard: Guard, inner: Any) -> None:
+        self.guard, self.inner = guard, inner
+        self.counts: dict[str, int] = inner.counts
+        for r in AUTH_REJECT_REASONS:
+            self.counts.setdefault(r, 0)
+
+    @property
+    def accepted(self) -> int:
+        return int(self.inner.accepted)
+
+    @property
+    def rejected(self) -> int:
+        return int(self.inner.rejected)
+
+    def forget(self, robot_id: str) -> None:
+        """Forget a sender's sequence (its freshness stays: its timestamps are wall clock)."""
+        self.inner.forget(robot_id)
+
+    def accept(self, key: str, payload: bytes, now_s: float) -> Any:
+        """The beacon, or None when rejected (and counted), as ``BeaconValidator.accept``."""
+        try:
+            message = self.guard.open(key, payload)
+        except BeaconRejected as exc:
+            self.counts[exc.reason] = self.counts.get(exc.reason, 0) + 1
+            return None
+        except Exception:  # noqa: BLE001 - a bad payload must never reach the caller
+            self.counts["internal"] = self.counts.get("internal", 0) + 1
+            return None
+        return self.inner.accept(key, message, now_s)

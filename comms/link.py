@@ -34,6 +34,7 @@ from typing import Any, NamedTuple
 import zenoh
 
 from comms import messages as msg
+from comms.auth import AUTH_REJECT_REASONS, Guard
 from comms.messages import Beacon, Reference, Telemetry
 from comms.neighbours import BeaconValidator, NeighbourTable
 from comms.pubthread import Doorbell
@@ -122,7 +123,7 @@ class BeaconLink:
                  reference_timeout_s: float = 1.5, queue_len: int = 64,
                  clock: Callable[[], float] = time.monotonic,
                  on_beacon: Callable[[Beacon, float], None] | None = None,
-                 direct_callbacks: bool = True, publisher_thread: bool = True) -> None:
+                 direct_callbacks: bool = True, publisher_thread: bool = True, guard: Guard | None = None) -> None:
         self.config = session_cfg
         self.fleet, self.robot_id = fleet, robot_id
         self.hears = tuple(hears)
@@ -144,6 +145,12 @@ class BeaconLink:
         self._ref: tuple[Reference, float] | None = None
         self._ref_history: deque[Reference] = deque(maxlen=REF_HISTORY)
         self.reference_rejected: dict[str, int] = {r: 0 for r in msg.REJECT_REASONS}
+        # --- security hook (issue 22): verify before the validator; count auth rejections beside the others
+        self.guard = guard
+        if guard is not None:
+            self.validator = guard.wrap(self.validator)  # type: ignore[assignment]
+            self.reference_rejected.update(dict.fromkeys(AUTH_REJECT_REASONS, 0))
+        # --- end security hook
         self._alive: set[str] = set()
         self.received = 0
         self.published = 0
@@ -211,6 +218,8 @@ class BeaconLink:
         """
         try:
             payload = msg.encode_beacon(beacon)
+            if self.guard is not None:  # security hook (issue 22)
+                payload = self.guard.sign(self._beacon_key, payload)
         except Exception:  # noqa: BLE001 - a bad beacon must not reach the control loop
             self.publish_errors += 1
             return
@@ -327,6 +336,8 @@ class BeaconLink:
         try:
             key = str(sample.key_expr)
             payload = sample.payload.to_bytes()
+            if self.guard is not None:  # security hook (issue 22)
+                payload = self.guard.open(key, payload)
             ref = msg.decode_reference(payload, key)
         except BeaconRejected as exc:
             with self._lock:

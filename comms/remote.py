@@ -233,7 +233,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 class _Publisher:
     """Owns a session and a reference publisher; stamps seq and timestamp."""
 
-    def __init__(self, cfg: Any, fleet: str) -> None:
+    def __init__(self, cfg: Any, fleet: str, guard: Any = None) -> None:
         import zenoh
 
         from comms.session import open_session
@@ -244,11 +244,14 @@ class _Publisher:
                                                   priority=zenoh.Priority.REAL_TIME)
         self.seq = 0
         self.sent = 0
+        self.key = msg.reference_key(fleet)
+        self.guard = guard  # security hook (issue 22): comms.auth.Guard signing each reference, or None
 
     def send(self, x_m: float, v_m_s: float, timestamp_s: float | None = None) -> Reference:
         ref = Reference(time.time() if timestamp_s is None else float(timestamp_s), self.seq, float(x_m),
                         float(v_m_s), 0.0)
-        self.pub.put(msg.encode_reference(ref))
+        payload = msg.encode_reference(ref)
+        self.pub.put(payload if self.guard is None else self.guard.sign(self.key, payload))
         self.seq += 1
         self.sent += 1
         return ref

@@ -1,0 +1,287 @@
+"""Issue 22 with REAL Zenoh sessions on 127.0.0.1 (peer mode, scouting off, explicit tls/ endpoints):
+mutual TLS refuses outsiders, the ACL from the graph denies a car what is not its own, signed
+beacons and references cannot be replayed, and key files are checked before anything opens."""
+from __future__ import annotations
+
+import os
+import pathlib
+import time
+from collections.abc import Callable, Iterator
+
+import pytest
+import zenoh
+
+from base.errors import ConfigError
+from comms import auth, keystore, tls
+from comms import messages as m
+from comms.link import BeaconLink
+from comms.messages import Beacon, Reference, SafetyMode
+from comms.remote import _Publisher
+from comms.session import ZenohConfig, free_port, loopback_mesh, open_session
+from tools import cli, keys
+
+pytestmark = pytest.mark.timeout(60)
+
+FLEET = "sfleet"
+CARS = ["A", "B", "C"]
+HEARS = {"A": ["B"], "B": ["A", "C"], "C": ["A"]}
+REF_TO = ["A"]
+LEASE_MS = 1000
+
+
+def until(pred: Callable[[], bool], timeout_s: float = 4.0) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return pred()
+
+
+@pytest.fixture(scope="module")
+def keydir(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
+    root = tmp_path_factory.mktemp("keys") / "fleet"
+    keys.init(root, FLEET, CARS, ["127.0.0.1"])
+    return root
+
+
+@pytest.fixture(scope="module")
+def other_ca(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
+    root = tmp_path_factory.mktemp("other") / "fleet"
+    keys.init(root, FLEET, CARS, ["127.0.0.1"])  # same names, another CA
+    return root
+
+
+@pytest.fixture
+def sessions() -> Iterator[list[zenoh.Session]]:
+    made: list[zenoh.Session] = []
+    yield made
+    for s in reversed(made):
+        s.close()
+
+
+def _acl(revoked: tuple[str, ...] = ()) -> dict:
+    return tls.acl(FLEET, tls.rights(FLEET, HEARS, REF_TO), revoked)
+
+
+def secured(root: pathlib.Path, member: str, cfg: ZenohConfig, acl: dict | None = None) -> ZenohConfig:
+    return tls.secure(cfg, keystore.credentials(root, member), _acl() if acl is None else acl)
+
+
+def _listener(root: pathlib.Path, member: str, sessions: list, **kw: object) -> tuple[zenoh.Session, str]:
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    s = open_session(secured(root, member, ZenohConfig(listen=[ep], lease_ms=LEASE_MS), **kw))
+    sessions.append(s)
+    return s, tls.tls_endpoint(ep)
+
+
+def _collect(session: zenoh.Session, key: str) -> list[bytes]:
+    got: list[bytes] = []
+    session.declare_subscriber(key, lambda s: got.append(s.payload.to_bytes()))
+    return got
+
+
+def test_fragment_uses_keys_the_installed_zenoh_knows(keydir: pathlib.Path) -> None:
+    cfg = secured(keydir, "car-A", ZenohConfig(listen=["tcp/127.0.0.1:1"], connect=["tcp/127.0.0.1:2"]))
+    assert cfg.listen == ["tls/127.0.0.1:1"] and cfg.connect == ["tls/127.0.0.1:2"]
+    conf = cfg.to_zenoh()  # insert_json5 refuses an unknown path or a malformed ACL
+    assert '"enable_mtls":true' in conf.get_json("transport/link/tls").replace(" ", "")
+    assert conf.get_json("access_control/default_permission") == '"deny"'
+
+
+def test_peer_without_certificate_is_refused(keydir: pathlib.Path, sessions: list) -> None:
+    car, ep = _listener(keydir, "car-A", sessions)
+    got = _collect(car, m.reference_key(FLEET))
+    plain = open_session(ZenohConfig(connect=[ep.replace("tls/", "tcp/")]))
+    sessions.append(plain)
+    no_cert = open_session(ZenohConfig(connect=[ep], extra={
+        "transport/link/tls/root_ca_certificate": str(keydir / "ca.pem")}))
+    sessions.append(no_cert)
+    for _ in range(20):
+        plain.put(m.reference_key(FLEET), b"plain")
+        no_cert.put(m.reference_key(FLEET), b"nocert")
+        time.sleep(0.05)
+    assert list(car.info.peers_zid()) == [] and got == []
+    # the same listener takes the fleet's remote: the refusal above is the certificate's doing
+    remote = open_session(secured(keydir, "remote", ZenohConfig(connect=[ep])))
+    sessions.append(remote)
+    assert until(lambda: len(list(car.info.peers_zid())) == 1)
+    assert until(lambda: (remote.put(m.reference_key(FLEET), b"ok"), b"ok" in got)[1])
+
+
+def test_certificate_of_another_ca_is_refused(keydir: pathlib.Path, other_ca: pathlib.Path, sessions: list) -> None:
+    car, ep = _listener(keydir, "car-A", sessions)
+    got = _collect(car, m.reference_key(FLEET))
+    impostor = open_session(secured(other_ca, "remote", ZenohConfig(connect=[ep])))
+    sessions.append(impostor)
+    for _ in range(20):
+        impostor.put(m.reference_key(FLEET), b"other-ca")
+        time.sleep(0.05)
+    assert list(car.info.peers_zid()) == [] and got == []
+    assert list(impostor.info.peers_zid()) == []
+
+
+def test_acl_denies_a_car_the_reference_and_another_cars_beacon(keydir: pathlib.Path, sessions: list) -> None:
+    cfgs = loopback_mesh(3, lease_ms=LEASE_MS)
+    a, b, c = (open_session(secured(keydir, f"car-{r}", cfg)) for r, cfg in zip(CARS, cfgs))
+    sessions.extend([a, b, c])
+    remote = open_session(secured(keydir, "remote", ZenohConfig(connect=cfgs[0].listen)))
+    sessions.append(remote)
+    a_ref = _collect(a, m.reference_key(FLEET))
+    c_beacon_a = _collect(c, m.beacon_key(FLEET, "A"))
+    assert until(lambda: len(list(b.info.peers_zid())) >= 2 and len(list(c.info.peers_zid())) >= 2)
+    # a control first: what the ACL allows gets through on these very links
+    assert until(lambda: (a.put(m.beacon_key(FLEET, "A"), b"real-A"), b"real-A" in c_beacon_a)[1])
+    assert until(lambda: (remote.put(m.reference_key(FLEET), b"real-ref"), b"real-ref" in a_ref)[1])
+    for _ in range(20):
+        b.put(m.reference_key(FLEET), b"B-as-remote")
+        b.put(m.beacon_key(FLEET, "A"), b"B-as-A")
+        time.sleep(0.05)
+    a.put(m.beacon_key(FLEET, "A"), b"real-A-2")
+    remote.put(m.reference_key(FLEET), b"real-ref-2")
+    assert until(lambda: b"real-A-2" in c_beacon_a and b"real-ref-2" in a_ref)
+    assert b"B-as-remote" not in a_ref and b"B-as-A" not in c_beacon_a
+
+
+def test_revoked_member_may_do_nothing(keydir: pathlib.Path, tmp_path: pathlib.Path, sessions: list) -> None:
+    root = tmp_path / "fleet"
+    keys.init(root, FLEET, CARS, ["127.0.0.1"])
+    creds_b = keystore.credentials(root, "car-B")  # loaded before the revocation (a car that missed it)
+    keys.revoke(root, "car-B")
+    with pytest.raises(ConfigError, match=r"car-B/cert\.pem.*revocation list"):
+        keystore.credentials(root, "car-B")
+    assert "car-B" not in keystore.verifier(root, ["car-B", "car-C"]).keys
+    revoked = ("car-B",)
+    a, ep = _listener(root, "car-A", sessions, acl=_acl(revoked))
+    got = _collect(a, m.beacon_key(FLEET, "B"))
+    b = open_session(tls.secure(ZenohConfig(connect=[ep]), creds_b, _acl()))
+    sessions.append(b)
+    remote = open_session(secured(root, "remote", ZenohConfig(connect=[ep]), acl=_acl(revoked)))
+    sessions.append(remote)
+    ref = _collect(a, m.reference_key(FLEET))
+    assert until(lambda: len(list(a.info.peers_zid())) == 2)  # TLS alone still lets B's certificate in
+    for _ in range(20):
+        b.put(m.beacon_key(FLEET, "B"), b"revoked")
+        time.sleep(0.05)
+    assert got == []
+    assert until(lambda: (remote.put(m.reference_key(FLEET), b"ok"), b"ok" in ref)[1])
+
+
+# ----------------------------------------------------------------------------- signed messages
+
+
+def _guard(root: pathlib.Path, member: str, trusts: list[str]) -> auth.Guard:
+    return auth.Guard(keystore.signer(root, member, auth.wall_us), keystore.verifier(root, trusts))
+
+
+def test_replayed_beacons_and_references_are_rejected_and_counted(keydir: pathlib.Path, sessions: list) -> None:
+    """An insider with a fleet certificate (the recorder's, say) and no ACL in its way (e.g. through a
+    router) records B's beacons and the remote's references and puts them again; it also forges a
+    reference with a huge seq, as in the issue. A rejects and counts each, and keeps following the
+    real senders."""
+    cfgs = loopback_mesh(2, lease_ms=LEASE_MS)
+    a = BeaconLink(secured(keydir, "car-A", cfgs[0], acl={"enabled": False}), FLEET, "A", ["B"], True,
+                   beacon_period_s=0.5, guard=_guard(keydir, "car-A", ["car-B", "remote"]))
+    b = BeaconLink(secured(keydir, "car-B", cfgs[1], acl={"enabled": False}), FLEET, "B", ["A"], False,
+                   beacon_period_s=0.5, guard=_guard(keydir, "car-B", ["car-A"]))
+    remote_ep = f"tcp/127.0.0.1:{free_port()}"  # peers do not forward: the spy needs a link to each sender
+    remote = _Publisher(secured(keydir, "remote", ZenohConfig(listen=[remote_ep], connect=cfgs[0].listen),
+                                acl={"enabled": False}), FLEET, guard=_guard(keydir, "remote", []))
+    spy = open_session(secured(keydir, "recorder", ZenohConfig(connect=[*cfgs[0].listen, *cfgs[1].listen, remote_ep]),
+                               acl={"enabled": False}))
+    try:
+        recorded: list[tuple[str, bytes]] = []
+        spy.declare_subscriber(m.fleet_wildcard(FLEET), lambda s: recorded.append((str(s.key_expr),
+                                                                                   s.payload.to_bytes())))
+        seq = 0
+
+        def beacon() -> None:
+            nonlocal seq
+            b.publish_beacon(Beacon(time.time(), "B", seq, 1.0, 0.5, 1.0, 0.5, SafetyMode.BALANCING))
+            seq += 1
+
+        assert until(lambda: (beacon(), remote.send(0.0, 0.5), a.counters()["accepted"] >= 3
+                              and a.reference_received() is not None)[2], timeout_s=8.0)
+        assert until(lambda: (beacon(), remote.send(0.0, 0.5), any("/beacon/B" in k for k, _ in recorded))[2] and any(k.endswith("/reference")
+                                                                                 for k, _ in recorded))
+        before = a.counters()
+        assert before["rejected"]["replay"] == 0 and before["reference_rejected"]["replay"] == 0
+        replays = [(k, p) for k, p in recorded if k.endswith("/beacon/B") or k.endswith("/reference")]
+        n_b = sum(k.endswith("/beacon/B") for k, _ in replays)
+        n_r = len(replays) - n_b
+        for k, p in replays:
+            spy.put(k, p)
+        forged = m.encode_reference(Reference(time.time(), 10_000_000, 0.0, 1.5))
+        spy.put(m.reference_key(FLEET), forged)  # unsigned
+        insider = auth.Signer("recorder", bytes(32), auth.wall_us)  # a member's key, but not the remote's
+        spy.put(m.reference_key(FLEET), insider.sign(m.reference_key(FLEET), forged))
+        assert until(lambda: a.counters()["rejected"]["replay"] >= n_b
+                     and a.counters()["reference_rejected"]["replay"] >= n_r
+                     and a.counters()["reference_rejected"]["unsigned"] >= 1
+                     and a.counters()["reference_rejected"]["unknown_sender"] >= 1)
+        after = a.counters()
+        assert after["rejected"]["replay"] == n_b and after["reference_rejected"]["replay"] == n_r
+        assert a.reference_received()[0].seq < 10_000_000
+        # the real senders are not locked out
+        acc = after["accepted"]
+        sent = remote.send(0.0, -0.5)
+        beacon()
+        assert until(lambda: a.counters()["accepted"] > acc and a.reference_received()[0].seq == sent.seq)
+        assert a.reference_received()[0].v_m_s == -0.5
+    finally:
+        spy.close()
+        remote.close()
+        b.close()
+        a.close()
+
+
+# ----------------------------------------------------------------------------- key files
+
+
+def test_key_files_missing_or_with_wrong_permissions_are_named(tmp_path: pathlib.Path) -> None:
+    root = tmp_path / "fleet"
+    keys.init(root, FLEET, ["A"], ["127.0.0.1"])
+    for p in [root / "ca.key", root / "car-A" / "key.pem", root / "car-A" / "hmac.key",
+              root / "remote" / "ed25519.key"]:
+        assert (os.stat(p).st_mode & 0o777) == 0o600, p
+    os.chmod(root / "car-A" / "key.pem", 0o644)
+    with pytest.raises(ConfigError, match=r"car-A/key\.pem: field 'permissions'.*chmod 600.*0o644"):
+        keystore.credentials(root, "car-A")
+    os.chmod(root / "car-A" / "key.pem", 0o600)
+    keystore.credentials(root, "car-A")
+    (root / "car-A" / "hmac.key").unlink()
+    with pytest.raises(ConfigError, match=r"car-A/hmac\.key: field 'signing key'.*missing"):
+        keystore.signer(root, "car-A", auth.wall_us)
+    with pytest.raises(ConfigError, match=r"car-A/hmac\.key"):
+        keystore.verifier(root, ["car-A"])
+    (root / "remote" / "cert.pem").unlink()
+    with pytest.raises(ConfigError, match=r"remote/cert\.pem: field 'certificate'.*missing"):
+        keystore.signer(root, "remote", auth.wall_us)
+
+
+def test_certificate_of_another_ca_or_member_is_named(keydir: pathlib.Path, other_ca: pathlib.Path,
+                                                      tmp_path: pathlib.Path) -> None:
+    root = tmp_path / "mixed"
+    keys.init(root, FLEET, ["A", "B"], ["127.0.0.1"])
+    (root / "car-A" / "cert.pem").write_bytes((other_ca / "car-A" / "cert.pem").read_bytes())
+    with pytest.raises(ConfigError, match=r"car-A/cert\.pem: field 'issuer'"):
+        keystore.credentials(root, "car-A")
+    (root / "car-A" / "cert.pem").write_bytes((root / "car-B" / "cert.pem").read_bytes())
+    with pytest.raises(ConfigError, match=r"car-A/cert\.pem: field 'subject CN'.*car-B"):
+        keystore.credentials(root, "car-A")
+
+
+def test_keys_cli_never_prints_a_secret(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]) -> None:
+    root = tmp_path / "k"
+    assert cli.main(["keys", "init", str(root), "--cars", "A,B"]) == 0
+    assert cli.main(["keys", "add", str(root), "car-D", "--ip", "127.0.0.1"]) == 0
+    assert cli.main(["keys", "revoke", str(root), "car-D"]) == 0
+    assert cli.main(["keys", "init", str(root), "--cars", "A"]) == 2  # never overwrites a CA
+    out = capsys.readouterr()
+    text = out.out + out.err
+    secrets = [(root / mb / "hmac.key").read_text().strip() for mb in ("car-A", "car-B", "car-D")]
+    assert "PRIVATE KEY" not in text and not any(s in text for s in secrets)
+    assert "refusing to overwrite" in text
+    assert sorted(p.name for p in root.iterdir()) == sorted(["ca.key", "ca.pem", "crl.pem", "car-A", "car-B",
+                                                            "car-D", "plant", "recorder", "remote"])
+    assert len(keystore.revoked_serials(root)) == 1
