@@ -125,22 +125,30 @@ def test_acl_denies_a_car_the_reference_and_another_cars_beacon(keydir: pathlib.
     cfgs = loopback_mesh(3, lease_ms=LEASE_MS)
     a, b, c = (open_session(secured(keydir, f"car-{r}", cfg)) for r, cfg in zip(CARS, cfgs))
     sessions.extend([a, b, c])
-    remote = open_session(secured(keydir, "remote", ZenohConfig(connect=cfgs[0].listen)))
+    everyone = [ep for cfg in cfgs for ep in cfg.listen]
+    remote = open_session(secured(keydir, "remote", ZenohConfig(connect=everyone)))
     sessions.append(remote)
+    recorder = open_session(secured(keydir, "recorder", ZenohConfig(connect=[*cfgs[0].listen, *cfgs[2].listen])))
+    sessions.append(recorder)
     a_ref = _collect(a, m.reference_key(FLEET))
     c_beacon_a = _collect(c, m.beacon_key(FLEET, "A"))
-    assert until(lambda: len(list(b.info.peers_zid())) >= 2 and len(list(c.info.peers_zid())) >= 2)
+    c_ref = _collect(c, m.reference_key(FLEET))  # C is not in reference_to: may not subscribe
+    assert until(lambda: len(list(b.info.peers_zid())) >= 3 and len(list(c.info.peers_zid())) >= 4)
     # a control first: what the ACL allows gets through on these very links
     assert until(lambda: (a.put(m.beacon_key(FLEET, "A"), b"real-A"), b"real-A" in c_beacon_a)[1])
     assert until(lambda: (remote.put(m.reference_key(FLEET), b"real-ref"), b"real-ref" in a_ref)[1])
     for _ in range(20):
         b.put(m.reference_key(FLEET), b"B-as-remote")
         b.put(m.beacon_key(FLEET, "A"), b"B-as-A")
+        recorder.put(m.beacon_key(FLEET, "A"), b"recorder-as-A")
+        recorder.put(m.reference_key(FLEET), b"recorder-as-remote")
         time.sleep(0.05)
     a.put(m.beacon_key(FLEET, "A"), b"real-A-2")
     remote.put(m.reference_key(FLEET), b"real-ref-2")
     assert until(lambda: b"real-A-2" in c_beacon_a and b"real-ref-2" in a_ref)
     assert b"B-as-remote" not in a_ref and b"B-as-A" not in c_beacon_a
+    assert b"recorder-as-A" not in c_beacon_a and b"recorder-as-remote" not in a_ref
+    assert c_ref == []
 
 
 def test_revoked_member_may_do_nothing(keydir: pathlib.Path, tmp_path: pathlib.Path, sessions: list) -> None:
