@@ -10,6 +10,11 @@ Per message, in the same process and interleaved in short blocks (best block of 
 - the 100-car receive rate: one receiver verifying and decoding a beacon of each of 100 senders in turn
   (the CPU a receiver spends a message, no transport), target >= 5,000 msg/s.
 
+- beacon latency, secured against unsecured, in the same run: one car's :class:`comms.link.BeaconLink`
+  to another's over real Zenoh on loopback, ``tcp/`` against ``tls/`` with mutual TLS, the ACL and
+  signed beacons; both pairs in this process, in interleaved blocks of spaced beacons (one clock,
+  ``perf_counter``, stamps and receives). Targets: added p50 <= 30 us, added p99 <= 100 us.
+
 These are the figures the choice of tag rests on (``comms/auth.py``'s docstring).
 """
 from __future__ import annotations
@@ -23,8 +28,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey  # noqa: E402
 
-from comms import auth  # noqa: E402
+from comms import auth, keystore, tls  # noqa: E402
 from comms import messages as msg  # noqa: E402
+from comms.link import BeaconLink  # noqa: E402
+from comms.session import loopback_mesh  # noqa: E402
 from tools.bench import Figure  # noqa: E402
 
 BLOCK = 2_000
@@ -59,6 +66,84 @@ def _best(pairs: list[tuple[Callable[[int], object], Callable[[int], object]]], 
             best[i][1] = min(best[i][1], _per_call(base, n))
             best[i][0] = min(best[i][0], _per_call(val, n))
     return [(a, b) for a, b in best]
+
+
+LAT_BLOCK = 50
+LAT_ROUNDS = 30
+GAP_S = 0.002
+
+
+MODES = ("plain", "tls", "secured")
+
+
+def _pair(mode: str, root: Path) -> tuple[BeaconLink, BeaconLink, list[float]]:
+    """Car A -> car B: ``plain``, ``tls`` (mutual TLS + ACL, unsigned) or ``secured`` (and signed beacons);
+    returns the links and B's list of one-way latencies [s]."""
+    cfgs = loopback_mesh(2)
+    got: list[float] = []
+    guards: list[auth.Guard | None] = [None, None]
+    if mode != "plain":
+        access = tls.acl("bench", tls.rights("bench", {"A": [], "B": ["A"]}, []))
+        cfgs = [tls.secure(c, keystore.credentials(root, f"car-{r}"), access) for c, r in zip(cfgs, "AB")]
+    if mode == "secured":
+        guards = [auth.Guard(keystore.signer(root, "car-A", auth.wall_us), None),
+                  auth.Guard(None, keystore.verifier(root, ["car-A"]))]
+    a = BeaconLink(cfgs[0], "bench", "A", [], False, guard=guards[0])
+    b = BeaconLink(cfgs[1], "bench", "B", ["A"], False, guard=guards[1],
+                   on_beacon=lambda bc, _rx: got.append(time.perf_counter() - bc.timestamp_s))
+    return a, b, got
+
+
+def _latency() -> list[Figure]:
+    import statistics
+    import tempfile
+
+    from tools import keys
+
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "keys"
+        keys.init(root, "bench", ["A", "B"], ["127.0.0.1"])
+        pairs = {name: _pair(name, root) for name in MODES}
+        try:
+            seq = dict.fromkeys(pairs, 0)
+            for name, (a, b, got) in pairs.items():  # connected, and warm
+                end = time.monotonic() + 10.0
+                while len(got) < 20 and time.monotonic() < end:
+                    a.publish_beacon(msg.Beacon(time.perf_counter(), "A", seq[name], 0.0, 0.0, 0.0, 0.0))
+                    seq[name] += 1
+                    time.sleep(0.01)
+                got.clear()
+            sent = dict.fromkeys(pairs, 0)
+            for rnd in range(LAT_ROUNDS):
+                for name in MODES[rnd % 3:] + MODES[:rnd % 3]:
+                    a = pairs[name][0]
+                    for _ in range(LAT_BLOCK):
+                        a.publish_beacon(msg.Beacon(time.perf_counter(), "A", seq[name], 0.0, 0.0, 0.0, 0.0))
+                        seq[name] += 1
+                        sent[name] += 1
+                        time.sleep(GAP_S)
+            time.sleep(0.3)
+            lat = {name: sorted(p[2]) for name, p in pairs.items()}
+        finally:
+            for a, b, _ in pairs.values():
+                a.close()
+                b.close()
+
+    def q(v: list[float], f: float) -> float:
+        return v[min(len(v) - 1, int(f * len(v)))] * 1e6 if v else float("nan")
+
+    p50 = {k: statistics.median(v) * 1e6 if v else float("nan") for k, v in lat.items()}
+    p99 = {k: q(v, 0.99) for k, v in lat.items()}
+    add50, add99 = p50["secured"] - p50["plain"], p99["secured"] - p99["plain"]
+    lost = {k: sent[k] - len(v) for k, v in lat.items()}
+    return [
+        Figure("beacon one-way p50, secured (tls + ACL + HMAC)", p50["secured"], "us", "plain tcp, unsigned",
+               p50["plain"], f"added <= 30 (added {add50:.0f})", add50 <= 30),
+        Figure("beacon one-way p99, secured (tls + ACL + HMAC)", p99["secured"], "us", "plain tcp, unsigned",
+               p99["plain"], f"added <= 100 (added {add99:.0f})", add99 <= 100),
+        Figure("beacon one-way p50, mutual TLS + ACL only", p50["tls"], "us", "plain tcp, unsigned", p50["plain"]),
+        Figure("beacons lost, secured", lost["secured"], "msgs", "plain", lost["plain"]),
+    ]
 
 
 def run() -> list[Figure]:
@@ -140,6 +225,7 @@ def run() -> list[Figure]:
         Figure("reference encode + Ed25519 sign", sr * us, "us/msg", "encode_reference", er * us),
         Figure("reference Ed25519 verify + decode", vr * us, "us/msg", "decode_reference", dr * us),
         Figure("100 senders: verify + decode", rate, "msg/s", "decode only", base_rate, ">= 5000", rate >= 5000),
+        *_latency(),
     ]
 
 

@@ -52,6 +52,9 @@ TAG_LEN = {HMAC: 8, ED25519: 64}
 HEAD_STRUCT = struct.Struct("<20sQB")
 #: Signed trailer sizes by scheme [bytes].
 TRAILER_LEN = {s: HEAD_STRUCT.size + n for s, n in TAG_LEN.items()}
+_HEAD_LEN, _HMAC_LEN = HEAD_STRUCT.size, TAG_LEN[HMAC]
+_TS_UNPACK = struct.Struct("<Q").unpack_from
+_HEAD_PACK = HEAD_STRUCT.pack
 
 #: Reasons a signed payload is rejected (``BeaconRejected.reason``), counted beside those of
 #: :data:`comms.messages.REJECT_REASONS`.
@@ -144,6 +147,7 @@ class Signer:
                                 f"Ed25519 private key, got {type(key).__name__}")
         self._clock_us = clock_us
         self._last_us = 0
+        self._kx: dict[str, bytes] = {}
 
     def sign(self, key_expr: str, payload: bytes) -> bytes:
         """``payload`` + the trailer for ``key_expr``.
@@ -157,10 +161,13 @@ class Signer:
         """
         ts = max(int(self._clock_us()), self._last_us + 1)
         self._last_us = ts
-        head = HEAD_STRUCT.pack(self._sender_raw, ts, self.scheme)
-        signed = payload + head
+        head = _HEAD_PACK(self._sender_raw, ts, self.scheme)
         if self.scheme == HMAC:
-            return payload + hmac_tag(self._secret, key_expr, signed) + head
+            kx = self._kx.get(key_expr)
+            if kx is None:
+                kx = self._kx[key_expr] = key_expr.encode() + b"\0"
+            return payload + hmac.digest(self._secret, kx + payload + head, "sha256")[:_HMAC_LEN] + head
+        signed = payload + head
         return payload + self._ed.sign(key_expr.encode() + b"\0" + signed) + head
 
 
@@ -222,6 +229,9 @@ class Verifier:
     def __init__(self, keys: Mapping[str, bytes | Ed25519PublicKey], *, reorder_window_us: int = REORDER_WINDOW_US,
                  max_future_us: int = MAX_FUTURE_US, max_age_us: int = MAX_AGE_US) -> None:
         self.keys = dict(keys)
+        self._by_raw = {m.encode("ascii").ljust(20, b"\0"): (m, k) for m, k in self.keys.items()}
+        self._kx: dict[str, bytes] = {}
+        self._signer_of: dict[str, str] = {}
         self.reorder_window_us = int(reorder_window_us)
         self.max_future_us = int(max_future_us)
         self.max_age_us = int(max_age_us)
@@ -251,6 +261,31 @@ class Verifier:
             who may not send on this key), ``replay`` (not newer than the sender's newest outside the
             reordering window, seen before, or too old for a first message) or ``future``.
         """
+        # Fast path for a trusted HMAC sender: one unpack, one dict lookup, one HMAC; the rest as split().
+        n = len(payload) - _HEAD_LEN - _HMAC_LEN
+        hit = self._by_raw.get(payload[n + _HMAC_LEN:n + _HMAC_LEN + 20]) if n >= 0 else None
+        if hit is not None and payload[-1] == HMAC and type(hit[1]) is bytes:
+            sender, key = hit
+            kx = self._kx.get(key_expr)
+            if kx is None:
+                kx = self._kx[key_expr] = key_expr.encode() + b"\0"
+            message, head = payload[:n], payload[n + _HMAC_LEN:]
+            if not hmac.compare_digest(hmac.digest(key, kx + message + head, "sha256")[:_HMAC_LEN],
+                                       payload[n:n + _HMAC_LEN]):
+                raise BeaconRejected("bad_tag", f"HMAC of {sender} on {key_expr}")
+            ts = _TS_UNPACK(head, 20)[0]
+        else:
+            sender, message, ts = self._verify_checked(key_expr, payload)
+        # authentic from here on: only now may the sender's state change
+        want = self._signer_of.get(key_expr)
+        if want is None:
+            want = self._signer_of[key_expr] = expected_signer(key_expr) or ""
+        if want and want != sender:
+            raise BeaconRejected("key_mismatch", f"{sender} signed a message on {key_expr} (only {want} may)")
+        self._fresh(sender, ts, int(now_us))
+        return sender, message
+
+    def _verify_checked(self, key_expr: str, payload: bytes) -> tuple[str, bytes, int]:
         t = split(payload)
         key = self.keys.get(t.sender)
         if key is None:
@@ -265,17 +300,18 @@ class Verifier:
                 key.verify(t.tag, key_expr.encode() + b"\0" + t.signed)
             except InvalidSignature:
                 raise BeaconRejected("bad_tag", f"Ed25519 of {t.sender} on {key_expr}") from None
-        # authentic from here on: only now may the sender's state change
-        want = expected_signer(key_expr)
-        if want is not None and want != t.sender:
-            raise BeaconRejected("key_mismatch", f"{t.sender} signed a message on {key_expr} (only {want} may)")
-        self._fresh(t.sender, t.ts_us, int(now_us))
-        return t.sender, t.message
+        return t.sender, t.message, t.ts_us
 
     def _fresh(self, sender: str, ts: int, now: int) -> None:
         if ts > now + self.max_future_us:
             raise BeaconRejected("future", f"{sender}: timestamp {(ts - now) / 1e6:.3f} s ahead")
         st = self._state.get(sender)
+        if (st is not None and st.newest < ts and st.order and len(st.order) < SEEN_MAX
+                and st.order[0] > ts - self.reorder_window_us):
+            st.newest = ts  # in order, nothing to prune: the common case
+            st.seen.add(ts)
+            st.order.append(ts)
+            return
         if st is None:
             if ts < now - self.max_age_us:
                 raise BeaconRejected("replay", f"{sender}: first message {(now - ts) / 1e6:.3f} s old")

@@ -178,3 +178,13 @@ def test_memory_is_bounded_and_eviction_never_reopens_a_replay() -> None:
     for p in (sent[0], sent[100], sent[-1]):
         assert _reason(v, KA, p, clock.t) == "replay"
     assert _reason(v, KA, skipped, clock.t) == "replay"  # evicted below the raised floor: refused, not reopened
+
+
+def test_zero_reordering_window_takes_only_newer() -> None:
+    clock = Clock(T0)
+    s = auth.Signer("car-A", SECRET_A, clock)
+    v = auth.Verifier({"car-A": SECRET_A}, reorder_window_us=0)
+    first, second = s.sign(KA, b"1"), s.sign(KA, b"2")
+    v.verify(KA, second, T0)
+    assert _reason(v, KA, first, T0) == "replay" and _reason(v, KA, second, T0) == "replay"
+    assert v.verify(KA, s.sign(KA, b"3"), T0)[1] == b"3"
