@@ -226,6 +226,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--wait-peer", default=None, metavar="NAME",
                         help="start the scripted profile when this liveliness token appears (the SITL passes "
                              "'plant': t = 0 is the plant's step 0)")
+    from comms import security  # issue 22: --keys DIR | --insecure
+
+    security.add_arguments(parser)
     parser.add_argument("--start-delay", type=float, default=0.0,
                         help="wait this long [s] after the session opens before t = 0 (lets peers connect)")
 
@@ -398,7 +401,11 @@ def main(args: argparse.Namespace) -> int:
     cfg = ZenohConfig.from_dict(getattr(sc, "zenoh", None) or {}, listen=args.zenoh_listen,
                                 connect=args.zenoh_connect, mode=args.zenoh_mode)
     seed = args.seed if args.seed is not None else int(getattr(sc, "seed", 0) or 0)
-    pub = _Publisher(cfg, fleet)
+    from comms import security  # security hook (issue 22): TLS + ACL, references signed with Ed25519
+
+    sec = security.for_member(getattr(args, "keys", None), "remote", fleet, sc.topology.hears(sc.robot_ids),
+                              sc.topology.reference_to, [], who="remote")
+    pub = _Publisher(sec.apply(cfg) if sec else cfg, fleet, guard=sec.guard if sec else None)
     try:
         if args.wait_peer and not args.lockstep:
             from comms.session import wait_for_token

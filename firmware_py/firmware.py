@@ -69,6 +69,9 @@ NOT_CONTROLLING = (SafetyMode.STANDBY, SafetyMode.FAULT)
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_process_arguments(p, lockstep_timeout_s=5.0)
+    from comms import security  # issue 22: --keys DIR | --insecure
+
+    security.add_arguments(p)
     p.add_argument("--robot", required=True, help="this car's id in the scenario")
     p.add_argument("--arm", action="store_true", help="arm (BALANCING) at the first cycle; SIGUSR1 re-arms later")
     p.add_argument("--sensor-phase-ms", type=float, default=1e3 * SENSOR_PHASE_S, metavar="MS",
@@ -538,8 +541,18 @@ def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace, clock: Any)
     from comms.session import ZenohConfig
 
     cfg = ZenohConfig.from_dict(sc.zenoh, listen=args.zenoh_listen, connect=args.zenoh_connect)
+    # --- security hook (issue 22): every key file checked here, before the car can arm
+    from comms import security
+
+    hears, ref_to = sc.topology.hears(sc.robot_ids), sc.topology.reference_to
+    trusts = [f"car-{h}" for h in hears[robot_id]] + (["remote"] if robot_id in ref_to else [])
+    sec = security.for_member(getattr(args, "keys", None), f"car-{robot_id}", sc.fleet, hears, ref_to, trusts,
+                              who=f"firmware {robot_id}")
+    cfg = sec.apply(cfg) if sec is not None else cfg
+    # --- end security hook
     return BeaconLink(cfg, sc.fleet, robot_id, sc.topology.hears(sc.robot_ids)[robot_id],
-                      robot_id in sc.topology.reference_to, beacon_period_s=1.0 / sc.rates.beacon_hz, clock=clock)
+                      robot_id in sc.topology.reference_to, beacon_period_s=1.0 / sc.rates.beacon_hz, clock=clock,
+                      guard=sec.guard if sec is not None else None)
 
 
 def main(args: argparse.Namespace) -> int:

@@ -39,6 +39,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="real-time mode: this many times faster than real time")
     p.add_argument("--bus", default="auto", metavar="auto|INTERFACE[:CHANNEL]",
                    help="CAN bus shared by all processes (default auto)")
+    from comms import security  # issue 22: --keys DIR | --insecure (default: throwaway keys in OUT/keys)
+
+    security.add_arguments(p)
     p.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
     p.add_argument("--seed", type=int, default=None, help="override the scenario's seed")
     p.add_argument("--no-record", action="store_true", help="do not start the recorder (no run.mcap)")
@@ -320,8 +323,11 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     logs.mkdir(parents=True, exist_ok=True)
     names = (["recorder"] if not args.no_record else []) + [f"firmware-{r}" for r in sc.robot_ids] + ["remote", "plant"]
     mesh = loopback_mesh(len(names))
+    from tools.keys import security_args  # security hook (issue 22): --keys DIR (throwaway ones by default)
+
+    sec = security_args(args, sc, out)
     zen = {n: [*(x for ep in m.listen for x in ("--zenoh-listen", ep)),
-               *(x for ep in m.connect for x in ("--zenoh-connect", ep))] for n, m in zip(names, mesh)}
+               *(x for ep in m.connect for x in ("--zenoh-connect", ep)), *sec] for n, m in zip(names, mesh)}
     common = ["--duration", repr(sc.duration_s), "--seed", str(sc.seed)]
     wait = ([] if args.no_record else ["--wait-peer", "recorder"]) + ["--ready-timeout", repr(args.ready_timeout)]
     # Real time: SCHED_FIFO, the plant (the cars' physics and sensor nodes) above the firmwares; where

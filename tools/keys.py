@@ -19,6 +19,7 @@ import ipaddress
 import os
 import pathlib
 import secrets
+from typing import Any
 
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
@@ -207,3 +208,32 @@ def main(args: argparse.Namespace) -> int:
         serial = revoke(root, args.member)
         print(f"keys: revoked {args.member} (serial {serial:x}) in {root / ks.CRL}")
     return 0
+
+
+def throwaway(root: pathlib.Path, fleet: str, cars: list[str]) -> pathlib.Path:
+    """Keys for one run in ``root`` (made again unless it already holds every member of this fleet)."""
+    import shutil
+
+    members = [member_id("car", c) for c in cars] + list(ROLES)
+    if (root / ks.CA_CERT).exists():
+        try:
+            for m in members:
+                ks.credentials(root, m)
+            return root
+        except ConfigError:
+            shutil.rmtree(root)
+    init(root, fleet, cars, ["127.0.0.1"])
+    return root
+
+
+def security_args(args: argparse.Namespace, sc: Any, out: pathlib.Path) -> list[str]:
+    """The launcher's children's security arguments: ``--insecure``, the given ``--keys``, or throwaway keys
+    made in ``OUT/keys`` (announced on stdout, so a run says how it was secured)."""
+    if getattr(args, "insecure", False):
+        print("dualbeacon sitl: INSECURE (--insecure): Zenoh links without TLS, ACL or signatures", flush=True)
+        return ["--insecure"]
+    given = getattr(args, "keys", None)
+    root = pathlib.Path(given) if given else throwaway(out / "keys", sc.fleet, list(sc.robot_ids))
+    print(f"dualbeacon sitl: secured: mutual TLS, ACL and signed messages, keys in {root}"
+          f"{'' if given else ' (throwaway, made for this run)'}", flush=True)
+    return ["--keys", str(root)]

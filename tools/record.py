@@ -213,6 +213,7 @@ class Recorder:
         self.order = list(order or [])
         self.clock_ns = clock_ns
         self.loss = LossAccounting()
+        self.guard: Any = None  # security hook (issue 22): a comms.auth.Guard verifying beacons and references
         # CAN accounting is updated without a lock: feed on_can_frame from one thread (one CanTap).
         self._zen_lock = threading.Lock()
         self._plant: dict[str, dict[str, Any]] = {}
@@ -358,6 +359,8 @@ class Recorder:
             if len(self._key_kinds) < _MAX_CACHED_KEYS:
                 self._key_kinds[key] = kind
         try:
+            if self.guard is not None and kind in ("beacon", "reference"):  # security hook (issue 22)
+                payload = self.guard.open(key, payload)
             if kind == "telemetry":
                 t = zm.decode_telemetry(payload, key)
                 rid = t.robot_id
@@ -728,6 +731,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7501 (repeatable)")
     parser.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
     parser.add_argument("--no-zenoh", action="store_true", help="do not subscribe to Zenoh")
+    from comms import security  # issue 22: --keys DIR | --insecure
+
+    security.add_arguments(parser)
     parser.add_argument("--zenoh-poll-ms", type=float, default=ZENOH_POLL_S * 1e3, metavar="MS",
                         help="batch Zenoh samples the same way (default %(default)g; their log times come up to MS "
                              "after the receive); 0 handles each in Zenoh's callback")
@@ -835,6 +841,19 @@ def main(args: argparse.Namespace) -> int:
             from comms.session import ZenohConfig, open_session
 
             zcfg = ZenohConfig.from_dict(zenoh_block, connect=args.zenoh_connect, listen=args.zenoh_listen)
+            # --- security hook (issue 22): TLS + ACL; verify what is logged, count what is rejected
+            from base.errors import ConfigError
+            from comms import security
+
+            if args.keys and scen is None:
+                raise ConfigError("command line", "--keys", "a --scenario too (the ACL comes from its graph)")
+            sec = None if scen is None else security.for_member(
+                args.keys, "recorder", fleet, scen.topology.hears(scen.robot_ids), scen.topology.reference_to,
+                [f"car-{r}" for r in scen.robot_ids] + ["remote"], signs=False, who="dualbeacon record")
+            if sec is not None:
+                zcfg, rec.guard = sec.apply(zcfg), sec.guard
+            log.metadata("security", {"secured": str(sec is not None).lower(), "keys": args.keys or ""})
+            # --- end security hook
             zen_tap = ZenohTap(open_session(zcfg), fleet, rec, poll_s=max(0.0, args.zenoh_poll_ms) / 1e3)
         viz.start()
         where = []

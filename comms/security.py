@@ -1,0 +1,89 @@
+"""One process's security from the command line: ``--keys DIR`` or ``--insecure``, and what they give.
+
+Each process (firmware, remote, plant, recorder) adds :func:`add_arguments` to its parser and calls
+:func:`for_member`; with keys it gets a :class:`Security` that turns its Zenoh config into mutual TLS
+with the scenario's ACL (:meth:`Security.apply`) and a :class:`comms.auth.Guard` that signs what it
+puts and verifies what it hears. Every key file is checked here, before any session opens.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+from comms import auth, keystore, tls
+from comms.session import ZenohConfig
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--keys DIR`` and ``--insecure``."""
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument("--keys", default=None, metavar="DIR",
+                   help="fleet key directory (dualbeacon keys init): mutual TLS, the ACL, signed messages")
+    g.add_argument("--insecure", action="store_true",
+                   help="no TLS, no ACL, no signatures: anyone on the network can drive the fleet")
+
+
+@dataclass(frozen=True)
+class Security:
+    """A member's checked credentials, the fleet's ACL, and its guard."""
+
+    member: str
+    creds: keystore.Credentials
+    access_control: dict[str, Any]
+    guard: auth.Guard
+
+    def apply(self, cfg: ZenohConfig) -> ZenohConfig:
+        """``cfg`` on mutual TLS with the ACL (:func:`comms.tls.secure`)."""
+        return tls.secure(cfg, self.creds, self.access_control)
+
+
+def for_member(keys_dir: str | None, member: str, fleet: str, hears: Mapping[str, Iterable[str]],
+               reference_to: Iterable[str], trusts: Iterable[str], signs: bool = True,
+               who: str = "dualbeacon") -> Security | None:
+    """The member's :class:`Security`, or None (and a warning on stderr) without keys.
+
+    Parameters
+    ----------
+    keys_dir : str or None
+        The key directory; None: unsecured.
+    member : str
+        This process's member id (:func:`comms.auth.member_id`).
+    fleet, hears, reference_to
+        The scenario's fleet name and graph (:func:`comms.tls.rights`).
+    trusts : iterable of str
+        Member ids whose messages this process verifies.
+    signs : bool
+        Whether it signs what it puts (False: a receiver only).
+    who : str
+        Name for the warning.
+
+    Raises
+    ------
+    ConfigError
+        A key file missing, with loose permissions, of another CA, expired, revoked or another member's.
+    """
+    if keys_dir is None:
+        print(f"{who}: INSECURE: Zenoh links without TLS, ACL or signatures (--keys DIR secures them)",
+              file=sys.stderr, flush=True)
+        return None
+    hears = {r: list(h) for r, h in hears.items()}
+    revoked_ids = [m for m in [*(auth.member_id("car", r) for r in hears), "remote", "plant", "recorder"]
+                   if _revoked(keys_dir, m)]
+    access = tls.acl(fleet, tls.rights(fleet, hears, reference_to), revoked_ids)
+    signer = keystore.signer(keys_dir, member, auth.wall_us) if signs else None
+    creds = keystore.credentials(keys_dir, member)
+    guard = auth.Guard(signer, keystore.verifier(keys_dir, list(trusts)))
+    return Security(member, creds, access, guard)
+
+
+def _revoked(keys_dir: str, member: str) -> bool:
+    from base.errors import ConfigError
+
+    try:
+        keystore.check_certificate(keys_dir, member)
+    except ConfigError as exc:
+        return exc.field in ("serial", "validity", "certificate")
+    return False
