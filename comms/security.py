@@ -87,3 +87,12 @@ def _revoked(keys_dir: str, member: str) -> bool:
     except ConfigError as exc:
         return exc.field in ("serial", "validity", "certificate")
     return False
+
+
+def rejection_fields(link: Any) -> dict[str, float]:
+    """Telemetry fields: beacons and references a link has rejected so far, every reason together
+    (the reasons are in its ``counters()``). Empty for a link without those counts."""
+    validator, refs = getattr(link, "validator", None), getattr(link, "reference_rejected", None)
+    if validator is None or refs is None:
+        return {}
+    return {"rejected_beacons": float(validator.rejected), "rejected_references": float(sum(refs.values()))}

@@ -27,6 +27,7 @@ import numpy as np
 
 from comms.messages import Beacon, SafetyMode, Telemetry
 from comms.remote import integrate_reference
+from comms.security import rejection_fields
 from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
 from firmware_py.safety import Mode, describe_causes
@@ -307,6 +308,7 @@ class CarShell:
                   "steps": float(self.k), "loop_period_s": self.loop_period_s, "compute_s": self.compute_s,
                   "overruns": float(self.overruns), "degraded": float(bool(self.missing)),
                   "sensor_age_s": self.sensor_age_s}
+        fields.update(rejection_fields(self.link))  # security hook (issue 22): rejections in telemetry
         self.link.publish_telemetry(Telemetry(t_s, self.robot_id, self.telemetry_seq, self.beacon_mode(),
                                               tuple(self.missing), fields))
         self.telemetry_seq += 1
@@ -628,7 +630,8 @@ def main(args: argparse.Namespace) -> int:
               f"{ {k: v for k, v in (shell.io.rejected | {'malformed': bus.health().rx_malformed}).items() if v} or 'none'}; "
               f"unpaired sensor samples "
               f"{shell.io.unpaired_samples}; beacons "
-              f"{ {k: v for k, v in counters.get('rejected', {}).items() if v} or 'none rejected'}",
+              f"{ {k: v for k, v in counters.get('rejected', {}).items() if v} or 'none rejected'}; references "
+              f"{ {k: v for k, v in counters.get('reference_rejected', {}).items() if v} or 'none rejected'}",
               file=sys.stderr, flush=True)
         if link is not None:
             link.close()

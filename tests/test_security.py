@@ -12,7 +12,7 @@ import pytest
 import zenoh
 
 from base.errors import ConfigError
-from comms import auth, keystore, tls
+from comms import auth, keystore, security, tls
 from comms import messages as m
 from comms.link import BeaconLink
 from comms.messages import Beacon, Reference, SafetyMode
@@ -230,6 +230,8 @@ def test_replayed_beacons_and_references_are_rejected_and_counted(keydir: pathli
         after = a.counters()
         assert after["rejected"]["replay"] == n_b and after["reference_rejected"]["replay"] == n_r
         assert a.reference_received()[0].seq < 10_000_000
+        tele = security.rejection_fields(a)  # what the firmware puts in its telemetry
+        assert tele["rejected_beacons"] >= n_b and tele["rejected_references"] >= n_r + 2
         # the real senders are not locked out
         acc = after["accepted"]
         sent = remote.send(0.0, -0.5)
@@ -293,3 +295,24 @@ def test_keys_cli_never_prints_a_secret(tmp_path: pathlib.Path, capsys: pytest.C
     assert sorted(p.name for p in root.iterdir()) == sorted(["ca.key", "ca.pem", "crl.pem", "car-A", "car-B",
                                                             "car-D", "plant", "recorder", "remote"])
     assert len(keystore.revoked_serials(root)) == 1
+
+
+def test_process_security_from_the_command_line(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]) -> None:
+    hears = {"A": ["B"], "B": ["A"]}
+    assert security.for_member(None, "car-A", FLEET, hears, ["A"], ["car-B"], who="firmware A") is None
+    assert "firmware A: INSECURE" in capsys.readouterr().err
+    root = keys.throwaway(tmp_path / "keys", FLEET, ["A", "B"])
+    ca = (root / "ca.pem").read_bytes()
+    assert keys.throwaway(tmp_path / "keys", FLEET, ["A", "B"]) == root and (root / "ca.pem").read_bytes() == ca
+    keys.throwaway(tmp_path / "keys", FLEET, ["A", "B", "C"])  # another fleet: made again
+    assert (root / "ca.pem").read_bytes() != ca and (root / "car-C" / "cert.pem").exists()
+    keys.revoke(root, "car-B")
+    sec = security.for_member(str(root), "car-A", FLEET, hears, ["A"], ["car-B", "remote"])
+    assert sec is not None and sec.guard.signer.sender == "car-A"
+    assert sorted(sec.guard.verifier.keys) == ["remote"]  # B revoked
+    assert {s_["id"] for s_ in sec.access_control["subjects"]} == {"car-A", "remote", "plant", "recorder"}
+    cfg = sec.apply(ZenohConfig(listen=["tcp/127.0.0.1:7000"]))
+    assert cfg.listen == ["tls/127.0.0.1:7000"] and cfg.extra["access_control"]["default_permission"] == "deny"
+    os.chmod(root / "car-A" / "hmac.key", 0o640)
+    with pytest.raises(ConfigError, match=r"car-A/hmac\.key: field 'permissions'"):
+        security.for_member(str(root), "car-A", FLEET, hears, ["A"], ["remote"])
