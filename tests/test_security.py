@@ -316,3 +316,12 @@ def test_process_security_from_the_command_line(tmp_path: pathlib.Path, capsys: 
     os.chmod(root / "car-A" / "hmac.key", 0o640)
     with pytest.raises(ConfigError, match=r"car-A/hmac\.key: field 'permissions'"):
         security.for_member(str(root), "car-A", FLEET, hears, ["A"], ["remote"])
+
+
+def test_expired_certificate_is_named(keydir: pathlib.Path) -> None:
+    import datetime as dt
+
+    later = dt.datetime.now(dt.timezone.utc) + dt.timedelta(days=keys.DEFAULT_DAYS + 1)
+    with pytest.raises(ConfigError, match=r"car-A/cert\.pem: field 'validity': expected a certificate valid now"):
+        keystore.check_certificate(keydir, "car-A", now=later)
+    keystore.check_certificate(keydir, "car-A")
