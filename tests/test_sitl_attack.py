@@ -126,6 +126,10 @@ def test_an_attacker_on_every_endpoint_cannot_take_the_fleet(tmp_path: pathlib.P
     for r in "AC":
         assert "'replay'" in lines[r].split("; references")[0], lines[r]
     print(f"attack: {counts}; stop lines: " + " | ".join(lines.values()))
+    from tools.report import security_line
+
+    line = security_line(str(f.out))  # what `dualbeacon report` prints for the run
+    assert line and line.startswith("security: secured") and "'replay'" in line, line
 
     by: dict[str, list[tuple[float, dict]]] = {}
     topics = [f"/plant/{r}/state" for r in "ABC"] + [f"/robot/{r}/telemetry" for r in "ABC"]

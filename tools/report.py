@@ -123,6 +123,30 @@ def what_happened(data: RunData) -> list[str]:
     return lines
 
 
+def security_line(run: str) -> str | None:
+    """Whether the run was secured, and the Zenoh messages its recorder rejected by reason (issue 22);
+    None for a log without the recorder's ``security`` metadata (``sim``, older logs)."""
+    from mcap.reader import make_reader
+
+    p = pathlib.Path(run)
+    p = p if p.suffix == ".mcap" else p / "run.mcap"
+    sec = rejected = None
+    try:
+        with p.open("rb") as f:
+            for m in make_reader(f).iter_metadata():
+                if m.name == "security":
+                    sec = dict(m.metadata)
+                elif m.name == "loss_summary":
+                    rejected = json.loads(m.metadata.get("zenoh_rejected", "{}"))
+    except Exception:  # noqa: BLE001 - the claims above were read from the same file; this line is extra
+        return None
+    if sec is None:
+        return None
+    how = "secured (mutual TLS, ACL, signed beacons and references)" if sec.get("secured") == "true" else "INSECURE"
+    got = {k: v for k, v in (rejected or {}).items() if v}
+    return f"security: {how}; Zenoh messages the recorder rejected: {got or 'none'}"
+
+
 def main(args: argparse.Namespace) -> int:
     runs = {}
     failed = 0
@@ -144,6 +168,9 @@ def main(args: argparse.Namespace) -> int:
                 print("\nwhat happened:")
                 for line in incidents:
                     print(textwrap.fill(line, 110, initial_indent="  ", subsequent_indent="    "))
+            sec_line = security_line(d)  # issue 22
+            if sec_line:
+                print(f"\n{sec_line}")
         if args.figures:
             from tools.figures import draw_figures
 
