@@ -845,14 +845,15 @@ def main(args: argparse.Namespace) -> int:
             from base.errors import ConfigError
             from comms import security
 
-            if args.keys and scen is None:
+            keys_dir = getattr(args, "keys", None)
+            if keys_dir and scen is None:
                 raise ConfigError("command line", "--keys", "a --scenario too (the ACL comes from its graph)")
             sec = None if scen is None else security.for_member(
-                args.keys, "recorder", fleet, scen.topology.hears(scen.robot_ids), scen.topology.reference_to,
+                keys_dir, "recorder", fleet, scen.topology.hears(scen.robot_ids), scen.topology.reference_to,
                 [f"car-{r}" for r in scen.robot_ids] + ["remote"], signs=False, who="dualbeacon record")
             if sec is not None:
                 zcfg, rec.guard = sec.apply(zcfg), sec.guard
-            log.metadata("security", {"secured": str(sec is not None).lower(), "keys": args.keys or ""})
+            log.metadata("security", {"secured": str(sec is not None).lower(), "keys": keys_dir or ""})
             # --- end security hook
             zen_tap = ZenohTap(open_session(zcfg), fleet, rec, poll_s=max(0.0, args.zenoh_poll_ms) / 1e3)
         viz.start()
