@@ -1,4 +1,4 @@
-"""End-to-end message authentication for Zenoh payloads: a signed trailer, and its stateful check. Pure.
+"""End-to-end message authentication for Zenoh payloads: a signed trailer, and its stateful check. No I/O.
 
 A signed payload is the message's own bytes (:mod:`comms.messages`), then the tag, then a fixed
 29-byte head at the very end (so it is found without knowing the scheme):
@@ -37,8 +37,8 @@ import threading
 import time
 from collections import deque
 from collections.abc import Callable, Mapping
-from typing import Any
 from dataclasses import dataclass
+from typing import Any
 
 from cryptography.exceptions import InvalidSignature
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
