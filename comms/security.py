@@ -80,12 +80,15 @@ def for_member(keys_dir: str | None, member: str, fleet: str, hears: Mapping[str
 
 
 def _revoked(keys_dir: str, member: str) -> bool:
+    """True for a member whose certificate is here and revoked or expired. A member whose certificate is not
+    here keeps its place in the ACL (its CA-signed certificate is its name); so every machine holds every
+    member's public ``cert.pem``, and a revocation reaches the ACL."""
     from base.errors import ConfigError
 
     try:
         keystore.check_certificate(keys_dir, member)
     except ConfigError as exc:
-        return exc.field in ("serial", "validity", "certificate")
+        return exc.field in ("serial", "validity")
     return False
 
 
