@@ -325,3 +325,33 @@ def test_expired_certificate_is_named(keydir: pathlib.Path) -> None:
     with pytest.raises(ConfigError, match=r"car-A/cert\.pem: field 'validity': expected a certificate valid now"):
         keystore.check_certificate(keydir, "car-A", now=later)
     keystore.check_certificate(keydir, "car-A")
+
+
+def test_export_gives_a_car_what_it_needs_and_nothing_more(tmp_path: pathlib.Path) -> None:
+    root = tmp_path / "fleet"
+    keys.init(root, FLEET, CARS, ["127.0.0.1"])
+    sc = tmp_path / "sc.yaml"
+    sc.write_text((pathlib.Path(__file__).parent.parent / "scenarios" / "paper" / "first_order_directed.yaml")
+                  .read_text())
+    from tools.scenario import load_scenario
+
+    s_ = load_scenario(str(sc))
+    hears = s_.topology.hears(s_.robot_ids)
+    car = next(r for r in s_.robot_ids if len(hears[r]) < len(s_.robot_ids) - 1)  # one that does not hear all
+    out = tmp_path / "bundle"
+    assert cli.main(["keys", "export", str(root), f"car-{car}", str(out), "--scenario", str(sc)]) == 0
+    files = {p.relative_to(out).as_posix() for p in out.rglob("*") if p.is_file()}
+    assert "ca.key" not in files and "remote/ed25519.key" not in files and "remote/key.pem" not in files
+    assert {f"car-{car}/key.pem", f"car-{car}/hmac.key", "remote/ed25519.pub", "crl.pem", "ca.pem"} <= files
+    assert {f"{m}/cert.pem" for m in ["car-A", "car-B", "car-C", "remote", "plant", "recorder"]} <= files
+    not_heard = [r for r in s_.robot_ids if r != car and r not in hears[car]]
+    assert not_heard and all(f"car-{r}/hmac.key" not in files for r in not_heard)
+    for p in out.rglob("*"):
+        if p.name in ("key.pem", "hmac.key"):
+            assert (p.stat().st_mode & 0o777) == 0o600, p
+    # the bundle alone runs the car: credentials, signer, verifier of whom it hears and of the remote
+    trusts = [f"car-{h}" for h in hears[car]] + ["remote"]
+    sec = security.for_member(str(out), f"car-{car}", s_.fleet, hears, s_.topology.reference_to, trusts)
+    assert sec is not None and sorted(sec.guard.verifier.keys) == sorted(trusts)
+    assert {x["id"] for x in sec.access_control["subjects"]} == {"car-A", "car-B", "car-C", "remote", "plant",
+                                                                 "recorder"}

@@ -7,6 +7,8 @@
 - ``keys add DIR MEMBER``: one more member (a new car), signed by the same CA.
 - ``keys revoke DIR MEMBER``: puts its certificate in ``crl.pem``; receivers drop its signing key, the
   generated ACL gives it nothing, and its own processes refuse to start.
+- ``keys export DIR MEMBER OUT [--scenario S]``: what one machine needs, and nothing more, in a new
+  directory to copy to it (docs/security.md, "Keys").
 
 Private keys are written 0600 through ``os.open`` (never readable by others, not even for a moment)
 and never printed.
@@ -147,6 +149,41 @@ def revoke(root: pathlib.Path, member: str) -> int:
     return cert.serial_number
 
 
+def export(root: pathlib.Path, member: str, out: pathlib.Path, hears: list[str]) -> list[pathlib.Path]:
+    """Copy what one machine needs into ``out`` (docs/security.md, "Keys"): the CA's certificate, the
+    revocation list, every member's public certificate, the member's own directory, and the signing keys of
+    those it verifies (a car: the cars in ``hears`` and the remote's public key; the recorder: every car's
+    and the remote's). Never ``ca.key`` nor another member's private key. Returns the files written.
+
+    Raises
+    ------
+    ConfigError
+        ``out`` already exists, or a file it needs is missing.
+    """
+    import shutil
+
+    if out.exists():
+        raise ConfigError(str(out), "export", "a directory that does not exist yet", "exists")
+    ks.credentials(root, member)  # the member itself is whole and valid
+    members = sorted(p.name for p in root.iterdir() if p.is_dir() and MEMBER_RE.match(p.name))
+    want = [root / ks.CA_CERT, root / ks.CRL, *(root / m / ks.CERT for m in members),
+            *(p for p in (root / member).iterdir() if p.is_file())]
+    if member.startswith("car-") or member == "recorder":
+        heard = [member_id("car", h) for h in hears] if member != "recorder" else \
+            [m for m in members if m.startswith("car-")]
+        want += [root / m / ks.HMAC_KEY for m in heard] + [root / "remote" / ks.ED_PUB]
+    written = []
+    for src in dict.fromkeys(want):
+        rel = src.relative_to(root)
+        private = src.name in (ks.KEY, ks.HMAC_KEY, ks.ED_KEY)
+        data = (ks._private if private else ks._need)(src, rel.as_posix())
+        (out / rel).parent.mkdir(parents=True, exist_ok=True, mode=0o700)
+        _write(out / rel, data if isinstance(data, bytes) else src.read_bytes(), private)
+        written.append(out / rel)
+    os.chmod(out, 0o700)
+    return written
+
+
 def init(root: pathlib.Path, fleet: str, cars: list[str], ips: list[str], days: int = DEFAULT_DAYS) -> list[str]:
     """A new key directory for a fleet. Returns the member ids made.
 
@@ -185,6 +222,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     r = sub.add_parser("revoke", help="put one member's certificate in the revocation list")
     r.add_argument("dir", metavar="DIR")
     r.add_argument("member", metavar="MEMBER")
+    e = sub.add_parser("export", help="copy what one machine needs (and nothing more) into a new directory")
+    e.add_argument("dir", metavar="DIR")
+    e.add_argument("member", metavar="MEMBER")
+    e.add_argument("out", metavar="OUT")
+    e.add_argument("--scenario", help="scenario YAML: whom a car hears (needed for a car)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -204,6 +246,18 @@ def main(args: argparse.Namespace) -> int:
             raise ConfigError(str(root / args.member / ks.CERT), "member", "a member not yet in the fleet", "exists")
         add_member(root, args.member, args.ip or ["127.0.0.1"], args.days)
         print(f"keys: added {args.member} in {root / args.member}")
+    elif args.keys_command == "export":
+        hears: list[str] = []
+        if args.member.startswith("car-"):
+            if not args.scenario:
+                raise ConfigError("command line", "--scenario", "the scenario, for whom car "
+                                  f"{args.member[4:]} hears")
+            from tools.scenario import load_scenario
+
+            sc = load_scenario(args.scenario)
+            hears = sc.topology.hears(sc.robot_ids).get(args.member[4:], [])
+        n = len(export(root, args.member, pathlib.Path(args.out), hears))
+        print(f"keys: {n} files for {args.member} in {args.out}")
     else:
         serial = revoke(root, args.member)
         print(f"keys: revoked {args.member} (serial {serial:x}) in {root / ks.CRL}")
