@@ -30,8 +30,11 @@ import sys
 import time
 from typing import Any, Callable
 
+from base.config import Scenario, load_scenario
 from base.errors import BusOffError, ConfigError
+from base.procargs import add_process_arguments
 from base.realtime import freeze_heap, normal_scheduling, pin_cpus, set_realtime_priority
+from comms import security
 from firmware_py.deadline import SPIN_S
 from firmware_py.link_port import LockstepLink, RealTimeLink
 from firmware_py.loops import SENSOR_PHASE_S, run_lockstep, run_timer, start_up
@@ -39,8 +42,6 @@ from firmware_py.safety import Mode, describe_causes
 from firmware_py.shell import CarShell
 from hal.bus import CanConfig, open_bus
 from hal.car_io import CarIO
-from base.config import Scenario, load_scenario
-from base.procargs import add_process_arguments
 
 __all__ = ["CarShell", "add_arguments", "main", "open_link", "run_lockstep", "run_timer", "start_up"]
 
@@ -49,6 +50,7 @@ TIMER_GRACE_S = 2.0      # timer mode: run this long past --duration (the plant,
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_process_arguments(p, lockstep_timeout_s=5.0)
+    security.add_arguments(p)   # --keys DIR | --insecure
     p.add_argument("--robot", required=True, help="this car's id in the scenario")
     p.add_argument("--arm", action="store_true", help="arm (BALANCING) at the first cycle; SIGUSR1 re-arms later")
     p.add_argument("--sensor-phase-ms", type=float, default=1e3 * SENSOR_PHASE_S, metavar="MS",
@@ -71,8 +73,15 @@ def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace,
     from comms.session import ZenohConfig
 
     cfg = ZenohConfig.from_dict(sc.zenoh, listen=args.zenoh_listen, connect=args.zenoh_connect)
-    return BeaconLink(cfg, sc.fleet, robot_id, sc.topology.hears(sc.robot_ids)[robot_id],
-                      robot_id in sc.topology.reference_to, beacon_period_s=1.0 / sc.rates.beacon_hz, clock=clock)
+    # every key file is checked here, before the car can arm
+    hears, ref_to = sc.topology.hears(sc.robot_ids), sc.topology.reference_to
+    trusts = [f"car-{h}" for h in hears[robot_id]] + (["remote"] if robot_id in ref_to else [])
+    sec = security.for_member(getattr(args, "keys", None), f"car-{robot_id}", sc.fleet, hears, ref_to, trusts,
+                              who=f"firmware {robot_id}")
+    cfg = sec.apply(cfg) if sec is not None else cfg
+    return BeaconLink(cfg, sc.fleet, robot_id, hears[robot_id], robot_id in ref_to,
+                      beacon_period_s=1.0 / sc.rates.beacon_hz, clock=clock,
+                      guard=sec.guard if sec is not None else None)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -150,7 +159,8 @@ def main(args: argparse.Namespace) -> int:
               f"{ {k: v for k, v in (io.rejected | {'malformed': bus.health().rx_malformed}).items() if v} or 'none'}; "
               f"unpaired sensor samples "
               f"{io.unpaired_samples}; beacons "
-              f"{ {k: v for k, v in counters.get('rejected', {}).items() if v} or 'none rejected'}",
+              f"{ {k: v for k, v in counters.get('rejected', {}).items() if v} or 'none rejected'}; references "
+              f"{ {k: v for k, v in counters.get('reference_rejected', {}).items() if v} or 'none rejected'}",
               file=sys.stderr, flush=True)
         if link is not None:
             link.close()

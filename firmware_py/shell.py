@@ -13,6 +13,7 @@ import numpy as np
 
 from base.errors import DualbeaconError, LockstepTimeout
 from comms.messages import Beacon, Reference, SafetyMode, Telemetry
+from comms.security import rejection_fields
 from firmware_py import core
 from firmware_py.inputs import CoreInputPack, CycleInputs
 from firmware_py.link_port import LockstepLink, RealTimeLink
@@ -246,6 +247,7 @@ class CarShell:
                   "steps": float(self.k), "loop_period_s": self.loop_period_s, "compute_s": self.compute_s,
                   "overruns": float(self.overruns), "degraded": float(bool(self.missing)),
                   "sensor_age_s": self.sensor_age_s}
+        fields.update(rejection_fields(self.link))   # what the link refused, by reason
         self.link.publish_telemetry(Telemetry(t_s, self.robot_id, self.telemetry_seq, self.beacon_mode(),
                                               tuple(self.missing), fields))
         self.telemetry_seq += 1

@@ -16,7 +16,8 @@ import signal
 import time
 from typing import Any
 
-from base.errors import EnvironmentUnavailable
+from base.errors import ConfigError, EnvironmentUnavailable
+from comms import security
 from tools.recorder.can_tap import CAN_POLL_S, CanTap
 from tools.recorder.loss import print_loss_summary
 from tools.recorder.output import RecordingInfo, open_recording
@@ -39,6 +40,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="Zenoh endpoint to connect to, e.g. tcp/127.0.0.1:7501 (repeatable)")
     parser.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT")
     parser.add_argument("--no-zenoh", action="store_true", help="do not subscribe to Zenoh")
+    security.add_arguments(parser)   # --keys DIR | --insecure
     parser.add_argument("--zenoh-poll-ms", type=float, default=ZENOH_POLL_S * 1e3, metavar="MS",
                         help="batch Zenoh samples the same way (default %(default)g; a sample's log time stays its "
                              "receive time); 0 handles each in Zenoh's callback")
@@ -72,6 +74,26 @@ def _niceness(text: str) -> int:
     if not 0 <= n <= 19:
         raise argparse.ArgumentTypeError(f"expected an integer 0..19, got {n}")
     return n
+
+
+def _secure(args: argparse.Namespace, zcfg: Any, scen: Any, fleet: str, rec: Recorder, log: Any) -> Any:
+    """TLS and the ACL on the recorder's session; its Recorder verifies what it logs and counts the rest.
+
+    Raises
+    ------
+    ConfigError
+        ``--keys`` without a ``--scenario`` (the ACL comes from its graph), or a bad key file.
+    """
+    keys_dir = getattr(args, "keys", None)
+    if keys_dir and scen is None:
+        raise ConfigError("command line", "--keys", "a --scenario too (the ACL comes from its graph)")
+    sec = None if scen is None else security.for_member(
+        keys_dir, "recorder", fleet, scen.topology.hears(scen.robot_ids), scen.topology.reference_to,
+        [f"car-{r}" for r in scen.robot_ids] + ["remote"], signs=False, who="dualbeacon record")
+    if sec is not None:
+        zcfg, rec.guard = sec.apply(zcfg), sec.guard
+    log.metadata("security", {"secured": str(sec is not None).lower(), "keys": keys_dir or ""})
+    return zcfg
 
 
 def main(args: argparse.Namespace) -> int:
@@ -129,6 +151,7 @@ def main(args: argparse.Namespace) -> int:
             from comms.session import ZenohConfig, open_session
 
             zcfg = ZenohConfig.from_dict(zenoh_block, connect=args.zenoh_connect, listen=args.zenoh_listen)
+            zcfg = _secure(args, zcfg, scen, fleet, rec, log)
             zen_tap = ZenohTap(open_session(zcfg), fleet, rec, poll_s=max(0.0, args.zenoh_poll_ms) / 1e3)
         viz.start()
         where = []

@@ -80,6 +80,7 @@ class Recorder:
         self.view = FleetView(order, offsets_m)
         self.clock_ns = clock_ns
         self.loss = LossAccounting()
+        self.guard: Any = None  # a comms.auth.Guard: beacons and references are verified before they are logged
         # CAN accounting is updated without a lock: feed on_can_frame from one thread (one CanTap).
         self._zen_lock = threading.Lock()
         self._mode: dict[str, str] = {}
@@ -234,6 +235,8 @@ class Recorder:
             if len(self._key_kinds) < _MAX_CACHED_KEYS:
                 self._key_kinds[key] = kind
         try:
+            if self.guard is not None and kind in ("beacon", "reference"):
+                payload = self.guard.open(key, payload)
             if kind == "telemetry":
                 t = zm.decode_telemetry(payload, key)
                 rid = t.robot_id
