@@ -1,39 +1,44 @@
 """The control core: one pure step for N cars.
 
-``step(cfg, state, inputs, dt) -> (state, outputs)`` reads no clock, opens no
-socket and logs nothing. It runs as one compiled kernel (:func:`_kernel`) that
-loops over the cars and calls each building block's per-car function
-(:func:`firmware_py.estimator.estimate_car`, :func:`firmware_py.safety.safety_car`,
-:func:`firmware_py.observers.observer_car`, :func:`firmware_py.shaping.shape_car`,
-:func:`firmware_py.csi.csi_car`), the same functions the blocks' array APIs use.
-One car and N cars run the same per-car arithmetic, so they agree bit for bit.
-State and outputs are packed arrays with named columns (like a C struct per car).
+``step(cfg, state, inputs, dt) -> (state, outputs)`` reads no clock, opens no socket and logs
+nothing. It runs one compiled kernel (:func:`firmware_py.kernel.step_cars`) that calls each car's
+laws in the paper's order (:func:`firmware_py.kernel.step_car`):
 
-The order inside a step:
-
-1. estimate the state from the raw sensors;
-2. advance the safety state machine;
+1. estimate the state from the raw sensors (:func:`firmware_py.estimator.estimate_car`);
+2. advance the safety state machine (:func:`firmware_py.safety.safety_car`);
 3. (cars that were just armed) start observer, shaper and CSI at the estimate;
-4. distributed observer on neighbours' beacons and the reference;
-5. shape the desired signal (speed and acceleration limits);
-6. causal steady-state inverse -> full desired state X_d;
-7. u = u_d + K (X_d - X) - k_i xi - k_u u_prev, heading hold, split per wheel, saturate; zero unless
-   BALANCING. The command acts from the next control period on (the real loop's sample delay), which
-   the discrete LQR design includes (:func:`firmware_py.tracking.delayed_lqi_gain`).
+4. distributed observer on neighbours' beacons and the reference, eq. 11-14
+   (:func:`firmware_py.observers.observer_car`);
+5. shape the desired signal (:func:`firmware_py.shaping.shape_car`);
+6. causal steady-state inverse, eq. 5-7 (:func:`firmware_py.csi.csi_car`), then the full desired
+   state X_d, eq. 3 (:func:`firmware_py.csi.desired_state`);
+7. u = u_d + K (X_d - X) - k_i xi - k_u u_prev, eq. 10 (:mod:`firmware_py.tracking`), heading hold,
+   split per wheel, saturate; zero unless BALANCING. The command acts from the next control period
+   on (the real loop's sample delay), which the discrete LQR design includes
+   (:func:`firmware_py.tracking.delayed_lqi_gain`).
+
+Configuration, state, inputs and outputs are numpy structured arrays (:mod:`firmware_py.records`):
+numba compiles a record to a C struct, so ``p.k_i`` or ``s.pitch_rad`` costs what an indexed column
+did, the on-disk cache works (``cache=True``), and Python reads the same memory by field name without
+a copy. A jitclass cannot be cached on disk (every process would compile the kernel again, seconds
+at start-up), and a structref needs hand-written boxing for each type and a compiled call for every
+field read from Python; records need neither. Measured against the packed arrays they replace, the
+simulation benchmarks stay within noise (see the commit message).
 """
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-import numba
 import numpy as np
 
-from firmware_py.csi import CsiDesign, csi_car, design_csi, foh_matrices
-from firmware_py.estimator import EstimatorParams, EstimatorState, estimate_car
+from firmware_py import csi, estimator, observers
+from firmware_py.csi import CsiDesign, design_csi
+from firmware_py.estimator import EstimatorParams
+from firmware_py.kernel import step_cars
 from firmware_py.model import LinearModel, model_from_params
-from firmware_py.observers import Neighbours, ObserverGains, RefInput, gains_vector, kind_code, observer_car
-from firmware_py.safety import FaultCause, Mode, safety_car
-from firmware_py.shaping import shape_car
+from firmware_py.observers import Neighbours, ObserverGains, RefInput
+from firmware_py.records import CONFIG, INPUT, OUTPUT, STATE
+from firmware_py.safety import FaultCause, Mode
 from firmware_py.tracking import delayed_lqi_gain, delayed_placement_gain
 
 
@@ -42,7 +47,11 @@ INTEGRATE_WITHIN_M = 0.1
 
 @dataclass(frozen=True)
 class CoreConfig:
-    """Everything the step needs that does not change while running."""
+    """Everything the step needs that does not change while running.
+
+    ``params`` is the same as a (1,) :data:`records.CONFIG` array, the kernel's view of it (made
+    here; a configuration for another step length is ``replace(cfg, dt_s=...)``).
+    """
 
     model: LinearModel
     K: np.ndarray
@@ -65,11 +74,11 @@ class CoreConfig:
     fault_pitch_rad: float
     sensor_timeout_periods: int
     dt_s: float = 0.005
-    kernel: tuple = field(default=(), repr=False, compare=False)
+    params: np.ndarray = field(default=None, repr=False, compare=False)  # type: ignore[assignment]
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "offsets_m", np.ascontiguousarray(self.offsets_m, dtype=np.float64))
-        object.__setattr__(self, "kernel", _kernel_args(self))
+        object.__setattr__(self, "params", _params(self))
 
 
 def make_config(scenario: object, car: object, robot_ids: list[str] | None = None) -> CoreConfig:
@@ -109,66 +118,62 @@ def make_config(scenario: object, car: object, robot_ids: list[str] | None = Non
         sensor_timeout_periods=lim.sensor_timeout_periods, dt_s=dt)
 
 
-# ---------------------------------------------------------------- packed state, inputs and outputs
-# float state columns
-(F_PITCH, F_BIAS, F_P00, F_P01, F_P10, F_P11, F_X, F_V, F_A, F_YAW, F_X0, F_OBS_X, F_OBS_V, F_SHP_X, F_SHP_V,
- F_SHP_A, F_W0, F_W1, F_W2, F_W3, F_Q0, F_Q1, F_XI, F_UPREV) = range(24)
-NF = 24
-# int state columns
-I_CNT_L, I_CNT_R, I_RAW_L, I_RAW_R, I_MODE, I_CAUSE, I_MISSED, I_ENC_SEEN = range(8)
-NI = 8
-# float input columns
-(N_GP, N_GY, N_AX, N_AZ, N_VALID, N_BUS_OFF, N_DRV, N_ARM, N_DISARM, N_REF_X, N_REF_V, N_REF_W, N_AGE) = range(13)
-NIN = 13
-# output columns
-(O_TL, O_TR, O_ENABLE, O_SAT, O_MODE, O_CAUSE, O_XD, O_VD, O_PSID, O_PSIDOTD, O_UD, O_EST_X, O_EST_V, O_EST_PITCH,
- O_EST_YAW, O_OBS_X, O_OBS_V, O_ETA1, O_ETA2, O_ISOLATED) = range(20)
-NO = 20
+def _params(cfg: CoreConfig) -> np.ndarray:
+    """The (1,) :data:`records.CONFIG` array of a configuration."""
+    a = np.zeros(1, CONFIG)
+    p, m = a[0], cfg.model
+    p["dt_s"] = cfg.dt_s
+    estimator.write_params(p, cfg.est)
+    p["fault_pitch_rad"], p["sensor_timeout_periods"] = cfg.fault_pitch_rad, cfg.sensor_timeout_periods
+    observers.write_params(p, cfg.observer, cfg.gains)
+    p["v_max_m_s"], p["a_max_m_s2"], p["j_max_m_s3"] = cfg.v_max_m_s, cfg.a_max_m_s2, cfg.j_max_m_s3
+    p["shaper_wn_rad_s"] = cfg.shaper_wn_rad_s
+    csi.write_params(p, cfg.csi, cfg.dt_s)
+    p["a2"], p["b1"], p["b2"] = m.a2, m.b1, m.b2
+    p["K"], p["k_i"], p["k_u"], p["integral_limit_m_s"] = cfg.K, cfg.k_i, cfg.k_u, cfg.integral_limit_m_s
+    p["integrate_within_m"], p["torque_max_nm"] = INTEGRATE_WITHIN_M, cfg.torque_max_nm
+    p["heading_kp_nm_rad"], p["heading_kd_nm_s_rad"] = cfg.heading_kp_nm_rad, cfg.heading_kd_nm_s_rad
+    p["feedforward"] = cfg.feedforward
+    return a
 
 
-class CoreState:
-    """State of N cars' cores: packed arrays ``f`` (N, NF) and ``i`` (N, NI), read through named views."""
+class _Fields:
+    """Named (N,) views of a structured array's fields: ``x.pitch_rad`` is ``x.a["pitch_rad"]``."""
 
-    __slots__ = ("f", "i")
+    __slots__ = ("a",)
 
-    def __init__(self, f: np.ndarray, i: np.ndarray) -> None:
-        self.f, self.i = f, i
+    def __init__(self, a: np.ndarray) -> None:
+        self.a = a
 
     def __len__(self) -> int:
-        return self.f.shape[0]
+        return len(self.a)
 
-    @property
-    def est(self) -> EstimatorState:
-        f, i = self.f, self.i
-        return EstimatorState(f[:, F_PITCH], f[:, F_BIAS], (f[:, F_P00], f[:, F_P01], f[:, F_P10], f[:, F_P11]),
-                              i[:, I_CNT_L:I_CNT_R + 1], i[:, I_RAW_L:I_RAW_R + 1], f[:, F_X], f[:, F_V], f[:, F_A],
-                              f[:, F_YAW], i[:, I_ENC_SEEN])
+    def __getattr__(self, name: str) -> np.ndarray:
+        try:
+            return self.a[name]
+        except (ValueError, KeyError):
+            raise AttributeError(f"{type(self).__name__} has no field {name!r}; "
+                                 f"fields: {', '.join(self.a.dtype.names)}") from None
 
-    x0_m = property(lambda s: s.f[:, F_X0])
-    obs_x_m = property(lambda s: s.f[:, F_OBS_X])
-    obs_v_m_s = property(lambda s: s.f[:, F_OBS_V])
-    shp_x_m = property(lambda s: s.f[:, F_SHP_X])
-    shp_v_m_s = property(lambda s: s.f[:, F_SHP_V])
-    shp_a_m_s2 = property(lambda s: s.f[:, F_SHP_A])
-    csi_w = property(lambda s: s.f[:, F_W0:F_W3 + 1])
-    csi_q = property(lambda s: s.f[:, F_Q0:F_Q1 + 1])
-    xi_m_s = property(lambda s: s.f[:, F_XI])
-    u_prev_nm = property(lambda s: s.f[:, F_UPREV])
-    mode = property(lambda s: s.i[:, I_MODE])
-    cause = property(lambda s: s.i[:, I_CAUSE])
-    missed = property(lambda s: s.i[:, I_MISSED])
+
+class CoreState(_Fields):
+    """State of N cars' cores: a (N,) :data:`records.STATE` array ``a``; each field reads as an (N,)
+    view (``state.mode``, ``state.x_m``, ``state.obs_x_m``, ``state.csi_w`` (N, 4), ...)."""
+
+
+class CoreOutputs(_Fields):
+    """One control period's outputs for N cars: a (N,) :data:`records.OUTPUT` array ``a``, read by field
+    (``torque_left_nm``, ``enable``, ``mode``, ``desired`` (N, 4): x_d, v_d, psi_d, psi_dot_d, ...)."""
 
 
 def init_state(x0_m: np.ndarray) -> CoreState:
     """Cores in STANDBY at known start positions x0_m (N,) [m]; the first encoder reading is the zero."""
     x0 = np.asarray(x0_m, dtype=float)
-    n = len(x0)
-    f = np.zeros((n, NF))
-    f[:, F_P00], f[:, F_P11] = 1e-2, 1e-3
-    f[:, F_X] = f[:, F_X0] = f[:, F_OBS_X] = f[:, F_SHP_X] = x0
-    i = np.zeros((n, NI), dtype=np.int64)
-    i[:, I_MODE] = int(Mode.STANDBY)
-    return CoreState(f, i)
+    a = np.zeros(len(x0), STATE)
+    a["P00"], a["P11"] = 1e-2, 1e-3
+    a["x_m"] = a["x0_m"] = a["obs_x_m"] = a["shp_x_m"] = x0
+    a["mode"] = Mode.STANDBY
+    return CoreState(a)
 
 
 @dataclass(frozen=True)
@@ -178,7 +183,7 @@ class CoreInputs:
     Attributes
     ----------
     gyro_pitch_rad_s, gyro_yaw_rad_s, accel_x_m_s2, accel_z_m_s2 : ndarray
-        (N,) decoded IMU values.
+        (N,) decoded IMU values [rad/s, m/s^2].
     enc_counts : ndarray
         (N, 2) decoded (wrapping) encoder counts.
     sensors_valid : ndarray
@@ -207,167 +212,23 @@ class CoreInputs:
     sensor_age_s: np.ndarray | None = None
 
     def packed(self) -> np.ndarray:
-        """The (N, NIN) float array the kernel reads."""
-        age = np.zeros(len(self.gyro_pitch_rad_s)) if self.sensor_age_s is None else self.sensor_age_s
-        return np.stack([self.gyro_pitch_rad_s, self.gyro_yaw_rad_s, self.accel_x_m_s2, self.accel_z_m_s2,
-                         self.sensors_valid, self.bus_off, self.driver_fault, self.arm, self.disarm,
-                         self.reference.x_m, self.reference.v_m_s, self.reference.weight, age],
-                        axis=1).astype(np.float64)
+        """The (N,) :data:`records.INPUT` array the kernel reads."""
+        a = np.empty(len(self.gyro_pitch_rad_s), INPUT)
+        a["gyro_pitch_rad_s"], a["gyro_yaw_rad_s"] = self.gyro_pitch_rad_s, self.gyro_yaw_rad_s
+        a["accel_x_m_s2"], a["accel_z_m_s2"] = self.accel_x_m_s2, self.accel_z_m_s2
+        a["sensors_valid"], a["bus_off"], a["driver_fault"] = self.sensors_valid, self.bus_off, self.driver_fault
+        a["arm"], a["disarm"] = self.arm, self.disarm
+        r = self.reference
+        a["ref_x_m"], a["ref_v_m_s"], a["ref_weight"] = r.x_m, r.v_m_s, r.weight
+        a["sensor_age_s"] = 0.0 if self.sensor_age_s is None else self.sensor_age_s
+        return a
 
 
-class CoreOutputs:
-    """One control period's outputs for N cars: a packed (N, NO) array read through named views."""
-
-    __slots__ = ("o",)
-
-    def __init__(self, o: np.ndarray) -> None:
-        self.o = o
-
-    torque_left_nm = property(lambda s: s.o[:, O_TL])
-    torque_right_nm = property(lambda s: s.o[:, O_TR])
-    enable = property(lambda s: s.o[:, O_ENABLE] > 0.5)
-    saturated = property(lambda s: s.o[:, O_SAT] > 0.5)
-    mode = property(lambda s: s.o[:, O_MODE].astype(np.int64))
-    cause = property(lambda s: s.o[:, O_CAUSE].astype(np.int64))
-    desired = property(lambda s: s.o[:, O_XD:O_PSIDOTD + 1])     # (N, 4): x_d, v_d, psi_d, psi_dot_d
-    u_d_nm = property(lambda s: s.o[:, O_UD])
-    est_x_m = property(lambda s: s.o[:, O_EST_X])
-    est_v_m_s = property(lambda s: s.o[:, O_EST_V])
-    est_pitch_rad = property(lambda s: s.o[:, O_EST_PITCH])
-    est_yaw_rad = property(lambda s: s.o[:, O_EST_YAW])
-    obs_x_m = property(lambda s: s.o[:, O_OBS_X])
-    obs_v_m_s = property(lambda s: s.o[:, O_OBS_V])
-    csi_eta = property(lambda s: s.o[:, O_ETA1:O_ETA2 + 1])     # (N, 2)
-    isolated = property(lambda s: s.o[:, O_ISOLATED] > 0.5)
-
-
-def _kernel_args(cfg: CoreConfig) -> tuple:
-    """Everything constant the kernel takes, computed once per configuration."""
-    m, c, e = cfg.model, cfg.csi, cfg.est
-    Phi, G0, G1 = foh_matrices(c.C1, c.C0, float(cfg.dt_s))
-    g = c.G[0, 1]
-    ss = -(np.linalg.inv(c.D) @ c.G[:, 1])           # CSI rest state per unit speed: eta = -D^-1 G xi
-    est = np.array([e.wheel_radius_m, e.track_width_m, 2.0 * np.pi / e.counts_per_rev, e.q_angle, e.q_bias,
-                    e.r_angle, e.alpha, e.beta, e.yaw_blend, e.accel_blend])
-    ctl = np.array([m.b1, m.b2, m.a2, c.C1, c.C0, cfg.k_i, cfg.integral_limit_m_s, cfg.torque_max_nm,
-                    cfg.heading_kp_nm_rad, cfg.heading_kd_nm_s_rad, float(cfg.feedforward), cfg.v_max_m_s,
-                    cfg.a_max_m_s2, cfg.j_max_m_s3, cfg.shaper_wn_rad_s, cfg.fault_pitch_rad, INTEGRATE_WITHIN_M, cfg.k_u])
-    return (est, ctl, np.ascontiguousarray(cfg.K, np.float64), np.ascontiguousarray(Phi), np.ascontiguousarray(G0),
-            np.ascontiguousarray(G1), g * np.ascontiguousarray(c.Pi1[:, 0]), g * np.ascontiguousarray(c.Pi0[:, 0]),
-            np.ascontiguousarray(ss), gains_vector(cfg.gains), kind_code(cfg.observer), int(cfg.sensor_timeout_periods))
-
-
-def _refresh_kernel_cache() -> None:
-    """Make numba recompile :func:`_kernel` when a block it inlines has changed.
-
-    numba's on-disk cache keys a function on its own file's modification time only, so an edit to
-    ``estimator.py`` (say) would leave the cached kernel with the old estimator compiled into it. The
-    hash of the blocks' sources is kept beside the cache; when it differs, this file's mtime is bumped,
-    which invalidates the kernel's cache entry. (Nothing happens in a read-only checkout.)
-    """
-    import hashlib
-    import os
-    import pathlib
-
-    here = pathlib.Path(__file__)
-    deps = ("estimator.py", "safety.py", "observers.py", "shaping.py", "csi.py")
-    digest = hashlib.sha256(b"".join((here.parent / d).read_bytes() for d in deps)).hexdigest()
-    stamp = here.parent / "__pycache__" / "core_kernel_blocks.sha256"
-    try:
-        if stamp.exists() and stamp.read_text() == digest:
-            return
-        stamp.parent.mkdir(exist_ok=True)
-        stamp.write_text(digest)
-        os.utime(here)
-    except OSError:
-        pass
-
-
-_refresh_kernel_cache()
-
-
-@numba.njit(cache=True)
-def _kernel(est, ctl, K, Phi, G0, G1, pi1, pi0, ss, gv, kind, timeout, offsets, f_in, i_in, inp, enc, nbx, nbv, nboff,
-            nbw, dt):
-    n = f_in.shape[0]
-    f = f_in.copy()
-    iv = i_in.copy()
-    o = np.zeros((n, NO))
-    b1, b2, a2, C1, C0, k_i, xi_lim, tmax = ctl[0], ctl[1], ctl[2], ctl[3], ctl[4], ctl[5], ctl[6], ctl[7]
-    hkp, hkd, ff, vmax, amax, jmax, wn, fault_pitch, within = (ctl[8], ctl[9], ctl[10], ctl[11], ctl[12], ctl[13],
-                                                                ctl[14], ctl[15], ctl[16])
-    k_u = ctl[17]
-    q = np.empty(2)
-    for c in range(n):
-        r = f[c]
-        ri = iv[c]
-        gp, gy, valid = inp[c, N_GP], inp[c, N_GY], inp[c, N_VALID] > 0.5
-        # 1. estimate
-        (r[F_PITCH], r[F_BIAS], r[F_P00], r[F_P01], r[F_P10], r[F_P11], ri[I_CNT_L], ri[I_CNT_R], ri[I_RAW_L],
-         ri[I_RAW_R], r[F_X], r[F_V], r[F_A], r[F_YAW], ri[I_ENC_SEEN]) = estimate_car(
-            est[0], est[1], est[2], est[3], est[4], est[5], est[6], est[7], est[8], est[9], r[F_PITCH], r[F_BIAS],
-            r[F_P00], r[F_P01], r[F_P10], r[F_P11], ri[I_CNT_L], ri[I_CNT_R], ri[I_RAW_L], ri[I_RAW_R], r[F_X],
-            r[F_V], r[F_A], r[F_YAW], r[F_X0], gp, gy, inp[c, N_AX], inp[c, N_AZ], enc[c, 0], enc[c, 1], ri[I_ENC_SEEN], valid,
-            dt, inp[c, N_AGE])
-        # 2. safety
-        old_mode = ri[I_MODE]
-        ri[I_MODE], ri[I_CAUSE], ri[I_MISSED] = safety_car(
-            old_mode, ri[I_CAUSE], ri[I_MISSED], r[F_PITCH], valid, inp[c, N_BUS_OFF] > 0.5, inp[c, N_DRV] > 0.5,
-            inp[c, N_ARM] > 0.5, inp[c, N_DISARM] > 0.5, fault_pitch, timeout)
-        balancing = ri[I_MODE] == 1
-        armed_now = balancing and old_mode != 1
-        # 3. just armed: start observer, shaper and CSI at the estimate, at rest
-        if armed_now:
-            r[F_OBS_X], r[F_OBS_V] = r[F_X], r[F_V]
-            r[F_SHP_X], r[F_SHP_V], r[F_SHP_A] = r[F_X], r[F_V], 0.0
-            r[F_W0], r[F_W1], r[F_W2], r[F_W3] = ss[0] * r[F_V], ss[1] * r[F_V], 0.0, 0.0
-            r[F_Q0], r[F_Q1] = pi0[0] * r[F_V], pi0[1] * r[F_V]
-            r[F_XI] = 0.0
-        # 4. distributed observer
-        ref_w = inp[c, N_REF_W]
-        deg = 0.0
-        for j in range(nbw.shape[1]):
-            deg += nbw[c, j]
-        isolated = deg == 0.0 and ref_w == 0.0
-        r[F_OBS_X], r[F_OBS_V] = observer_car(kind, gv[0], gv[1], gv[2], gv[3], gv[4], gv[5], gv[6], gv[7], gv[8],
-                                              r[F_OBS_X], r[F_OBS_V], offsets[c], nbx[c], nbv[c], nboff[c], nbw[c],
-                                              inp[c, N_REF_X], inp[c, N_REF_V], ref_w, dt)
-        # 5. shaping
-        r[F_SHP_X], r[F_SHP_V], r[F_SHP_A] = shape_car(r[F_SHP_X], r[F_SHP_V], r[F_SHP_A], r[F_OBS_X], r[F_OBS_V],
-                                                       dt, vmax, amax, jmax, wn)
-        # 6. CSI: forcing q = P_i1 G xi_d' + P_i0 G xi_d, filter, full desired state
-        q[0] = pi1[0] * r[F_SHP_A] + pi0[0] * r[F_SHP_V]
-        q[1] = pi1[1] * r[F_SHP_A] + pi0[1] * r[F_SHP_V]
-        w = csi_car(Phi, G0, G1, r[F_W0:F_W3 + 1], r[F_Q0:F_Q1 + 1], q)
-        r[F_W0], r[F_W1], r[F_W2], r[F_W3], r[F_Q0], r[F_Q1] = w[0], w[1], w[2], w[3], q[0], q[1]
-        xd, vd, psid, psidotd = r[F_SHP_X], r[F_SHP_V], w[0], (b2 * r[F_SHP_V] - w[1]) / b1
-        u_d = 0.0
-        if ff > 0.5:
-            psi_dd_d = -C1 * w[2] - C0 * w[0] - q[0]
-            u_d = (psi_dd_d - a2 * psid) / b2
-        # 7. tracking law, heading hold, saturation
-        e0, e1, e2, e3 = xd - r[F_X], vd - r[F_V], psid - r[F_PITCH], psidotd - (gp - r[F_BIAS])
-        u = u_d + K[0] * e0 + K[1] * e1 + K[2] * e2 + K[3] * e3 - k_i * r[F_XI] - k_u * r[F_UPREV]
-        diff = -(hkp * r[F_YAW] + hkd * gy)
-        left, right = 0.5 * (u - diff), 0.5 * (u + diff)
-        tl, tr = min(max(left, -tmax), tmax), min(max(right, -tmax), tmax)
-        sat = tl != left or tr != right
-        if balancing and not sat and abs(e0) < within:   # conditional integration: trims friction only
-            r[F_XI] = min(max(r[F_XI] + e0 * dt, -xi_lim), xi_lim)
-        if not balancing:
-            tl = tr = 0.0
-            r[F_OBS_X], r[F_OBS_V] = r[F_X], 0.0   # arming starts from where the car is
-        r[F_UPREV] = tl + tr
-        oc = o[c]
-        oc[O_TL], oc[O_TR] = tl, tr
-        oc[O_ENABLE] = 1.0 if balancing else 0.0
-        oc[O_SAT] = 1.0 if (sat and balancing) else 0.0
-        oc[O_MODE], oc[O_CAUSE] = ri[I_MODE], ri[I_CAUSE]
-        oc[O_XD], oc[O_VD], oc[O_PSID], oc[O_PSIDOTD], oc[O_UD] = xd, vd, psid, psidotd, u_d
-        oc[O_EST_X], oc[O_EST_V], oc[O_EST_PITCH], oc[O_EST_YAW] = r[F_X], r[F_V], r[F_PITCH], r[F_YAW]
-        oc[O_OBS_X], oc[O_OBS_V], oc[O_ETA1], oc[O_ETA2] = r[F_OBS_X], r[F_OBS_V], w[0], w[1]
-        oc[O_ISOLATED] = 1.0 if isolated else 0.0
-    return f, iv, o
+def new_inputs(n: int) -> np.ndarray:
+    """(N,) :data:`records.INPUT` for cars at rest: no events, gravity on the z accelerometer."""
+    a = np.zeros(n, INPUT)
+    a["accel_z_m_s2"] = 9.81
+    return a
 
 
 def step(cfg: CoreConfig, s: CoreState, inp: CoreInputs, dt: float) -> tuple[CoreState, CoreOutputs]:
@@ -396,23 +257,23 @@ def step(cfg: CoreConfig, s: CoreState, inp: CoreInputs, dt: float) -> tuple[Cor
 
 def step_packed(cfg: CoreConfig, s: CoreState, inp: np.ndarray, enc: np.ndarray, nb_x: np.ndarray,
                 nb_v: np.ndarray, nb_off: np.ndarray, nb_w: np.ndarray, dt: float) -> tuple[CoreState, CoreOutputs]:
-    """:func:`step` on already packed inputs (the firmware fills these arrays in place every cycle).
+    """:func:`step` on inputs already in the kernel's layout (the firmware fills these arrays in place).
 
     Parameters
     ----------
     inp : ndarray
-        (N, NIN) float64, columns ``N_*`` of this module.
+        (N,) :data:`records.INPUT` (see :func:`new_inputs`).
     enc : ndarray
         (N, 2) int64 encoder counts.
     nb_x, nb_v, nb_off, nb_w : ndarray
-        (N, M) float64 neighbour observer states, offsets and weights (see :class:`Neighbours`).
+        (N, M) float64 neighbour observer states [m, m/s], offsets [m] and weights (see :class:`Neighbours`).
     """
     if dt != cfg.dt_s:
         cfg = replace(cfg, dt_s=float(dt))
-    f, i, o = _kernel(*cfg.kernel, cfg.offsets_m, s.f, s.i, inp, enc, nb_x, nb_v, nb_off, nb_w, float(dt))
-    return CoreState(f, i), CoreOutputs(o)
+    a, o = step_cars(cfg.params, cfg.offsets_m, s.a, inp, enc, (nb_x, nb_v, nb_off, nb_w))
+    return CoreState(a), CoreOutputs(o)
 
 
-__all__ = ["CoreConfig", "CoreState", "CoreInputs", "CoreOutputs", "make_config", "init_state", "step", "step_packed",
-           "Mode",
-           "FaultCause", "Neighbours", "RefInput", "replace"]
+__all__ = ["CoreConfig", "CoreState", "CoreInputs", "CoreOutputs", "make_config", "init_state", "new_inputs", "step",
+           "step_packed", "Mode", "FaultCause", "Neighbours", "RefInput", "replace", "CONFIG", "STATE", "INPUT",
+           "OUTPUT"]

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Any
 
 import numba
 import numpy as np
@@ -84,75 +85,61 @@ def foh_matrices(C1: float, C0: float, dt: float) -> tuple[np.ndarray, np.ndarra
     return E[0:4, 0:4], E[0:4, 4:6], E[0:4, 6:8]
 
 
-def csi_forcing(design: CsiDesign, v_d: np.ndarray, a_d: np.ndarray) -> np.ndarray:
-    """The right-hand side q = P_i1 G xi_d' + P_i0 G xi_d for N cars.
-
-    Parameters
-    ----------
-    v_d : ndarray
-        Desired speeds, shape (N,) [m/s]. (G picks the speed component of xi_d.)
-    a_d : ndarray
-        Desired accelerations, shape (N,) [m/s^2].
-
-    Returns
-    -------
-    ndarray
-        Shape (N, 2).
-    """
+def write_params(p: Any, design: CsiDesign, dt_s: float) -> None:
+    """Set a :data:`records.CONFIG` record's CSI fields for a control step of ``dt_s`` [s]."""
+    Phi, G0, G1 = foh_matrices(design.C1, design.C0, float(dt_s))
     g = design.G[0, 1]
-    # G xi = (g v, 0); G xi' = (g a, 0): only the first column of P_i matters.
-    return (g * a_d)[:, None] * design.Pi1[:, 0][None, :] + (g * v_d)[:, None] * design.Pi0[:, 0][None, :]
-
-
-def csi_step(design: CsiDesign, w: np.ndarray, q_prev: np.ndarray, q: np.ndarray, dt: float) -> np.ndarray:
-    """Advance the filter by dt with the forcing linear from q_prev to q.
-
-    Parameters
-    ----------
-    w : ndarray
-        Filter state (N, 4): (eta1, eta2, eta1', eta2').
-    q_prev, q : ndarray
-        Forcing at the start and end of the step, (N, 2).
-    dt : float
-        Step [s].
-
-    Returns
-    -------
-    ndarray
-        New state (N, 4).
-    """
-    Phi, G0, G1 = foh_matrices(design.C1, design.C0, float(dt))
-    w = np.ascontiguousarray(w, dtype=np.float64)
-    out = np.empty_like(w)
-    for i in range(w.shape[0]):
-        out[i] = csi_car(Phi, G0, G1, w[i], np.ascontiguousarray(q_prev[i], np.float64),
-                         np.ascontiguousarray(q[i], np.float64))
-    return out
+    p["C1"], p["C0"], p["csi_Phi"], p["csi_G0"], p["csi_G1"] = design.C1, design.C0, Phi, G0, G1
+    p["csi_pi1"], p["csi_pi0"] = g * design.Pi1[:, 0], g * design.Pi0[:, 0]
+    p["csi_rest"] = -(np.linalg.inv(design.D) @ design.G[:, 1])
 
 
 @numba.njit(cache=True)
-def csi_car(Phi: np.ndarray, G0: np.ndarray, G1: np.ndarray, w: np.ndarray, q_prev: np.ndarray, q: np.ndarray
-            ) -> np.ndarray:
-    """One car's filter step (compiled): Phi w + G0 q_prev + G1 (q - q_prev), written out term by term."""
-    out = np.empty(4)
-    for r in range(4):
-        acc = 0.0
-        for c in range(4):
-            acc += Phi[r, c] * w[c]
-        for c in range(2):
-            acc += G0[r, c] * q_prev[c] + G1[r, c] * (q[c] - q_prev[c])
-        out[r] = acc
-    return out
+def csi_forcing(p: Any, v_d: float, a_d: float) -> tuple[float, float]:
+    """Eq. 5's right-hand side q = P_i1 G xi_d' + P_i0 G xi_d for a desired speed v_d [m/s] and
+    acceleration a_d [m/s^2] (G xi = (g v, 0): only the first column of each P_i matters)."""
+    return p.csi_pi1[0] * a_d + p.csi_pi0[0] * v_d, p.csi_pi1[1] * a_d + p.csi_pi0[1] * v_d
 
 
-def csi_steady_state(design: CsiDesign, v_d: np.ndarray) -> np.ndarray:
-    """The filter state at rest for constant speed: eta = -D^-1 G xi (N, 4)."""
-    eta = -(v_d[:, None] * design.G[:, 1][None, :]) @ np.linalg.inv(design.D).T
-    return np.concatenate([eta, np.zeros_like(eta)], axis=1)
+@numba.njit(cache=True)
+def _foh_row(p: Any, w: np.ndarray, q_prev: np.ndarray, q0: float, q1: float, r: int) -> float:
+    """Row r of Phi w + G0 q_prev + G1 (q - q_prev), term by term (one car and N cars agree bit for bit)."""
+    acc = 0.0
+    for c in range(4):
+        acc += p.csi_Phi[r, c] * w[c]
+    acc += p.csi_G0[r, 0] * q_prev[0] + p.csi_G1[r, 0] * (q0 - q_prev[0])
+    acc += p.csi_G0[r, 1] * q_prev[1] + p.csi_G1[r, 1] * (q1 - q_prev[1])
+    return acc
 
 
-def desired_state(b1: float, b2: float, x_d: np.ndarray, v_d: np.ndarray, w: np.ndarray) -> np.ndarray:
-    """Full desired state X_d = (x_d, v_d, psi_d, psi_dot_d), (N, 4), from eq. 3."""
-    psi_d = w[:, 0]
-    psi_dot_d = (b2 * v_d - w[:, 1]) / b1
-    return np.stack([x_d, v_d, psi_d, psi_dot_d], axis=1)
+@numba.njit(cache=True)
+def csi_car(p: Any, s: Any) -> None:
+    """One car's CSI step (eq. 5-7), in place on ``s.csi_w`` and ``s.csi_q`` (compiled; the core's step 6).
+
+    The forcing (eq. 5's right-hand side) of the shaped ``s.shp_v_m_s``, ``s.shp_a_m_s2``, taken as
+    linear from the last step's ``s.csi_q`` to it, advances the filter state w = (eta1, eta2, eta1',
+    eta2') by the exact first-order-hold step of ``p`` (:func:`foh_matrices` at ``p.dt_s``).
+    """
+    w, q_prev = s.csi_w, s.csi_q
+    q0, q1 = csi_forcing(p, s.shp_v_m_s, s.shp_a_m_s2)
+    w0, w1 = _foh_row(p, w, q_prev, q0, q1, 0), _foh_row(p, w, q_prev, q0, q1, 1)
+    w2, w3 = _foh_row(p, w, q_prev, q0, q1, 2), _foh_row(p, w, q_prev, q0, q1, 3)
+    w[0], w[1], w[2], w[3] = w0, w1, w2, w3
+    q_prev[0], q_prev[1] = q0, q1
+
+
+@numba.njit(cache=True)
+def csi_rest(p: Any, s: Any, v: float) -> None:
+    """Start the filter at rest for a constant speed v [m/s]: eta = -D^-1 G xi, eta' = 0, and the
+    forcing of that speed at no acceleration."""
+    w = s.csi_w
+    w[0], w[1], w[2], w[3] = p.csi_rest[0] * v, p.csi_rest[1] * v, 0.0, 0.0
+    s.csi_q[0], s.csi_q[1] = csi_forcing(p, v, 0.0)
+
+
+@numba.njit(cache=True)
+def desired_state(p: Any, s: Any) -> tuple[float, float, float, float]:
+    """Eq. 3: the full desired state X_d = (x_d [m], v_d [m/s], psi_d [rad], psi_dot_d [rad/s]) from the
+    shaped (x_d, v_d) and the CSI's eta_d: psi_d = eta_d1, psi_dot_d = (b2 v_d - eta_d2) / b1."""
+    v_d, w = s.shp_v_m_s, s.csi_w
+    return s.shp_x_m, v_d, w[0], (p.b2 * v_d - w[1]) / p.b1

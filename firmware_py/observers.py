@@ -1,4 +1,4 @@
-"""The four distributed observers (paper eq. 11-14), vectorised over N cars.
+"""The four distributed observers (paper eq. 11-14), one car at a time (the core's step 4).
 
 Each car i keeps z_i = (x_hat_i, v_hat_i), its *desired* position [m] and speed
 [m/s]. Neighbours enter through padded arrays of shape (N, M): their last
@@ -12,12 +12,32 @@ to zero at ``stop_decel_m_s2`` (a controlled stop) instead of holding a stale sp
 from __future__ import annotations
 
 from dataclasses import dataclass, fields
+from enum import IntEnum
+from typing import Any
 
 import numba
 import numpy as np
 
-KINDS = ("position_sync", "speed_sync", "first_order", "second_order")
-POSITION_SYNC, SPEED_SYNC, FIRST_ORDER, SECOND_ORDER = range(4)   # codes of KINDS inside compiled code
+from firmware_py.records import CONFIG, INPUT, STATE
+
+
+class Observer(IntEnum):
+    """The four observers (the config's ``observer`` field; compiled code compares with these)."""
+
+    POSITION_SYNC = 0   # eq. 11
+    SPEED_SYNC = 1      # eq. 12
+    FIRST_ORDER = 2     # eq. 13
+    SECOND_ORDER = 3    # eq. 14
+
+    @classmethod
+    def named(cls, name: str) -> "Observer":
+        """The observer of a scenario's ``observer`` name (e.g. ``"first_order"``)."""
+        if name.upper() not in cls.__members__:
+            raise ValueError(f"unknown observer {name!r}; expected one of {KINDS}")
+        return cls[name.upper()]
+
+
+KINDS = tuple(o.name.lower() for o in Observer)
 
 
 @dataclass(frozen=True)
@@ -88,11 +108,31 @@ class RefInput:
 
 
 @numba.njit(cache=True)
-def observer_car(kind: int, k: float, k_bx: float, k_bv: float, k_b: float, gamma: float, k_B: float, k_BX: float,
-                 k_BV: float, stop_decel_m_s2: float, x: float, v: float, offset_m: float, nb_x: np.ndarray,
-                 nb_v: np.ndarray, nb_off: np.ndarray, nb_w: np.ndarray, ref_x: float, ref_v: float, ref_w: float,
-                 dt: float) -> tuple[float, float]:
-    """One car's observer step (compiled). ``kind`` is an index into :data:`KINDS`. Returns (x_hat, v_hat)."""
+def observer_car(p: Any, s: Any, m: Any, offset_m: float, nb: tuple) -> bool:
+    """One car's observer step, in place on ``s.obs_x_m``, ``s.obs_v_m_s`` (compiled; the core's step 4).
+
+    Parameters
+    ----------
+    p : records.CONFIG record
+        ``observer`` (an :class:`Observer`) and its gains.
+    s : records.STATE record
+        The car's observer state z_i = (x_hat_i [m], v_hat_i [m/s]).
+    m : records.INPUT record
+        The reference as heard: ``ref_x_m`` [m], ``ref_v_m_s`` [m/s], ``ref_weight`` (1 fresh, 0 none).
+    offset_m : float
+        Own offset Delta_i [m].
+    nb : tuple of ndarray
+        (x_hat_j [m], v_hat_j [m/s], Delta_j [m], a_ij) of the car's neighbours, each (M,); a_ij is 0 for
+        a stale neighbour or padding.
+
+    Returns
+    -------
+    bool
+        True when the car heard no one (no fresh neighbour, no reference): it stops at ``stop_decel_m_s2``.
+    """
+    nb_x, nb_v, nb_off, nb_w = nb
+    x, v, dt = s.obs_x_m, s.obs_v_m_s, p.dt_s
+    ref_x, ref_v, ref_w = m.ref_x_m, m.ref_v_m_s, m.ref_weight
     deg = 0.0
     pos_sum = 0.0
     vel_sum = 0.0
@@ -105,73 +145,57 @@ def observer_car(kind: int, k: float, k_bx: float, k_bv: float, k_b: float, gamm
     ref_pos_err = ref_x + offset_m - x
     if deg == 0.0 and ref_w == 0.0:
         # hears no one: a controlled stop, never a stale speed
-        dv = min(max(v, -stop_decel_m_s2 * dt), stop_decel_m_s2 * dt)
+        dv = min(max(v, -p.stop_decel_m_s2 * dt), p.stop_decel_m_s2 * dt)
         v_stop = v - dv
-        return x + v_stop * dt, v_stop
-    if kind == FIRST_ORDER:
-        v_new = (k * pos_err + k_bx * ref_w * ref_pos_err + k_bv * ref_w * ref_v) / (1.0 + k_bv * ref_w)
-    elif kind == SECOND_ORDER:
+        s.obs_x_m, s.obs_v_m_s = x + v_stop * dt, v_stop
+        return True
+    kind = p.observer
+    if kind == Observer.FIRST_ORDER:     # eq. 13, solved for v_hat (it is implicit)
+        v_new = (p.k * pos_err + p.k_bx * ref_w * ref_pos_err + p.k_bv * ref_w * ref_v) / (1.0 + p.k_bv * ref_w)
+    elif kind == Observer.SECOND_ORDER:  # eq. 14
         vel_err = vel_sum - deg * v
-        acc = k * (pos_err + gamma * vel_err) + k_b * ref_w * (ref_pos_err + gamma * (ref_v - v))
+        acc = p.k * (pos_err + p.gamma * vel_err) + p.k_b * ref_w * (ref_pos_err + p.gamma * (ref_v - v))
         v_new = v + acc * dt
-    elif kind == POSITION_SYNC:
-        v_new = k_B * pos_err
-    else:  # SPEED_SYNC
-        v_new = (k_BX * pos_err + k_BV * vel_sum) / (1.0 + k_BV * deg)
-    if kind == POSITION_SYNC or kind == SPEED_SYNC:
-        if ref_w > 0:  # the leader tracks the reference exactly: x_Ar = x_0, v_Ar = v_0
-            return ref_x + offset_m, ref_v
-    return x + v_new * dt, v_new
+    elif kind == Observer.POSITION_SYNC:  # eq. 11
+        v_new = p.k_B * pos_err
+    else:                                 # eq. 12, solved for v_hat
+        v_new = (p.k_BX * pos_err + p.k_BV * vel_sum) / (1.0 + p.k_BV * deg)
+    if kind == Observer.POSITION_SYNC or kind == Observer.SPEED_SYNC:
+        if ref_w > 0:  # eq. 11-12's leader tracks the reference exactly: x_Ar = x_0, v_Ar = v_0
+            s.obs_x_m, s.obs_v_m_s = ref_x + offset_m, ref_v
+            return False
+    s.obs_x_m, s.obs_v_m_s = x + v_new * dt, v_new
+    return False
 
 
-@numba.njit(cache=True)
-def _observer_loop(kind, gv, x, v, offset, nbx, nbv, nboff, nbw, rx, rv, rw, dt):
-    n = x.shape[0]
-    xo, vo = np.empty(n), np.empty(n)
-    for i in range(n):
-        xo[i], vo[i] = observer_car(kind, gv[0], gv[1], gv[2], gv[3], gv[4], gv[5], gv[6], gv[7], gv[8], x[i], v[i],
-                                    offset[i], nbx[i], nbv[i], nboff[i], nbw[i], rx[i], rv[i], rw[i], dt)
-    return xo, vo
+def write_params(p: Any, kind: str, g: ObserverGains) -> None:
+    """Set a :data:`records.CONFIG` record's observer and gains (the names are the same)."""
+    p["observer"] = Observer.named(kind)
+    for f in fields(ObserverGains):
+        p[f.name] = getattr(g, f.name)
 
 
-def gains_vector(g: ObserverGains) -> np.ndarray:
-    """The gains in the order :func:`observer_car` takes them."""
-    return np.array([g.k, g.k_bx, g.k_bv, g.k_b, g.gamma, g.k_B, g.k_BX, g.k_BV, g.stop_decel_m_s2])
-
-
-def kind_code(kind: str) -> int:
-    """Index of an observer name in :data:`KINDS`."""
-    if kind not in KINDS:
-        raise ValueError(f"unknown observer {kind!r}; expected one of {KINDS}")
-    return KINDS.index(kind)
-
-
-def observer_step(kind: str, g: ObserverGains, x: np.ndarray, v: np.ndarray, offset_m: np.ndarray,
-                  nb: Neighbours, ref: RefInput, dt: float) -> tuple[np.ndarray, np.ndarray]:
-    """Advance every car's observer by dt (see :func:`observer_car`).
+def observer_step(p: Any, s: np.ndarray, m: np.ndarray, offset_m: np.ndarray, nb: Neighbours) -> np.ndarray:
+    """:func:`observer_car` for each of N cars, in place on ``s`` (for tests and design-time checks).
 
     Parameters
     ----------
-    kind : str
-        One of :data:`KINDS`.
-    g : ObserverGains
-    x, v : ndarray
-        Observer state (N,) [m, m/s].
+    p : records.CONFIG record
+    s, m : ndarray
+        (N,) :data:`records.STATE` and :data:`records.INPUT` arrays.
     offset_m : ndarray
-        Own offsets Delta_i (N,) [m].
+        (N,) own offsets [m].
     nb : Neighbours
-    ref : RefInput
-    dt : float
-        Step [s].
 
     Returns
     -------
-    (ndarray, ndarray)
-        New (x_hat, v_hat), each (N,).
+    ndarray
+        (N,) bool: the cars that heard no one.
     """
     f = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
-    return _observer_loop(kind_code(kind), gains_vector(g), f(x), f(v), f(offset_m), f(nb.x_m), f(nb.v_m_s),
-                          f(nb.offset_m), f(nb.weight), f(ref.x_m), f(ref.v_m_s), f(ref.weight), float(dt))
+    nx, nv, no, nw = f(nb.x_m), f(nb.v_m_s), f(nb.offset_m), f(nb.weight)
+    return np.array([observer_car(p, s[i], m[i], float(offset_m[i]), (nx[i], nv[i], no[i], nw[i]))
+                     for i in range(len(s))], dtype=bool)
 
 
 def observer_equilibrium_residual(kind: str, g: ObserverGains, offset_m: np.ndarray, adjacency: np.ndarray,
@@ -191,6 +215,12 @@ def observer_equilibrium_residual(kind: str, g: ObserverGains, offset_m: np.ndar
     v = np.full(n, v_r)
     nb = Neighbours(np.broadcast_to(x, (n, n)).copy(), np.broadcast_to(v, (n, n)).copy(),
                     np.broadcast_to(offset_m, (n, n)).copy(), adjacency.astype(float))
-    ref = RefInput(np.full(n, x_r), np.full(n, v_r), hears_ref.astype(float))
-    _, v_new = observer_step(kind, g, x, v, offset_m, nb, ref, 1e-3)
-    return v_new - v_r
+    p = np.zeros(1, CONFIG)[0]
+    write_params(p, kind, g)
+    p["dt_s"] = 1e-3
+    s = np.zeros(n, STATE)
+    s["obs_x_m"], s["obs_v_m_s"] = x, v
+    m = np.zeros(n, INPUT)
+    m["ref_x_m"], m["ref_v_m_s"], m["ref_weight"] = x_r, v_r, hears_ref.astype(float)
+    observer_step(p, s, m, offset_m, nb)
+    return s["obs_v_m_s"] - v_r

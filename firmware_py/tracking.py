@@ -1,6 +1,13 @@
-"""Tracking law u = u_d + K (X_d - X) (paper eq. 10), heading hold and torque saturation."""
+"""Tracking law u = u_d + K (X_d - X) (paper eq. 10), heading hold and torque saturation.
+
+The gains are designed here with scipy (numpy, at configuration time); the law itself is compiled
+and runs once per car per step in the core (step 7).
+"""
 from __future__ import annotations
 
+from typing import Any
+
+import numba
 import numpy as np
 import scipy.linalg
 
@@ -159,48 +166,56 @@ def closed_loop_eigenvalues(A: np.ndarray, B: np.ndarray, K: np.ndarray) -> np.n
     return np.linalg.eigvals(A - B @ K.reshape(1, -1))
 
 
-def tracking_torque(K: np.ndarray, X_d: np.ndarray, X: np.ndarray, u_d: np.ndarray,
-                    k_i: float = 0.0, xi: np.ndarray | float = 0.0) -> np.ndarray:
-    """u = u_d + K (X_d - X) for N cars.
-
-    Parameters
-    ----------
-    K : ndarray
-        (4,) gain.
-    X_d, X : ndarray
-        (N, 4) desired and estimated states.
-    u_d : ndarray
-        (N,) feed-forward torque [N m].
-    k_i : float
-        Integral gain [N m/(m s)] (0: the paper's law).
-    xi : ndarray
-        (N,) integral of the position error [m s].
-
-    Returns
-    -------
-    ndarray
-        (N,) total wheel torque [N m]. The sum is written out term by term so that one car and
-        N cars give bit-identical results.
-    """
-    e = X_d - X
-    return u_d + K[0] * e[:, 0] + K[1] * e[:, 1] + K[2] * e[:, 2] + K[3] * e[:, 3] - k_i * xi
+@numba.njit(cache=True)
+def feedforward_torque(p: Any, s: Any) -> float:
+    """u_d = (psi_d'' - a2 psi_d) / b2 [N m], the pitch channel's model inverse, with psi_d'' from the CSI
+    filter itself (eq. 5 solved for eta_d1''); 0 unless ``p.feedforward`` (the paper's choice)."""
+    if not p.feedforward:
+        return 0.0
+    w = s.csi_w
+    psi_dd_d = -p.C1 * w[2] - p.C0 * w[0] - s.csi_q[0]
+    return (psi_dd_d - p.a2 * w[0]) / p.b2
 
 
-def heading_hold(yaw_rad: np.ndarray, yaw_rate_rad_s: np.ndarray, kp_nm_rad: float, kd_nm_s_rad: float) -> np.ndarray:
-    """Differential torque tau_R - tau_L [N m] that holds the heading (yaw rate to zero)."""
-    return -(kp_nm_rad * yaw_rad + kd_nm_s_rad * yaw_rate_rad_s)
+@numba.njit(cache=True)
+def tracking_law(p: Any, s: Any, m: Any, X_d: tuple, u_d: float) -> tuple[float, float]:
+    """Eq. 10 with the loop's integral and delay terms: u = u_d + K (X_d - X) - k_i xi - k_u u_prev.
 
-
-def split_and_saturate(u: np.ndarray, diff: np.ndarray, torque_max_nm: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Wheel torques from total and differential torque, each clipped to +/- torque_max_nm.
+    X = (x, v, psi, psi_dot) is the estimate, psi_dot the pitch gyro less its estimated bias. The sum is
+    written out term by term, so one car and N cars give bit-identical results.
 
     Returns
     -------
-    (ndarray, ndarray, ndarray)
-        Left torque, right torque [N m] and a bool mask of cars whose command was clipped.
+    (float, float)
+        Total wheel torque u [N m] and the position error x_d - x [m].
     """
-    left = 0.5 * (u - diff)
-    right = 0.5 * (u + diff)
-    lc = np.minimum(np.maximum(left, -torque_max_nm), torque_max_nm)
-    rc = np.minimum(np.maximum(right, -torque_max_nm), torque_max_nm)
-    return lc, rc, (lc != left) | (rc != right)
+    x_d, v_d, psi_d, psi_dot_d = X_d
+    e0, e1, e2 = x_d - s.x_m, v_d - s.v_m_s, psi_d - s.pitch_rad
+    e3 = psi_dot_d - (m.gyro_pitch_rad_s - s.gyro_bias_rad_s)
+    K = p.K
+    return u_d + K[0] * e0 + K[1] * e1 + K[2] * e2 + K[3] * e3 - p.k_i * s.xi_m_s - p.k_u * s.u_prev_nm, e0
+
+
+@numba.njit(cache=True)
+def heading_hold(p: Any, s: Any, m: Any) -> float:
+    """Differential torque tau_R - tau_L [N m] that holds the heading (and damps the yaw rate)."""
+    return -(p.heading_kp_nm_rad * s.yaw_rad + p.heading_kd_nm_s_rad * m.gyro_yaw_rad_s)
+
+
+@numba.njit(cache=True)
+def split_and_saturate(p: Any, u: float, diff: float) -> tuple[float, float, bool]:
+    """Wheel torques (left, right) [N m] from total u and differential diff, each clipped to
+    +-``p.torque_max_nm``, and whether either was clipped."""
+    tmax = p.torque_max_nm
+    left, right = 0.5 * (u - diff), 0.5 * (u + diff)
+    tl, tr = min(max(left, -tmax), tmax), min(max(right, -tmax), tmax)
+    return tl, tr, tl != left or tr != right
+
+
+@numba.njit(cache=True)
+def integrate_error(p: Any, s: Any, e_x: float) -> None:
+    """xi' = x_d - x, by forward Euler, clamped to +-``p.integral_limit_m_s``. The caller integrates
+    conditionally: only while balancing, unsaturated and within ``p.integrate_within_m`` (it trims
+    friction, it must not wind up)."""
+    lim = p.integral_limit_m_s
+    s.xi_m_s = min(max(s.xi_m_s + e_x * p.dt_s, -lim), lim)
