@@ -116,8 +116,7 @@ class CarShell:
         # the core's inputs, filled in place every cycle (no allocation on the control path)
         self.nb_x, self.nb_v, self.nb_w = np.zeros((1, m)), np.zeros((1, m)), np.zeros((1, m))
         self.nb_seq: int | None = None   # lockstep: the beacon seq the arrays hold (see neighbours)
-        self.inp = np.zeros((1, core.NIN))
-        self.inp[0, core.N_AZ] = 9.81
+        self.inp = core.new_inputs(1)
         self.enc = np.zeros((1, 2), dtype=np.int64)
         self.hears_ref = robot_id in sc.topology.reference_to
         self.k = 0
@@ -229,22 +228,22 @@ class CarShell:
         self.k_before = self.k_end
         if sensors is not None:
             self.sensors_last = sensors
-        s, inp = self.sensors_last, self.inp
+        s, inp = self.sensors_last, self.inp[0]
         if s is not None:
             imu, enc = s.imu, s.encoders
-            inp[0, core.N_GP], inp[0, core.N_GY] = imu.gyro_pitch_rad_s, imu.gyro_yaw_rad_s
-            inp[0, core.N_AX], inp[0, core.N_AZ] = imu.accel_x_m_s2, imu.accel_z_m_s2
+            inp["gyro_pitch_rad_s"], inp["gyro_yaw_rad_s"] = imu.gyro_pitch_rad_s, imu.gyro_yaw_rad_s
+            inp["accel_x_m_s2"], inp["accel_z_m_s2"] = imu.accel_x_m_s2, imu.accel_z_m_s2
             self.enc[0, 0], self.enc[0, 1] = enc.left_counts, enc.right_counts
         status = self.io.last_status
-        inp[0, core.N_VALID] = sensors is not None
-        inp[0, core.N_AGE] = self.sensor_age_s = sensor_age_s
-        inp[0, core.N_BUS_OFF] = bool(self.io.health().bus_off)
-        inp[0, core.N_DRV] = (status is not None and status.state in (DriverState.FAULT, DriverState.WATCHDOG_TRIPPED)
-                              and self.state.mode[0] == Mode.BALANCING)
-        inp[0, core.N_ARM], self.arm_request = self.arm_request, False
+        inp["sensors_valid"] = sensors is not None
+        inp["sensor_age_s"] = self.sensor_age_s = sensor_age_s
+        inp["bus_off"] = bool(self.io.health().bus_off)
+        inp["driver_fault"] = (status is not None and status.state in (DriverState.FAULT, DriverState.WATCHDOG_TRIPPED)
+                               and self.state.mode[0] == Mode.BALANCING)
+        inp["arm"], self.arm_request = self.arm_request, False
         self.neighbours(t_s)
-        inp[0, core.N_REF_X], inp[0, core.N_REF_V], inp[0, core.N_REF_W] = self.reference(t_s)
-        self.state, out = core.step_packed(self.step_configs[periods - 1], self.state, inp, self.enc, self.nb_x,
+        inp["ref_x_m"], inp["ref_v_m_s"], inp["ref_weight"] = self.reference(t_s)
+        self.state, out = core.step_packed(self.step_configs[periods - 1], self.state, self.inp, self.enc, self.nb_x,
                                            self.nb_v, self.nb_offsets, self.nb_w, periods * self.dt)
         self.out = out
         self.sat_steps += int(out.saturated[0])
@@ -283,7 +282,7 @@ class CarShell:
         if self.link is None:
             return
         st = self.state
-        self.link.publish_beacon(Beacon(t_s, self.robot_id, self.seq, float(st.est.x_m[0]), float(st.est.v_m_s[0]),
+        self.link.publish_beacon(Beacon(t_s, self.robot_id, self.seq, float(st.x_m[0]), float(st.v_m_s[0]),
                                         float(st.obs_x_m[0]), float(st.obs_v_m_s[0]),
                                         self.beacon_mode() if mode is None else mode))
         self.seq += 1
