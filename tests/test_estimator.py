@@ -4,17 +4,60 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from firmware_py.estimator import EstimatorParams, estimator_step, init_estimator
+from firmware_py import core
+from firmware_py.estimator import EstimatorParams, estimate_car, write_params
+from firmware_py.records import CONFIG, INPUT
 from sim_plant.params import load_car_params
 
 DT = 0.005
 G = 9.81
 
 
+class Params:
+    """The estimator's CONFIG record for any step length (the core steps n periods after skipped cycles)."""
+
+    def __init__(self, est: EstimatorParams) -> None:
+        self.est, self.by_dt = est, {}
+
+    def __call__(self, dt: float):
+        if dt not in self.by_dt:
+            p = np.zeros(1, CONFIG)[0]
+            write_params(p, self.est)
+            p["dt_s"] = dt
+            self.by_dt[dt] = p
+        return self.by_dt[dt]
+
+
 @pytest.fixture(scope="module")
 def params():
     car = load_car_params()
-    return car, EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev)
+    return car, Params(EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev))
+
+
+def init_estimator(n, x0_m, raw_counts=None):
+    """The core's start state; with ``raw_counts``, that reading has already set the encoders' zero."""
+    s = core.init_state(np.asarray(x0_m, float)).a
+    if raw_counts is not None:
+        s["raw_left"], s["raw_right"], s["enc_seen"] = raw_counts[:, 0], raw_counts[:, 1], True
+    return s
+
+
+def estimator_step(p, s, x0_m, gyro_pitch, gyro_yaw, accel_x, accel_z, enc_raw, valid, dt, sensor_age_s=None):
+    """The compiled estimator the core runs, car by car, on a copy of the state records ``s``."""
+    s = s.copy()
+    m = np.zeros(len(s), INPUT)
+    m["gyro_pitch_rad_s"], m["gyro_yaw_rad_s"], m["accel_x_m_s2"], m["accel_z_m_s2"] = (gyro_pitch, gyro_yaw,
+                                                                                        accel_x, accel_z)
+    m["sensors_valid"], m["sensor_age_s"] = valid, 0.0 if sensor_age_s is None else sensor_age_s
+    enc = np.ascontiguousarray(enc_raw, np.int64)
+    assert np.array_equal(s["x0_m"], x0_m)
+    for i in range(len(s)):
+        estimate_car(p(dt), s[i], m[i], enc[i])
+    return s
+
+
+def counts(s):
+    return np.stack([s["counts_left"], s["counts_right"]], axis=1)
 
 
 def _wrap24(c):
@@ -41,11 +84,11 @@ def test_held_still_at_tilt_with_biased_gyro(params, noise):
         s = estimator_step(p, s, x0, bias + gn, np.zeros(n), -G * np.sin(tilt) + (an[0] if noise else 0),
                            G * np.cos(tilt) + (an[1] if noise else 0), enc, valid, DT)
     tol_p, tol_b = (2e-3, 1e-3) if noise else (1e-5, 1e-4)  # bias: within 1 % of 0.01 rad/s
-    np.testing.assert_allclose(s.pitch_rad, tilt, atol=tol_p)
-    np.testing.assert_allclose(s.gyro_bias_rad_s, bias, atol=tol_b)
+    np.testing.assert_allclose(s["pitch_rad"], tilt, atol=tol_p)
+    np.testing.assert_allclose(s["gyro_bias_rad_s"], bias, atol=tol_b)
     # and the position estimate stays at the (held) position, to within one encoder count of wheel travel
-    np.testing.assert_allclose(s.x_m, 0.0, atol=car.wheel_radius_m * 2 * np.pi / car.counts_per_rev + tol_p * car.wheel_radius_m)
-    np.testing.assert_allclose(s.v_m_s, 0.0, atol=1e-3)
+    np.testing.assert_allclose(s["x_m"], 0.0, atol=car.wheel_radius_m * 2 * np.pi / car.counts_per_rev + tol_p * car.wheel_radius_m)
+    np.testing.assert_allclose(s["v_m_s"], 0.0, atol=1e-3)
 
 
 def test_without_correction_the_bias_would_drift_the_pitch(params):
@@ -55,7 +98,7 @@ def test_without_correction_the_bias_would_drift_the_pitch(params):
     for _ in range(int(10.0 / DT)):
         s = estimator_step(p, s, np.zeros(1), np.array([0.01]), np.zeros(1), np.zeros(1), np.array([G]),
                            np.zeros((1, 2), np.int64), np.ones(1, bool), DT)
-    assert abs(s.pitch_rad[0]) < 0.01 < 0.1  # gyro integral would be 0.1 rad
+    assert abs(s["pitch_rad"][0]) < 0.01 < 0.1  # gyro integral would be 0.1 rad
 
 
 @pytest.mark.parametrize("start", [(1 << 23) - 3000, -(1 << 23) + 3000])
@@ -72,8 +115,8 @@ def test_encoder_counts_unwrap_across_24bit_wrap(params, start):
         wrapped |= bool(np.sign(raw[0, 0]) != np.sign(start))
         s = estimator_step(p, s, np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.full(n, G), raw,
                            np.ones(n, bool), DT)
-        np.testing.assert_array_equal(s.counts, true - true0)
-        xs.append(s.x_m[0])
+        np.testing.assert_array_equal(counts(s), true - true0)
+        xs.append(s["x_m"][0])
     assert wrapped  # the raw counts really did wrap
     # position continuous: steps all of one sign and no jump near a full-scale count
     dx = np.diff(xs)
@@ -92,10 +135,10 @@ def test_speed_estimate_of_constant_speed_ramp_converges(params):
         c = int(np.floor(v * i * DT * k))
         s = estimator_step(p, s, np.zeros(n), np.zeros(n), np.zeros(n), np.zeros(n), np.full(n, G),
                            np.array([[c, c]]), np.ones(n, bool), DT)
-    assert s.v_m_s[0] == pytest.approx(v, abs=0.01)
-    assert s.x_m[0] == pytest.approx(v * 5.0, abs=0.002)
+    assert s["v_m_s"][0] == pytest.approx(v, abs=0.01)
+    assert s["x_m"][0] == pytest.approx(v * 5.0, abs=0.002)
     # the acceleration estimate has settled to ~0
-    assert abs(s.a_m_s2[0]) < 0.2
+    assert abs(s["a_m_s2"][0]) < 0.2
 
 
 def test_invalid_sensors_only_predict(params):
@@ -103,8 +146,8 @@ def test_invalid_sensors_only_predict(params):
     s = init_estimator(2, np.zeros(2), raw_counts=np.zeros((2, 2), np.int64))
     s2 = estimator_step(p, s, np.zeros(2), np.array([5.0, 5.0]), np.zeros(2), np.array([3.0, 3.0]),
                         np.array([G, G]), np.array([[1000, 1000], [1000, 1000]]), np.array([True, False]), DT)
-    assert s2.counts[1, 0] == 0 and s2.counts[0, 0] == 1000
-    assert s2.pitch_rad[1] == 0.0 and s2.pitch_rad[0] != 0.0
+    assert s2["counts_left"][1] == 0 and s2["counts_left"][0] == 1000
+    assert s2["pitch_rad"][1] == 0.0 and s2["pitch_rad"][0] != 0.0
 
 
 # (found as a bug at 8f8a67a: the zero was count 0, not the first reading; fixed in cdaee77)
@@ -115,12 +158,12 @@ def test_first_encoder_reading_defines_the_zero(params):
     for _ in range(10):
         s = estimator_step(p, s, np.array([2.0]), np.zeros(1), np.zeros(1), np.zeros(1), np.full(1, G), enc,
                            np.ones(1, bool), DT)
-    assert s.x_m[0] == pytest.approx(2.0, abs=1e-3)
+    assert s["x_m"][0] == pytest.approx(2.0, abs=1e-3)
     # travel after the zero is counted: 1560 more counts = one wheel turn
     for _ in range(400):
         s = estimator_step(p, s, np.array([2.0]), np.zeros(1), np.zeros(1), np.zeros(1), np.full(1, G),
                            enc + car.counts_per_rev, np.ones(1, bool), DT)
-    assert s.x_m[0] == pytest.approx(2.0 + 2 * np.pi * car.wheel_radius_m, abs=1e-3)
+    assert s["x_m"][0] == pytest.approx(2.0 + 2 * np.pi * car.wheel_radius_m, abs=1e-3)
 
 
 # (same bug through the core: init_state set the raw counts to 0; fixed in cdaee77)
@@ -165,7 +208,7 @@ def _ramp_run(params, events: dict[int, tuple[str, int]], v: float = 0.5, steps:
         s = estimator_step(p, s, z, z, z, z, g, np.array([[c, c]]), np.ones(1, bool), periods * DT,
                            sensor_age_s=np.array([age]))
         i += periods
-        out.append(float(s.v_m_s[0]))
+        out.append(float(s["v_m_s"][0]))
     return np.array(out)
 
 
@@ -193,7 +236,7 @@ def test_a_skipped_cycle_or_a_stale_or_early_set_is_not_a_speed_change(params, k
         c = int(np.floor(v * sample * DT * k))
         s = estimator_step(p, s, z, z, z, z, g, np.array([[c, c]]), np.ones(1, bool), DT)
         if i >= at:
-            worst = max(worst, abs(float(s.v_m_s[0]) - v))
+            worst = max(worst, abs(float(s["v_m_s"][0]) - v))
     assert worst >= 0.02 * max(1, n), worst
 
 
@@ -204,10 +247,9 @@ def test_a_large_sensor_age_cannot_destabilise_the_estimate(params, age_periods)
     real-time run)."""
     car, p = params
     s = init_estimator(1, np.zeros(1), raw_counts=np.zeros((1, 2), np.int64))
-    s = type(s)(s.pitch_rad, s.gyro_bias_rad_s, s.P, s.counts, s.raw_counts, s.x_m, np.array([0.1]), s.a_m_s2,
-                s.yaw_rad, s.enc_seen)                    # kicked: 0.1 m/s while the wheels stand still
+    s["v_m_s"] = 0.1                                      # kicked: 0.1 m/s while the wheels stand still
     z, g = np.zeros(1), np.full(1, G)
     for _ in range(400):
         s = estimator_step(p, s, z, z, z, z, g, np.zeros((1, 2), np.int64), np.ones(1, bool), DT,
                            sensor_age_s=np.array([age_periods * DT]))
-    assert np.isfinite(s.v_m_s[0]) and abs(s.v_m_s[0]) < 0.01, s.v_m_s[0]
+    assert np.isfinite(s["v_m_s"][0]) and abs(s["v_m_s"][0]) < 0.01, s["v_m_s"][0]

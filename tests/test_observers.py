@@ -7,7 +7,9 @@ import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from firmware_py.observers import Neighbours, ObserverGains, RefInput, observer_equilibrium_residual, observer_step
+from firmware_py import observers
+from firmware_py.observers import Neighbours, ObserverGains, RefInput, observer_equilibrium_residual, write_params
+from firmware_py.records import CONFIG, INPUT, STATE
 from tools.scenario import load_scenario
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
@@ -15,6 +17,18 @@ PAPER = ROOT / "scenarios" / "paper"
 DT = 0.005
 
 finite = dict(allow_nan=False, allow_infinity=False)
+
+
+def observer_step(kind, g, x, v, offset_m, nb, ref, dt):
+    """The compiled observer the core runs (:func:`observers.observer_car`), for N cars: new (x_hat, v_hat)."""
+    p = np.zeros(1, CONFIG)[0]
+    write_params(p, kind, g)
+    p["dt_s"] = dt
+    s, m = np.zeros(len(x), STATE), np.zeros(len(x), INPUT)
+    s["obs_x_m"], s["obs_v_m_s"] = x, v
+    m["ref_x_m"], m["ref_v_m_s"], m["ref_weight"] = ref.x_m, ref.v_m_s, ref.weight
+    observers.observer_step(p, s, m, offset_m, nb)
+    return s["obs_x_m"].copy(), s["obs_v_m_s"].copy()
 
 
 @st.composite
@@ -201,6 +215,14 @@ def test_isolated_car_stops_at_stop_deceleration(kind):
     np.testing.assert_allclose(vs, np.maximum(0.5 - 0.5 * t, 0.0), atol=1e-12)
     assert vs[-1] == 0.0 and vs[50] < 0.5          # did not hold its speed, stopped and stays stopped
     assert np.all(np.diff(xs) >= 0) and xs[-1] == pytest.approx(0.25, abs=0.01)  # 0.5^2 / (2 * 0.5)
+    # the core is told it is isolated (its beacon says STOPPING)
+    p = np.zeros(1, CONFIG)[0]
+    write_params(p, kind, g)
+    p["dt_s"] = DT
+    s, m = np.zeros(1, STATE), np.zeros(1, INPUT)
+    assert observers.observer_step(p, s, m, np.zeros(1), nb)[0]
+    m["ref_weight"] = 1.0
+    assert not observers.observer_step(p, s, m, np.zeros(1), nb)[0]
     # and from a negative speed it brakes the other way
     x, v = observer_step(kind, g, np.zeros(1), np.array([-0.5]), np.zeros(1), nb, ref, DT)
     assert v[0] == pytest.approx(-0.5 + 0.5 * DT)
@@ -214,3 +236,9 @@ def test_observer_gains_from_a_scenario_take_every_paper_gain_by_name() -> None:
     assert (og.k, og.k_bx, og.k_bv, og.k_b, og.gamma, og.k_B, og.k_BX, og.k_BV) == (2, 3, 4, 5, 6, 7, 8, 9)
     assert og.stop_decel_m_s2 == 0.25
     assert ObserverGains.from_attrs(g).stop_decel_m_s2 == ObserverGains().stop_decel_m_s2
+
+
+def test_unknown_observer_is_refused_by_name():
+    with pytest.raises(ValueError, match="unknown observer 'third_order'.*first_order"):
+        observers.Observer.named("third_order")
+    assert [observers.Observer.named(k) for k in observers.KINDS] == list(observers.Observer)

@@ -6,7 +6,8 @@ import pytest
 
 from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
-from firmware_py.safety import FaultCause, Mode, safety_step
+from firmware_py.records import CONFIG, INPUT, STATE
+from firmware_py.safety import FaultCause, Mode, safety_car
 from sim_plant.params import load_car_params
 from tools.scenario import parse_scenario
 
@@ -15,12 +16,22 @@ TIMEOUT = 3
 S, B, F = int(Mode.STANDBY), int(Mode.BALANCING), int(Mode.FAULT)
 
 
+def _params(limit: float = LIMIT, timeout: int = TIMEOUT):
+    p = np.zeros(1, CONFIG)[0]
+    p["fault_pitch_rad"], p["sensor_timeout_periods"] = limit, timeout
+    return p
+
+
+P = _params()
+
+
 def step(mode, cause=0, missed=0, *, pitch=0.0, valid=True, bus_off=False, driver=False, arm=False, disarm=False):
-    a = lambda v, dt=bool: np.array([v], dtype=dt)  # noqa: E731
-    m, c, ms = safety_step(a(mode, np.int64), a(cause, np.int64), a(missed, np.int64), pitch_rad=a(pitch, float),
-                           sensors_valid=a(valid), bus_off=a(bus_off), driver_fault=a(driver), arm=a(arm),
-                           disarm=a(disarm), fault_pitch_rad=LIMIT, timeout_periods=TIMEOUT)
-    return int(m[0]), int(c[0]), int(ms[0])
+    """One period of the compiled state machine the core runs, on one car's records."""
+    s, m = np.zeros(1, STATE)[0], np.zeros(1, INPUT)[0]
+    s["mode"], s["cause"], s["missed"], s["pitch_rad"] = mode, cause, missed, pitch
+    m["sensors_valid"], m["bus_off"], m["driver_fault"], m["arm"], m["disarm"] = valid, bus_off, driver, arm, disarm
+    safety_car(P, s, m)
+    return int(s["mode"]), int(s["cause"]), int(s["missed"])
 
 
 def test_standby_to_balancing_on_arm():
@@ -96,14 +107,15 @@ def test_disarm_to_standby():
     assert step(S, disarm=True) == (S, 0, 0)
 
 
-def test_vectorised_cars_are_independent():
-    m, c, ms = safety_step(np.array([S, B, B, F]), np.array([0, 0, 0, 1]), np.zeros(4, np.int64),
-                           pitch_rad=np.array([0.0, 0.0, 1.0, 0.0]), sensors_valid=np.ones(4, bool),
-                           bus_off=np.zeros(4, bool), driver_fault=np.zeros(4, bool),
-                           arm=np.array([True, False, False, True]), disarm=np.zeros(4, bool),
-                           fault_pitch_rad=LIMIT, timeout_periods=TIMEOUT)
-    np.testing.assert_array_equal(m, [B, B, F, B])
-    np.testing.assert_array_equal(c, [0, 0, 1, 0])
+def test_cars_are_independent():
+    """Cars stepped one after another on one array keep their own modes (nothing carried between them)."""
+    s, m = np.zeros(4, STATE), np.zeros(4, INPUT)
+    s["mode"], s["cause"], s["pitch_rad"] = [S, B, B, F], [0, 0, 0, 1], [0.0, 0.0, 1.0, 0.0]
+    m["sensors_valid"], m["arm"] = True, [True, False, False, True]
+    for i in range(4):
+        safety_car(P, s[i], m[i])
+    np.testing.assert_array_equal(s["mode"], [B, B, F, B])
+    np.testing.assert_array_equal(s["cause"], [0, 0, 1, 0])
 
 
 # ------------------------------------------------------------------ through the full core

@@ -1,11 +1,14 @@
 """Shaping of the desired signal: speed, acceleration and jerk limits; convergence to a ramp."""
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
 
-from firmware_py.shaping import shaper_step
+from firmware_py.records import CONFIG, STATE
+from firmware_py.shaping import shape_car
 
 DT = 0.005
 LIM = dict(v_max_m_s=1.5, a_max_m_s2=0.8, j_max_m_s3=4.0, wn_rad_s=2.0)  # the scenario defaults
@@ -13,6 +16,23 @@ finite = dict(allow_nan=False, allow_infinity=False)
 
 # a target script: segments (duration steps, x_hat jump, v_hat), i.e. an observer output that jumps
 segment = st.tuples(st.integers(1, 300), st.floats(-20, 20, **finite), st.floats(-3, 3, **finite))
+
+
+@functools.lru_cache(maxsize=8)
+def _params(*limits):
+    p = np.zeros(1, CONFIG)[0]
+    p["dt_s"], p["v_max_m_s"], p["a_max_m_s2"], p["j_max_m_s3"], p["shaper_wn_rad_s"] = limits
+    return p
+
+
+def shaper_step(x_s, v_s, a_s, x_hat, v_hat, dt, *, v_max_m_s, a_max_m_s2, j_max_m_s3, wn_rad_s):
+    """The compiled shaper the core runs, car by car on state records; returns the new (x_s, v_s, a_s)."""
+    p = _params(dt, v_max_m_s, a_max_m_s2, j_max_m_s3, wn_rad_s)
+    s = np.zeros(len(x_s), STATE)
+    s["shp_x_m"], s["shp_v_m_s"], s["shp_a_m_s2"], s["obs_x_m"], s["obs_v_m_s"] = x_s, v_s, a_s, x_hat, v_hat
+    for i in range(len(s)):
+        shape_car(p, s[i])
+    return s["shp_x_m"].copy(), s["shp_v_m_s"].copy(), s["shp_a_m_s2"].copy()
 
 
 def run(segments, lim, n_cars=1):

@@ -8,9 +8,10 @@ import pytest
 
 from firmware_py import core
 from firmware_py.model import model_from_params
+from firmware_py.records import CONFIG, INPUT, STATE
 from firmware_py.tracking import (closed_loop_eigenvalues, delayed_closed_loop_eigenvalues, delayed_lqi_gain,
-                                  discretise, heading_hold, lqi_gain, lqr_gain, placement_gain, split_and_saturate,
-                                  tracking_torque)
+                                  discretise, feedforward_torque, heading_hold, integrate_error, lqi_gain, lqr_gain,
+                                  placement_gain, split_and_saturate, tracking_law)
 from sim_plant.params import load_car_params
 from sim_plant.physics import _accels, pack_params, NSTATE
 from tools.scenario import load_scenario
@@ -100,21 +101,52 @@ def test_placement_places_requested_poles(m, poles):
     assert np.allclose(closed_loop_eigenvalues(m.A, m.B, K).imag, 0.0, atol=1e-6)
 
 
-def test_tracking_torque_law():
+def _records(**fields):
+    """A CONFIG record and one car's STATE and INPUT records, with the named fields set."""
+    p, s, m = np.zeros(1, CONFIG)[0], np.zeros(1, STATE)[0], np.zeros(1, INPUT)[0]
+    for k, v in fields.items():
+        next(r for r in (p, s, m) if k in r.dtype.names)[k] = v
+    return p, s, m
+
+
+def test_tracking_law_is_eq_10_with_integral_and_delay_terms():
     K = np.array([1.0, 2.0, 3.0, 4.0])
-    X_d = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]])
-    X = np.array([[0.0, 0.0, 0.0, 0.0], [0.0, 1.0, 0.1, 0.0]])
-    u = tracking_torque(K, X_d, X, np.array([0.5, 0.0]), k_i=2.0, xi=np.array([0.25, 0.0]))
-    np.testing.assert_allclose(u, [0.5 + 1.0 - 0.5, -2.0 - 0.3])
-    # one car and N cars bit-identical
-    u1 = tracking_torque(K, X_d[1:], X[1:], np.array([0.0]))
-    assert u1[0] == tracking_torque(K, X_d, X, np.array([0.5, 0.0]))[1]
+    # X = (x, v, pitch, gyro - bias): (0.5, 1.0, 0.1, 0.3 - 0.1)
+    p, s, m = _records(K=K, k_i=2.0, k_u=0.5, x_m=0.5, v_m_s=1.0, pitch_rad=0.1, gyro_bias_rad_s=0.1,
+                       gyro_pitch_rad_s=0.3, xi_m_s=0.25, u_prev_nm=0.4)
+    X_d = (1.0, 0.0, 0.0, 0.0)
+    u, e_x = tracking_law(p, s, m, X_d, 0.5)
+    e = np.array(X_d) - np.array([0.5, 1.0, 0.1, 0.2])
+    assert u == pytest.approx(0.5 + K @ e - 2.0 * 0.25 - 0.5 * 0.4, rel=1e-12) and e_x == 0.5
+    # the paper's law alone (no integral, no delay term, no feed-forward) is K (X_d - X)
+    p["k_i"] = p["k_u"] = 0.0
+    assert tracking_law(p, s, m, X_d, 0.0)[0] == pytest.approx(K @ e, rel=1e-12)
+
+
+def test_integral_is_clamped():
+    p, s, _ = _records(dt_s=DT, integral_limit_m_s=0.1)
+    for _ in range(100):
+        integrate_error(p, s, 1.0)
+    assert s["xi_m_s"] == 0.1
+    integrate_error(p, s, -2.0)
+    assert s["xi_m_s"] == pytest.approx(0.1 - 2.0 * DT)
+
+
+def test_feedforward_is_zero_unless_asked_and_inverts_the_pitch_channel(m):
+    p, s, _ = _records(C1=10.0, C0=25.0, a2=m.a2, b2=m.b2, csi_w=[0.1, 0.0, 0.2, 0.0], csi_q=[0.3, 0.0])
+    assert feedforward_torque(p, s) == 0.0
+    p["feedforward"] = True
+    psi_dd = -10.0 * 0.2 - 25.0 * 0.1 - 0.3                # eq. 5 solved for eta_d1''
+    u_d = feedforward_torque(p, s)
+    assert u_d == pytest.approx((psi_dd - m.a2 * 0.1) / m.b2)
+    assert m.a2 * 0.1 + m.b2 * u_d == pytest.approx(psi_dd)  # psi'' = a2 psi + b2 u
 
 
 def test_split_and_saturate_clips_and_flags():
-    u = np.array([0.2, 1.0, -1.0, 0.0, 0.8])
-    diff = np.array([0.0, 0.0, 0.0, 1.0, 0.0])
-    tl, tr, sat = split_and_saturate(u, diff, 0.4)
+    p = _records(torque_max_nm=0.4)[0]
+    u = [0.2, 1.0, -1.0, 0.0, 0.8]
+    diff = [0.0, 0.0, 0.0, 1.0, 0.0]
+    tl, tr, sat = np.array([split_and_saturate(p, ui, di) for ui, di in zip(u, diff)]).T
     np.testing.assert_allclose(tl, [0.1, 0.4, -0.4, -0.4, 0.4])
     np.testing.assert_allclose(tr, [0.1, 0.4, -0.4, 0.4, 0.4])
     np.testing.assert_array_equal(sat, [False, True, True, True, False])  # 0.8 -> 0.4 each: exactly at the limit
@@ -124,8 +156,13 @@ def test_split_and_saturate_clips_and_flags():
 
 
 def test_heading_hold_sign_restores_heading():
-    diff = heading_hold(np.array([0.1, -0.1, 0.0]), np.array([0.0, 0.0, 0.2]), 0.05, 0.02)
-    tl, tr, _ = split_and_saturate(np.zeros(3), diff, 0.4)
+    p = _records(heading_kp_nm_rad=0.05, heading_kd_nm_s_rad=0.02, torque_max_nm=0.4)[0]
+    tl, tr = [], []
+    for yaw, rate in ((0.1, 0.0), (-0.1, 0.0), (0.0, 0.2)):
+        _, s, m = _records(yaw_rad=yaw, gyro_yaw_rad_s=rate)
+        left, right, _ = split_and_saturate(p, 0.0, heading_hold(p, s, m))
+        tl.append(left)
+        tr.append(right)
     assert tr[0] < tl[0]      # positive yaw -> tau_R < tau_L
     assert tr[1] > tl[1]
     assert tr[2] < tl[2]      # positive yaw rate is damped
