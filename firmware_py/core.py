@@ -20,10 +20,10 @@ laws in the paper's order (:func:`firmware_py.kernel.step_car`):
 Configuration, state, inputs and outputs are numpy structured arrays (:mod:`firmware_py.records`):
 numba compiles a record to a C struct, so ``p.k_i`` or ``s.pitch_rad`` costs what an indexed column
 did, the on-disk cache works (``cache=True``), and Python reads the same memory by field name without
-a copy. A jitclass cannot be cached on disk (every process would compile the kernel again, seconds
-at start-up), and a structref needs hand-written boxing for each type and a compiled call for every
-field read from Python; records need neither. Measured against the packed arrays they replace, the
-simulation benchmarks stay within noise (see the commit message).
+a copy. A jitclass cannot be cached on disk: every process (each SITL firmware) would compile the
+kernel at start, seconds where loading it from the cache takes a fraction of one. A structref needs
+hand-written boxing for each type and a compiled call for every field read from Python. Records need
+neither.
 """
 from __future__ import annotations
 
