@@ -49,8 +49,8 @@ INTEGRATE_WITHIN_M = 0.1
 class CoreConfig:
     """Everything the step needs that does not change while running.
 
-    ``params`` is the same as a (1,) :data:`records.CONFIG` array, the kernel's view of it (made
-    here; a configuration for another step length is ``replace(cfg, dt_s=...)``).
+    ``params`` is the kernel's view of it, a (1,) :data:`records.CONFIG` array made from these fields
+    (``replace(cfg, dt_s=...)`` makes the configuration of another step length).
     """
 
     model: LinearModel
@@ -74,7 +74,7 @@ class CoreConfig:
     fault_pitch_rad: float
     sensor_timeout_periods: int
     dt_s: float = 0.005
-    params: np.ndarray = field(default=None, repr=False, compare=False)  # type: ignore[assignment]
+    params: np.ndarray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "offsets_m", np.ascontiguousarray(self.offsets_m, dtype=np.float64))
@@ -149,6 +149,8 @@ class _Fields:
         return len(self.a)
 
     def __getattr__(self, name: str) -> np.ndarray:
+        if name == "a":     # not set yet (copy, unpickle): no field lookup through it
+            raise AttributeError(name)
         try:
             return self.a[name]
         except (ValueError, KeyError):

@@ -8,6 +8,7 @@ from __future__ import annotations
 import hashlib
 import os
 import pathlib
+from typing import Any
 
 import numba
 import numpy as np
@@ -48,7 +49,7 @@ _refresh_kernel_cache()
 
 
 @numba.njit(cache=True)
-def start_at_estimate(p, s) -> None:
+def start_at_estimate(p: Any, s: Any) -> None:
     """A car just armed: observer, shaper and CSI start at the estimate, at rest (no acceleration)."""
     s.obs_x_m, s.obs_v_m_s = s.x_m, s.v_m_s
     s.shp_x_m, s.shp_v_m_s, s.shp_a_m_s2 = s.x_m, s.v_m_s, 0.0
@@ -57,8 +58,12 @@ def start_at_estimate(p, s) -> None:
 
 
 @numba.njit(cache=True)
-def step_car(p, s, m, enc, offset_m, nb, o) -> None:
-    """One car's control period, in place on its state ``s``; its outputs into ``o``."""
+def step_car(p: Any, s: Any, m: Any, enc: np.ndarray, offset_m: float, nb: tuple, o: Any) -> None:
+    """One car's control period, in place on its STATE record ``s``; its OUTPUT record ``o`` is written.
+
+    ``p``, ``m``: the CONFIG and INPUT records; ``enc``: (2,) raw encoder counts; ``offset_m``: the car's
+    offset [m]; ``nb``: its neighbours' (x [m], v [m/s], offset [m], weight), each (M,).
+    """
     estimate_car(p, s, m, enc)                                    # 1. estimate from the raw sensors
     was = s.mode
     safety_car(p, s, m)                                           # 2. safety state machine
@@ -69,10 +74,10 @@ def step_car(p, s, m, enc, offset_m, nb, o) -> None:
     shape_car(p, s)                                               # 5. speed, acceleration, jerk limits
     csi_car(p, s)                                                 # 6. causal steady-state inverse, eq. 5-7
     X_d = desired_state(p, s)                                     #    full desired state, eq. 3
-    u_d = feedforward_torque(p, s)
-    u, e_x = tracking_law(p, s, m, X_d, u_d)                      # 7. tracking law, eq. 10
-    tl, tr, sat = split_and_saturate(p, u, heading_hold(p, s, m))
-    if balancing and not sat and abs(e_x) < p.integrate_within_m:
+    u_d = feedforward_torque(p, s)                                # 7. u_d (0 unless feedforward),
+    u, e_x = tracking_law(p, s, m, X_d, u_d)                      #    tracking law, eq. 10,
+    tl, tr, sat = split_and_saturate(p, u, heading_hold(p, s, m))  #   heading hold, per wheel, clipped
+    if balancing and not sat and abs(e_x) < p.integrate_within_m:  # conditional integration: trims friction
         integrate_error(p, s, e_x)
     if not balancing:                                             # torque zero unless BALANCING
         tl = tr = 0.0
@@ -86,11 +91,13 @@ def step_car(p, s, m, enc, offset_m, nb, o) -> None:
 
 
 @numba.njit(cache=True)
-def step_cars(cfg, offsets, state, inp, enc, nb) -> tuple:
+def step_cars(cfg: np.ndarray, offsets: np.ndarray, state: np.ndarray, inp: np.ndarray, enc: np.ndarray,
+              nb: tuple) -> tuple:
     """N cars' control period: a new state (``state`` is left as it was) and the outputs.
 
-    ``cfg`` is a (1,) :data:`records.CONFIG` array; ``state``, ``inp`` (N,) STATE and INPUT arrays;
-    ``enc`` (N, 2) int64 raw encoder counts; ``nb`` the (N, M) neighbour arrays (x, v, offset, weight).
+    ``cfg`` is a (1,) :data:`records.CONFIG` array; ``offsets`` (N,) [m]; ``state``, ``inp`` (N,) STATE and
+    INPUT arrays; ``enc`` (N, 2) int64 raw encoder counts; ``nb`` the (N, M) neighbour arrays (x [m],
+    v [m/s], offset [m], weight).
     """
     p = cfg[0]
     s = state.copy()

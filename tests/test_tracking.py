@@ -247,3 +247,11 @@ def test_core_n_cars_bit_identical_to_single_cars():
             assert o1.torque_left_nm[0] == out.torque_left_nm[i] and o1.torque_right_nm[0] == out.torque_right_nm[i]
             np.testing.assert_array_equal(o1.desired[0], out.desired[i])
     assert np.any(out.torque_left_nm != 0)
+
+
+def test_core_state_reads_by_field_name_and_names_the_fields_it_has():
+    st = core.init_state(np.array([0.0, 1.5]))
+    assert st.x_m.tolist() == [0.0, 1.5] and st.obs_x_m.tolist() == [0.0, 1.5] and len(st) == 2
+    assert st.mode.tolist() == [int(core.Mode.STANDBY)] * 2 and st.csi_w.shape == (2, 4)
+    with pytest.raises(AttributeError, match="no field 'pitch'.*pitch_rad"):
+        st.pitch
