@@ -3,7 +3,8 @@
 Numpy structured dtypes, which numba compiles to plain C structs: the kernel reads ``p.k_i`` or
 ``s.pitch_rad`` at a fixed offset, as fast as an indexed column, and Python sees the same memory as
 ``state["pitch_rad"]`` without a copy. A field's name carries its unit; array fields hold a vector or
-matrix of the design (``K``, ``csi_Phi``).
+matrix of the design (``K``, ``csi_Phi``). The dtypes are aligned (``align=True``), as a C compiler
+would lay the structs out, so every float is read at its natural alignment.
 """
 from __future__ import annotations
 
