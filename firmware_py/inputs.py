@@ -83,7 +83,7 @@ class CoreInputPack:
 
     Attributes
     ----------
-    inp : ndarray, shape (1, core.NIN)
+    inp : ndarray, shape (1,) of :data:`firmware_py.records.INPUT`
     enc : ndarray of int64, shape (1, 2)
         Encoder counts (unwrapped).
     nb_x, nb_v, nb_w, nb_offsets : ndarray, shape (1, len(hears))
@@ -97,8 +97,7 @@ class CoreInputPack:
         self.hears = tuple(hears)
         self.nb_offsets = np.array([list(offsets_m)], dtype=np.float64).reshape(1, m)
         self.nb_x, self.nb_v, self.nb_w = np.zeros((1, m)), np.zeros((1, m)), np.zeros((1, m))
-        self.inp = np.zeros((1, core.NIN))
-        self.inp[0, core.N_AZ] = 9.81
+        self.inp = core.new_inputs(1)
         self.enc = np.zeros((1, 2), dtype=np.int64)
         self.missing: list[str] = list(self.hears)
 
@@ -112,20 +111,20 @@ class CoreInputPack:
             The car's :class:`firmware_py.safety.Mode`: a driver fault is an input only in BALANCING
             (in STANDBY the driver is off).
         """
-        inp, s = self.inp, got.sensors
+        inp, s = self.inp[0], got.sensors
         if s is not None:
             imu, enc = s.imu, s.encoders
-            inp[0, core.N_GP], inp[0, core.N_GY] = imu.gyro_pitch_rad_s, imu.gyro_yaw_rad_s
-            inp[0, core.N_AX], inp[0, core.N_AZ] = imu.accel_x_m_s2, imu.accel_z_m_s2
+            inp["gyro_pitch_rad_s"], inp["gyro_yaw_rad_s"] = imu.gyro_pitch_rad_s, imu.gyro_yaw_rad_s
+            inp["accel_x_m_s2"], inp["accel_z_m_s2"] = imu.accel_x_m_s2, imu.accel_z_m_s2
             self.enc[0, 0], self.enc[0, 1] = enc.left_counts, enc.right_counts
-        inp[0, core.N_VALID] = s is not None
-        inp[0, core.N_AGE] = got.sensor_age_s
-        inp[0, core.N_BUS_OFF] = got.bus_off
-        inp[0, core.N_DRV] = got.driver_fault and mode == Mode.BALANCING
-        inp[0, core.N_ARM] = got.arm
+        inp["sensors_valid"] = s is not None
+        inp["sensor_age_s"] = got.sensor_age_s
+        inp["bus_off"] = got.bus_off
+        inp["driver_fault"] = got.driver_fault and mode == Mode.BALANCING
+        inp["arm"] = got.arm
         if got.beacons is not None:
             self.neighbours(got.beacons, got.beacon_ages_s)
-        inp[0, core.N_REF_X], inp[0, core.N_REF_V], inp[0, core.N_REF_W] = self.reference(got)
+        inp["ref_x_m"], inp["ref_v_m_s"], inp["ref_weight"] = self.reference(got)
 
     def neighbours(self, beacons: Mapping[str, Beacon], ages_s: Mapping[str, float]) -> None:
         """The neighbours' observer states: a beacon of a steering neighbour is used, carried forward

@@ -226,7 +226,7 @@ class CarShell:
         if self.link is None:
             return
         st = self.state
-        self.link.publish_beacon(Beacon(t_s, self.robot_id, self.seq, float(st.est.x_m[0]), float(st.est.v_m_s[0]),
+        self.link.publish_beacon(Beacon(t_s, self.robot_id, self.seq, float(st.x_m[0]), float(st.v_m_s[0]),
                                         float(st.obs_x_m[0]), float(st.obs_v_m_s[0]),
                                         self.beacon_mode() if mode is None else mode))
         self.seq += 1

@@ -38,18 +38,18 @@ def test_the_same_readings_give_the_same_inputs() -> None:
     b.fill(got, Mode.BALANCING)
     for x, y in ((a.inp, b.inp), (a.enc, b.enc), (a.nb_x, b.nb_x), (a.nb_v, b.nb_v), (a.nb_w, b.nb_w)):
         assert np.array_equal(x, y)
-    assert a.inp[0, core.N_GP] == 0.1 and a.enc.tolist() == [[7, 8]] and a.inp[0, core.N_VALID] == 1.0
+    assert a.inp[0]["gyro_pitch_rad_s"] == 0.1 and a.enc.tolist() == [[7, 8]] and a.inp[0]["sensors_valid"] == 1.0
     assert a.nb_x[0, 0] == pytest.approx(1.01) and a.nb_w.tolist() == [[1.0, 0.0]] and a.missing == ["C"]
     xr, vr = integrate_reference(ref, 0.01)
-    assert a.inp[0, core.N_REF_X] == xr and a.inp[0, core.N_REF_V] == vr and a.inp[0, core.N_REF_W] == 1.0
+    assert a.inp[0]["ref_x_m"] == xr and a.inp[0]["ref_v_m_s"] == vr and a.inp[0]["ref_weight"] == 1.0
 
 
 def test_a_missing_set_keeps_the_previous_values_and_says_invalid() -> None:
     p = CoreInputPack([], [])
     p.fill(reading(sensors=sensors(gyro=0.4, left=9)), Mode.BALANCING)
     p.fill(reading(sensors=None, sensor_age_s=0.005), Mode.BALANCING)
-    assert p.inp[0, core.N_GP] == 0.4 and p.enc.tolist() == [[9, 10]]
-    assert p.inp[0, core.N_VALID] == 0.0 and p.inp[0, core.N_AGE] == 0.005
+    assert p.inp[0]["gyro_pitch_rad_s"] == 0.4 and p.enc.tolist() == [[9, 10]]
+    assert p.inp[0]["sensors_valid"] == 0.0 and p.inp[0]["sensor_age_s"] == 0.005
 
 
 @pytest.mark.parametrize("mode", [SafetyMode.STANDBY, SafetyMode.FAULT])
@@ -71,8 +71,8 @@ def test_lockstep_keeps_the_previous_beacons_when_told_so() -> None:
 def test_a_driver_fault_is_an_input_only_while_balancing() -> None:
     p = CoreInputPack([], [])
     p.fill(reading(driver_fault=True), Mode.STANDBY)
-    assert p.inp[0, core.N_DRV] == 0.0
+    assert p.inp[0]["driver_fault"] == 0.0
     p.fill(reading(driver_fault=True, bus_off=True, arm=True), Mode.BALANCING)
-    assert p.inp[0, core.N_DRV] == 1.0 and p.inp[0, core.N_BUS_OFF] == 1.0 and p.inp[0, core.N_ARM] == 1.0
+    assert p.inp[0]["driver_fault"] == 1.0 and p.inp[0]["bus_off"] == 1.0 and p.inp[0]["arm"] == 1.0
     p.fill(reading(reference=None), Mode.BALANCING)
-    assert p.inp[0, core.N_REF_W] == 0.0
+    assert p.inp[0]["ref_weight"] == 0.0
