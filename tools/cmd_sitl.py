@@ -2,12 +2,17 @@
 
 Starts, in this order, the recorder, one firmware per car, the remote and the
 plant, all on one CAN bus (python-can) and one Zenoh mesh on 127.0.0.1, and
-supervises them:
+supervises them (``tools/supervise.py``):
 
 - Ctrl-C or SIGTERM stops every child cleanly (the recorder finishes its file);
-- a child that exits with an error fails the run, naming it and showing the end of its log;
-- when the plant has run the scenario's duration, the others are stopped and
-  ``DIR/run.mcap``, ``DIR/summary.json`` and the figures are written, as ``sim`` does.
+- a child's death is an event (the launcher's log and the run's ``/events``), and the restart policy
+  (``--restart``, like systemd's ``Restart=``) starts it again, up to a start limit; the run goes on;
+- only the plant's death ends the run early: without it there are no cars;
+- the scenario's ``faults:`` and ``--fault`` kill or pause children on the plant's clock (``tools/faults.py``);
+- when the plant has run the scenario's duration, the others are stopped, the recorder's parts and the
+  launcher's events become ``DIR/run.mcap`` (``tools/runparts.py``), and ``DIR/summary.json`` and the
+  figures are written, as ``sim`` does. The exit code is 0 when every child ended cleanly (a fault asked
+  for is not a failure) and every claim held (judged on a run of the scenario's full duration).
 
 ``--bus auto`` picks socketcan on vcan0 when it exists, otherwise python-can's
 udp_multicast inside a private network namespace this command makes for itself
@@ -23,12 +28,15 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import IO
+from typing import IO, Callable
 
-from base.errors import ChildProcessFailed, EnvironmentUnavailable
+from base.errors import ConfigError, EnvironmentUnavailable
+from tools.faults import Fault, parse_fault_args, parse_faults, raw_faults, targets_of
 from tools.scenario import Scenario, cpu_list, load_scenario, nice_value, slice_us
+from tools.supervise import PlantClock, RestartPolicy, Supervisor, how_it_ended
 
-POLL_S = 0.1
+#: how often the launcher looks at its children and its fault schedule [s]
+POLL_S = 0.01
 STOP_GRACE_S = 10.0
 
 
@@ -65,6 +73,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(docs/sitl.md: lower p99, but a stall of those CPUs stops every firmware)")
     p.add_argument("--plant-cpus", type=cpu_list, default=None, metavar="LIST",
                    help="real time: pin the plant to these CPUs; default: unpinned")
+    p.add_argument("--restart", choices=("no", "on-failure"), default="on-failure",
+                   help="restart a child that died (a non-zero exit code or a signal), as systemd's Restart= "
+                        "(default on-failure); never the plant (its death ends the run), the remote (its script "
+                        "would start again from t = 0) or, in lockstep, a firmware")
+    p.add_argument("--restart-backoff", type=float, default=0.5, metavar="S",
+                   help="wait S before the first restart, twice as long before each further one in the window "
+                        "(default 0.5 s)")
+    p.add_argument("--start-limit", default="3/30", metavar="N/S",
+                   help="at most N restarts of a child within S seconds; its next death leaves it down "
+                        "(default 3/30)")
+    p.add_argument("--fault", action="append", default=None, metavar="T:ACTION:PROCESS[:DURATION]",
+                   help="inject a fault at plant time T [s]: kill (SIGKILL) or pause (SIGSTOP for DURATION s, "
+                        "then SIGCONT) a process: firmware-<id>, remote, recorder or plant (repeatable; "
+                        "added to the scenario's faults:)")
     p.add_argument("--rt-priority", type=int, default=CONTROL_RT_PRIORITY, metavar="N",
                    help="real-time mode: run the firmwares' control loops under SCHED_FIFO priority N and the "
                         "plant's at N+10, each process's I/O threads one below "
@@ -233,39 +255,6 @@ def resolve_bus(arg: str) -> tuple[str, str]:
     return iface, chan
 
 
-class Supervisor:
-    """Start children in order, watch them, stop them all on the first failure or a signal."""
-
-    def __init__(self, children: list[Child]) -> None:
-        self.children = children
-        self.stopping = False
-
-    def start(self, env: dict[str, str], fork: bool = False) -> None:
-        for c in self.children:
-            c.start(env, fork)
-
-    def failed(self, ignore: set[str]) -> Child | None:
-        for c in self.children:
-            code = c.proc.poll() if c.proc else None
-            if code not in (None, 0) and c.name not in ignore:
-                return c
-        return None
-
-    def stop_all(self, order: list[str] | None = None) -> dict[str, int | None]:
-        """SIGTERM in ``order`` (default: reverse start order), wait, then SIGKILL stragglers."""
-        names = order or [c.name for c in reversed(self.children)]
-        by = {c.name: c for c in self.children}
-        codes: dict[str, int | None] = {}
-        for n in names:
-            c = by[n]
-            c.signal(signal.SIGINT if n == "recorder" else signal.SIGTERM)
-            codes[n] = c.wait(STOP_GRACE_S)
-        for c in self.children:
-            if c.log:
-                c.log.close()
-        return codes
-
-
 #: real-time mode: the recorder yields the CPU to the control processes (it has socket buffers and a
 #: write queue to catch up from); the loop's deadlines come first, as a flight stack's logger runs
 #: last. Lockstep has no deadlines, and a starved recorder would only fall behind the whole run.
@@ -400,19 +389,77 @@ def preload_process_modules(no_record: bool) -> None:
         importlib.import_module(mod)
 
 
+def restart_policy(args: argparse.Namespace) -> RestartPolicy:
+    """The ``--restart``, ``--restart-backoff`` and ``--start-limit`` options as a policy.
+
+    Raises
+    ------
+    ConfigError
+        On a malformed ``--start-limit`` or a negative back-off.
+    """
+    n, _, s = str(args.start_limit).partition("/")
+    try:
+        burst, interval = int(n), float(s)
+    except ValueError:
+        burst, interval = -1, -1.0
+    if burst < 0 or not interval > 0:
+        raise ConfigError("command line", "--start-limit", "N/S: at most N restarts within S seconds, e.g. 3/30",
+                          args.start_limit)
+    if not 0 <= args.restart_backoff <= 60:
+        raise ConfigError("command line", "--restart-backoff", "a delay of 0 to 60 s", args.restart_backoff)
+    return RestartPolicy(args.restart, args.restart_backoff, burst, interval)
+
+
+def renew_child(out: pathlib.Path) -> Callable[[Child, int], None]:
+    """How a child is prepared for its n-th restart: a log of its own, and the recorder a new part file."""
+    from tools.runparts import part_path
+
+    def renew(c: Child, n: int) -> None:
+        base = c.log_path.name.split(".")[0]
+        c.log_path = c.log_path.with_name(f"{base}.restart{n}.log")
+        if c.name == "recorder":
+            i = c.argv.index("--out") + 1
+            c.argv = [*c.argv[:i], str(part_path(out, n + 1)), *c.argv[i + 1:]]
+    return renew
+
+
+def not_restarted(kids: list[Child], lockstep: bool) -> dict[str, str]:
+    """The children the policy never restarts, and why."""
+    why = {"remote": "a restarted remote would replay its reference script from t = 0 (the cars keep the "
+                     "last reference they received)"}
+    if lockstep:
+        for c in kids:
+            if c.name.startswith("firmware-"):
+                why[c.name] = ("lockstep: a restarted firmware starts from its initial state, not the one it died "
+                               "in, so the run cannot go on deterministically; the plant's lockstep timeout ends it")
+    return why
+
+
+def run_faults(sc: Scenario, args: argparse.Namespace) -> tuple[Fault, ...]:
+    """The scenario's ``faults:`` and the ``--fault`` options, validated, in time order."""
+    names = [n for n in targets_of(sc.robot_ids) if not (n == "recorder" and args.no_record)]
+    both = parse_faults(raw_faults(args.scenario), sc.source, names) + parse_fault_args(args.fault, names)
+    return tuple(sorted(both, key=lambda f: f.t_s))
+
+
+#: exit codes: a claim did not hold; a child died or ended with an error without a fault asking for it
+EXIT_CLAIMS, EXIT_CHILD = 1, 3
+
+
 def main(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
     if len(sc.robots) > 63:
-        from base.errors import ConfigError
-
         raise ConfigError(sc.source, "robots", "at most 63 cars for a SITL (CAN node ids 1..63 on one bus); "
                           "`dualbeacon sim` runs up to 1000", f"{len(sc.robots)} cars")
+    faults = run_faults(sc, args)
+    policy = restart_policy(args)
     out = pathlib.Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     warm_compiled_code(sc)
     iface, chan = resolve_bus(args.bus)
     kids = build_children(sc, args.scenario, out, args, iface, chan)
-    sup = Supervisor(kids)
+    sup = Supervisor(kids, policy, faults, not_restarted(kids, args.lockstep), renew_child(out))
+    sup.end_s = sc.duration_s
     interrupted = [0]
 
     def on_signal(signum: int, _frame: object) -> None:
@@ -424,39 +471,63 @@ def main(args: argparse.Namespace) -> int:
     if args.spawn == "fork":
         preload_process_modules(args.no_record)
     sup.start(env, fork=args.spawn == "fork")
-    plant = next(c for c in kids if c.name == "plant")
+    from hal.bus import CanConfig
+
+    sup.clock = PlantClock(CanConfig(interface=iface, channel=chan), sc.robots[0].node_id, sc.rates.control_hz)
     print(f"dualbeacon sitl: {sc.name}: {len(sc.robots)} car(s), {'lockstep' if args.lockstep else f'real time x{args.speed:g}'}"
-          f", bus {iface}:{chan}, logs in {out / 'logs'}", file=sys.stderr, flush=True)
+          f", bus {iface}:{chan}, logs in {out / 'logs'}"
+          + (f"; faults: {'; '.join(f.describe() for f in faults)}" if faults else ""), file=sys.stderr, flush=True)
+    end = None
     try:
-        while True:
+        while end is None:
             if interrupted[0]:
                 print(f"dualbeacon sitl: {signal.Signals(interrupted[0]).name}: stopping every process",
                       file=sys.stderr, flush=True)
-                sup.stop_all()
+                sup.stop_all([c.name for c in reversed(kids)], STOP_GRACE_S)
                 return 130
-            bad = sup.failed(ignore=set())
-            if bad is not None:
-                sup.stop_all()
-                raise ChildProcessFailed(f"{bad.name} exited with code {bad.proc.returncode}; the run failed. "
-                                         f"End of {bad.log_path}:\n{bad.tail()}")
-            if plant.proc.poll() == 0:
-                break
+            end = sup.poll()
             time.sleep(POLL_S)
-        order = [c.name for c in kids if c.name.startswith("firmware")] + ["remote", "recorder"]
-        codes = sup.stop_all([n for n in order if any(c.name == n for c in kids)] + ["plant"])
-        bad = [n for n, c in codes.items() if c not in (0, None, -signal.SIGTERM, -signal.SIGINT)]
-        if bad:
-            raise ChildProcessFailed(f"{', '.join(bad)} exited with an error at shutdown (codes "
-                                     f"{ {n: codes[n] for n in bad} }); see {out / 'logs'}")
+        order = [c.name for c in kids if c.name.startswith("firmware")] + ["remote", "recorder", "plant"]
+        codes = sup.stop_all([n for n in order if n in sup.by], STOP_GRACE_S)
+        bad = {n: c for n, c in codes.items() if c not in (0, None, -signal.SIGTERM, -signal.SIGINT)}
+        if end == "died":
+            plant = sup.by["plant"]
+            sup.event("end", "plant", f"the run ended early, at t = {sup.now_s() or 0.0:.2f} s of "
+                      f"{sc.duration_s:g} s: the plant {how_it_ended(plant.proc.returncode)}", "ERROR",
+                      asked=not sup.unasked_failures())
+            print(f"dualbeacon sitl: end of {plant.log_path}:\n{plant.tail()}", file=sys.stderr)
     finally:
         for s, h in old.items():
             signal.signal(s, h)
+        if sup.clock is not None:
+            sup.clock.close()
     wall = time.monotonic() - t0
     print(f"dualbeacon sitl: done in {wall:.1f} s ({sc.duration_s / wall:.2f}x real time)", file=sys.stderr)
     for line in faulted_cars(out / "logs"):
         print(f"dualbeacon sitl: {line}", file=sys.stderr)
+    failures = [f"{n} {how_it_ended(c)} at shutdown" for n, c in bad.items()]
+    failures += [f"{n} died without a fault asking for it" for n in sup.unasked_failures()]
+    claims_ok = True
     if not args.no_record:
         from tools.cmd_sim import summarise_log
+        from tools.runparts import finish_log, part_path
 
-        summarise_log(out, wall, figures=not args.no_figures)
-    return 0
+        n_parts = 1 + len(sup.watch["recorder"].restarts)
+        for line in finish_log(out, [part_path(out, i) for i in range(1, n_parts + 1)], sup.events,
+                               sup.clock.first_wall_s if sup.clock else None):
+            print(f"dualbeacon sitl: {line}", file=sys.stderr)
+        summary = summarise_log(out, wall, figures=not args.no_figures)
+        claims_ok = bool(summary.get("all_claims_hold", True))
+        if not claims_ok:
+            full = args.duration is None or args.duration >= load_scenario(args.scenario).duration_s
+            judged = "" if full else (f" (not judged for the exit code: --duration {args.duration:g} s is shorter "
+                                      "than the scenario's, and the formation claims need the full run)")
+            print(f"dualbeacon sitl: some claims do not hold (summary.json; `dualbeacon report {out}`){judged}",
+                  file=sys.stderr)
+            claims_ok = not full
+    if failures:
+        print(f"dualbeacon sitl: the run failed: {'; '.join(failures)}; see {out / 'logs'}", file=sys.stderr)
+        return EXIT_CHILD
+    if end == "died":
+        return EXIT_CHILD if sup.unasked_failures() else (0 if claims_ok else EXIT_CLAIMS)
+    return 0 if claims_ok else EXIT_CLAIMS

@@ -219,7 +219,7 @@ class _V:
 
 
 TOP_KEYS = ("name", "duration", "seed", "rates", "observer", "gains", "controller", "limits", "topology",
-            "robots", "reference", "noise", "car", "fleet", "can", "zenoh", "description")
+            "robots", "reference", "noise", "car", "fleet", "can", "zenoh", "description", "faults")
 
 
 def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
