@@ -459,7 +459,7 @@ def main(args: argparse.Namespace) -> int:
     iface, chan = resolve_bus(args.bus)
     kids = build_children(sc, args.scenario, out, args, iface, chan)
     sup = Supervisor(kids, policy, faults, not_restarted(kids, args.lockstep), renew_child(out))
-    sup.end_s = sc.duration_s
+    sup.end_s, sup.lockstep = sc.duration_s, args.lockstep
     interrupted = [0]
 
     def on_signal(signum: int, _frame: object) -> None:

@@ -60,7 +60,7 @@ def _gaps(rx: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
     return rx[late], rx[late + 1]
 
 
-def _firmware_pauses(data: RunData, limit: float) -> list[str]:
+def _firmware_pauses(data: RunData, limit: float, dead: frozenset[str] = frozenset()) -> list[str]:
     """A line per car whose MotorCommand frames paused longer than ``limit`` [s] while the plant ran on
     (no gap of the plant's overlaps it by half of ``limit``, the test the plant's line names its firmwares
     by), and one that says why a firmware pauses."""
@@ -69,6 +69,8 @@ def _firmware_pauses(data: RunData, limit: float) -> list[str]:
     t_ref = data.imu_rx_s[0] if len(data.imu_rx_s) else None
     lines = []
     for rid, cmd in data.cmd_rx_s.items():
+        if rid in dead:              # its firmware died: the launcher's lines say when and what followed
+            continue
         alone = [(a, b) for a, b in zip(*_gaps(cmd, limit)) if not _paused_within(data.imu_rx_s, a, b, limit)]
         if not alone:
             continue
@@ -85,14 +87,68 @@ def _firmware_pauses(data: RunData, limit: float) -> list[str]:
     return lines
 
 
-def what_happened(data: RunData) -> list[str]:
-    """One line per incident of a run: each car's first FAULT (with its cause) and its fall, and for a
-    real-time SITL run the pauses of the plant (gaps in its IMU frames' receive times) and those of each
-    firmware while the plant ran on (gaps in its MotorCommand frames' receive times)."""
+#: launcher events that "what happened" leaves out (a restart's announcement; the restart itself is listed)
+_QUIET_EVENTS = ("restart-due",)
+
+
+def _rejoin(log: pathlib.Path, rid: str, after_wall_s: float, t0_wall_s: float | None) -> str:
+    """What a restarted firmware did: rejoined (balancing again) or stayed off, from its telemetry after ``after_wall_s``."""
+    from mcap.reader import make_reader
+
+    from tools.runlog import cause_names
+
+    seen: list[tuple[float, str, int]] = []
+    with open(log, "rb") as f:
+        for _s, _c, m in make_reader(f).iter_messages(topics=[f"/robot/{rid}/telemetry"]):
+            if m.log_time * 1e-9 > after_wall_s:
+                d = json.loads(m.data)
+                seen.append((m.log_time * 1e-9, str(d.get("mode", "?")), int(d.get("fault_cause", 0))))
+    if not seen:
+        return f"{rid}: its restarted firmware sent no telemetry"
+
+    def at(wall: float) -> str:
+        return f"t = {wall - t0_wall_s:.2f} s" if t0_wall_s is not None else f"{wall - after_wall_s:.2f} s after the restart"
+
+    ok = [x for x in seen if x[1] in ("balancing", "degraded")]
+    if ok:
+        return f"{rid}: rejoined at {at(ok[0][0])}, {ok[0][1]} again (its neighbours count it once it balances)"
+    mode, cause = seen[-1][1], seen[-1][2]
+    why = f", cause {cause_names(cause)}" if cause else ""
+    return (f"{rid}: its restarted firmware was back at {at(seen[0][0])} but its car stays off ({mode}{why}, torque "
+            "off): a car that fell while its firmware was down is not re-armed, and its neighbours keep it out of "
+            "the consensus")
+
+
+def launcher_lines(log: pathlib.Path) -> tuple[list[str], frozenset[str]]:
+    """The launcher's journal (``dualbeacon sitl``'s supervision: faults, deaths, restarts, rejoins), one line
+    per event, and the robot ids whose firmware died."""
+    from tools.runparts import supervision
+
+    events, t0 = supervision(log)
+    lines, dead = [], set()
+    for e in events:
+        if e["kind"] in _QUIET_EVENTS:
+            continue
+        t = e.get("t_s")
+        at = f"t = {t:.2f} s" if t is not None else "before the plant's first step"
+        lines.append(f"launcher, {at}: {e['text']}")
+        name = str(e["name"])
+        if name.startswith("firmware-") and e["kind"] == "death":
+            dead.add(name[len("firmware-"):])
+        if name.startswith("firmware-") and e["kind"] == "restart":
+            lines.append(_rejoin(log, name[len("firmware-"):], float(e["wall_s"]), t0))
+    return lines, frozenset(dead)
+
+
+def what_happened(data: RunData, log: pathlib.Path | None = None) -> list[str]:
+    """One line per incident of a run: the launcher's journal (from ``log``, a SITL ``run.mcap``), each car's
+    first FAULT (with its cause) and its fall, and for a real-time SITL run the pauses of the plant (gaps in
+    its IMU frames' receive times) and those of each firmware while the plant ran on (gaps in its MotorCommand
+    frames' receive times) that no death explains."""
     from firmware_py.safety import Mode
     from tools.runlog import cause_names
 
-    lines = []
+    lines, dead = launcher_lines(log) if log is not None else ([], frozenset())
     for rid in data.scenario.robot_ids:
         tel = data.telemetry.get(rid, {})
         mode, t = tel.get("mode_code"), tel.get("timestamp_s")
@@ -119,7 +175,7 @@ def what_happened(data: RunData) -> list[str]:
                          f"time a car faults when its sensor frames stop for {PAUSE_PERIODS} periods, and a pause of "
                          "the plant process or of the whole machine (shared or virtual CPUs) is enough: rerun on a "
                          "quieter machine, or use --lockstep.")
-        lines += _firmware_pauses(data, limit)
+        lines += _firmware_pauses(data, limit, dead)
     return lines
 
 
@@ -133,7 +189,8 @@ def main(args: argparse.Namespace) -> int:
         runs[data.scenario.name] = (data.scenario, data.series)
         failed += sum(c.ok is False for c in claims)
         out[str(d)] = [c.as_dict() for c in claims]
-        incidents = what_happened(data)
+        log = pathlib.Path(d)
+        incidents = what_happened(data, log / "run.mcap" if log.is_dir() else log)
         if incidents:
             out.setdefault("incidents", {})[str(d)] = incidents
         if not args.json:

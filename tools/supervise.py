@@ -166,6 +166,7 @@ class Supervisor:
         self.fork = False
         self.clock: PlantClock | None = None
         self.end_s = float("inf")       # the run's duration on the plant's clock [s]
+        self.lockstep = False
 
     # -- journal ----------------------------------------------------------------
     def now_s(self) -> float | None:
@@ -237,9 +238,12 @@ class Supervisor:
             if code == 0:
                 w.state = "down"
                 return "done"
+            if not asked and self.lockstep and self._asked_deaths():
+                # lockstep steps only with every car's command: a firmware killed on purpose times the plant out
+                asked, why = True, f" (its lockstep timeout: {', '.join(self._asked_deaths())} was killed on purpose)"
             w.clean = w.clean and asked
             self.event("death", c.name, f"plant {how_it_ended(code)}{why}: without the plant there are no cars, "
-                       "so the run ends here", "ERROR", asked)
+                       "so the run ends here", "WARNING" if asked else "ERROR", asked)
             w.state = "down"
             return "died"
         if code == 0:                    # its own end (e.g. the plant's last step passed): not a death
@@ -270,6 +274,9 @@ class Supervisor:
         w.state = "down"
         self.event("down", c.name, f"{c.name} stays down: {reason}", "WARNING", asked)
         return None
+
+    def _asked_deaths(self) -> list[str]:
+        return [e.name for e in self.events if e.kind == "death" and e.asked and e.name.startswith("firmware-")]
 
     def _restart(self, c, w: _Watch, now: float) -> None:
         w.restarts.append(now)
