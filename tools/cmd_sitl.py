@@ -502,7 +502,8 @@ def main(args: argparse.Namespace) -> int:
         if sup.clock is not None:
             sup.clock.close()
     wall = time.monotonic() - t0
-    print(f"dualbeacon sitl: done in {wall:.1f} s ({sc.duration_s / wall:.2f}x real time)", file=sys.stderr)
+    ran_s = sc.duration_s if end != "died" else (sup.now_s() or 0.0)
+    print(f"dualbeacon sitl: done in {wall:.1f} s ({ran_s / wall:.2f}x real time)", file=sys.stderr)
     for line in faulted_cars(out / "logs"):
         print(f"dualbeacon sitl: {line}", file=sys.stderr)
     failures = [f"{n} {how_it_ended(c)} at shutdown" for n, c in bad.items()]
