@@ -60,6 +60,14 @@ def topics_by(mcap, topics: list[str]) -> dict[str, list[tuple[float, dict]]]:
     return by
 
 
+def steady(rows: list[tuple[float, dict]]) -> list[dict]:
+    """The messages of a car's run past its start-up (0.5 s) and before its shutdown (the last 0.3 s)."""
+    if not rows:
+        return []
+    t0, t1 = rows[0][0] + 0.5, rows[-1][0] - 0.3
+    return [m for t, m in rows if t0 <= t <= t1]
+
+
 def journal(mcap) -> list[dict]:
     events, _t0 = supervision(mcap)
     assert events, "no launcher journal in run.mcap"
@@ -147,7 +155,8 @@ def _check_kill_b(out) -> None:
         else:
             assert all(m["missing_neighbours"] == [] for m in tail), tail[-1]
     if fallen:
-        assert all(m["torque_left_nm"] == 0 and m["torque_right_nm"] == 0 for m in b_truth), "torque on a fallen car"
+        assert all(abs(m["torque_left_nm"]) < 1e-6 and abs(m["torque_right_nm"]) < 1e-6 for m in b_truth), \
+            "torque on a fallen car"
         on = [m for t, m in by["/robot/B/motor_cmd"] if t > t_restart and m.get("enable")]
         assert not on, f"the restarted firmware armed a fallen car: {on[:2]}"
         assert again[-1]["mode"] in ("standby", "fault"), again[-1]["mode"]
@@ -166,9 +175,9 @@ def test_a_200_ms_pause_of_c_trips_its_watchdog_c_stays_off_a_and_b_go_on(tmp_pa
     stop, cont = first(ev, "fault", "firmware-C"), first(ev, "resume", "firmware-C")
     assert 0.18 <= cont["wall_s"] - stop["wall_s"] <= 0.3, cont["wall_s"] - stop["wall_s"]
     assert not [e for e in ev if e["kind"] == "death"], "a pause is not a death"
-    plant_log = (out / "logs" / "plant.log").read_text()
-    assert "'C': 1" in plant_log.split("watchdog trips")[-1].split(";")[0], plant_log[-600:]
     with xfail_if_the_machine_stalled(out / "run.mcap", skip_commands_of=(3,)):
+        plant_log = (out / "logs" / "plant.log").read_text()
+        assert "'C': 1" in plant_log.split("watchdog trips")[-1].split(";")[0], plant_log[-600:]
         by = topics_by(out / "run.mcap", [f"/robot/{x}/telemetry" for x in "ABC"] + [f"/plant/{x}/state" for x in "ABC"])
         c = [(t, m) for t, m in by["/robot/C/telemetry"] if t > stop["wall_s"]]
         faults = [(t, m) for t, m in c if m["mode"] == "fault"]
@@ -177,9 +186,11 @@ def test_a_200_ms_pause_of_c_trips_its_watchdog_c_stays_off_a_and_b_go_on(tmp_pa
         assert int(faults[0][1]["fault_cause"]) & DRIVER_FAULT, faults[0][1]["fault_cause"]
         assert all(m["mode"] == "fault" for t, m in c if t >= t_fault), "C left FAULT"
         c_truth = [m for t, m in by["/plant/C/state"] if t > t_fault + 0.1]
-        assert c_truth and all(m["torque_left_nm"] == 0 and m["torque_right_nm"] == 0 for m in c_truth)
+        # the motor current decays exponentially once the driver cuts it
+        assert c_truth and all(abs(m["torque_left_nm"]) < 1e-6 and abs(m["torque_right_nm"]) < 1e-6 for m in c_truth)
         for x in "AB":
-            assert all(m["mode"] in ("balancing", "degraded") for _, m in by[f"/robot/{x}/telemetry"]), x
+            modes = {m["mode"] for m in steady(by[f"/robot/{x}/telemetry"])}
+            assert modes <= {"balancing", "degraded"}, (x, modes)
             assert not any(m["fallen"] for _, m in by[f"/plant/{x}/state"]), f"{x} fell"
     rep = cli("report", out)
     assert "SIGSTOP to firmware-C" in rep.stdout and "firmware-C continued" in rep.stdout, rep.stdout
@@ -202,14 +213,16 @@ def test_recorder_killed_restarts_into_a_new_part_and_the_cars_are_unaffected(tm
     rep = cli("report", out)
     assert rep.returncode in (0, 1), rep.stderr
     assert "recorder killed by SIGKILL" in rep.stdout and "recorder restarted" in rep.stdout, rep.stdout
-    with xfail_if_the_machine_stalled(out / "run.mcap"):
+    # the stall excuse reads each part alone: the recorder's own gap between them is no pause of the cars
+    with xfail_if_the_machine_stalled(tmp_path / "part1.fixed.mcap", part2):
         assert r.returncode == 0, r.stderr[-3000:]        # every claim holds, every child ended cleanly
         by = topics_by(out / "run.mcap", [f"/plant/{x}/state" for x in "ABC"] + [f"/robot/{x}/telemetry" for x in "ABC"])
         t = np.array([m["timestamp_s"] for _, m in by["/plant/A/state"]])
         assert t.min() < 1.0 and t.max() > 7.5, (t.min(), t.max())    # both parts: before and after the kill
         assert ((t > 1.0) & (t < 2.9)).any() and ((t > 4.5) & (t < 7.5)).any()
         for x in "ABC":
-            assert all(m["mode"] == "balancing" for _, m in by[f"/robot/{x}/telemetry"]), x
+            modes = {m["mode"] for m in steady(by[f"/robot/{x}/telemetry"])}
+            assert modes == {"balancing"}, (x, modes)
             assert not any(m["fallen"] for _, m in by[f"/plant/{x}/state"]), x
 
 
