@@ -30,7 +30,7 @@ import time
 from dataclasses import dataclass, field
 from typing import IO, Callable
 
-from base.errors import ConfigError, EnvironmentUnavailable
+from base.errors import ChildProcessFailed, ConfigError, EnvironmentUnavailable
 from tools.faults import Fault, parse_fault_args, parse_faults, raw_faults, targets_of
 from tools.scenario import Scenario, cpu_list, load_scenario, nice_value, slice_us
 from tools.supervise import PlantClock, RestartPolicy, Supervisor, how_it_ended
@@ -486,16 +486,23 @@ def main(args: argparse.Namespace) -> int:
                 sup.stop_all([c.name for c in reversed(kids)], STOP_GRACE_S)
                 return 130
             end = sup.poll()
+            if end == "start-failed":
+                bad = sup.failed_at_start
+                sup.stop_all([c.name for c in reversed(kids)], STOP_GRACE_S)
+                raise ChildProcessFailed(f"{bad.name} {how_it_ended(bad.proc.returncode)} before the plant's first "
+                                         f"step; the run failed. End of {bad.log_path}:\n{bad.tail()}")
             time.sleep(POLL_S)
         order = [c.name for c in kids if c.name.startswith("firmware")] + ["remote", "recorder", "plant"]
         codes = sup.stop_all([n for n in order if n in sup.by], STOP_GRACE_S)
         bad = {n: c for n, c in codes.items() if c not in (0, None, -signal.SIGTERM, -signal.SIGINT)}
         if end == "died":
             plant = sup.by["plant"]
+            asked = "plant" not in sup.unasked_failures()
             sup.event("end", "plant", f"the run ended early, at t = {sup.now_s() or 0.0:.2f} s of "
-                      f"{sc.duration_s:g} s: the plant {how_it_ended(plant.proc.returncode)}", "ERROR",
-                      asked=not sup.unasked_failures())
-            print(f"dualbeacon sitl: end of {plant.log_path}:\n{plant.tail()}", file=sys.stderr)
+                      f"{sc.duration_s:g} s (plant: {how_it_ended(plant.proc.returncode)})",
+                      "WARNING" if asked else "ERROR", asked=asked)
+            if plant.proc.returncode != -signal.SIGKILL:
+                print(f"dualbeacon sitl: end of {plant.log_path}:\n{plant.tail()}", file=sys.stderr)
     finally:
         for s, h in old.items():
             signal.signal(s, h)

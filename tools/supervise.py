@@ -167,6 +167,7 @@ class Supervisor:
         self.clock: PlantClock | None = None
         self.end_s = float("inf")       # the run's duration on the plant's clock [s]
         self.lockstep = False
+        self.failed_at_start = None     # the child whose death before the plant's first step ends the run
 
     # -- journal ----------------------------------------------------------------
     def now_s(self) -> float | None:
@@ -191,7 +192,11 @@ class Supervisor:
         return c is not None and c.proc is not None and c.proc.poll() is None
 
     def poll(self) -> str | None:
-        """Handle what happened since the last call; the plant's end (``"done"`` or ``"died"``) or None."""
+        """Handle what happened since the last call; the run's end or None.
+
+        Returns ``"done"`` (the plant ran its duration), ``"died"`` (the plant died), ``"start-failed"``
+        (a child died before the plant's first step: :attr:`failed_at_start`), or None (the run goes on).
+        """
         now = time.monotonic()
         self._inject_due(now)
         for c in self.children:
@@ -234,10 +239,14 @@ class Supervisor:
         asked = bool(w.asked_kill) and code == -signal.SIGKILL
         why = f" (asked for: {w.asked_kill})" if asked else ""
         w.asked_kill = ""
+        starting = self.clock is not None and self.now_s() is None and not asked
         if c.name == "plant":
             if code == 0:
                 w.state = "down"
                 return "done"
+            if starting:
+                w.clean, self.failed_at_start = False, c
+                return "start-failed"
             if not asked and self.lockstep and self._asked_deaths():
                 # lockstep steps only with every car's command: a firmware killed on purpose times the plant out
                 asked, why = True, f" (its lockstep timeout: {', '.join(self._asked_deaths())} was killed on purpose)"
@@ -254,6 +263,9 @@ class Supervisor:
             return None
         if not asked:
             w.clean = False
+        if starting:                     # before the plant's first step: a start-up failure, not a fault to ride out
+            self.failed_at_start = c
+            return "start-failed"
         level = "WARNING" if asked else "ERROR"
         self.event("death", c.name, f"{c.name} {how_it_ended(code)}{why}", level, asked)
         if not asked:
