@@ -446,6 +446,78 @@ def run_faults(sc: Scenario, args: argparse.Namespace) -> tuple[Fault, ...]:
 EXIT_CLAIMS, EXIT_CHILD = 1, 3
 
 
+def watch_run(sup: Supervisor, sc: Scenario, interrupted: list[int]) -> tuple[str, dict[str, int | None]]:
+    """Supervise until the plant ends (or a signal, or a start-up failure); stop the others.
+
+    Returns
+    -------
+    (str, dict)
+        How it ended (``done``, ``died``, ``interrupted``) and the exit codes of the children still
+        running at the end.
+
+    Raises
+    ------
+    ChildProcessFailed
+        When a child died before the plant's first step.
+    """
+    everyone = [c.name for c in reversed(sup.children)]
+    while True:
+        if interrupted[0]:
+            print(f"dualbeacon sitl: {signal.Signals(interrupted[0]).name}: stopping every process",
+                  file=sys.stderr, flush=True)
+            return "interrupted", sup.stop_all(everyone, STOP_GRACE_S)
+        end = sup.poll()
+        if end == "start-failed":
+            bad = sup.failed_at_start
+            sup.stop_all(everyone, STOP_GRACE_S)
+            raise ChildProcessFailed(f"{bad.name} {how_it_ended(bad.proc.returncode)} before the plant's first "
+                                     f"step; the run failed. End of {bad.log_path}:\n{bad.tail()}")
+        if end is not None:
+            break
+        time.sleep(POLL_S)
+    order = [c.name for c in sup.children if c.name.startswith("firmware")] + ["remote", "recorder", "plant"]
+    codes = sup.stop_all([n for n in order if n in sup.by], STOP_GRACE_S)
+    if end == "died":
+        plant = sup.by["plant"]
+        asked = "plant" not in sup.unasked_failures()
+        sup.event("end", "plant", f"the run ended early, at t = {sup.now_s() or 0.0:.2f} s of {sc.duration_s:g} s "
+                  f"(plant: {how_it_ended(plant.proc.returncode)})", "WARNING" if asked else "ERROR", asked=asked)
+        if plant.proc.returncode != -signal.SIGKILL:
+            print(f"dualbeacon sitl: end of {plant.log_path}:\n{plant.tail()}", file=sys.stderr)
+    return end, codes
+
+
+def finish_run(sup: Supervisor, sc: Scenario, args: argparse.Namespace, out: pathlib.Path, wall: float,
+               codes: dict[str, int | None]) -> int:
+    """The log made whole, summary.json and figures, and the exit code (see the module's docstring)."""
+    for line in faulted_cars(out / "logs"):
+        print(f"dualbeacon sitl: {line}", file=sys.stderr)
+    failures = [f"{n} {how_it_ended(c)} at shutdown" for n, c in codes.items()
+                if c not in (0, None, -signal.SIGTERM, -signal.SIGINT)]
+    failures += [f"{n} died without a fault asking for it" for n in sup.unasked_failures()]
+    claims_ok = True
+    if not args.no_record:
+        from tools.cmd_sim import summarise_log
+        from tools.runparts import finish_log, part_path
+
+        n_parts = 1 + len(sup.watch["recorder"].restarts)
+        for line in finish_log(out, [part_path(out, i) for i in range(1, n_parts + 1)], sup.events,
+                               sup.clock.first_wall_s if sup.clock else None):
+            print(f"dualbeacon sitl: {line}", file=sys.stderr)
+        summary = summarise_log(out, wall, figures=not args.no_figures)
+        if not summary.get("all_claims_hold", True):
+            full = args.duration is None or args.duration >= load_scenario(args.scenario).duration_s
+            judged = "" if full else (f" (not judged for the exit code: --duration {args.duration:g} s is shorter "
+                                      "than the scenario's, and the formation claims need the full run)")
+            print(f"dualbeacon sitl: some claims do not hold (summary.json; `dualbeacon report {out}`){judged}",
+                  file=sys.stderr)
+            claims_ok = not full
+    if failures:
+        print(f"dualbeacon sitl: the run failed: {'; '.join(failures)}; see {out / 'logs'}", file=sys.stderr)
+        return EXIT_CHILD
+    return 0 if claims_ok else EXIT_CLAIMS
+
+
 def main(args: argparse.Namespace) -> int:
     sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
     if len(sc.robots) > 63:
@@ -470,72 +542,25 @@ def main(args: argparse.Namespace) -> int:
     t0 = time.monotonic()
     if args.spawn == "fork":
         preload_process_modules(args.no_record)
-    sup.start(env, fork=args.spawn == "fork")
-    from hal.bus import CanConfig
-
-    sup.clock = PlantClock(CanConfig(interface=iface, channel=chan), sc.robots[0].node_id, sc.rates.control_hz)
-    print(f"dualbeacon sitl: {sc.name}: {len(sc.robots)} car(s), {'lockstep' if args.lockstep else f'real time x{args.speed:g}'}"
-          f", bus {iface}:{chan}, logs in {out / 'logs'}"
-          + (f"; faults: {'; '.join(f.describe() for f in faults)}" if faults else ""), file=sys.stderr, flush=True)
-    end = None
     try:
-        while end is None:
-            if interrupted[0]:
-                print(f"dualbeacon sitl: {signal.Signals(interrupted[0]).name}: stopping every process",
-                      file=sys.stderr, flush=True)
-                sup.stop_all([c.name for c in reversed(kids)], STOP_GRACE_S)
-                return 130
-            end = sup.poll()
-            if end == "start-failed":
-                bad = sup.failed_at_start
-                sup.stop_all([c.name for c in reversed(kids)], STOP_GRACE_S)
-                raise ChildProcessFailed(f"{bad.name} {how_it_ended(bad.proc.returncode)} before the plant's first "
-                                         f"step; the run failed. End of {bad.log_path}:\n{bad.tail()}")
-            time.sleep(POLL_S)
-        order = [c.name for c in kids if c.name.startswith("firmware")] + ["remote", "recorder", "plant"]
-        codes = sup.stop_all([n for n in order if n in sup.by], STOP_GRACE_S)
-        bad = {n: c for n, c in codes.items() if c not in (0, None, -signal.SIGTERM, -signal.SIGINT)}
-        if end == "died":
-            plant = sup.by["plant"]
-            asked = "plant" not in sup.unasked_failures()
-            sup.event("end", "plant", f"the run ended early, at t = {sup.now_s() or 0.0:.2f} s of "
-                      f"{sc.duration_s:g} s (plant: {how_it_ended(plant.proc.returncode)})",
-                      "WARNING" if asked else "ERROR", asked=asked)
-            if plant.proc.returncode != -signal.SIGKILL:
-                print(f"dualbeacon sitl: end of {plant.log_path}:\n{plant.tail()}", file=sys.stderr)
+        sup.start(env, fork=args.spawn == "fork")
+        from hal.bus import CanConfig
+
+        sup.clock = PlantClock(CanConfig(interface=iface, channel=chan), sc.robots[0].node_id, sc.rates.control_hz)
+        print(f"dualbeacon sitl: {sc.name}: {len(sc.robots)} car(s), "
+              f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}, bus {iface}:{chan}, logs in "
+              f"{out / 'logs'}" + (f"; faults: {'; '.join(f.describe() for f in faults)}" if faults else ""),
+              file=sys.stderr, flush=True)
+        end, codes = watch_run(sup, sc, interrupted)
     finally:
+        sup.stop_all([c.name for c in reversed(kids)], STOP_GRACE_S)   # none left running, whatever happened
         for s, h in old.items():
             signal.signal(s, h)
         if sup.clock is not None:
             sup.clock.close()
+    if end == "interrupted":
+        return 130
     wall = time.monotonic() - t0
     ran_s = sc.duration_s if end != "died" else (sup.now_s() or 0.0)
     print(f"dualbeacon sitl: done in {wall:.1f} s ({ran_s / wall:.2f}x real time)", file=sys.stderr)
-    for line in faulted_cars(out / "logs"):
-        print(f"dualbeacon sitl: {line}", file=sys.stderr)
-    failures = [f"{n} {how_it_ended(c)} at shutdown" for n, c in bad.items()]
-    failures += [f"{n} died without a fault asking for it" for n in sup.unasked_failures()]
-    claims_ok = True
-    if not args.no_record:
-        from tools.cmd_sim import summarise_log
-        from tools.runparts import finish_log, part_path
-
-        n_parts = 1 + len(sup.watch["recorder"].restarts)
-        for line in finish_log(out, [part_path(out, i) for i in range(1, n_parts + 1)], sup.events,
-                               sup.clock.first_wall_s if sup.clock else None):
-            print(f"dualbeacon sitl: {line}", file=sys.stderr)
-        summary = summarise_log(out, wall, figures=not args.no_figures)
-        claims_ok = bool(summary.get("all_claims_hold", True))
-        if not claims_ok:
-            full = args.duration is None or args.duration >= load_scenario(args.scenario).duration_s
-            judged = "" if full else (f" (not judged for the exit code: --duration {args.duration:g} s is shorter "
-                                      "than the scenario's, and the formation claims need the full run)")
-            print(f"dualbeacon sitl: some claims do not hold (summary.json; `dualbeacon report {out}`){judged}",
-                  file=sys.stderr)
-            claims_ok = not full
-    if failures:
-        print(f"dualbeacon sitl: the run failed: {'; '.join(failures)}; see {out / 'logs'}", file=sys.stderr)
-        return EXIT_CHILD
-    if end == "died":
-        return EXIT_CHILD if sup.unasked_failures() else (0 if claims_ok else EXIT_CLAIMS)
-    return 0 if claims_ok else EXIT_CLAIMS
+    return finish_run(sup, sc, args, out, wall, codes)
