@@ -91,41 +91,52 @@ def _firmware_pauses(data: RunData, limit: float, dead: frozenset[str] = frozens
 _QUIET_EVENTS = ("restart-due",)
 
 
-def _rejoin(log: pathlib.Path, rid: str, after_wall_s: float, t0_wall_s: float | None) -> str:
-    """What a restarted firmware did: rejoined (balancing again) or stayed off, from its telemetry after ``after_wall_s``."""
+def _rejoin(log: pathlib.Path, rid: str, after_wall_s: float, t0_wall_s: float | None, ids: list[str],
+            fell: bool) -> str:
+    """What a restarted firmware did, from the telemetry after ``after_wall_s`` [wall s]: rejoined (balancing
+    again) or stayed off, and whether the other cars (``ids``) count it at the end."""
     from mcap.reader import make_reader
 
     from tools.runlog import cause_names
 
     seen: list[tuple[float, str, int]] = []
+    last_missing: dict[str, list[str]] = {}
     with open(log, "rb") as f:
-        for _s, _c, m in make_reader(f).iter_messages(topics=[f"/robot/{rid}/telemetry"]):
-            if m.log_time * 1e-9 > after_wall_s:
-                d = json.loads(m.data)
+        for _s, c, m in make_reader(f).iter_messages(topics=[f"/robot/{r}/telemetry" for r in ids]):
+            if m.log_time * 1e-9 <= after_wall_s:
+                continue
+            d = json.loads(m.data)
+            who = c.topic.split("/")[2]
+            if who == rid:
                 seen.append((m.log_time * 1e-9, str(d.get("mode", "?")), int(d.get("fault_cause", 0))))
+            else:
+                last_missing[who] = list(d.get("missing_neighbours", []))
     if not seen:
         return f"{rid}: its restarted firmware sent no telemetry"
 
     def at(wall: float) -> str:
         return f"t = {wall - t0_wall_s:.2f} s" if t0_wall_s is not None else f"{wall - after_wall_s:.2f} s after the restart"
 
+    out = [r for r, miss in sorted(last_missing.items()) if rid in miss]
+    kept = (f"; at the end {', '.join(out)} kept it out of the consensus" if out else
+            "; at the end every other car counted it" if last_missing else "")
     ok = [x for x in seen if x[1] in ("balancing", "degraded")]
     if ok:
-        return f"{rid}: rejoined at {at(ok[0][0])}, {ok[0][1]} again (its neighbours count it once it balances)"
+        return f"{rid}: rejoined at {at(ok[0][0])}, {ok[0][1]} again{kept}"
     mode, cause = seen[-1][1], seen[-1][2]
     why = f", cause {cause_names(cause)}" if cause else ""
-    return (f"{rid}: its restarted firmware was back at {at(seen[0][0])} but its car stays off ({mode}{why}, torque "
-            "off): a car that fell while its firmware was down is not re-armed, and its neighbours keep it out of "
-            "the consensus")
+    fallen = ": its car fell while its firmware was down, and a fallen car is not re-armed" if fell else ""
+    return (f"{rid}: its restarted firmware was back at {at(seen[0][0])} but its car stays off ({mode}{why}, "
+            f"torque off){fallen}{kept}")
 
 
-def launcher_lines(log: pathlib.Path) -> tuple[list[str], frozenset[str]]:
+def launcher_lines(log: pathlib.Path, data: RunData) -> tuple[list[str], frozenset[str], dict[str, float]]:
     """The launcher's journal (``dualbeacon sitl``'s supervision: faults, deaths, restarts, rejoins), one line
-    per event, and the robot ids whose firmware died."""
+    per event; the robot ids whose firmware died, and the plant time of each one's first death [s]."""
     from tools.runparts import supervision
 
     events, t0 = supervision(log)
-    lines, dead = [], set()
+    lines, dead, died_at = [], set(), {}
     for e in events:
         if e["kind"] in _QUIET_EVENTS:
             continue
@@ -135,9 +146,31 @@ def launcher_lines(log: pathlib.Path) -> tuple[list[str], frozenset[str]]:
         name = str(e["name"])
         if name.startswith("firmware-") and e["kind"] == "death":
             dead.add(name[len("firmware-"):])
+            if t is not None:
+                died_at.setdefault(name[len("firmware-"):], float(t))
         if name.startswith("firmware-") and e["kind"] == "restart":
-            lines.append(_rejoin(log, name[len("firmware-"):], float(e["wall_s"]), t0))
-    return lines, frozenset(dead)
+            rid = name[len("firmware-"):]
+            lines.append(_rejoin(log, rid, float(e["wall_s"]), t0, data.scenario.robot_ids, rid in data.fell_at_s))
+    return lines, frozenset(dead), died_at
+
+
+def _formation_without(data: RunData, dead: frozenset[str], events_t: dict[str, float]) -> list[str]:
+    """The formation error of the cars whose firmware never died, from the first death to the end [m]."""
+    from tools.claims import formation_error
+
+    ids = data.scenario.robot_ids
+    alive = [i for i, r in enumerate(ids) if r not in dead]
+    if not dead or len(alive) < 2 or not events_t:
+        return []
+    t0 = min(events_t.values())
+    sel = data.series.t_s >= t0
+    if not sel.any():
+        return []
+    off = np.array([data.scenario.robots[i].offset_m for i in alive])
+    err = formation_error(data.series.x_m[sel][:, alive], off)
+    names = ", ".join(ids[i] for i in alive)
+    return [f"{names} (no firmware death) from t = {t0:.2f} s to the end: formation error at most "
+            f"{err.max() * 1e3:.1f} mm ({'within' if err.max() <= 0.05 else 'beyond'} the claims' 0.05 m)"]
 
 
 def what_happened(data: RunData, log: pathlib.Path | None = None) -> list[str]:
@@ -148,7 +181,8 @@ def what_happened(data: RunData, log: pathlib.Path | None = None) -> list[str]:
     from firmware_py.safety import Mode
     from tools.runlog import cause_names
 
-    lines, dead = launcher_lines(log) if log is not None else ([], frozenset())
+    lines, dead, died_at = launcher_lines(log, data) if log is not None else ([], frozenset(), {})
+    lines += _formation_without(data, dead, died_at)
     for rid in data.scenario.robot_ids:
         tel = data.telemetry.get(rid, {})
         mode, t = tel.get("mode_code"), tel.get("timestamp_s")
