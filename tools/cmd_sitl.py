@@ -509,8 +509,9 @@ def finish_run(sup: Supervisor, sc: Scenario, args: argparse.Namespace, out: pat
             full = args.duration is None or args.duration >= load_scenario(args.scenario).duration_s
             judged = "" if full else (f" (not judged for the exit code: --duration {args.duration:g} s is shorter "
                                       "than the scenario's, and the formation claims need the full run)")
-            print(f"dualbeacon sitl: some claims do not hold (summary.json; `dualbeacon report {out}`){judged}",
-                  file=sys.stderr)
+            failed = [c["key"] for c in summary.get("claims", []) if c.get("ok") is False]
+            print(f"dualbeacon sitl: claims that do not hold: {', '.join(failed)} (summary.json; `dualbeacon "
+                  f"report {out}`){judged}", file=sys.stderr)
             claims_ok = not full
     if failures:
         print(f"dualbeacon sitl: the run failed: {'; '.join(failures)}; see {out / 'logs'}", file=sys.stderr)
