@@ -58,3 +58,22 @@ def test_a_child_the_policy_never_restarts_says_why(tmp_path) -> None:
     sup.start(dict(os.environ))
     run_until(sup, lambda: any(e.kind == "down" for e in sup.events))
     assert sup.events[-1].text == "remote stays down: it would replay"
+
+
+def test_the_policy_options_are_checked() -> None:
+    import argparse
+
+    import pytest
+
+    from base.errors import ConfigError
+    from tools.cmd_sitl import restart_policy
+
+    def ns(**kw):
+        return argparse.Namespace(**{"restart": "on-failure", "restart_backoff": 0.5, "start_limit": "3/30", **kw})
+
+    assert restart_policy(ns(start_limit="5/60", restart="no")) == RestartPolicy("no", 0.5, 5, 60.0)
+    for bad in ("3", "x/30", "3/0", "-1/30"):
+        with pytest.raises(ConfigError, match="--start-limit"):
+            restart_policy(ns(start_limit=bad))
+    with pytest.raises(ConfigError, match="--restart-backoff"):
+        restart_policy(ns(restart_backoff=-1.0))

@@ -439,6 +439,10 @@ def run_faults(sc: Scenario, args: argparse.Namespace) -> tuple[Fault, ...]:
     """The scenario's ``faults:`` and the ``--fault`` options, validated, in time order."""
     names = [n for n in targets_of(sc.robot_ids) if not (n == "recorder" and args.no_record)]
     both = parse_faults(raw_faults(args.scenario), sc.source, names) + parse_fault_args(args.fault, names)
+    for f in both:
+        if f.t_s >= sc.duration_s:
+            print(f"dualbeacon sitl: warning: fault {f.describe()} is at or past the run's end "
+                  f"({sc.duration_s:g} s): it will not happen", file=sys.stderr)
     return tuple(sorted(both, key=lambda f: f.t_s))
 
 
@@ -560,6 +564,11 @@ def main(args: argparse.Namespace) -> int:
         if sup.clock is not None:
             sup.clock.close()
     if end == "interrupted":
+        if not args.no_record:       # the recorders finished their parts on SIGINT; the journal joins them
+            from tools.runparts import finish_log, part_path
+
+            finish_log(out, [part_path(out, i) for i in range(1, 2 + len(sup.watch["recorder"].restarts))],
+                       sup.events, sup.clock.first_wall_s if sup.clock else None)
         return 130
     wall = time.monotonic() - t0
     ran_s = sc.duration_s if end != "died" else (sup.now_s() or 0.0)
