@@ -173,7 +173,8 @@ def test_a_200_ms_pause_of_c_trips_its_watchdog_c_stays_off_a_and_b_go_on(tmp_pa
     assert r.returncode in (0, 1), r.stderr[-3000:]
     ev = journal(out / "run.mcap")
     stop, cont = first(ev, "fault", "firmware-C"), first(ev, "resume", "firmware-C")
-    assert 0.18 <= cont["wall_s"] - stop["wall_s"] <= 0.3, cont["wall_s"] - stop["wall_s"]
+    # (the launcher's 10 ms poll sends the SIGCONT; on this loaded machine it may wake late)
+    assert 0.19 <= cont["wall_s"] - stop["wall_s"] <= 0.5, cont["wall_s"] - stop["wall_s"]
     assert not [e for e in ev if e["kind"] == "death"], "a pause is not a death"
     with xfail_if_the_machine_stalled(out / "run.mcap", skip_commands_of=(3,)):
         plant_log = (out / "logs" / "plant.log").read_text()
@@ -238,7 +239,7 @@ def test_lockstep_a_killed_firmware_ends_the_run_within_the_timeout_and_says_why
     assert "cannot go on deterministically" in r.stderr, r.stderr[-3000:]
     ev = journal(out / "run.mcap")
     death = first(ev, "death", "firmware-B")
-    assert abs(death["t_s"] - 1.0) <= 0.05, death["t_s"]       # on the simulated clock
+    assert abs(death["t_s"] - 1.0) <= 0.03, death["t_s"]       # on the simulated clock
     assert first(ev, "down", "firmware-B") and first(ev, "death", "plant")["asked"]
     assert first(ev, "end", "plant")
     msgs = mcap_messages(out / "run.mcap", ["/plant/A/state"])

@@ -95,6 +95,8 @@ class PlantClock:
 
         self.dt = 1.0 / control_hz
         self.frames = 0
+        #: called on this thread after each frame (the supervisor injects its faults due then)
+        self.on_frame: Callable[[], None] | None = None
         self.first_wall_s: float | None = None
         self._stop = False
         self.bus = open_bus(bus_cfg)  # type: ignore[arg-type]
@@ -113,6 +115,11 @@ class PlantClock:
                 if self.first_wall_s is None:
                     self.first_wall_s = time.time()
                 self.frames += 1
+                if self.on_frame is not None:
+                    try:
+                        self.on_frame()
+                    except Exception as exc:  # noqa: BLE001 - said, and the launcher's loop goes on
+                        print(f"dualbeacon sitl: plant clock: {type(exc).__name__}: {exc}", file=sys.stderr)
 
     def t_s(self) -> float | None:
         """The plant's time now [s] (the last IMU frame's step), or None before its first frame."""
@@ -164,10 +171,27 @@ class Supervisor:
         self.events: list[Event] = []
         self.env: dict[str, str] = {}
         self.fork = False
-        self.clock: PlantClock | None = None
+        self._clock: PlantClock | None = None
+        self._lock = threading.Lock()   # the clock's thread injects faults; the launcher's polls
         self.end_s = float("inf")       # the run's duration on the plant's clock [s]
         self.lockstep = False
         self.failed_at_start = None     # the child whose death before the plant's first step ends the run
+
+    @property
+    def clock(self) -> PlantClock | None:
+        return self._clock
+
+    @clock.setter
+    def clock(self, clock: PlantClock | None) -> None:
+        """Time the faults on ``clock``: each is injected on its thread, at the first frame at or past its time."""
+        self._clock = clock
+        if clock is not None:
+            clock.on_frame = self._on_frame
+
+    def _on_frame(self) -> None:
+        if self.pending:
+            with self._lock:
+                self._inject_due(time.monotonic())
 
     # -- journal ----------------------------------------------------------------
     def now_s(self) -> float | None:
@@ -197,7 +221,10 @@ class Supervisor:
         Returns ``"done"`` (the plant ran its duration), ``"died"`` (the plant died), ``"start-failed"``
         (a child died before the plant's first step: :attr:`failed_at_start`), or None (the run goes on).
         """
-        now = time.monotonic()
+        with self._lock:
+            return self._poll(time.monotonic())
+
+    def _poll(self, now: float) -> str | None:
         self._inject_due(now)
         for c in self.children:
             w = self.watch[c.name]
@@ -307,6 +334,11 @@ class Supervisor:
 
         Returns the exit codes of the children that were still running (the others' deaths are events).
         """
+        with self._lock:
+            if self.pending:
+                self.event("fault", "launcher", f"{len(self.pending)} fault(s) not injected: the run ended first",
+                           "WARNING", asked=True)
+            self.pending = []           # none from the clock's thread while the children are stopped
         codes: dict[str, int | None] = {}
         for n in order:
             c, w = self.by.get(n), self.watch.get(n)
