@@ -11,7 +11,7 @@ import json
 import pathlib
 import sys
 import textwrap
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -54,13 +54,19 @@ def _paused_within(rx: np.ndarray, t0: float, t1: float, limit: float) -> bool:
     return bool(np.any((gap_end - gap_start > limit) & (overlap > 0.5 * limit)))
 
 
-def _gaps(rx: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
-    """Start and end [s] of each gap longer than ``limit`` [s] in the receive times ``rx``."""
+def _gaps(rx: np.ndarray, limit: float, unrecorded: tuple[float, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end [s] of each gap longer than ``limit`` [s] in the receive times ``rx``, but those that
+    span an instant of ``unrecorded`` (a recorder's death [wall s]: the log's gap, not the stream's)."""
     late = np.flatnonzero(np.diff(rx) > limit)
-    return rx[late], rx[late + 1]
+    a, b = rx[late], rx[late + 1]
+    for t in unrecorded:
+        keep = ~((a <= t) & (t <= b))
+        a, b = a[keep], b[keep]
+    return a, b
 
 
-def _firmware_pauses(data: RunData, limit: float, dead: frozenset[str] = frozenset()) -> list[str]:
+def _firmware_pauses(data: RunData, limit: float, dead: frozenset[str] = frozenset(),
+                     unrecorded: tuple[float, ...] = ()) -> list[str]:
     """A line per car whose MotorCommand frames paused longer than ``limit`` [s] while the plant ran on
     (no gap of the plant's overlaps it by half of ``limit``, the test the plant's line names its firmwares
     by), and one that says why a firmware pauses."""
@@ -71,7 +77,7 @@ def _firmware_pauses(data: RunData, limit: float, dead: frozenset[str] = frozens
     for rid, cmd in data.cmd_rx_s.items():
         if rid in dead:              # its firmware died: the launcher's lines say when and what followed
             continue
-        alone = [(a, b) for a, b in zip(*_gaps(cmd, limit)) if not _paused_within(data.imu_rx_s, a, b, limit)]
+        alone = [(a, b) for a, b in zip(*_gaps(cmd, limit, unrecorded)) if not _paused_within(data.imu_rx_s, a, b, limit)]
         if not alone:
             continue
         a, b = max(alone, key=lambda g: g[1] - g[0])
@@ -130,9 +136,17 @@ def _rejoin(log: pathlib.Path, rid: str, after_wall_s: float, t0_wall_s: float |
             f"torque off){fallen}{kept}")
 
 
-def launcher_lines(log: pathlib.Path, data: RunData) -> tuple[list[str], frozenset[str], dict[str, float]]:
-    """The launcher's journal (``dualbeacon sitl``'s supervision: faults, deaths, restarts, rejoins), one line
-    per event; the robot ids whose firmware died, and the plant time of each one's first death [s]."""
+class Journal(NamedTuple):
+    """What ``report`` takes from the launcher's journal."""
+
+    lines: list[str]                 # one per event (faults, deaths, restarts, rejoins)
+    dead: frozenset[str]             # robot ids whose firmware died
+    died_at: dict[str, float]        # plant time of each one's first death [s]
+    unrecorded: tuple[float, ...]    # wall times of the recorder's deaths [s]
+
+
+def launcher_lines(log: pathlib.Path, data: RunData) -> Journal:
+    """The launcher's journal (``dualbeacon sitl``'s supervision) as :class:`Journal`."""
     from tools.runparts import supervision
 
     events, t0 = supervision(log)
@@ -151,7 +165,8 @@ def launcher_lines(log: pathlib.Path, data: RunData) -> tuple[list[str], frozens
         if name.startswith("firmware-") and e["kind"] == "restart":
             rid = name[len("firmware-"):]
             lines.append(_rejoin(log, rid, float(e["wall_s"]), t0, data.scenario.robot_ids, rid in data.fell_at_s))
-    return lines, frozenset(dead), died_at
+    rec = tuple(float(e["wall_s"]) for e in events if e["kind"] == "death" and e["name"] == "recorder")
+    return Journal(lines, frozenset(dead), died_at, rec)
 
 
 def _formation_without(data: RunData, dead: frozenset[str], events_t: dict[str, float]) -> list[str]:
@@ -181,8 +196,14 @@ def what_happened(data: RunData, log: pathlib.Path | None = None) -> list[str]:
     from firmware_py.safety import Mode
     from tools.runlog import cause_names
 
-    lines, dead, died_at = launcher_lines(log, data) if log is not None else ([], frozenset(), {})
+    lines, dead, died_at, unrecorded = launcher_lines(log, data) if log is not None else \
+        Journal([], frozenset(), {}, ())
     lines += _formation_without(data, dead, died_at)
+    if unrecorded:
+        t = data.series.t_s
+        for k in np.flatnonzero(np.diff(t) > 0.1):
+            lines.append(f"the log has no ground truth from t = {t[k]:.2f} s to {t[k + 1]:.2f} s (the recorder was "
+                         "down); the claims are measured on the rest")
     for rid in data.scenario.robot_ids:
         tel = data.telemetry.get(rid, {})
         mode, t = tel.get("mode_code"), tel.get("timestamp_s")
@@ -196,7 +217,7 @@ def what_happened(data: RunData, log: pathlib.Path | None = None) -> list[str]:
     rx = data.imu_rx_s
     if data.mode == "realtime" and len(rx) > 1:
         limit = PAUSE_PERIODS / data.scenario.rates.control_hz
-        plant = _gaps(rx, limit)
+        plant = _gaps(rx, limit, unrecorded)
         if len(plant[0]):
             k = int(np.argmax(plant[1] - plant[0]))
             t0, t1 = plant[0][k], plant[1][k]
@@ -209,7 +230,7 @@ def what_happened(data: RunData, log: pathlib.Path | None = None) -> list[str]:
                          f"time a car faults when its sensor frames stop for {PAUSE_PERIODS} periods, and a pause of "
                          "the plant process or of the whole machine (shared or virtual CPUs) is enough: rerun on a "
                          "quieter machine, or use --lockstep.")
-        lines += _firmware_pauses(data, limit, dead)
+        lines += _firmware_pauses(data, limit, dead, unrecorded)
     return lines
 
 
