@@ -535,8 +535,8 @@ def main(args: argparse.Namespace) -> int:
     warm_compiled_code(sc)
     iface, chan = resolve_bus(args.bus)
     kids = build_children(sc, args.scenario, out, args, iface, chan)
-    sup = Supervisor(kids, policy, faults, not_restarted(kids, args.lockstep), renew_child(out))
-    sup.end_s, sup.lockstep = sc.duration_s, args.lockstep
+    sup = Supervisor(kids, policy, faults, not_restarted(kids, args.lockstep), renew_child(out),
+                     end_s=sc.duration_s, lockstep=args.lockstep)
     interrupted = [0]
 
     def on_signal(signum: int, _frame: object) -> None:

@@ -157,10 +157,15 @@ class Supervisor:
         Children never restarted, with the reason (said once, at their death).
     renew : callable, optional
         ``renew(child, n)`` prepares a child's n-th restart (new log, the recorder's new part file).
+    end_s : float
+        The run's duration on the plant's clock [s] (a clean exit at its end is no event).
+    lockstep : bool
+        A lockstep run: the plant's timeout after a firmware killed on purpose is that fault's consequence.
     """
 
     def __init__(self, children: list, policy: RestartPolicy, faults: tuple[Fault, ...] = (),
-                 no_restart: dict[str, str] | None = None, renew: Callable[[object, int], None] | None = None) -> None:
+                 no_restart: dict[str, str] | None = None, renew: Callable[[object, int], None] | None = None,
+                 *, end_s: float = float("inf"), lockstep: bool = False) -> None:
         self.children = children
         self.by = {c.name: c for c in children}
         self.policy = policy
@@ -173,8 +178,7 @@ class Supervisor:
         self.fork = False
         self._clock: PlantClock | None = None
         self._lock = threading.Lock()   # the clock's thread injects faults; the launcher's polls
-        self.end_s = float("inf")       # the run's duration on the plant's clock [s]
-        self.lockstep = False
+        self.end_s, self.lockstep = end_s, lockstep
         self.failed_at_start = None     # the child whose death before the plant's first step ends the run
 
     @property
