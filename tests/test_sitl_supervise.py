@@ -19,6 +19,7 @@ a car by design xfails naming the stall (tests/sitl_helpers.py); the firmware st
 """
 from __future__ import annotations
 
+import re
 import time
 
 import numpy as np
@@ -235,7 +236,8 @@ def test_lockstep_a_killed_firmware_ends_the_run_within_the_timeout_and_says_why
     r = sitl(sc, out, "--lockstep", "--lockstep-timeout", "1", timeout=120)
     took = time.monotonic() - t0
     assert r.returncode in (0, 1), r.stderr[-3000:]          # the plant's timeout is the fault's consequence
-    assert "no motor command from car(s) B" in r.stderr, r.stderr[-3000:]
+    # (A and C may time out waiting for B's beacon first; then the plant misses all three)
+    assert re.search(r"no motor command from car\(s\) [A-C, ]*B", r.stderr), r.stderr[-3000:]
     assert "cannot go on deterministically" in r.stderr, r.stderr[-3000:]
     ev = journal(out / "run.mcap")
     death = first(ev, "death", "firmware-B")

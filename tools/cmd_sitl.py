@@ -497,7 +497,7 @@ def finish_run(sup: Supervisor, sc: Scenario, args: argparse.Namespace, out: pat
     for line in faulted_cars(out / "logs"):
         print(f"dualbeacon sitl: {line}", file=sys.stderr)
     failures = [f"{n} {how_it_ended(c)} at shutdown" for n, c in codes.items()
-                if c not in (0, None, -signal.SIGTERM, -signal.SIGINT)]
+                if c not in (0, None, -signal.SIGTERM, -signal.SIGINT) and not sup.lockstep_consequence(c)]
     failures += [f"{n} died without a fault asking for it" for n in sup.unasked_failures()]
     claims_ok = True
     if not args.no_record:

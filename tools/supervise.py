@@ -179,6 +179,7 @@ class Supervisor:
         self._clock: PlantClock | None = None
         self._lock = threading.Lock()   # the clock's thread injects faults; the launcher's polls
         self.end_s, self.lockstep = end_s, lockstep
+        self.killed: list[str] = []     # the firmwares a fault killed
         self.failed_at_start = None     # the child whose death before the plant's first step ends the run
 
     @property
@@ -270,7 +271,13 @@ class Supervisor:
         asked = bool(w.asked_kill) and code == -signal.SIGKILL
         why = f" (asked for: {w.asked_kill})" if asked else ""
         w.asked_kill = ""
+        if asked and c.name.startswith("firmware-"):
+            self.killed.append(c.name)
         starting = self.clock is not None and self.now_s() is None and not asked
+        if not asked and self.lockstep_consequence(code):
+            # lockstep steps only with every car's command and beacon: once a firmware is killed on purpose,
+            # the plant's and the other firmwares' bounded waits time out, and each exits with an error
+            asked, why = True, f" (its lockstep wait timed out: {', '.join(self._asked_deaths())} was killed on purpose)"
         if c.name == "plant":
             if code == 0:
                 w.state = "down"
@@ -278,9 +285,6 @@ class Supervisor:
             if starting:
                 w.clean, self.failed_at_start = False, c
                 return "start-failed"
-            if not asked and self.lockstep and self._asked_deaths():
-                # lockstep steps only with every car's command: a firmware killed on purpose times the plant out
-                asked, why = True, f" (its lockstep timeout: {', '.join(self._asked_deaths())} was killed on purpose)"
             w.clean = w.clean and asked
             self.event("death", c.name, f"plant {how_it_ended(code)}{why}: without the plant there are no cars, "
                        "so the run ends here", "WARNING" if asked else "ERROR", asked)
@@ -299,7 +303,7 @@ class Supervisor:
             return "start-failed"
         level = "WARNING" if asked else "ERROR"
         self.event("death", c.name, f"{c.name} {how_it_ended(code)}{why}", level, asked)
-        if not asked:
+        if not asked or code > 0:
             print(f"dualbeacon sitl: end of {c.log_path}:\n{c.tail()}", file=sys.stderr, flush=True)
         p = self.policy
         recent = [t for t in w.restarts if now - t < p.interval_s]
@@ -319,7 +323,12 @@ class Supervisor:
         return None
 
     def _asked_deaths(self) -> list[str]:
-        return [e.name for e in self.events if e.kind == "death" and e.asked and e.name.startswith("firmware-")]
+        return list(self.killed)
+
+    def lockstep_consequence(self, code: int | None) -> bool:
+        """True for an error exit (not a signal) in lockstep once a fault killed a firmware: a bounded
+        lockstep wait (for its commands or beacons) that timed out, the fault's consequence."""
+        return self.lockstep and bool(self.killed) and code is not None and code > 0
 
     def _restart(self, c, w: _Watch, now: float) -> None:
         w.restarts.append(now)
