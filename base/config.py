@@ -19,6 +19,7 @@ import yaml
 
 from base.car import CarModel, load_car_model
 from base.errors import ConfigError
+from base.faults import Fault, parse_faults, targets_of
 from base.topology import hears
 
 OBSERVERS = ("position_sync", "speed_sync", "first_order", "second_order")
@@ -134,6 +135,7 @@ class Scenario:
     car: CarModel = field(default_factory=load_car_model)
     truth: dict[str, Any] = field(default_factory=dict)
     truth_spread: dict[str, float] = field(default_factory=dict)
+    faults: tuple[Fault, ...] = ()
     fleet: str = "fleet0"
     can: dict[str, Any] = field(default_factory=dict)
     zenoh: dict[str, Any] = field(default_factory=dict)
@@ -233,7 +235,8 @@ class _V:
 
 
 TOP_KEYS = ("name", "duration", "seed", "rates", "observer", "gains", "controller", "limits", "topology",
-            "robots", "reference", "noise", "car", "truth", "truth_spread", "fleet", "can", "zenoh", "description")
+            "robots", "reference", "noise", "car", "truth", "truth_spread", "fleet", "can", "zenoh", "description",
+            "faults")
 
 
 def _truth_block(v: _V, doc: object, name: str) -> dict[str, Any]:
@@ -408,6 +411,7 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
     reference = Reference(tuple(profile), v.number(ref, "x0", "reference.x0", 0.0))
 
     noise = v.boolean(d, "noise", "noise", True)
+    faults = parse_faults(d.get("faults"), path, targets_of([r.id for r in robots]))
     fleet = d.get("fleet", "fleet0")
     if not isinstance(fleet, str) or not ID_RE.match(fleet):
         raise v.err("fleet", "a fleet name: 1-16 letters, digits or _", fleet)
@@ -434,7 +438,7 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
     return Scenario(name=name, duration_s=duration, seed=seed, rates=rates, observer=observer, gains=gains,
                     controller=controller, limits=limits, topology=topology, robots=tuple(robots),
                     reference=reference, noise=noise, car=car, truth=truth,
-                    truth_spread={k: float(x) for k, x in spread.items()}, fleet=fleet, can=dict(can),
+                    truth_spread={k: float(x) for k, x in spread.items()}, faults=faults, fleet=fleet, can=dict(can),
                     zenoh=dict(zenoh), source=path)
 
 

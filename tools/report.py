@@ -11,7 +11,7 @@ import json
 import pathlib
 import sys
 import textwrap
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -55,13 +55,19 @@ def _paused_within(rx: np.ndarray, t0: float, t1: float, limit: float) -> bool:
     return bool(np.any((gap_end - gap_start > limit) & (overlap > 0.5 * limit)))
 
 
-def _gaps(rx: np.ndarray, limit: float) -> tuple[np.ndarray, np.ndarray]:
-    """Start and end [s] of each gap longer than ``limit`` [s] in the receive times ``rx``."""
+def _gaps(rx: np.ndarray, limit: float, unrecorded: tuple[float, ...] = ()) -> tuple[np.ndarray, np.ndarray]:
+    """Start and end [s] of each gap longer than ``limit`` [s] in the receive times ``rx``, but those that
+    span an instant of ``unrecorded`` (a recorder's death [wall s]: the log's gap, not the stream's)."""
     late = np.flatnonzero(np.diff(rx) > limit)
-    return rx[late], rx[late + 1]
+    a, b = rx[late], rx[late + 1]
+    for t in unrecorded:
+        keep = ~((a <= t) & (t <= b))
+        a, b = a[keep], b[keep]
+    return a, b
 
 
-def _firmware_pauses(data: RunData, limit: float) -> list[str]:
+def _firmware_pauses(data: RunData, limit: float, dead: frozenset[str] = frozenset(),
+                     unrecorded: tuple[float, ...] = ()) -> list[str]:
     """A line per car whose MotorCommand frames paused longer than ``limit`` [s] while the plant ran on
     (no gap of the plant's overlaps it by half of ``limit``, the test the plant's line names its firmwares
     by), and one that says why a firmware pauses."""
@@ -70,7 +76,9 @@ def _firmware_pauses(data: RunData, limit: float) -> list[str]:
     t_ref = data.imu_rx_s[0] if len(data.imu_rx_s) else None
     lines = []
     for rid, cmd in data.cmd_rx_s.items():
-        alone = [(a, b) for a, b in zip(*_gaps(cmd, limit)) if not _paused_within(data.imu_rx_s, a, b, limit)]
+        if rid in dead:              # its firmware died: the launcher's lines say when and what followed
+            continue
+        alone = [(a, b) for a, b in zip(*_gaps(cmd, limit, unrecorded)) if not _paused_within(data.imu_rx_s, a, b, limit)]
         if not alone:
             continue
         a, b = max(alone, key=lambda g: g[1] - g[0])
@@ -86,14 +94,117 @@ def _firmware_pauses(data: RunData, limit: float) -> list[str]:
     return lines
 
 
-def what_happened(data: RunData) -> list[str]:
-    """One line per incident of a run: each car's first FAULT (with its cause) and its fall, and for a
-    real-time SITL run the pauses of the plant (gaps in its IMU frames' receive times) and those of each
-    firmware while the plant ran on (gaps in its MotorCommand frames' receive times)."""
+#: launcher events that "what happened" leaves out (a restart's announcement; the restart itself is listed)
+_QUIET_EVENTS = ("restart-due",)
+
+
+def _rejoin(log: pathlib.Path, rid: str, after_wall_s: float, t0_wall_s: float | None, ids: list[str],
+            fell: bool) -> str:
+    """What a restarted firmware did, from the telemetry after ``after_wall_s`` [wall s]: rejoined (balancing
+    again) or stayed off, and whether the other cars (``ids``) count it at the end."""
+    from mcap.reader import make_reader
+
+    from tools.runlog import cause_names
+
+    seen: list[tuple[float, str, int]] = []
+    last_missing: dict[str, list[str]] = {}
+    with open(log, "rb") as f:
+        for _s, c, m in make_reader(f).iter_messages(topics=[f"/robot/{r}/telemetry" for r in ids]):
+            if m.log_time * 1e-9 <= after_wall_s:
+                continue
+            d = json.loads(m.data)
+            who = c.topic.split("/")[2]
+            if who == rid:
+                seen.append((m.log_time * 1e-9, str(d.get("mode", "?")), int(d.get("fault_cause", 0))))
+            else:
+                last_missing[who] = list(d.get("missing_neighbours", []))
+    if not seen:
+        return f"{rid}: its restarted firmware sent no telemetry"
+
+    def at(wall: float) -> str:
+        return f"t = {wall - t0_wall_s:.2f} s" if t0_wall_s is not None else f"{wall - after_wall_s:.2f} s after the restart"
+
+    out = [r for r, miss in sorted(last_missing.items()) if rid in miss]
+    kept = (f"; at the end {', '.join(out)} kept it out of the consensus" if out else
+            "; at the end every other car counted it" if last_missing else "")
+    ok = [x for x in seen if x[1] in ("balancing", "degraded")]
+    if ok:
+        return f"{rid}: rejoined at {at(ok[0][0])}, {ok[0][1]} again{kept}"
+    mode, cause = seen[-1][1], seen[-1][2]
+    why = f", cause {cause_names(cause)}" if cause else ""
+    fallen = ": its car fell while its firmware was down, and a fallen car is not re-armed" if fell else ""
+    return (f"{rid}: its restarted firmware was back at {at(seen[0][0])} but its car stays off ({mode}{why}, "
+            f"torque off){fallen}{kept}")
+
+
+class Journal(NamedTuple):
+    """What ``report`` takes from the launcher's journal."""
+
+    lines: list[str]                 # one per event (faults, deaths, restarts, rejoins)
+    dead: frozenset[str]             # robot ids whose firmware died
+    died_at: dict[str, float]        # plant time of each one's first death [s]
+    unrecorded: tuple[float, ...]    # wall times of the recorder's deaths [s]
+
+
+def launcher_lines(log: pathlib.Path, data: RunData) -> Journal:
+    """The launcher's journal (``dualbeacon sitl``'s supervision) as :class:`Journal`."""
+    from tools.runparts import supervision
+
+    events, t0 = supervision(log)
+    lines, dead, died_at = [], set(), {}
+    for e in events:
+        if e["kind"] in _QUIET_EVENTS:
+            continue
+        t = e.get("t_s")
+        at = f"t = {t:.2f} s" if t is not None else "before the plant's first step"
+        lines.append(f"launcher, {at}: {e['text']}")
+        name = str(e["name"])
+        if name.startswith("firmware-") and e["kind"] == "death":
+            dead.add(name[len("firmware-"):])
+            if t is not None:
+                died_at.setdefault(name[len("firmware-"):], float(t))
+        if name.startswith("firmware-") and e["kind"] == "restart":
+            rid = name[len("firmware-"):]
+            lines.append(_rejoin(log, rid, float(e["wall_s"]), t0, data.scenario.robot_ids, rid in data.fell_at_s))
+    rec = tuple(float(e["wall_s"]) for e in events if e["kind"] == "death" and e["name"] == "recorder")
+    return Journal(lines, frozenset(dead), died_at, rec)
+
+
+def _formation_without(data: RunData, dead: frozenset[str], events_t: dict[str, float]) -> list[str]:
+    """The formation error of the cars whose firmware never died, from the first death to the end [m]."""
+    from tools.claims import formation_error
+
+    ids = data.scenario.robot_ids
+    alive = [i for i, r in enumerate(ids) if r not in dead]
+    if not dead or len(alive) < 2 or not events_t:
+        return []
+    t0 = min(events_t.values())
+    sel = data.series.t_s >= t0
+    if not sel.any():
+        return []
+    off = np.array([data.scenario.robots[i].offset_m for i in alive])
+    err = formation_error(data.series.x_m[sel][:, alive], off)
+    names = ", ".join(ids[i] for i in alive)
+    return [f"{names} (no firmware death) from t = {t0:.2f} s to the end: formation error at most "
+            f"{err.max() * 1e3:.1f} mm ({'within' if err.max() <= 0.05 else 'beyond'} the claims' 0.05 m)"]
+
+
+def what_happened(data: RunData, log: pathlib.Path | None = None) -> list[str]:
+    """One line per incident of a run: the launcher's journal (from ``log``, a SITL ``run.mcap``), each car's
+    first FAULT (with its cause) and its fall, and for a real-time SITL run the pauses of the plant (gaps in
+    its IMU frames' receive times) and those of each firmware while the plant ran on (gaps in its MotorCommand
+    frames' receive times) that no death explains."""
     from firmware_py.safety import Mode
     from tools.runlog import cause_names
 
-    lines = []
+    lines, dead, died_at, unrecorded = launcher_lines(log, data) if log is not None else \
+        Journal([], frozenset(), {}, ())
+    lines += _formation_without(data, dead, died_at)
+    if unrecorded:
+        t = data.series.t_s
+        for k in np.flatnonzero(np.diff(t) > 0.1):
+            lines.append(f"the log has no ground truth from t = {t[k]:.2f} s to {t[k + 1]:.2f} s (the recorder was "
+                         "down); the claims are measured on the rest")
     for rid in data.scenario.robot_ids:
         tel = data.telemetry.get(rid, {})
         mode, t = tel.get("mode_code"), tel.get("timestamp_s")
@@ -107,7 +218,7 @@ def what_happened(data: RunData) -> list[str]:
     rx = data.imu_rx_s
     if data.mode == "realtime" and len(rx) > 1:
         limit = PAUSE_PERIODS / data.scenario.rates.control_hz
-        plant = _gaps(rx, limit)
+        plant = _gaps(rx, limit, unrecorded)
         if len(plant[0]):
             k = int(np.argmax(plant[1] - plant[0]))
             t0, t1 = plant[0][k], plant[1][k]
@@ -120,7 +231,7 @@ def what_happened(data: RunData) -> list[str]:
                          f"time a car faults when its sensor frames stop for {PAUSE_PERIODS} periods, and a pause of "
                          "the plant process or of the whole machine (shared or virtual CPUs) is enough: rerun on a "
                          "quieter machine, or use --lockstep.")
-        lines += _firmware_pauses(data, limit)
+        lines += _firmware_pauses(data, limit, dead, unrecorded)
     return lines
 
 
@@ -158,7 +269,8 @@ def main(args: argparse.Namespace) -> int:
         runs[data.scenario.name] = (data.scenario, data.series)
         failed += sum(c.ok is False for c in claims)
         out[str(d)] = [c.as_dict() for c in claims]
-        incidents = what_happened(data)
+        log = pathlib.Path(d)
+        incidents = what_happened(data, log / "run.mcap" if log.is_dir() else log)
         out.setdefault("model_vs_truth", {})[str(d)] = [dict(zip(("robot", "parameter", "model", "truth"), r))
                                                         for r in model_vs_truth(data.scenario)]
         if incidents:
