@@ -18,9 +18,10 @@ $(STAMP): pyproject.toml
 
 venv: $(STAMP)
 
+# sitl exits 1 when a claim fails and 3 when a process died unasked; the report is printed either way
 run: $(STAMP)
-	$(BIN)/dualbeacon sitl $(SCENARIO) --out $(OUT)
-	$(BIN)/dualbeacon report $(OUT)
+	@rc=0; $(BIN)/dualbeacon sitl $(SCENARIO) --out $(OUT) || rc=$$?; \
+	  if [ -f $(OUT)/run.mcap ]; then $(BIN)/dualbeacon report $(OUT) || true; fi; exit $$rc
 
 sim: $(STAMP)
 	$(BIN)/dualbeacon sim $(SCENARIO) --out $(OUT)

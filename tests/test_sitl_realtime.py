@@ -34,7 +34,7 @@ def rt_run(request, tmp_path_factory):
     out = tmp_path_factory.mktemp("rt") / "run"
     r = cli("sitl", PAPER / f"{request.param}.yaml", "--out", out, "--bus", bus_channel(), "--no-figures",
             timeout=200)
-    assert r.returncode == 0, r.stderr[-3000:]
+    assert r.returncode in (0, 1), r.stderr[-3000:]   # 1: a claim failed (the claim tests say which, and why)
     return out
 
 
