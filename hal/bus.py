@@ -1,15 +1,11 @@
-"""The python-can adapter: the only module that imports ``can``.
+"""The CAN bus the rest of the stack sees: :class:`CanBus` (frames in and out, health) and :func:`open_bus`.
 
-:func:`open_bus` turns a :class:`CanConfig` (the ``can:`` block of a
-scenario or of the command line) into a :class:`CanBus`, which sends and
-receives :class:`hal.frames.Frame` and reports bus health. The shared logic
-(Frame <-> ``can.Message``, counters, error-frame and bus-off tracking) lives
-in :class:`CanBus`; each backend in :data:`BACKENDS` overrides the hook
-:meth:`CanBus._open`, in the spirit of python-can's ``BusABC``
-(``_recv_internal``, ``_apply_filters``), and ``udp_multicast`` also
-``_transmit``, ``_receive`` (it reads its socket itself, :mod:`hal.datagram`)
-and ``_apply_filters`` (its filters are group memberships).
-python-can itself imports an interface's module only when it is opened.
+:func:`open_bus` turns a :class:`hal.config.CanConfig` (the ``can:`` block of a scenario or of the
+command line) into a :class:`CanBus` of the backend the table :data:`hal.backends.BACKENDS` names
+for its interface. The shared logic (Frame <-> ``can.Message``, checks, counters, error-frame and
+bus-off tracking, filters) lives here; a backend overrides :meth:`CanBus._open`, in the spirit of
+python-can's ``BusABC`` (``_recv_internal``, ``_apply_filters``), and ``udp_multicast``, which reads
+and writes its socket itself, also the I/O hooks ``_transmit``, ``_receive`` and ``_apply_filters``.
 
 Semantics common to every backend
     * A bus never receives the frames it sent itself (``receive_own_messages=False``;
@@ -22,124 +18,31 @@ Semantics common to every backend
       the interface is down). Nothing is swallowed.
     * Timestamps are the interface's receive timestamps, epoch seconds.
 
-Backends
-    ``socketcan``
-        Linux SocketCAN, channel ``vcan0`` (SITL) or ``can0`` (a car). The
-        bitrate of a real controller is set with ``ip link`` (python-can's
-        socketcan interface cannot set it); when ``bitrate`` is configured the
-        adapter checks it against the interface and refuses a mismatch.
-    ``udp_multicast``
-        python-can's UDP multicast bus, between processes on one machine.
-        Opens **only** inside a private network namespace
-        (:func:`hal.netns.in_private_netns`), so nothing leaves the machine.
-        Default group ``239.74.163.2``. The adapter emulates a CAN controller's
-        acceptance filters in the kernel, as SocketCAN's ``CAN_RAW_FILTER``
-        does: each standard-id frame travels on its own group, ``channel + 1 + id``
-        (:func:`id_group`), and a socket joins only the groups its filters pass
-        (all 2048 when unfiltered). Extended-id and error frames travel on
-        ``channel`` itself, which every socket joins. A plain python-can
-        ``udp_multicast`` listener on ``channel`` therefore sees only those.
-    ``virtual``
-        python-can's in-process virtual bus (all nodes in one process).
-    any other python-can interface name
-        Passed through to ``can.Bus(interface=..., channel=..., bitrate=..., **options)``.
+Backends (:mod:`hal.backends`, docs/can.md): ``socketcan`` (``vcan0``, ``can0``), ``udp_multicast``
+(between processes, only inside a private network namespace), ``virtual`` (in one process), and any
+other python-can interface name, passed through to ``can.Bus``.
+
+The names this module had before the split (config, auto pick, error-frame constants, log files,
+id groups) are re-exported at the end.
 """
 from __future__ import annotations
 
 import errno
-import ipaddress
-import itertools
-import json
 import logging
-import os
-import pathlib
-import select
-import shutil
-import socket
-import struct
-import subprocess
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass, field
-from typing import Any, ClassVar, Iterator, Mapping
+from dataclasses import dataclass
+from typing import Any, ClassVar, Mapping
 
 import can
 
-from hal import netns
-from hal.datagram import MalformedDatagram, decode_datagram, encode_datagram
+from base.errors import BusError, BusOffError
+from hal.backends import BACKENDS, DEFAULT_CHANNELS, UnsafeNetworkError, backend_class
+from hal.config import CanConfig, resolve_auto
+from hal.errorframes import read_error_frame
 from hal.frames import MAX_ARBITRATION_ID, MAX_CLASSIC_DATA, Frame
-from base.errors import BusError, BusOffError, ConfigError
 
 log = logging.getLogger(__name__)
-
-DEFAULT_CHANNELS: dict[str, str] = {
-    "socketcan": "vcan0",
-    "udp_multicast": "239.74.163.2",
-    "virtual": "dualbeacon",
-}
-"""Channel used when the config gives none."""
-
-SYS_CLASS_NET = pathlib.Path("/sys/class/net")
-
-
-class UnsafeNetworkError(BusError):
-    """``udp_multicast`` was asked for outside a private network namespace (it would reach the real network)."""
-
-
-# --------------------------------------------------------------------- config
-@dataclass
-class CanConfig:
-    """The ``can:`` config block.
-
-    Parameters
-    ----------
-    interface : str
-        ``auto``, ``socketcan``, ``udp_multicast``, ``virtual`` or any python-can interface name.
-    channel : str or None
-        Interface channel (``vcan0``, ``can0``, a multicast group, a virtual
-        channel name); None takes :data:`DEFAULT_CHANNELS`.
-    bitrate : int or None
-        Bit rate, bit/s. For ``socketcan`` it is checked, not set (use ``ip link``).
-    options : dict
-        Extra keyword arguments for ``can.Bus``.
-    """
-
-    interface: str = "auto"
-    channel: str | None = None
-    bitrate: int | None = None
-    options: dict[str, Any] = field(default_factory=dict)
-
-    @classmethod
-    def from_mapping(cls, data: Mapping[str, Any] | None, path: str = "<config>") -> "CanConfig":
-        """Build from a parsed ``can:`` block, raising ConfigError with the offending field."""
-        if data is None:
-            return cls()
-        if not isinstance(data, Mapping):
-            raise ConfigError(path, "can", "a mapping", data)
-        unknown = set(data) - {"interface", "channel", "bitrate", "options"}
-        if unknown:
-            raise ConfigError(path, f"can.{sorted(unknown)[0]}", "one of interface, channel, bitrate, options")
-        iface = data.get("interface", "auto")
-        if not isinstance(iface, str) or not iface:
-            raise ConfigError(path, "can.interface", "a python-can interface name or 'auto'", iface)
-        channel = data.get("channel")
-        if channel is not None and not isinstance(channel, (str, int)):
-            raise ConfigError(path, "can.channel", "a string", channel)
-        bitrate = data.get("bitrate")
-        if bitrate is not None and (isinstance(bitrate, bool) or not isinstance(bitrate, int) or bitrate <= 0):
-            raise ConfigError(path, "can.bitrate", "a positive integer (bit/s)", bitrate)
-        options = data.get("options", {}) or {}
-        if not isinstance(options, Mapping):
-            raise ConfigError(path, "can.options", "a mapping", options)
-        return cls(iface, None if channel is None else str(channel), bitrate, dict(options))
-
-    @classmethod
-    def resolve(cls, data: Mapping[str, Any] | None, path: str = "<config>", bus_arg: str | None = None) -> "CanConfig":
-        """``--bus INTERFACE[:CHANNEL]`` when given, else the config's ``can:`` block (:meth:`from_mapping`)."""
-        if bus_arg:
-            iface, _, chan = bus_arg.partition(":")
-            return cls(iface, chan or None, None, {})
-        return cls.from_mapping(data, path)
 
 
 @dataclass(frozen=True)
@@ -182,48 +85,7 @@ class BusHealth:
     rx_malformed: int = 0
 
 
-# Linux <linux/can/error.h> error classes (in the error frame's id) and controller details (data[1]).
-CAN_ERR_TX_TIMEOUT = 0x001
-CAN_ERR_LOSTARB = 0x002
-CAN_ERR_CRTL = 0x004
-CAN_ERR_PROT = 0x008
-CAN_ERR_TRX = 0x010
-CAN_ERR_ACK = 0x020
-CAN_ERR_BUSOFF = 0x040
-CAN_ERR_BUSERROR = 0x080
-CAN_ERR_RESTARTED = 0x100
-CAN_ERR_CNT = 0x200
-_ERR_NAMES = ((CAN_ERR_TX_TIMEOUT, "tx-timeout"), (CAN_ERR_LOSTARB, "lost-arbitration"),
-              (CAN_ERR_CRTL, "controller"), (CAN_ERR_PROT, "protocol-violation"),
-              (CAN_ERR_TRX, "transceiver"), (CAN_ERR_ACK, "no-ack"), (CAN_ERR_BUSOFF, "bus-off"),
-              (CAN_ERR_BUSERROR, "bus-error"), (CAN_ERR_RESTARTED, "restarted"),
-              (CAN_ERR_CNT, "error-counters"))
-CAN_ERR_CRTL_RX_WARNING = 0x04
-CAN_ERR_CRTL_TX_WARNING = 0x08
-CAN_ERR_CRTL_RX_PASSIVE = 0x10
-CAN_ERR_CRTL_TX_PASSIVE = 0x20
-CAN_ERR_CRTL_ACTIVE = 0x40
-
-
-def describe_error_frame(error_class: int, data: bytes) -> str:
-    """Human-readable summary of a SocketCAN error frame (class bits and controller details)."""
-    names = [n for bit, n in _ERR_NAMES if error_class & bit] or [f"class 0x{error_class:x}"]
-    text = ",".join(names)
-    if error_class & CAN_ERR_CRTL and len(data) > 1 and data[1]:
-        text += f" (controller 0x{data[1]:02x})"
-    return text
-
-
-def error_frame(error_class: int, data: bytes = bytes(8)) -> Frame:
-    """Build an error frame (e.g. to inject a bus-off on a virtual bus in a test)."""
-    return Frame(error_class, bytes(data), is_error_frame=True, is_extended_id=True)
-
-
-# ----------------------------------------------------------------------- bus
-_TAGS = itertools.count(1)
-
-
-class _Dropped(Exception):
+class Dropped(Exception):
     """From a backend's :meth:`CanBus._receive`: a datagram that is no frame for this bus (its own, a CAN
     FD frame on a classic bus, or one that is no frame at all: then ``malformed`` says why)."""
 
@@ -254,8 +116,9 @@ class PreparedFrame:
 class CanBus:
     """A CAN bus carrying :class:`Frame` objects; base of every backend.
 
-    Open with :func:`open_bus`. Subclasses override :meth:`_open`, and where the backend needs it
-    :meth:`_transmit`, :meth:`_receive` and :meth:`_apply_filters`.
+    Open with :func:`open_bus`. Subclasses override :meth:`_open`, and where the backend does its
+    own I/O :meth:`_transmit`, :meth:`_encode_tx` with :meth:`_transmit_encoded`, :meth:`_receive`
+    and :meth:`_apply_filters`.
 
     Attributes
     ----------
@@ -271,8 +134,8 @@ class CanBus:
     # True when the python-can backend copies (virtual) or serialises (socketcan, udp_multicast) a
     # message inside send(), so one can.Message object can be reused for every data frame.
     _reuse_tx_message: ClassVar[bool] = False
-    # Hooks besides _open: _transmit (send one frame), _receive (receive one), _apply_filters (filters
-    # in the OS?).
+    # True when python-can's set_filters reaches the OS (socketcan: CAN_RAW_FILTER); else recv filters.
+    _kernel_filters: ClassVar[bool] = False
 
     def __init__(self, cfg: CanConfig, channel: str, reason: str = "configured") -> None:
         self.config = cfg
@@ -307,7 +170,7 @@ class CanBus:
     def name(self) -> str:
         return self.interface or self.config.interface
 
-    # -- the hook -----------------------------------------------------------
+    # -- the hooks ----------------------------------------------------------
     def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
         """Open and return the python-can bus. Override in a backend."""
         raise NotImplementedError
@@ -328,7 +191,7 @@ class CanBus:
     def _receive(self, timeout_s: float | None) -> Frame | None:
         """One frame from the interface, None at the timeout. Override where the backend reads itself.
 
-        Raises :class:`_Dropped` for something received that is no frame for this bus (the caller
+        Raises :class:`Dropped` for something received that is no frame for this bus (the caller
         counts it when malformed and goes on); any other ``can.CanError``, ``OSError`` or
         ``ValueError`` is a failed interface.
         """
@@ -358,19 +221,16 @@ class CanBus:
         """Give the filters to the interface; True when the OS applies them, False to filter in :meth:`recv`.
 
         ``pairs`` are ``(can_id & can_mask, can_mask)`` for standard ids; empty receives everything.
+        Where the OS does not filter, python-can's own filters stay off: its ``BusABC.recv(timeout=0)``
+        returns None at the first frame that fails a filter, even with more frames queued.
         """
-        if not pairs:
+        if not pairs or not self._kernel_filters:
             self._bus.set_filters(None)
-            return True
+            return False
         spec = [{"can_id": i, "can_mask": m, "extended": False} for i, m in pairs]
         spec.append({"can_id": 0, "can_mask": 0, "extended": True})
         self._bus.set_filters(spec)
-        if getattr(self._bus, "_is_filtered", False):
-            return True
-        # Filter here, not in python-can: its BusABC.recv(timeout=0) returns None at the first
-        # frame that fails a filter, even with more frames queued (a drain would stop early).
-        self._bus.set_filters(None)
-        return False
+        return True
 
     # -- I/O ------------------------------------------------------------------
     def send(self, frame: Frame) -> None:
@@ -471,7 +331,7 @@ class CanBus:
         while True:
             try:
                 frame = self._receive(timeout_s)
-            except _Dropped as drop:
+            except Dropped as drop:
                 if drop.malformed is not None:  # a datagram that is no frame: count it, drop it, go on
                     self._rx_malformed += 1
                     self._last_error = f"recv: dropped a malformed datagram ({drop.malformed:.120})"
@@ -492,25 +352,16 @@ class CanBus:
             return frame
 
     def _on_error_frame(self, frame: Frame) -> None:
-        cls, data = frame.arbitration_id, frame.data
+        report = read_error_frame(frame.arbitration_id, frame.data)
         self._error_frames += 1
-        self._last_error = describe_error_frame(cls, data)
-        if cls & CAN_ERR_CNT and len(data) >= 8:
-            self._tec, self._rec = data[6], data[7]
-        if cls & CAN_ERR_CRTL and len(data) > 1:
-            d = data[1]
-            if d & (CAN_ERR_CRTL_RX_PASSIVE | CAN_ERR_CRTL_TX_PASSIVE):
-                self._state = "passive"
-            elif d & (CAN_ERR_CRTL_RX_WARNING | CAN_ERR_CRTL_TX_WARNING):
-                self._state = "warning"
-            elif d & CAN_ERR_CRTL_ACTIVE:
-                self._state = "active"
-        if cls & CAN_ERR_RESTARTED:
-            self._bus_off = False
-            self._state = "active"
-        if cls & CAN_ERR_BUSOFF:
-            self._bus_off = True
-            self._state = "bus_off"
+        self._last_error = report.text
+        if report.counters is not None:
+            self._tec, self._rec = report.counters
+        if report.state is not None:
+            self._state = report.state
+        if report.bus_off is not None:
+            self._bus_off = report.bus_off
+        if report.bus_off:
             raise BusOffError(f"CAN {self.name}:{self.channel} went bus-off ({self._last_error})")
 
     def set_filters(self, filters: Sequence[tuple[int, int]] | None) -> None:
@@ -556,10 +407,14 @@ class CanBus:
         if not self._closed:
             self._closed = True
             try:
-                self._bus.shutdown()
+                self._close_interface()
             except (can.CanError, OSError) as exc:  # report, but closing must finish
                 self._last_error = f"shutdown: {exc}"
                 log.warning("CAN %s:%s shutdown: %s", self.name, self.channel, exc)
+
+    def _close_interface(self) -> None:
+        """Shut the python-can bus down (a backend with resources of its own releases them too)."""
+        self._bus.shutdown()
 
     @property
     def closed(self) -> bool:
@@ -575,295 +430,8 @@ class CanBus:
         return f"<{type(self).__name__} {self.name}:{self.channel} ({self.reason})>"
 
 
-class VirtualBus(CanBus):
-    """python-can ``virtual``: in-process; buses with the same channel see each other's frames."""
-
-    interface = "virtual"
-    _reuse_tx_message = True
-
-    def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
-        return can.Bus(interface="virtual", channel=channel, receive_own_messages=False, **cfg.options)
-
-
-class SocketcanBus(CanBus):
-    """Linux SocketCAN (``vcan0``, ``can0``); the bitrate is set with ``ip link``, only checked here."""
-
-    interface = "socketcan"
-    _reuse_tx_message = True
-
-    def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
-        if cfg.bitrate is not None:
-            check_socketcan_bitrate(channel, cfg.bitrate)
-        bus = can.Bus(interface="socketcan", channel=channel, receive_own_messages=False, **cfg.options)
-        _grow_receive_buffer(getattr(bus, "socket", None))
-        return bus
-
-
-#: Kernel receive buffer asked for on udp_multicast and socketcan sockets [bytes]. The default (about
-#: 200 kB: a few hundred frames with their kernel overhead) overflows when a busy reader (the
-#: recorder) falls behind a lockstep burst; the lost frames then show as counter gaps.
-RCVBUF_BYTES = 16 * 1024 * 1024
-
-
-def _grow_receive_buffer(sock: socket.socket | None) -> None:
-    """Enlarge a socket's receive buffer (SO_RCVBUFFORCE as root, else SO_RCVBUF up to rmem_max)."""
-    if sock is None:
-        return
-    force = getattr(socket, "SO_RCVBUFFORCE", 33)
-    for opt in (force, socket.SO_RCVBUF):
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, opt, RCVBUF_BYTES)
-            return
-        except OSError:
-            continue
-
-
-#: Standard (11-bit) CAN ids; on ``udp_multicast`` each has its own group (:func:`id_group`).
-STANDARD_IDS = 0x800
-IP_MULTICAST_ALL = getattr(socket, "IP_MULTICAST_ALL", 49)  # Linux; Python < 3.12 lacks the name
-SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)     # Linux
-
-
-def _group_base(channel: str) -> int:
-    try:
-        base = ipaddress.IPv4Address(channel)
-    except ValueError as exc:
-        raise BusError(f"udp_multicast channel {channel!r} is not an IPv4 multicast group") from exc
-    if not base.is_multicast or int(base) + STANDARD_IDS > int(ipaddress.IPv4Address("239.255.255.255")):
-        raise BusError(f"udp_multicast channel {channel}: the {STANDARD_IDS} groups after it (one per CAN id) "
-                       "must be multicast too; use a group in 224.0.0.0 .. 239.255.247.255, e.g. 239.74.163.2")
-    return int(base)
-
-
-def id_group(channel: str, arbitration_id: int) -> str:
-    """The multicast group a standard-id frame travels on over ``udp_multicast``: ``channel + 1 + id``.
-
-    Raises
-    ------
-    BusError
-        ``channel`` is not an IPv4 multicast group with room for 2048 groups after it.
-    """
-    return str(ipaddress.IPv4Address(_group_base(channel) + 1 + arbitration_id))
-
-
-class UdpMulticastBus(CanBus):
-    """python-can ``udp_multicast``, refused outside a private network namespace.
-
-    Acceptance filters are group memberships: a standard-id frame is sent to :func:`id_group` of its
-    id, and the socket joins the groups of the ids its filters pass. The socket and the datagram are
-    python-can's own, so any python-can ``udp_multicast`` peer interoperates; but this bus reads and
-    writes the socket itself with the pure codecs of :mod:`hal.datagram`, skipping python-can's
-    per-frame layers (a frame that wakes a waiting process costs about half the CPU that way,
-    ``bench/bench_hal.py``). Extended-id and error frames go through python-can's ``send``.
-    """
-
-    interface = "udp_multicast"
-    _reuse_tx_message = True
-
-    def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
-        if not netns.in_private_netns():
-            raise UnsafeNetworkError(
-                f"refusing udp_multicast on {channel}: this process is in the host network namespace, "
-                "so multicast would reach the real network; enter a private one first "
-                "(hal.netns.enter_private_netns(), as root) or use the virtual interface")
-        base = _group_base(channel)  # a clear error for a channel with no room for the id groups
-        # Every datagram carries this bus's tag in its channel field, so own frames can be dropped.
-        self._tx_channel = f"{channel}#{os.getpid()}.{next(_TAGS)}"
-        bus = can.Bus(interface="udp_multicast", channel=channel, receive_own_messages=False, **cfg.options)
-        mc = getattr(bus, "_multicast", None)
-        sock: socket.socket | None = getattr(mc, "_socket", None)
-        if sock is None or sock.family != socket.AF_INET or not getattr(mc, "timestamp_nanosecond", False):
-            bus.shutdown()
-            raise BusError(f"python-can {can.__version__}: its udp_multicast bus has no IPv4 socket with "
-                           "SO_TIMESTAMPNS (python-can.interfaces.udp_multicast changed?); dualbeacon needs one "
-                           "to filter by group and to read it itself")
-        _grow_receive_buffer(sock)
-        # Receive only the groups this socket joined (Linux's default also delivers any group another
-        # socket of the namespace joined on the same port, which would undo the filtering).
-        sock.setsockopt(socket.IPPROTO_IP, IP_MULTICAST_ALL, 0)
-        self._sock = sock
-        self._rlist = (sock,)
-        # python-can's own receive settings for this socket (datagram size, SO_TIMESTAMPNS cmsg)
-        self._rx_sizes = (int(mc.max_buffer), int(mc.received_ancillary_buffer_size))  # type: ignore[union-attr]
-        self._ts_struct = struct.Struct(mc.received_timestamp_struct)  # type: ignore[union-attr]
-        port = int(mc.port)  # type: ignore[union-attr]
-        self._dest = [(str(ipaddress.IPv4Address(base + 1 + i)), port) for i in range(STANDARD_IDS)]
-        self._mreq = [socket.inet_aton(g) + bytes(4) for g, _ in self._dest]  # ip_mreq, INADDR_ANY
-        self._joined: set[int] = set()
-        try:
-            self._join(range(STANDARD_IDS))
-        except BusError:
-            bus.shutdown()
-            raise
-        return bus
-
-    def _join(self, ids: Iterator[int] | range | Sequence[int]) -> None:
-        """Make the socket's memberships exactly the groups of ``ids``."""
-        want = set(ids)
-        for i in sorted(self._joined - want):
-            self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_DROP_MEMBERSHIP, self._mreq[i])
-            self._joined.discard(i)
-        # For each datagram the kernel walks a socket's memberships newest first (a list): join the
-        # highest ids first, so the low ones (cars 1..9 are 0x020..0x13f) are found in a few steps.
-        for i in sorted(want - self._joined, reverse=True):
-            try:
-                self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, self._mreq[i])
-            except OSError as exc:
-                if exc.errno != errno.ENOBUFS or not netns.raise_membership_limit():
-                    raise self._join_error(i, len(want), exc) from exc
-                try:  # the namespace's limit was raised: once more
-                    self._sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, self._mreq[i])
-                except OSError as again:
-                    raise self._join_error(i, len(want), again) from again
-            self._joined.add(i)
-
-    def _join_error(self, arb: int, wanted: int, exc: OSError) -> BusError:
-        return BusError(f"udp_multicast {self.channel}: cannot join group {self._dest[arb][0]} (CAN id 0x{arb:03x}), "
-                        f"membership {len(self._joined) + 1} of {wanted}: {exc}. A socket receiving all ids joins "
-                        f"{STANDARD_IDS} groups: as root in this namespace run "
-                        f"'sysctl -w net.ipv4.igmp_max_memberships={netns.MEMBERSHIPS_WANTED}'")
-
-    def _transmit(self, frame: Frame) -> None:
-        if frame.is_extended_id or frame.is_error_frame:
-            self._bus.send(self._message(frame))  # python-can's own path, to the channel's group
-        else:
-            self._sock.sendto(encode_datagram(frame, self._tx_channel), self._dest[frame.arbitration_id])
-
-    def _encode_tx(self, frame: Frame) -> Any:
-        if frame.is_extended_id or frame.is_error_frame:
-            return frame
-        return encode_datagram(frame, self._tx_channel), self._dest[frame.arbitration_id]
-
-    def _transmit_encoded(self, wire: Any) -> None:
-        if isinstance(wire, Frame):
-            self._transmit(wire)
-        else:
-            self._sock.sendto(*wire)
-
-    def _receive(self, timeout_s: float | None) -> Frame | None:
-        # python-can's GeneralPurposeUdpMulticastBus.recv + unpack_message, straight to a Frame
-        if not select.select(self._rlist, (), (), timeout_s)[0]:
-            return None
-        payload, cmsgs, _flags, _addr = self._sock.recvmsg(*self._rx_sizes)
-        if len(cmsgs) != 1 or cmsgs[0][:2] != (socket.SOL_SOCKET, SO_TIMESTAMPNS):
-            raise _Dropped("no kernel receive timestamp")
-        sec, nsec = self._ts_struct.unpack(cmsgs[0][2])
-        try:
-            frame, tag = decode_datagram(payload, sec + nsec * 1e-9, self.channel)
-        except MalformedDatagram as exc:
-            raise _Dropped(str(exc)) from None
-        if frame is None or tag == self._tx_channel:
-            raise _Dropped()  # CAN FD, or this bus's own frame
-        return frame
-
-    def _apply_filters(self, pairs: tuple[tuple[int, int], ...]) -> bool:
-        self._bus.set_filters(None)
-        if not pairs:
-            self._join(range(STANDARD_IDS))
-        else:
-            self._join([a for a in range(STANDARD_IDS) if any(a & m == i for i, m in pairs)])
-        return True
-
-
-class PassThroughBus(CanBus):
-    """Any other python-can interface: ``can.Bus(interface, channel, bitrate, **options)``."""
-
-    def _open(self, cfg: CanConfig, channel: str) -> can.BusABC:
-        if cfg.interface not in can.interfaces.BACKENDS:
-            known = ", ".join(sorted(set(can.interfaces.BACKENDS) | {"auto"}))
-            raise BusError(f"unknown CAN interface {cfg.interface!r}; known: {known}")
-        kwargs = dict(cfg.options)
-        if cfg.bitrate is not None:
-            kwargs["bitrate"] = cfg.bitrate
-        return can.Bus(interface=cfg.interface, channel=channel, **kwargs)
-
-
-BACKENDS: dict[str, type[CanBus]] = {
-    "socketcan": SocketcanBus,
-    "udp_multicast": UdpMulticastBus,
-    "virtual": VirtualBus,
-}
-"""The backend table; any other interface name goes to :class:`PassThroughBus`."""
-
-
-def check_socketcan_bitrate(channel: str, bitrate: int) -> None:
-    """Refuse a real CAN interface whose bitrate differs from the configured one.
-
-    A ``vcan`` interface has no bitrate and passes. When ``ip`` is missing or
-    says nothing about bit timing the check is skipped.
-
-    Raises
-    ------
-    BusError
-        The interface runs at another bitrate (the message says the ``ip`` commands to fix it).
-    """
-    if shutil.which("ip") is None:
-        return
-    out = subprocess.run(["ip", "-details", "-json", "link", "show", "dev", channel],
-                         capture_output=True, text=True)
-    if out.returncode != 0:
-        raise BusError(f"no CAN interface {channel}: {out.stderr.strip()}")
-    try:
-        info = json.loads(out.stdout)[0].get("linkinfo", {})
-    except (ValueError, IndexError, AttributeError):
-        return
-    if info.get("info_kind") != "can":
-        return
-    got = info.get("info_data", {}).get("bittiming", {}).get("bitrate")
-    if got is not None and int(got) != bitrate:
-        raise BusError(f"{channel} runs at {got} bit/s but the config says {bitrate}: run "
-                       f"'ip link set {channel} down; ip link set {channel} type can bitrate {bitrate} "
-                       f"restart-ms 100; ip link set {channel} up'")
-
-
-def vcan0_available(name: str = "vcan0") -> bool:
-    """True when ``/sys/class/net/<name>`` exists and the interface is in this process's network namespace."""
-    if not (SYS_CLASS_NET / name).exists():
-        return False
-    try:
-        socket.if_nametoindex(name)
-    except OSError:
-        return False
-    return True
-
-
-def resolve_auto(cfg: CanConfig | None = None) -> tuple[str, str, str]:
-    """Pick an interface for ``interface: auto``.
-
-    1. ``socketcan`` on ``vcan0`` when ``/sys/class/net/vcan0`` exists (and is in this
-       process's network namespace);
-    2. else ``udp_multicast`` when this process is in a private network
-       namespace, or one can be made (the caller must then enter it with
-       :func:`hal.netns.enter_private_netns` before opening, and before
-       starting the processes that share the bus);
-    3. else ``virtual`` (all nodes in one process).
-
-    Parameters
-    ----------
-    cfg : CanConfig, optional
-        Its ``channel``, when set, is used for the picked interface.
-
-    Returns
-    -------
-    tuple of str
-        ``(interface, channel, reason)``.
-    """
-    chan = cfg.channel if cfg is not None else None
-    if vcan0_available():
-        return "socketcan", chan or "vcan0", "socketcan: /sys/class/net/vcan0 exists"
-    if netns.in_private_netns():
-        return ("udp_multicast", chan or DEFAULT_CHANNELS["udp_multicast"],
-                "udp_multicast: no vcan0; this process is in a private network namespace")
-    why_not = netns.netns_unavailable_reason()
-    if why_not is None:
-        return ("udp_multicast", chan or DEFAULT_CHANNELS["udp_multicast"],
-                "udp_multicast: no vcan0, and a private network namespace can be made")
-    return ("virtual", chan or DEFAULT_CHANNELS["virtual"],
-            f"virtual: no vcan0 and no private network namespace ({why_not}); all nodes must share one process")
-
-
 def open_bus(cfg: CanConfig | Mapping[str, Any] | None = None) -> CanBus:
-    """Open the configured bus (``auto`` picks one; see :func:`resolve_auto`).
+    """Open the configured bus (``auto`` picks one; see :func:`hal.config.resolve_auto`).
 
     Parameters
     ----------
@@ -893,92 +461,46 @@ def open_bus(cfg: CanConfig | Mapping[str, Any] | None = None) -> CanBus:
         reason = "configured"
     if not channel and iface not in DEFAULT_CHANNELS:
         channel = cfg.channel or ""
-    backend = BACKENDS.get(iface, PassThroughBus)
+    try:
+        backend = backend_class(iface)
+    except ImportError as exc:
+        raise BusError(f"cannot load the HAL backend for CAN interface {iface!r}: {exc}") from exc
     bus_cfg = CanConfig(iface, channel, cfg.bitrate, dict(cfg.options))
     bus = backend(bus_cfg, channel, reason)
     log.info("CAN bus: %s on %s (%s)", iface, channel, reason)
     return bus
 
 
-# ------------------------------------------------------------------ log files
-LOG_FORMATS: dict[str, str] = {".log": "CanutilsLogWriter", ".asc": "ASCWriter", ".blf": "BLFWriter",
-                               ".csv": "CSVWriter"}
-"""File suffix -> python-can writer class (``.log`` is candump ``-L`` format, readable by ``cantools decode``)."""
+# Names of this module before the split, for the callers outside hal/.
+from hal.canlog import LOG_FORMATS, FrameLogWriter, read_frame_log  # noqa: E402
+from hal.config import SYS_CLASS_NET, vcan0_available  # noqa: E402
+from hal.errorframes import (  # noqa: E402
+    CAN_ERR_ACK,
+    CAN_ERR_BUSERROR,
+    CAN_ERR_BUSOFF,
+    CAN_ERR_CNT,
+    CAN_ERR_CRTL,
+    CAN_ERR_CRTL_ACTIVE,
+    CAN_ERR_CRTL_RX_PASSIVE,
+    CAN_ERR_CRTL_RX_WARNING,
+    CAN_ERR_CRTL_TX_PASSIVE,
+    CAN_ERR_CRTL_TX_WARNING,
+    CAN_ERR_LOSTARB,
+    CAN_ERR_PROT,
+    CAN_ERR_RESTARTED,
+    CAN_ERR_TRX,
+    CAN_ERR_TX_TIMEOUT,
+    describe_error_frame,
+    error_frame,
+)
+from hal.idgroups import STANDARD_IDS, id_group  # noqa: E402
 
-
-def _to_message(frame: Frame, channel: str | None = None) -> can.Message:
-    return can.Message(timestamp=frame.timestamp_s, arbitration_id=frame.arbitration_id,
-                       is_extended_id=frame.is_extended_id, is_error_frame=frame.is_error_frame,
-                       is_remote_frame=frame.is_remote_frame, dlc=frame.dlc, data=frame.data,
-                       channel=frame.channel if channel is None else channel, check=False)
-
-
-class FrameLogWriter:
-    """Write :class:`Frame` objects to a CAN log file with python-can's writers.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        Output file; its suffix picks the format (:data:`LOG_FORMATS`).
-    channel : str, optional
-        Channel name written for every frame (default: each frame's own, else ``can0``
-        for the candump format, which needs one).
-
-    Raises
-    ------
-    BusError
-        Unsupported suffix, or the file cannot be created.
-    """
-
-    def __init__(self, path: str | os.PathLike[str], channel: str | None = None) -> None:
-        ext = pathlib.Path(path).suffix.lower()
-        if ext not in LOG_FORMATS:
-            raise BusError(f"{path}: unsupported CAN log format {ext!r} (use {', '.join(LOG_FORMATS)})")
-        try:
-            self._writer = getattr(can, LOG_FORMATS[ext])(str(path))
-        except OSError as exc:
-            raise BusError(f"{path}: cannot create: {exc.strerror or exc}") from exc
-        self._channel = channel
-        self._default_channel = "can0" if ext == ".log" else None
-        self.frames = 0
-
-    def write(self, frame: Frame) -> None:
-        """Append one frame (its ``timestamp_s`` is the log time, s)."""
-        ch = self._channel or frame.channel or self._default_channel
-        self._writer.on_message_received(_to_message(frame, ch))
-        self.frames += 1
-
-    def close(self) -> None:
-        """Flush and close the file (idempotent)."""
-        if self._writer is not None:
-            self._writer.stop()
-            self._writer = None
-
-    def __enter__(self) -> "FrameLogWriter":
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        self.close()
-
-
-def read_frame_log(path: str | os.PathLike[str]) -> Iterator[Frame]:
-    """Iterate the frames of a CAN log file (any format python-can's ``LogReader`` reads).
-
-    Yields
-    ------
-    Frame
-        In file order, with the logged timestamps, s.
-
-    Raises
-    ------
-    BusError
-        The file is missing or not a CAN log.
-    """
-    try:
-        reader = can.LogReader(str(path))
-    except (OSError, ValueError, NotImplementedError) as exc:
-        raise BusError(f"{path}: cannot read CAN log: {exc}") from exc
-    with reader:
-        for msg in reader:
-            yield Frame(msg.arbitration_id, bytes(msg.data), msg.timestamp, msg.is_extended_id,
-                        msg.is_error_frame, msg.is_remote_frame, msg.dlc, msg.channel)
+__all__ = [
+    "BusHealth", "CanBus", "PreparedFrame", "Dropped", "open_bus", "BACKENDS", "DEFAULT_CHANNELS",
+    "CanConfig", "resolve_auto", "vcan0_available", "SYS_CLASS_NET", "UnsafeNetworkError",
+    "LOG_FORMATS", "FrameLogWriter", "read_frame_log", "STANDARD_IDS", "id_group",
+    "describe_error_frame", "error_frame", "CAN_ERR_TX_TIMEOUT", "CAN_ERR_LOSTARB", "CAN_ERR_CRTL",
+    "CAN_ERR_PROT", "CAN_ERR_TRX", "CAN_ERR_ACK", "CAN_ERR_BUSOFF", "CAN_ERR_BUSERROR", "CAN_ERR_RESTARTED",
+    "CAN_ERR_CNT", "CAN_ERR_CRTL_RX_WARNING", "CAN_ERR_CRTL_TX_WARNING", "CAN_ERR_CRTL_RX_PASSIVE",
+    "CAN_ERR_CRTL_TX_PASSIVE", "CAN_ERR_CRTL_ACTIVE",
+]

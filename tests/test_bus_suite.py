@@ -349,9 +349,9 @@ def test_auto_pick(private_netns) -> None:
 
 
 def test_udp_multicast_refused_on_host_network(monkeypatch: pytest.MonkeyPatch) -> None:
-    from hal import bus as hal_bus
+    from hal import netns
 
-    monkeypatch.setattr(hal_bus.netns, "in_private_netns", lambda: False)
+    monkeypatch.setattr(netns, "in_private_netns", lambda: False)
     with pytest.raises(UnsafeNetworkError, match="host network namespace"):
         open_bus({"interface": "udp_multicast"})
 
