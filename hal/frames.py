@@ -6,7 +6,7 @@ physical values with their unit in every field name; :mod:`hal.codec` turns
 them into frames and back through the scaled integers of ``hal/protocol.dbc``.
 
 The enums here mirror the DBC's ``VAL_`` tables and fault bits;
-:mod:`hal.codec` checks at import that they agree with the DBC, so a change
+:mod:`hal.dbc` checks at import that they agree with the DBC, so a change
 to one without the other fails loudly.
 """
 from __future__ import annotations

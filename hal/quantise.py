@@ -6,7 +6,7 @@ element-wise and bit-for-bit, what :mod:`hal.codec` encode -> decode (and so
 cantools' ``encode_message`` -> ``decode_message``) gives: the same clipping to
 the DBC range, the same round-half-to-even of ``(value - offset) / scale``,
 the same ``raw * scale + offset`` back, the same 24-bit wrap of encoder
-counts. All scales and ranges come from the DBC through :mod:`hal.codec`.
+counts. All scales and ranges come from the DBC through :mod:`hal.dbc`.
 
 NaN is rejected with :class:`base.errors.ProtocolError`, as the encoder does.
 """
@@ -16,7 +16,7 @@ import numba
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from hal.codec import ENCODERS, IMU, MOTOR_COMMAND, SignalInfo, signal_info
+from hal.dbc import ENCODERS, IMU, MOTOR_COMMAND, SignalInfo, signal_info
 from base.errors import ProtocolError
 
 

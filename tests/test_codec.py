@@ -1,6 +1,7 @@
-"""hal.codec and hal.quantise: golden vectors, CRC, E2E rejection, fuzz, and equality with cantools."""
+"""hal.codec, hal.fastpath and hal.quantise: golden vectors, CRC, E2E rejection, fuzz, and equality with cantools."""
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -8,7 +9,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from hal import codec, quantise
+from hal import codec, fastpath, quantise
 from hal.frames import (
     DriverState,
     EncoderSample,
@@ -334,6 +335,35 @@ def test_docs_protocol_table_matches_dbc(repo_root) -> None:
     rows = {m.group(2): (int(m.group(1)), int(m.group(3)))
             for m in re.finditer(r"^\| (\d+) \| `(\w+)` \| [^|]* \| (\d+) \|", text, re.M)}
     assert rows == {m.name: (m.command, m.length) for m in codec.MESSAGES.values()}
+
+
+# ------------------------------------------------ hal.fastpath: the generated pack/unpack, against cantools
+@functools.lru_cache(maxsize=None)
+def _all_signal_codecs(name: str):
+    names = tuple(s.name for s in codec.DB.get_message_by_name(name).signals)
+    return names, fastpath.pack_function(name, names), fastpath.unpack_function(name, names)
+
+
+@pytest.mark.parametrize("name", sorted(codec.MESSAGES))
+@given(raw=st.binary(min_size=8, max_size=8), frac=st.floats(-0.49, 0.49))
+@settings(max_examples=300, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])
+def test_fastpath_equals_cantools_on_every_dbc_message(name: str, raw: bytes, frac: float) -> None:
+    """The fast path, generated for every signal of every DBC message, decodes any payload to cantools'
+    values (same Python types) and packs any in-range values to cantools' bytes; the typed codec's own
+    functions (a subset of the signals) agree too."""
+    dbmsg = codec.DB.get_message_by_name(name)
+    names, pack, unpack = _all_signal_codecs(name)
+    data = raw[:dbmsg.length]
+    word = int.from_bytes(data, "little")
+    ref = dbmsg.decode(data, decode_choices=False)
+    assert [(v, type(v)) for v in unpack(word)] == [(ref[n], type(ref[n])) for n in names]
+    assert codec._UNPACK.get(name, lambda w: ())(word) == tuple(ref[n] for n in codec._SIGS.get(name, ()))
+    values = {}
+    for sig in dbmsg.signals:  # off the grid by up to half a step, then clipped to the DBC range
+        v = ref[sig.name] + (frac * sig.conversion.scale if sig.conversion.scale != 1 else 0)
+        values[sig.name] = min(max(v, sig.minimum), sig.maximum)
+    want = dbmsg.encode(values, strict=False)
+    assert pack(*(values[n] for n in names)).to_bytes(dbmsg.length, "little") == want
 
 
 # --------------------------------------------------------------- decode_signals (the recorder's decoder)
