@@ -11,8 +11,16 @@ shown too. Note that python-can's virtual bus deep-copies each sent message,
 and a ``bytearray`` payload (what ``can.Message(data=...)`` stores) costs far
 more to deep-copy than the immutable ``bytes`` the HAL hands over; the
 "reused Message with bytes data" baseline removes that difference, so it is
-the fairest measure of what the HAL itself adds. Only ``hal.bus`` imports ``can`` in the project: this
-bench is the one other place, because the bare loop is its baseline.
+the fairest measure of what the HAL itself adds.
+
+The udp_multicast ping-pong (two processes bouncing one frame, the case of every SITL step) compares
+three paths: the HAL's backend, which reads and writes python-can's socket itself through its public
+``fileno()`` (:mod:`hal.backends.groupsocket`); the HAL over python-can's public ``send``/``recv``
+alone (:class:`hal.backends.passthrough.PassThroughBus`: one group, filters in Python), which is
+what dropping that workaround would cost; and bare python-can.
+
+Only hal's adapter and backend modules import ``can`` in the project: this bench is the one other
+place, because the bare loops are its baselines.
 """
 from __future__ import annotations
 
@@ -136,6 +144,16 @@ def _hal_pair(cfg: CanConfig, rx_id: int, tx_id: int):
     return (lambda: bus.send(frame)), (lambda: bus.recv(1.0)), bus.close
 
 
+def _public_pair(cfg: CanConfig, rx_id: int, tx_id: int):
+    """The HAL over python-can's public udp_multicast API only (no own socket I/O, filters in recv)."""
+    from hal.backends.passthrough import PassThroughBus
+
+    bus = PassThroughBus(cfg, cfg.channel or "")
+    bus.set_filters([(rx_id, 0x7FF)])
+    frame = Frame(tx_id, bytes(8))
+    return (lambda: bus.send(frame)), (lambda: bus.recv(1.0)), bus.close
+
+
 def _bare_pair(cfg: CanConfig, rx_id: int, tx_id: int):
     bus = can.Bus(interface="udp_multicast", channel=cfg.channel, receive_own_messages=False, **cfg.options)
     bus.set_filters([{"can_id": rx_id, "can_mask": 0x7FF, "extended": False}])
@@ -181,18 +199,21 @@ def _udp_wakeups() -> list[Figure]:
         netns.enter_private_netns()
     except Exception as exc:  # noqa: BLE001 - any failure means: skip, and say why
         return [Figure(f"udp_multicast ping-pong skipped: no private network namespace ({exc})", float("nan"), "-")]
-    hal, bare = [], []
+    hal, public, bare = [], [], []
     try:
         for i in range(3):   # interleaved, best of 3 each
-            hal.append(_pingpong(_hal_pair, 43900 + 2 * i))
-            bare.append(_pingpong(_bare_pair, 43901 + 2 * i))
+            hal.append(_pingpong(_hal_pair, 43900 + 3 * i))
+            public.append(_pingpong(_public_pair, 43901 + 3 * i))
+            bare.append(_pingpong(_bare_pair, 43902 + 3 * i))
     except Exception as exc:  # noqa: BLE001 - report it and go on with the other figures
         return [Figure(f"udp_multicast ping-pong failed: {str(exc)[:200]}", float("nan"), "-")]
-    (h_cpu, h_rtt), (b_cpu, b_rtt) = min(hal), min(bare)
+    (h_cpu, h_rtt), (p_cpu, p_rtt), (b_cpu, b_rtt) = min(hal), min(public), min(bare)
     return [
         Figure("HAL udp_multicast ping-pong, 2 processes: CPU per frame sent+received (best of 3)", h_cpu,
                "us CPU", "bare python-can udp_multicast, the same", b_cpu),
         Figure("HAL udp_multicast ping-pong: round trip (wall)", h_rtt, "us", "bare python-can udp_multicast", b_rtt),
+        Figure("HAL udp_multicast over python-can's public send/recv only: CPU per frame (best of 3)", p_cpu,
+               "us CPU", "HAL udp_multicast, own I/O on python-can's fileno()", h_cpu),
     ]
 
 
