@@ -79,7 +79,7 @@ REJECT_REASONS: tuple[str, ...] = (
     "skipped_counter",
     "bad_value",
 )
-"""Every reason :func:`decode` or :class:`E2EReceiver` can reject a frame for."""
+"""Every reason :func:`decode` or :class:`hal.e2e.E2EReceiver` can reject a frame for."""
 
 
 # ------------------------------------------------------------------- packing
@@ -342,7 +342,7 @@ def decode_checked(frame: Frame) -> tuple[Message, MessageInfo, int]:
 def decode(frame: Frame) -> Message:
     """Decode one frame into its typed message, checking id, flags, length and CRC.
 
-    The rolling counter is not checked here (that needs state: :class:`E2EReceiver`).
+    The rolling counter is not checked here (that needs state: :class:`hal.e2e.E2EReceiver`).
 
     Parameters
     ----------

@@ -31,7 +31,7 @@ class E2EReceiver:
     Attributes
     ----------
     counts : dict[str, int]
-        Rejections by reason (every reason of :data:`REJECT_REASONS`, from 0).
+        Rejections by reason (every reason of :data:`hal.codec.REJECT_REASONS`, from 0).
     accepted : int
         Frames accepted.
     """
