@@ -289,8 +289,8 @@ _DECODERS: dict[int, tuple[MessageInfo, int, bool, Callable[[int, int], Message]
 }
 
 
-def _check(frame: Frame) -> tuple[tuple[MessageInfo, int, bool, Callable[[int, int], Message]], int, int]:
-    """``(decoder entry, node id, counter)`` of a frame that passes the checks of id, flags, length and CRC."""
+def decode_checked(frame: Frame) -> tuple[Message, MessageInfo, int]:
+    """:func:`decode`, with the message's DBC entry and the safety frame's counter (-1 for other frames)."""
     if frame.is_error_frame:
         raise FrameRejected("error_frame", f"class 0x{frame.arbitration_id:x}")
     if frame.is_remote_frame:
@@ -302,7 +302,7 @@ def _check(frame: Frame) -> tuple[tuple[MessageInfo, int, bool, Callable[[int, i
     node = arb >> NODE_SHIFT
     if entry is None or node < MIN_NODE_ID or node > MAX_NODE_ID:
         raise FrameRejected("unknown_id", f"id 0x{arb:x}")
-    info, length, safety, _build = entry
+    info, length, safety, build = entry
     data = frame.data
     n = len(data)
     if n != length or (frame.dlc is not None and frame.dlc != n):
@@ -312,31 +312,7 @@ def _check(frame: Frame) -> tuple[tuple[MessageInfo, int, bool, Callable[[int, i
         if data[0] != crc_tail(_PREFIX[arb], data):
             raise FrameRejected("bad_crc", f"{info.name} id 0x{arb:x}")
         counter = data[1] & 15
-    return entry, node, counter
-
-
-def check_frame(frame: Frame) -> tuple[MessageInfo, int]:
-    """The checks of :func:`decode` but the enum values: the frame's DBC message and its counter.
-
-    Returns
-    -------
-    tuple of (MessageInfo, int)
-        The message, and the safety frame's rolling counter (-1 for other frames).
-
-    Raises
-    ------
-    FrameRejected
-        As :func:`decode`, but never ``bad_value`` (a ``state`` outside its ``VAL_`` table is found
-        by decoding it).
-    """
-    entry, _node, counter = _check(frame)
-    return entry[0], counter
-
-
-def decode_checked(frame: Frame) -> tuple[Message, MessageInfo, int]:
-    """:func:`decode`, with the message's DBC entry and the safety frame's counter (-1 for other frames)."""
-    entry, node, counter = _check(frame)
-    return entry[3](node, int.from_bytes(frame.data, "little")), entry[0], counter
+    return build(node, int.from_bytes(data, "little")), info, counter
 
 
 def decode(frame: Frame) -> Message:
@@ -440,7 +416,7 @@ __all__ = [
     "HEARTBEAT_BY_ROLE", "MOTOR_COMMAND", "IMU", "ENCODERS", "MOTOR_STATUS", "FAULT_SIGNALS",
     "crc8_j1850", "e2e_crc", "data_id_bytes", "SignalInfo", "MessageInfo", "message_info", "signal_info",
     "commands_sent_by", "arbitration_id", "split_id", "encode", "encode_motor_command", "encode_imu",
-    "encode_encoders", "encode_motor_status", "encode_heartbeat", "decode", "decode_checked", "check_frame", "decode_signals",
+    "encode_encoders", "encode_motor_status", "encode_heartbeat", "decode", "decode_checked", "decode_signals",
     "frame_counter", "message_name", "E2EReceiver",
     "wrap_counts", "unwrap_counts", "EncoderUnwrapper", "FirmwareState", "SensorNodeState",
 ]

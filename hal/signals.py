@@ -2,24 +2,18 @@
 
 :func:`decode_signals` is what the recorder writes for each frame: cantools'
 ``Message.decode(data, decode_choices=False)`` (the DBC's signal order, ints for unscaled signals,
-floats for scaled ones), after the checks of :func:`hal.codec.decode` (id, flags, length, CRC,
+floats for scaled ones), for a frame that :func:`hal.codec.decode` accepts (id, flags, length, CRC,
 ``VAL_`` tables), so a frame the firmware would reject is rejected here with the same reason.
 """
 from __future__ import annotations
 
 from typing import Any
 
-from base.errors import FrameRejected
-from hal.codec import check_frame
+from hal.codec import decode_checked
 from hal.dbc import DB, MessageInfo
 from hal.frames import Frame
 
 _DBC_MESSAGES = {m.name: m for m in DB.messages}
-# The values of each message's ``state`` VAL_ table (hal.dbc checks them against the enums).
-_STATES: dict[str, frozenset[int]] = {
-    m.name: frozenset(int(k) for k in s.choices) for m in DB.messages for s in m.signals
-    if s.name == "state" and s.choices
-}
 
 
 def decode_signals(frame: Frame) -> tuple[MessageInfo, dict[str, Any]]:
@@ -42,9 +36,5 @@ def decode_signals(frame: Frame) -> tuple[MessageInfo, dict[str, Any]]:
         As :func:`hal.codec.decode`: id, flags, length, CRC, or a ``state`` outside the
         DBC's VAL_ table (``bad_value``).
     """
-    info = check_frame(frame)[0]
-    sig = _DBC_MESSAGES[info.name].decode(frame.data, decode_choices=False)
-    states = _STATES.get(info.name)
-    if states is not None and sig["state"] not in states:
-        raise FrameRejected("bad_value", f"{info.name}.state {sig['state']}")
-    return info, sig
+    info = decode_checked(frame)[1]
+    return info, _DBC_MESSAGES[info.name].decode(frame.data, decode_choices=False)
