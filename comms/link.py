@@ -38,7 +38,6 @@ from comms.messages import Beacon, Reference, Telemetry
 from comms.neighbours import BeaconValidator, NeighbourTable
 from comms.pubthread import Doorbell
 from comms.session import ZenohConfig, open_session
-from comms.threadstate import get_ident, keep_thread_state, kept
 from base.errors import BeaconRejected, CommsError
 
 #: Beacons kept per neighbour for :meth:`BeaconLink.beacons_at` (lockstep).
@@ -93,20 +92,13 @@ class BeaconLink:
         each accepted beacon (outside the link's lock; exceptions are
         counted as ``internal`` and swallowed). Keep it short.
     direct_callbacks : bool, optional
-        True (default): run the beacon and reference handlers directly on
-        Zenoh's network thread (``zenoh.handlers.Callback(..., indirect=False)``)
-        instead of zenoh-python's extra Python thread per subscriber. That
-        saves a thread wake-up on every beacon (with two smaller changes, the
-        p50 latency BeaconLink adds over bare Zenoh went from a median of 100
-        to 73 us in 11 interleaved pairs, p99 unchanged:
-        ``bench/bench_beacons.py``), and each Zenoh thread that runs them keeps
-        its Python thread state (:func:`comms.threadstate.keep_thread_state`;
-        without it, each call creates and deletes one). The handlers are short and
-        never block on I/O; the price is that Zenoh's thread waits for the GIL
-        while another thread of the process holds it (the control cycle holds
-        it for ~0.5 ms; Zenoh's leases are seconds). The presence subscriber's handler
-        runs there too. False: Zenoh's default, whose callback threads are not
-        daemons: a process must then close the link before it can exit.
+        True (default): the beacon, reference and presence handlers run directly on Zenoh's
+        network thread (``zenoh.handlers.Callback(..., indirect=False)``), which saves the
+        wake-up of zenoh-python's extra Python thread per subscriber on every beacon. The
+        handlers are short and never block on I/O; Zenoh's thread waits for the GIL while
+        another thread holds it (the control cycle, ~0.5 ms; Zenoh's leases are seconds).
+        False: zenoh-python's default, whose callback threads are not daemons: a process
+        must then close the link before it can exit.
     publisher_thread : bool, optional
         True (default): beacons go through the bounded queue and this link's
         publisher thread, so the caller never enters Zenoh. False: the
@@ -318,12 +310,8 @@ class BeaconLink:
             except Exception:  # noqa: BLE001 - the user's callback must not kill Zenoh's thread
                 with self._lock:
                     self.validator.counts["internal"] += 1
-        if get_ident() not in kept and self.direct_callbacks:
-            keep_thread_state()  # from the next beacon on this Zenoh thread, 11-32 us less a call
 
     def _on_reference(self, sample: zenoh.Sample) -> None:
-        if get_ident() not in kept and self.direct_callbacks:
-            keep_thread_state()  # as in _on_beacon
         try:
             key = str(sample.key_expr)
             payload = sample.payload.to_bytes()
