@@ -1,38 +1,35 @@
-"""``dualbeacon remote``: the remote-control reference, and the pure functions around it.
+"""The remote-control reference: its script, its schedule, its publisher, and the receiver's integrator.
 
-- :class:`ReferenceScript`: the scenario's piecewise-constant speed profile
-  as (x_r, v_r) at time t, numpy-friendly. The in-process simulator uses the
-  same function.
-- :class:`ReferenceIntegrator`: receiver side. Integrates the last received
-  :class:`comms.messages.Reference` forward between aperiodic updates.
-- :func:`main`: publishes the reference over Zenoh, scripted (an update on
-  every speed change plus a jittered keep-alive every 0.2-0.5 s from a seeded
-  RNG) or interactive from the keyboard (``+``/``-`` speed up/down by
-  0.1 m/s, space or ``s`` stop, ``q`` quit).
+- :class:`ReferenceScript`: the scenario's piecewise-constant speed profile as (x_r, v_r) at
+  time t, numpy-friendly; the in-process simulator uses the same function.
+- :func:`scripted_updates`, :func:`lockstep_schedule`: when the remote sends (pure).
+- :class:`ReferencePublisher`, :func:`run_scripted`, :func:`run_lockstep`: sending over Zenoh.
+- :class:`ReferenceIntegrator`, :func:`integrate_reference`: the receiver's reference between
+  aperiodic updates.
+
+The ``dualbeacon remote`` command (arguments, keyboard mode) is :mod:`tools.cmd_remote`.
 """
 from __future__ import annotations
 
-import argparse
 import bisect
 import contextlib
-import os
 import random
-import select
-import sys
 import threading
 import time
-from collections.abc import Iterator, Sequence
-from typing import Any
+from collections.abc import Sequence
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from base.realtime import sleep_until
 from comms import messages as msg
 from comms.messages import Reference
 
-#: Keep-alive interval bounds of the scripted and interactive remote [s].
+if TYPE_CHECKING:
+    from comms.session import ZenohConfig
+
+#: Keep-alive interval bounds of the remote [s]: a silent remote is noticed by the cars' reference timeout.
 KEEPALIVE_S = (0.2, 0.5)
-#: Speed step of the interactive remote [m/s].
-SPEED_STEP_M_S = 0.1
 
 
 class ReferenceScript:
@@ -205,36 +202,30 @@ def scripted_updates(script: ReferenceScript, duration_s: float, seed: int = 0,
     return out
 
 
-# ------------------------------------------------------------------- the command
-
-def add_arguments(parser: argparse.ArgumentParser) -> None:
-    """Arguments of ``dualbeacon remote``."""
-    parser.add_argument("--scenario", required=True, help="scenario YAML (reference, fleet, zenoh block)")
-    parser.add_argument("--interactive", action="store_true",
-                        help="drive from the keyboard: + / - speed, space or s stop, q quit")
-    parser.add_argument("--zenoh-listen", action="append", default=None, metavar="ENDPOINT",
-                        help="listen endpoint, e.g. tcp/127.0.0.1:7600 (repeatable; default: scenario's)")
-    parser.add_argument("--zenoh-connect", action="append", default=None, metavar="ENDPOINT",
-                        help="connect endpoint (repeatable; default: scenario's)")
-    parser.add_argument("--zenoh-mode", choices=("peer", "client"), default=None, help="default: scenario's or peer")
-    parser.add_argument("--fleet", default=None, help="fleet name (default: scenario's)")
-    parser.add_argument("--duration", type=float, default=None, help="scripted run length [s] (default: scenario's)")
-    parser.add_argument("--seed", type=int, default=None, help="keep-alive jitter seed (default: scenario's)")
-    parser.add_argument("--lockstep", action="store_true",
-                        help="lockstep SITL: send the whole schedule ahead, stamped in simulated time, and again "
-                             "whenever a car appears; run until stopped")
-    parser.add_argument("--wait-peer", default=None, metavar="NAME",
-                        help="start the scripted profile when this liveliness token appears (the SITL passes "
-                             "'plant': t = 0 is the plant's step 0)")
-    parser.add_argument("--start-delay", type=float, default=0.0,
-                        help="wait this long [s] after the session opens before t = 0 (lets peers connect)")
+def lockstep_schedule(script: ReferenceScript, duration_s: float) -> list[tuple[float, float, float]]:
+    """(t_s, x_r, v_r) at t = 0 and at every speed change up to ``duration_s``: the lockstep schedule."""
+    times = sorted({0.0, *(t for t in script.change_times_s if 0.0 <= t <= duration_s)})
+    return [(t, *script(t)) for t in times]
 
 
-class _Publisher:
-    """Owns a session and a reference publisher; stamps seq and timestamp."""
+class ReferencePublisher:
+    """A Zenoh session and the fleet's reference publisher; stamps each update's seq and timestamp.
 
-    def __init__(self, cfg: Any, fleet: str) -> None:
-        import zenoh
+    Parameters
+    ----------
+    cfg : ZenohConfig
+        The session to open (owned: :meth:`close` closes it).
+    fleet : str
+        Fleet name (key prefix).
+
+    Raises
+    ------
+    CommsError
+        When the session cannot be opened.
+    """
+
+    def __init__(self, cfg: ZenohConfig, fleet: str) -> None:
+        import zenoh  # here, not at the top: the in-process simulator uses this module without Zenoh
 
         from comms.session import open_session
 
@@ -246,6 +237,7 @@ class _Publisher:
         self.sent = 0
 
     def send(self, x_m: float, v_m_s: float, timestamp_s: float | None = None) -> Reference:
+        """Publish one update: x_r [m], v_r [m/s], stamped ``timestamp_s`` [s] (default: wall clock now)."""
         ref = Reference(time.time() if timestamp_s is None else float(timestamp_s), self.seq, float(x_m),
                         float(v_m_s), 0.0)
         self.pub.put(msg.encode_reference(ref))
@@ -254,40 +246,47 @@ class _Publisher:
         return ref
 
     def close(self) -> None:
+        """Undeclare the publisher and close the session (never raises)."""
         with contextlib.suppress(Exception):
             self.pub.undeclare()
         with contextlib.suppress(Exception):
             self.session.close()
 
 
-def _sleep_until(t_mono: float) -> None:
-    d = t_mono - time.monotonic()
-    if d > 0:
-        time.sleep(d)
-
-
-def run_scripted(pub: _Publisher, script: ReferenceScript, duration_s: float, seed: int) -> int:
+def run_scripted(pub: ReferencePublisher, script: ReferenceScript, duration_s: float, seed: int) -> int:
     """Send the scripted profile in real time. Returns the number of updates sent."""
     t0 = time.monotonic()
     for t in scripted_updates(script, duration_s, seed):
-        _sleep_until(t0 + t)
+        sleep_until(t0 + t)
         x, v = script(t)
         pub.send(x, v)
     return pub.sent
 
 
-def lockstep_schedule(script: ReferenceScript, duration_s: float) -> list[tuple[float, float, float]]:
-    """(t_s, x_r, v_r) at t = 0 and at every speed change up to ``duration_s``: the lockstep schedule."""
-    times = sorted({0.0, *(t for t in script.change_times_s if 0.0 <= t <= duration_s)})
-    return [(t, *script(t)) for t in times]
-
-
-def run_lockstep(pub: _Publisher, script: ReferenceScript, duration_s: float, fleet: str,
-                 stop: "threading.Event") -> int:
+def run_lockstep(pub: ReferencePublisher, script: ReferenceScript, duration_s: float, fleet: str,
+                 stop: threading.Event) -> int:
     """Send the schedule stamped in simulated time; re-send it whenever a car's liveliness token appears.
 
     Receivers keep the updates and use, at simulated time t, the latest one stamped at or before t
     (:meth:`comms.link.BeaconLink.reference_at`), so the result does not depend on arrival times.
+
+    Parameters
+    ----------
+    pub : ReferencePublisher
+        Where to send.
+    script : ReferenceScript
+        The profile.
+    duration_s : float
+        Schedule horizon [s] of simulated time.
+    fleet : str
+        Fleet name (whose liveliness tokens trigger a re-send).
+    stop : threading.Event
+        Set to end the loop.
+
+    Returns
+    -------
+    int
+        Updates sent.
     """
     import zenoh
 
@@ -310,117 +309,3 @@ def run_lockstep(pub: _Publisher, script: ReferenceScript, duration_s: float, fl
         with contextlib.suppress(Exception):
             sub.undeclare()
     return pub.sent
-
-
-@contextlib.contextmanager
-def _raw_stdin() -> Iterator[None]:
-    """Terminal in cbreak mode when stdin is a tty; otherwise nothing."""
-    if not sys.stdin.isatty():
-        yield
-        return
-    import termios
-    import tty
-
-    fd = sys.stdin.fileno()
-    old = termios.tcgetattr(fd)
-    try:
-        tty.setcbreak(fd)
-        yield
-    finally:
-        termios.tcsetattr(fd, termios.TCSADRAIN, old)
-
-
-def apply_key(key: str, v_m_s: float, v_max_m_s: float) -> tuple[float, bool]:
-    """Pure keyboard handling: (new speed [m/s], quit?)."""
-    if key == "+" or key == "=":
-        return min(v_m_s + SPEED_STEP_M_S, v_max_m_s), False
-    if key == "-" or key == "_":
-        return max(v_m_s - SPEED_STEP_M_S, -v_max_m_s), False
-    if key in (" ", "s", "S"):
-        return 0.0, False
-    if key in ("q", "Q", "\x04"):
-        return v_m_s, True
-    return v_m_s, False
-
-
-def run_interactive(pub: _Publisher, v_max_m_s: float, seed: int) -> int:
-    """Keyboard remote; integrates its own position. Returns the number of updates sent."""
-    rng = random.Random(seed)
-    x, v = 0.0, 0.0
-    t_last = time.monotonic()
-    pub.send(x, v)
-    next_keepalive = t_last + rng.uniform(*KEEPALIVE_S)
-    fd = sys.stdin.fileno()
-    with _raw_stdin():
-        while True:
-            timeout = max(0.0, next_keepalive - time.monotonic())
-            ready, _, _ = select.select([fd], [], [], timeout)
-            now = time.monotonic()
-            x += v * (now - t_last)
-            t_last = now
-            quit_ = False
-            if ready:
-                data = os.read(fd, 64).decode("utf-8", "replace")
-                if not data:  # EOF
-                    quit_ = True
-                for ch in data:
-                    v_new, q = apply_key(ch, v, v_max_m_s)
-                    quit_ = quit_ or q
-                    if v_new != v:
-                        v = round(v_new, 10)
-                        pub.send(x, v)
-                        next_keepalive = now + rng.uniform(*KEEPALIVE_S)
-                    if q:
-                        break
-            if quit_:
-                pub.send(x, 0.0)  # leave the fleet stopped, not coasting
-                return pub.sent
-            if now >= next_keepalive:
-                pub.send(x, v)
-                next_keepalive = now + rng.uniform(*KEEPALIVE_S)
-
-
-def _load(path: str) -> Any:
-    from tools.scenario import load_scenario
-
-    return load_scenario(path)
-
-
-def main(args: argparse.Namespace) -> int:
-    """Run ``dualbeacon remote``. Returns the exit status (0)."""
-    from comms.session import ZenohConfig
-
-    sc = _load(args.scenario)
-    fleet = args.fleet or getattr(sc, "fleet", "fleet0")
-    cfg = ZenohConfig.from_dict(getattr(sc, "zenoh", None) or {}, listen=args.zenoh_listen,
-                                connect=args.zenoh_connect, mode=args.zenoh_mode)
-    seed = args.seed if args.seed is not None else int(getattr(sc, "seed", 0) or 0)
-    pub = _Publisher(cfg, fleet)
-    try:
-        if args.wait_peer and not args.lockstep:
-            from comms.session import wait_for_token
-
-            wait_for_token(pub.session, msg.alive_key(fleet, args.wait_peer), 120.0)
-        if args.start_delay > 0:
-            time.sleep(args.start_delay)
-        if args.lockstep:
-            import signal
-
-            stop = threading.Event()
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                signal.signal(sig, lambda *_: stop.set())
-            ref = sc.reference
-            duration = args.duration if args.duration is not None else float(sc.duration_s)
-            run_lockstep(pub, ReferenceScript(ref.velocity, getattr(ref, "x0_m", 0.0)), duration, fleet, stop)
-        elif args.interactive:
-            v_max = float(getattr(getattr(sc, "limits", None), "v_max_m_s", 1.0))
-            run_interactive(pub, v_max, seed)
-        else:
-            ref = sc.reference
-            script = ReferenceScript(ref.velocity, getattr(ref, "x0_m", 0.0))
-            duration = args.duration if args.duration is not None else float(sc.duration_s)
-            run_scripted(pub, script, duration, seed)
-            time.sleep(0.05)  # let the last update leave before the session closes
-    finally:
-        pub.close()
-    return 0

@@ -1,4 +1,4 @@
-"""comms.neighbours (pure staleness table + validator) and comms.remote's pure parts."""
+"""comms.neighbours (pure staleness table + validator), comms.remote's pure parts and the remote's keys."""
 from __future__ import annotations
 
 import math
@@ -9,8 +9,9 @@ import pytest
 from comms import messages as m
 from comms.messages import Beacon, Reference, SafetyMode
 from comms.neighbours import BeaconValidator, NeighbourTable
-from comms.remote import (ReferenceIntegrator, ReferenceScript, apply_key, integrate_reference,
+from comms.remote import (ReferenceIntegrator, ReferenceScript, integrate_reference, lockstep_schedule,
                           scripted_updates)
+from tools.cmd_remote import apply_key
 
 T = 0.02  # beacon period [s]
 
@@ -134,6 +135,13 @@ def test_scripted_updates_aperiodic_and_seeded() -> None:
     gaps = np.diff(a)
     assert gaps.max() <= 0.5 + 1e-12 and gaps.min() > 0
     assert len(set(np.round(gaps, 6))) > 10  # jittered, not periodic
+
+
+def test_lockstep_schedule_sends_t0_and_each_change_within_the_run() -> None:
+    s = ReferenceScript([(1.0, 0.5), (3.0, -0.5), (9.0, 0.2)], x0_m=2.0)
+    sched = lockstep_schedule(s, 5.0)
+    assert [t for t, _, _ in sched] == [0.0, 1.0, 3.0]  # 9.0 is past the run
+    assert sched[0] == (0.0, 2.0, 0.0) and sched[2] == pytest.approx((3.0, 3.0, -0.5))
 
 
 def test_apply_key() -> None:

@@ -596,7 +596,7 @@ def test_telemetry_published(fleet: Callable[..., dict[str, Car]]) -> None:
 
 def test_remote_scripted_publishes_aperiodic_reference(fleet: Callable[..., dict[str, Car]],
                                                        repo_root: object) -> None:
-    from comms import remote
+    from tools import cmd_remote as remote
 
     cars = fleet(["A", "B"], [("A", "B")], directed=True, reference_to=["A"])
     a = cars["A"].link

@@ -20,7 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "sitl": ("tools.cmd_sitl", "multi-process software-in-the-loop run over CAN + Zenoh"),
     "firmware": ("firmware_py.firmware", "one car's firmware process"),
     "plant": ("sim_plant.plant_process", "the plant process: physics + emulated CAN nodes"),
-    "remote": ("comms.remote", "publish the remote-control reference over Zenoh"),
+    "remote": ("tools.cmd_remote", "publish the remote-control reference over Zenoh"),
     "record": ("tools.record", "record CAN + Zenoh traffic to MCAP"),
     "replay": ("tools.replay", "replay a log onto a bus, or re-simulate the firmware on it"),
     "report": ("tools.report", "print the paper's claims beside a run's measured figures"),
