@@ -37,7 +37,7 @@ from comms import messages as msg
 from comms.messages import Beacon, Reference, Telemetry
 from comms.neighbours import BeaconValidator, NeighbourTable
 from comms.pubthread import Doorbell
-from comms.session import ZenohConfig, open_session
+from comms.session import ZenohConfig, close_at_exit, open_session
 from base.errors import BeaconRejected, CommsError
 
 #: Beacons kept per neighbour for :meth:`BeaconLink.beacons_at` (lockstep).
@@ -171,9 +171,8 @@ class BeaconLink:
             if self.hears_reference:
                 self._subs.append(self.session.declare_subscriber(msg.reference_key(fleet),
                                                                   self._handler(self._on_reference)))
-            # Direct too: zenoh-python's indirect callback runs on a non-daemon Python thread that ends only
-            # when its subscriber is undeclared, so a process that raised before close() hung at exit
-            # (eclipse-zenoh/zenoh-python#434). Now the link starts no thread that outlives the process.
+            # Presence too: zenoh-python's indirect callback thread is no daemon and lives until its
+            # subscriber is undeclared, so a process that never closed its link could not exit (zenoh-python#434).
             self._alive_sub = self.session.liveliness().declare_subscriber(
                 msg.alive_wildcard(fleet), self._handler(self._on_alive), history=True)
             self._token = self.session.liveliness().declare_token(msg.alive_key(fleet, robot_id))
@@ -182,6 +181,7 @@ class BeaconLink:
             raise CommsError(f"cannot declare zenoh entities for {robot_id}: {exc}") from exc
         self._thread = threading.Thread(target=self._publisher, name=f"zenoh-pub-{robot_id}", daemon=True)
         self._thread.start()
+        close_at_exit(self)
 
     def _handler(self, fn: Callable[[zenoh.Sample], None]) -> Any:
         if self.direct_callbacks:
@@ -237,7 +237,7 @@ class BeaconLink:
     def _publisher(self) -> None:
         # One item per turn, beacons first (a beacon queued while telemetry is being sent
         # goes next), and as little Python as possible between the wake-up and the put:
-        # on the beacon path every step runs cold, at ~1-10 us each (bench/bench_beacons.py).
+        # on the beacon path every step runs cold, at ~1-10 us each.
         beacons, tele, bell = self._out_beacons, self._out_telemetry, self._bell
         lock = bell.lock
         while True:

@@ -14,7 +14,7 @@ from typing import Any
 
 import zenoh
 
-from comms.session import ZenohConfig, open_session
+from comms.session import ZenohConfig, close_at_exit, open_session
 
 
 class Wakeup:
@@ -24,10 +24,8 @@ class Wakeup:
     ``os.write``, which releases the GIL for the system call, and the thread it wakes takes
     the free GIL at once. A lock-based hand-off keeps the GIL in the waking thread, so the
     woken thread sleeps a second time, on the GIL, until the waker's next blocking call.
-    Measured on the 2-core development machine (a thread woken while the waker stays busy
-    for another 20 us; 1,500 wake-ups): eventfd 14-22 us at p50, ``SimpleQueue`` 34-46 us,
-    ``Condition`` 72-99 us. The price is that :meth:`set` itself takes ~10 us (the system call,
-    and the woken thread's few us with the GIL): fine for a few hundred wake-ups a second.
+    The price is a system call in :meth:`set` (~10 us with the woken thread's first steps):
+    fine for a few hundred wake-ups a second.
 
     Wake-ups do not queue up: any number of :meth:`set` calls before a :meth:`wait` end that
     one wait. Call :meth:`set` outside any lock the woken thread takes next, or it wakes only
@@ -87,8 +85,7 @@ class Doorbell:
 
     :attr:`ring` and :attr:`wait` are the eventfd system calls themselves (``functools.partial`` of
     ``os.eventfd_write`` / ``os.eventfd_read``), not Python methods: on the beacon path every Python
-    frame runs cold, at several us each, and a method layer here cost ~20 us of p50 latency
-    (bench/bench_beacons.py). The fd lives as long as this object (``weakref.finalize``), not until
+    frame runs cold, at several us each. The fd lives as long as this object (``weakref.finalize``), not until
     :meth:`stop`: a producer racing the stop can never write to a closed or reused fd.
 
     Attributes
@@ -106,7 +103,8 @@ class Doorbell:
     def __init__(self) -> None:
         self.lock = threading.Lock()
         self._wakeup = w = Wakeup()
-        weakref.finalize(self, w.close)
+        # not at exit (the OS closes it then): a producer still ringing would write to a closed or reused fd
+        weakref.finalize(self, w.close).atexit = False
         self.armed = True
         self.stopping = False
         if w._eventfd:
@@ -138,13 +136,14 @@ class QueuedPublisher:
         self.session = open_session(cfg)
         self._pubs: dict[str, Any] = {}
         self._q: deque[tuple[str, bytes]] = deque(maxlen=queue_len)
-        # a Doorbell, not a Condition: a Condition's hand-off cost 45-100 us per wake here (see Wakeup)
+        # a Doorbell, not a Condition: the woken thread gets the GIL at once (see Wakeup)
         self._bell = Doorbell()
         self.published = 0
         self.drops = 0
         self.errors = 0
         self._thread = threading.Thread(target=self._run, name="zenoh-queued-pub", daemon=True)
         self._thread.start()
+        close_at_exit(self)
 
     def put(self, key: str, payload: bytes) -> None:
         """Queue one sample (non-blocking)."""

@@ -14,9 +14,12 @@ process Zenoh's receive pool as the owner of its links' sockets (:data:`ZENOH_RU
 """
 from __future__ import annotations
 
+import atexit
 import json
 import os
 import socket
+import threading
+import weakref
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -26,29 +29,17 @@ from base.errors import CommsError
 
 MODES = ("peer", "client", "router")
 
-#: Batches in each link's transmit queue for ``Priority.REAL_TIME`` (Zenoh's default: 2, its maximum: 16).
-#: An ``express`` message is a batch of its own, so Zenoh's default holds only 2 beacons: when the
-#: sender's TX thread is descheduled long enough for 2 to queue up, the next ``put`` waits
-#: ``wait_before_drop`` (1 ms) and congestion control DROP then discards it. Those were the bench's "lost"
-#: beacons: bursts of 2-15 consecutive seqs on a busy machine, bare Zenoh alike, each after a ``put`` of
-#: ~1.1 ms; 16 batches lost none under the same load (see ``bench/bench_beacons.py``). Memory: up to
-#: 16 x ``batch_size`` (64 KiB) per link, allocated lazily. Only REAL_TIME traffic (beacons, the
-#: reference) uses this queue.
+#: Batches in each link's transmit queue for ``Priority.REAL_TIME``, the beacons' and the reference's
+#: (Zenoh's default 2, its maximum 16). An ``express`` message is a batch of its own, so with 2 a sender
+#: whose TX thread is descheduled for two beacons drops the next (congestion control DROP, after
+#: ``wait_before_drop``). Costs up to 16 x ``batch_size`` per link, allocated lazily.
 REAL_TIME_QUEUE_BATCHES = 16
 
-#: Zenoh's thread pools for every process that imports this module, unless ``ZENOH_RUNTIME`` is already
-#: set in its environment (then the user's wins; Zenoh reads it once, when it builds its first pool).
-#: A tokio socket is served by the reactor of the pool that opened it: the ``acc`` pool's for an accepted
-#: link, ``net``'s for a dialled one. With Zenoh's defaults each message on a link so woke that pool's
-#: thread first, which then woke an ``rx`` worker to read it. Handed over to ``rx``, the reader is woken
-#: directly; the handed-over pools run on rx's workers (threads rx-*), and there are no acc-* and net-* threads.
-#: Measured on this 2-core VM, 3 interleaved runs each of bench/bench_beacons.py: one-way p50 through
-#: BeaconLink 280-320 -> 229-243 us, bare Zenoh 210-241 -> 184-192 us; real-time SITL (7 ABBA pairs)
-#: unchanged within its spread (docs/zenoh.md, "Thread pools").
-#: rx keeps Zenoh's 2 workers: a worker can block for seconds on a dead link (dropping a TCP link waits
-#: out its linger, eclipse-zenoh/zenoh#1101; a push to a dead transport waits ``wait_before_close``,
-#: #1876). With one, that wedged the session: a link cut past the lease stopped every peer's beacons in
-#: 3 of 31 runs of tests/test_netns_hosts.py; with two, in none of 12.
+#: Zenoh's thread pools for every process that imports this module, unless ``ZENOH_RUNTIME`` is set
+#: (Zenoh reads it once, at its first pool). A socket is served by the pool that opened it (``acc`` for
+#: an accepted link, ``net`` for a dialled one), whose thread would wake an ``rx`` worker for every
+#: message; handed over to ``rx``, the reader is woken directly. ``rx`` keeps two workers because one
+#: can block for seconds on a dead link (eclipse-zenoh/zenoh#1101, #1876) and would stall the session.
 ZENOH_RUNTIME_DEFAULT = "(rx: (worker_threads: 2), acc: (handover: rx), net: (handover: rx))"
 os.environ.setdefault("ZENOH_RUNTIME", ZENOH_RUNTIME_DEFAULT)  # read by Zenoh once, at its first pool
 
@@ -144,7 +135,7 @@ _opened_in_pid: int | None = None
 def zenoh_started_here() -> bool:
     """True once this process has opened a Zenoh session. Zenoh's runtime threads do not survive
     ``fork()``: a child forked after that finds a runtime without threads, and its session calls hang
-    (measured: ``close()`` never returns). Importing ``zenoh`` alone is safe."""
+    (``close()`` never returns). Importing ``zenoh`` alone is safe."""
     return _opened_in_pid == os.getpid()
 
 
@@ -186,6 +177,35 @@ def open_session(cfg: ZenohConfig) -> zenoh.Session:
                          f"Environment ZENOH_RUNTIME={os.environ.get('ZENOH_RUNTIME')!r}: expected a RON struct "
                          f"of the pools app, acc, tx, rx, net, e.g. {ZENOH_RUNTIME_DEFAULT!r} (this project's "
                          "default, used when the variable is unset)") from None
+
+
+#: Objects whose ``close()`` runs at interpreter exit if they are still alive (:func:`close_at_exit`).
+_to_close: weakref.WeakSet[Any] = weakref.WeakSet()
+_to_close_lock = threading.Lock()
+
+
+def close_at_exit(obj: Any) -> None:
+    """Have ``obj.close()`` run at interpreter exit, if ``obj`` is still alive then (held weakly).
+
+    A Zenoh thread, or one of ours inside a Zenoh call, that takes the GIL while the interpreter
+    finalises is ended by CPython with ``pthread_exit``, and that unwinding through Zenoh's Rust
+    frames aborts the process (``FATAL: exception not rethrown``). ``atexit`` runs before the
+    finalisation, so closing every link there leaves no thread to meet it.
+    """
+    with _to_close_lock:
+        _to_close.add(obj)
+
+
+@atexit.register
+def _close_all_at_exit() -> None:
+    with _to_close_lock:
+        objs = list(_to_close)
+        _to_close.clear()
+    for obj in objs:
+        try:
+            obj.close()
+        except Exception:  # noqa: BLE001 - exiting: close the others
+            pass
 
 
 def free_port(host: str = "127.0.0.1") -> int:
