@@ -38,6 +38,7 @@ from comms.messages import Beacon, Reference, Telemetry
 from comms.neighbours import BeaconValidator, NeighbourTable
 from comms.pubthread import Doorbell
 from comms.session import ZenohConfig, close_at_exit, open_session
+from comms.threadstate import get_ident, keep_thread_state, kept
 from base.errors import BeaconRejected, CommsError
 
 #: Beacons kept per neighbour for :meth:`BeaconLink.beacons_at` (lockstep).
@@ -97,8 +98,9 @@ class BeaconLink:
         wake-up of zenoh-python's extra Python thread per subscriber on every beacon. The
         handlers are short and never block on I/O; Zenoh's thread waits for the GIL while
         another thread holds it (the control cycle, ~0.5 ms; Zenoh's leases are seconds).
-        False: zenoh-python's default, whose callback threads are not daemons: a process
-        must then close the link before it can exit.
+        Each Zenoh thread that runs them keeps its Python thread state
+        (:mod:`comms.threadstate`). False: zenoh-python's default, whose callback threads are
+        not daemons: a process must then close the link before it can exit.
     publisher_thread : bool, optional
         True (default): beacons go through the bounded queue and this link's
         publisher thread, so the caller never enters Zenoh. False: the
@@ -310,8 +312,12 @@ class BeaconLink:
             except Exception:  # noqa: BLE001 - the user's callback must not kill Zenoh's thread
                 with self._lock:
                     self.validator.counts["internal"] += 1
+        if get_ident() not in kept and self.direct_callbacks:
+            keep_thread_state()  # this Zenoh thread's next calls reuse its Python thread state
 
     def _on_reference(self, sample: zenoh.Sample) -> None:
+        if get_ident() not in kept and self.direct_callbacks:
+            keep_thread_state()
         try:
             key = str(sample.key_expr)
             payload = sample.payload.to_bytes()

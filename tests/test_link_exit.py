@@ -1,18 +1,26 @@
-"""A process whose BeaconLinks are never closed still exits, with its own exit code."""
+"""A process whose BeaconLinks are never closed still exits, with its own exit code, never an abort.
+
+``DUALBEACON_EXIT_RUNS=200 pytest tests/test_link_exit.py`` proves the exit safe (200 exits
+in a row beside a CPU hog); by default each case runs 3 times.
+"""
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 import textwrap
+from collections.abc import Iterator
 
 import pytest
 
-pytestmark = pytest.mark.timeout(60)
+RUNS = int(os.environ.get("DUALBEACON_EXIT_RUNS", "3"))
+pytestmark = pytest.mark.timeout(60 + 15 * RUNS)
 
 # Beacons keep arriving on Zenoh's threads while the interpreter finalises, and neither link is closed.
 EXIT_CHILD = textwrap.dedent(r"""
     import sys, threading, time
     sys.path.insert(0, sys.argv[1])
+    from comms import threadstate
     from comms.link import BeaconLink
     from comms.messages import Beacon
     from comms.session import loopback_mesh
@@ -32,21 +40,37 @@ EXIT_CHILD = textwrap.dedent(r"""
     end = time.monotonic() + 10
     while b.validator.accepted < 100 and time.monotonic() < end:
         time.sleep(0.01)
-    print(b.validator.accepted, flush=True)
+    print(b.validator.accepted, len(threadstate.kept), flush=True)
     if sys.argv[2] == "raise":
         raise RuntimeError("a failure after the links were opened")
     sys.exit(0)
 """)
 
 
+@pytest.fixture
+def cpu_hog() -> Iterator[None]:
+    """A busy loop beside the test: the aborts it guards against came on a loaded machine."""
+    hog = subprocess.Popen([sys.executable, "-c", "while True: pass"])
+    try:
+        yield
+    finally:
+        hog.kill()
+        hog.wait(5)
+
+
 @pytest.mark.parametrize("how", ["exit", "raise"])
-def test_a_process_that_never_closes_its_links_still_exits(repo_root: object, how: str) -> None:
-    """BeaconLink starts no thread that keeps a process alive: zenoh-python's indirect callback thread
-    is no daemon, so the link's handlers (presence included) run on Zenoh's own threads."""
-    for _ in range(3):
+def test_a_process_that_never_closes_its_links_still_exits(repo_root: object, how: str, cpu_hog: None) -> None:
+    """BeaconLink starts no thread that keeps a process alive (its handlers, presence included, run on
+    Zenoh's threads, which keep their Python thread state), and closes itself at exit, so nothing
+    enters Python from a Zenoh thread while the interpreter finalises."""
+    codes: dict[int, int] = {}
+    for _ in range(RUNS):
         out = subprocess.run([sys.executable, "-c", EXIT_CHILD, str(repo_root), how], capture_output=True,
                              text=True, timeout=30)
-        assert out.stdout.strip() and int(out.stdout.split()[0]) >= 100, out
+        codes[out.returncode] = codes.get(out.returncode, 0) + 1
+        assert out.returncode in (0, 1), (codes, out)  # 134: SIGABRT
+        accepted, kept = map(int, out.stdout.split())
+        assert accepted >= 100 and kept >= 1, out
         if how == "raise":
             assert out.returncode == 1 and "a failure after the links were opened" in out.stderr, out
         else:
