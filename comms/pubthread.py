@@ -141,6 +141,7 @@ class QueuedPublisher:
         self.published = 0
         self.drops = 0
         self.errors = 0
+        self._closed = False
         self._thread = threading.Thread(target=self._run, name="zenoh-queued-pub", daemon=True)
         self._thread.start()
         close_at_exit(self)
@@ -181,7 +182,10 @@ class QueuedPublisher:
                         self.errors += 1
 
     def close(self, timeout_s: float = 2.0) -> None:
-        """Send what is queued, then close the session."""
+        """Send what is queued, then close the session (idempotent)."""
+        if self._closed:
+            return
+        self._closed = True
         self._bell.stop()
         self._thread.join(timeout=timeout_s)
         for p in self._pubs.values():

@@ -16,23 +16,27 @@ import pytest
 RUNS = int(os.environ.get("DUALBEACON_EXIT_RUNS", "3"))
 pytestmark = pytest.mark.timeout(60 + 15 * RUNS)
 
-# Beacons keep arriving on Zenoh's threads while the interpreter finalises, and neither link is closed.
+# Beacons keep arriving on Zenoh's threads while the interpreter finalises, and neither the links nor the
+# QueuedPublisher are closed.
 EXIT_CHILD = textwrap.dedent(r"""
     import sys, threading, time
     sys.path.insert(0, sys.argv[1])
     from comms import threadstate
     from comms.link import BeaconLink
     from comms.messages import Beacon
+    from comms.pubthread import QueuedPublisher
     from comms.session import loopback_mesh
 
     cfg_a, cfg_b = loopback_mesh(2)
     a = BeaconLink(cfg_a, "exitfleet", "A", [], False)
     b = BeaconLink(cfg_b, "exitfleet", "B", ["A"], False)
+    q = QueuedPublisher(cfg_a.__class__(connect=cfg_b.listen))
 
     def flood():
         k = 0
         while True:
             a.publish_beacon(Beacon(time.time(), "A", k, 0.0, 0.0, 0.0, 0.0))
+            q.put("dualbeacon/exitfleet/plant", b"x" * 64)
             k += 1
             time.sleep(0.0005)
 
@@ -40,7 +44,7 @@ EXIT_CHILD = textwrap.dedent(r"""
     end = time.monotonic() + 10
     while b.validator.accepted < 100 and time.monotonic() < end:
         time.sleep(0.01)
-    print(b.validator.accepted, len(threadstate.kept), flush=True)
+    print(b.validator.accepted, len(threadstate.kept), q.published, flush=True)
     if sys.argv[2] == "raise":
         raise RuntimeError("a failure after the links were opened")
     sys.exit(0)
@@ -69,8 +73,8 @@ def test_a_process_that_never_closes_its_links_still_exits(repo_root: object, ho
                              text=True, timeout=30)
         codes[out.returncode] = codes.get(out.returncode, 0) + 1
         assert out.returncode in (0, 1), (codes, out)  # 134: SIGABRT
-        accepted, kept = map(int, out.stdout.split())
-        assert accepted >= 100 and kept >= 1, out
+        accepted, kept, queued = map(int, out.stdout.split())
+        assert accepted >= 100 and kept >= 1 and queued >= 1, out
         if how == "raise":
             assert out.returncode == 1 and "a failure after the links were opened" in out.stderr, out
         else:
