@@ -208,6 +208,15 @@ def _close_all_at_exit() -> None:
             pass
 
 
+def _forget_in_child() -> None:
+    # a forked child has its parent's objects but none of Zenoh's threads: their close() would hang
+    global _to_close, _to_close_lock
+    _to_close, _to_close_lock = weakref.WeakSet(), threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_in_child)
+
+
 def free_port(host: str = "127.0.0.1") -> int:
     """A TCP port that was free on ``host`` a moment ago (for tests)."""
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:

@@ -79,3 +79,26 @@ def test_a_process_that_never_closes_its_links_still_exits(repo_root: object, ho
             assert out.returncode == 1 and "a failure after the links were opened" in out.stderr, out
         else:
             assert out.returncode == 0, out
+
+
+FORK_CHILD = textwrap.dedent(r"""
+    import os, sys
+    sys.path.insert(0, sys.argv[1])
+    from comms.link import BeaconLink
+    from comms.session import loopback_mesh
+
+    a = BeaconLink(loopback_mesh(1)[0], "forkfleet", "A", [], False)
+    pid = os.fork()
+    if pid == 0:
+        sys.exit(7)  # a normal exit: atexit runs in the child, which has none of Zenoh's threads
+    _, status = os.waitpid(pid, 0)
+    print(os.waitstatus_to_exitcode(status), flush=True)
+""")
+
+
+def test_a_forked_child_does_not_close_its_parents_links_at_exit(repo_root: object) -> None:
+    """The parent's open links are not the child's to close: Zenoh's threads do not survive fork(), so
+    their close() would hang the child's exit."""
+    out = subprocess.run([sys.executable, "-c", FORK_CHILD, str(repo_root)], capture_output=True, text=True,
+                         timeout=30)
+    assert out.returncode == 0 and out.stdout.split() == ["7"], out
