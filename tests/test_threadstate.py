@@ -100,6 +100,7 @@ def test_keep_thread_state_is_idempotent_and_bounded(monkeypatch: pytest.MonkeyP
 def test_beacon_link_keeps_the_state_of_the_zenoh_threads_that_run_its_handlers(direct: bool) -> None:
     cfg_a, cfg_b = loopback_mesh(2)
     ran_on: set[int] = set()
+    kept_before = set(threadstate.kept)
     a = BeaconLink(cfg_a, "tsfleet", "A", [], False)
     b = BeaconLink(cfg_b, "tsfleet", "B", ["A"], False, direct_callbacks=direct,
                    on_beacon=lambda _b, _rx: ran_on.add(threading.get_ident()))
@@ -115,7 +116,11 @@ def test_beacon_link_keeps_the_state_of_the_zenoh_threads_that_run_its_handlers(
         if direct:
             assert ran_on <= threadstate.kept  # every Zenoh thread that ran the handler keeps its state
         else:
-            assert not ran_on & threadstate.kept  # zenoh-python's own Python thread: nothing to keep
+            # zenoh-python's own Python threads, and none made to keep a state. (Not ``ran_on & kept``: a
+            # kept Zenoh thread that has ended, e.g. an idle tokio blocking thread, may leave its ident to a
+            # new thread.)
+            assert ran_on <= {t.ident for t in threading.enumerate()}
+            assert not ran_on & (threadstate.kept - kept_before)
     finally:
         a.close()
         b.close()
