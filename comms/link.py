@@ -38,7 +38,7 @@ from comms.auth import AUTH_REJECT_REASONS, Guard
 from comms.messages import Beacon, Reference, Telemetry
 from comms.neighbours import BeaconValidator, NeighbourTable
 from comms.pubthread import Doorbell
-from comms.session import ZenohConfig, open_session
+from comms.session import ZenohConfig, close_at_exit, open_session
 from comms.threadstate import get_ident, keep_thread_state, kept
 from base.errors import BeaconRejected, CommsError
 
@@ -94,20 +94,14 @@ class BeaconLink:
         each accepted beacon (outside the link's lock; exceptions are
         counted as ``internal`` and swallowed). Keep it short.
     direct_callbacks : bool, optional
-        True (default): run the beacon and reference handlers directly on
-        Zenoh's network thread (``zenoh.handlers.Callback(..., indirect=False)``)
-        instead of zenoh-python's extra Python thread per subscriber. That
-        saves a thread wake-up on every beacon (with two smaller changes, the
-        p50 latency BeaconLink adds over bare Zenoh went from a median of 100
-        to 73 us in 11 interleaved pairs, p99 unchanged:
-        ``bench/bench_beacons.py``), and each Zenoh thread that runs them keeps
-        its Python thread state (:func:`comms.threadstate.keep_thread_state`;
-        without it, each call creates and deletes one). The handlers are short and
-        never block on I/O; the price is that Zenoh's thread waits for the GIL
-        while another thread of the process holds it (the control cycle holds
-        it for ~0.5 ms; Zenoh's leases are seconds). The presence subscriber's handler
-        runs there too. False: Zenoh's default, whose callback threads are not
-        daemons: a process must then close the link before it can exit.
+        True (default): the beacon, reference and presence handlers run directly on Zenoh's
+        network thread (``zenoh.handlers.Callback(..., indirect=False)``), which saves the
+        wake-up of zenoh-python's extra Python thread per subscriber on every beacon. The
+        handlers are short and never block on I/O; Zenoh's thread waits for the GIL while
+        another thread holds it (the control cycle, ~0.5 ms; Zenoh's leases are seconds).
+        Each Zenoh thread that runs them keeps its Python thread state
+        (:mod:`comms.threadstate`). False: zenoh-python's default, whose callback threads are
+        not daemons: a process must then close the link before it can exit.
     publisher_thread : bool, optional
         True (default): beacons go through the bounded queue and this link's
         publisher thread, so the caller never enters Zenoh. False: the
@@ -186,9 +180,8 @@ class BeaconLink:
             if self.hears_reference:
                 self._subs.append(self.session.declare_subscriber(msg.reference_key(fleet),
                                                                   self._handler(self._on_reference)))
-            # Direct too: zenoh-python's indirect callback runs on a non-daemon Python thread that ends only
-            # when its subscriber is undeclared, so a process that raised before close() hung at exit
-            # (eclipse-zenoh/zenoh-python#434). Now the link starts no thread that outlives the process.
+            # Presence too: zenoh-python's indirect callback thread is no daemon and lives until its
+            # subscriber is undeclared, so a process that never closed its link could not exit (zenoh-python#434).
             self._alive_sub = self.session.liveliness().declare_subscriber(
                 msg.alive_wildcard(fleet), self._handler(self._on_alive), history=True)
             self._token = self.session.liveliness().declare_token(msg.alive_key(fleet, robot_id))
@@ -197,6 +190,7 @@ class BeaconLink:
             raise CommsError(f"cannot declare zenoh entities for {robot_id}: {exc}") from exc
         self._thread = threading.Thread(target=self._publisher, name=f"zenoh-pub-{robot_id}", daemon=True)
         self._thread.start()
+        close_at_exit(self)
 
     def _handler(self, fn: Callable[[zenoh.Sample], None]) -> Any:
         if self.direct_callbacks:
@@ -254,7 +248,7 @@ class BeaconLink:
     def _publisher(self) -> None:
         # One item per turn, beacons first (a beacon queued while telemetry is being sent
         # goes next), and as little Python as possible between the wake-up and the put:
-        # on the beacon path every step runs cold, at ~1-10 us each (bench/bench_beacons.py).
+        # on the beacon path every step runs cold, at ~1-10 us each.
         beacons, tele, bell = self._out_beacons, self._out_telemetry, self._bell
         lock = bell.lock
         while True:
@@ -328,11 +322,11 @@ class BeaconLink:
                 with self._lock:
                     self.validator.counts["internal"] += 1
         if get_ident() not in kept and self.direct_callbacks:
-            keep_thread_state()  # from the next beacon on this Zenoh thread, 11-32 us less a call
+            keep_thread_state()  # this Zenoh thread's next calls reuse its Python thread state
 
     def _on_reference(self, sample: zenoh.Sample) -> None:
         if get_ident() not in kept and self.direct_callbacks:
-            keep_thread_state()  # as in _on_beacon
+            keep_thread_state()
         try:
             key = str(sample.key_expr)
             payload = sample.payload.to_bytes()

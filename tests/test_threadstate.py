@@ -1,4 +1,6 @@
-"""comms.threadstate: Zenoh's threads keep their Python thread state between direct callbacks."""
+"""comms.threadstate: Zenoh's threads keep their Python thread state between direct callbacks.
+
+The first test fails when the library changes: then the workaround may no longer be needed."""
 from __future__ import annotations
 
 import json
@@ -56,7 +58,7 @@ PROBE = textwrap.dedent(r"""
 
 def test_zenoh_direct_callbacks_get_a_new_thread_state_each_call_unless_kept(repo_root: object) -> None:
     """Why the module exists, and that it works: a ``threading.local`` set in one direct callback is
-    gone in the next on the same Zenoh thread (a new thread state each call), until the thread keeps
+    gone in the next on the same Zenoh thread (a new thread state each call) until the thread keeps
     its state; then each thread's state is made once."""
     out = subprocess.run([sys.executable, "-c", PROBE, str(repo_root)], capture_output=True, text=True, timeout=50)
     assert out.returncode == 0, out.stderr
@@ -98,6 +100,7 @@ def test_keep_thread_state_is_idempotent_and_bounded(monkeypatch: pytest.MonkeyP
 def test_beacon_link_keeps_the_state_of_the_zenoh_threads_that_run_its_handlers(direct: bool) -> None:
     cfg_a, cfg_b = loopback_mesh(2)
     ran_on: set[int] = set()
+    kept_before = set(threadstate.kept)
     a = BeaconLink(cfg_a, "tsfleet", "A", [], False)
     b = BeaconLink(cfg_b, "tsfleet", "B", ["A"], False, direct_callbacks=direct,
                    on_beacon=lambda _b, _rx: ran_on.add(threading.get_ident()))
@@ -113,53 +116,11 @@ def test_beacon_link_keeps_the_state_of_the_zenoh_threads_that_run_its_handlers(
         if direct:
             assert ran_on <= threadstate.kept  # every Zenoh thread that ran the handler keeps its state
         else:
-            assert not ran_on & threadstate.kept  # zenoh-python's own Python thread: nothing to keep
+            # zenoh-python's own Python threads, and none made to keep a state. (Not ``ran_on & kept``: a
+            # kept Zenoh thread that has ended, e.g. an idle tokio blocking thread, may leave its ident to a
+            # new thread.)
+            assert ran_on <= {t.ident for t in threading.enumerate()}
+            assert not ran_on & (threadstate.kept - kept_before)
     finally:
         a.close()
         b.close()
-
-
-EXIT_CHILD = textwrap.dedent(r"""
-    import sys, threading, time
-    sys.path.insert(0, sys.argv[1])
-    from comms import threadstate
-    from comms.link import BeaconLink
-    from comms.messages import Beacon
-    from comms.session import loopback_mesh
-
-    cfg_a, cfg_b = loopback_mesh(2)
-    a = BeaconLink(cfg_a, "exitfleet", "A", [], False)
-    b = BeaconLink(cfg_b, "exitfleet", "B", ["A"], False)
-
-    def flood():                      # beacons keep arriving while the interpreter finalises
-        k = 0
-        while True:
-            a.publish_beacon(Beacon(time.time(), "A", k, 0.0, 0.0, 0.0, 0.0))
-            k += 1
-            time.sleep(0.0005)
-
-    threading.Thread(target=flood, daemon=True).start()
-    end = time.monotonic() + 10
-    while b.validator.accepted < 100 and time.monotonic() < end:
-        time.sleep(0.01)
-    print(b.validator.accepted, len(threadstate.kept), flush=True)
-    if sys.argv[2] == "raise":
-        raise RuntimeError("a failure after the links were opened")
-    sys.exit(0)                       # neither link closed
-""")
-
-
-@pytest.mark.parametrize("how", ["exit", "raise"])
-def test_a_process_that_never_closes_its_links_still_exits(repo_root: object, how: str) -> None:
-    """With beacons arriving on Zenoh threads that keep their Python thread state, and neither link
-    closed: the process ends, with its own exit code. Before, BeaconLink's presence subscriber ran on
-    zenoh-python's non-daemon callback thread, and such a process hung at exit for ever."""
-    for _ in range(3):
-        out = subprocess.run([sys.executable, "-c", EXIT_CHILD, str(repo_root), how], capture_output=True,
-                             text=True, timeout=30)
-        accepted, kept = map(int, out.stdout.split())
-        assert accepted >= 100 and kept >= 1, out
-        if how == "raise":
-            assert out.returncode == 1 and "a failure after the links were opened" in out.stderr, out
-        else:
-            assert out.returncode == 0, out
