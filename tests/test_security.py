@@ -16,7 +16,7 @@ from comms import auth, keystore, security, tls
 from comms import messages as m
 from comms.link import BeaconLink
 from comms.messages import Beacon, Reference, SafetyMode
-from comms.remote import _Publisher
+from comms.remote import ReferencePublisher
 from comms.session import ZenohConfig, free_port, loopback_mesh, open_session
 from tools import cli, keys
 
@@ -193,7 +193,7 @@ def test_replayed_beacons_and_references_are_rejected_and_counted(keydir: pathli
     b = BeaconLink(secured(keydir, "car-B", cfgs[1], acl={"enabled": False}), FLEET, "B", ["A"], False,
                    beacon_period_s=0.5, guard=_guard(keydir, "car-B", ["car-A"]))
     remote_ep = f"tcp/127.0.0.1:{free_port()}"  # peers do not forward: the spy needs a link to each sender
-    remote = _Publisher(secured(keydir, "remote", ZenohConfig(listen=[remote_ep], connect=cfgs[0].listen),
+    remote = ReferencePublisher(secured(keydir, "remote", ZenohConfig(listen=[remote_ep], connect=cfgs[0].listen),
                                 acl={"enabled": False}), FLEET, guard=_guard(keydir, "remote", []))
     spy = open_session(secured(keydir, "recorder", ZenohConfig(connect=[*cfgs[0].listen, *cfgs[1].listen, remote_ep]),
                                acl={"enabled": False}))
