@@ -1,4 +1,4 @@
-"""In-process simulation speed (issue 2): ours against ``scipy.integrate.solve_ivp`` on the same closed loop.
+"""In-process simulation speed: ours against ``scipy.integrate.solve_ivp`` on the same closed loop.
 
 Figures (all measured in this run; see docs/benchmarks.md):
 

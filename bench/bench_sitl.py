@@ -1,4 +1,4 @@
-"""SITL timing (issue 3): real-time loop quality, CPU per process, sensor-to-motor latency, lockstep speed.
+"""SITL timing: real-time loop quality, CPU per process, sensor-to-motor latency, lockstep speed.
 
 Everything runs for real: ``dualbeacon sitl`` (launcher, recorder, one firmware per car,
 remote, plant) over python-can ``udp_multicast`` inside a private network namespace that
@@ -312,7 +312,7 @@ def _realtime(tmp: pathlib.Path) -> list[Figure]:
                "one control period", PERIOD * 1e3),
         Figure(f"RT SITL: wall time of the whole run (launcher start to exit)", wall, "s",
                "simulated duration", RT_SECONDS),
-        # context for the misses above: the machine's own pauses (docs/benchmarks.md, "Session 10")
+        # context for the misses above: the machine's own pauses (docs/sitl.md, "Is this machine real-time enough?")
         Figure("RT SITL: longest time no car sent a MotorCommand (every firmware paused together)",
                1e3 * _all_cars_gap([frames[(n, CMD_MOTOR)][0] for n in nodes], t_first + 0.5, t_last - 0.5), "ms",
                "one control period", PERIOD * 1e3),

@@ -41,7 +41,7 @@ GUEST_MODULES = ("virtio_pci", "9pnet_virtio", "9p", "overlay", "can", "can_raw"
 PACKAGES = "qemu-system-x86 linux-image-amd64 busybox-static can-utils"
 INSTALL_HINT = f"apt-get install {PACKAGES}; then run make test-vcan"
 ARPHRD_CAN = 280
-#: the whole VM stage's budget in CI (issue 6): reported against, not enforced (a timing assertion
+#: the whole VM stage's budget in CI: reported against, not enforced (a timing assertion
 #: on a shared machine would make CI flaky); a quiet 2-core machine here takes about 190 s.
 BUDGET_S = 300.0
 #: the guest is killed (and the run fails, saying so) after this long: a hang bound, not a budget
