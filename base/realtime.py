@@ -12,12 +12,11 @@ attributes are per thread and inherited by the threads started afterwards; :func
 and :func:`pin_cpus` set them on every thread the process has (the Zenoh session's, the publisher
 threads), so a process calls them once its start-up work is done, just before its loop. Called first,
 the start-up (imports done, ~0.3 s of scipy and numba warm-up, a full garbage collection) would run
-under SCHED_FIFO and keep a CPU from every other real-time loop of the same priority: a firmware
-restarted beside running ones, or the processes of one host starting beside another's (measured: a
-68 ms stall of a running plant and firmware, and the driver watchdog tripped). For the same reason
-the I/O threads run one priority below the control loop: at its priority, the Zenoh threads of the
-running firmwares, busy with a peer that joins, held both CPUs from every control loop for ~70 ms
-(the three-host test, as its third host came up).
+under SCHED_FIFO and keep a CPU from every other real-time loop of the same priority (a firmware
+restarted beside running ones, the processes of one host starting beside another's), long enough to
+trip a driver's watchdog. For the same reason the I/O threads run one priority below the control
+loop: at its priority, Zenoh threads busy with a peer that joins would hold the CPUs from every
+control loop.
 """
 from __future__ import annotations
 
@@ -230,9 +229,9 @@ def pin_cpus(cpus: frozenset[int] | None) -> str:
 def freeze_heap() -> None:
     """Collect once, then hide every start-up object from the garbage collector (``gc.freeze``).
 
-    A full collection otherwise walks the whole heap (numpy, numba, zenoh: ~120,000 objects, 36 ms
-    here on a quiet machine, ~100 ms on a busy one: enough for a sensor timeout). After the freeze it
-    walks only what the loop allocated since (microseconds). Call it once, before the loop.
+    A full collection otherwise walks the whole heap (numpy, numba, zenoh: ~120,000 objects, tens of
+    milliseconds: enough for a sensor timeout). After the freeze it walks only what the loop
+    allocated since. Call it once, before the loop.
     """
     gc.collect()
     gc.freeze()
