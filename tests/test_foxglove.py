@@ -216,6 +216,20 @@ def _ws_recv(s):
         n = int.from_bytes(exact(8), "big")
     return b0 & 0x0F, exact(n)
 
+def _advertised(port: int, n: int, timeout_s: float = 5.0) -> tuple:
+    """A websocket client of the live view and the first ``n`` channels it advertises, by topic."""
+    s = _ws_connect(port)
+    adverts: dict = {}
+    deadline = time.monotonic() + timeout_s
+    while len(adverts) < n and time.monotonic() < deadline:
+        op, payload = _ws_recv(s)
+        if op == 1:
+            m = json.loads(payload)
+            if m.get("op") == "advertise":
+                adverts.update({c["topic"]: c for c in m["channels"]})
+    return s, adverts
+
+
 
 def _ws_send_text(s, text):
     import os as _os
@@ -235,15 +249,7 @@ def test_live_view_serves_the_same_messages():
     try:
         live.add_channel("/viz/scene", *schemas.scene_update())
         live.add_channel("/plant/A/state", *schemas.plant_state())
-        s = _ws_connect(live.port)
-        adverts = {}
-        deadline = time.monotonic() + 5
-        while len(adverts) < 2 and time.monotonic() < deadline:
-            op, payload = _ws_recv(s)
-            if op == 1:
-                m = json.loads(payload)
-                if m.get("op") == "advertise":
-                    adverts.update({c["topic"]: c for c in m["channels"]})
+        s, adverts = _advertised(live.port, 2)
         scene = adverts["/viz/scene"]
         assert scene["schemaName"] == "foxglove.SceneUpdate" and scene["encoding"] == "json"
         assert scene["schemaEncoding"] == "jsonschema"
@@ -297,15 +303,7 @@ def test_tee_log_serves_live_the_bytes_it_writes(tmp_path):
         tee.add_channel("/viz/scene", *schemas.scene_update())
         state = {"timestamp_s": 0.5, "x_m": 1.25, "pitch_rad": 0.0, "fallen": False}
         tee.write("/plant/A/state", 7, state)  # not registered: both get it from schema_for_topic
-        s = _ws_connect(live.port)
-        adverts = {}
-        deadline = time.monotonic() + 5
-        while len(adverts) < 2 and time.monotonic() < deadline:
-            op, payload = _ws_recv(s)
-            if op == 1:
-                m = json.loads(payload)
-                if m.get("op") == "advertise":
-                    adverts.update({c["topic"]: c for c in m["channels"]})
+        s, adverts = _advertised(live.port, 2)
         assert set(adverts) == {"/viz/scene", "/plant/A/state"}
         assert adverts["/plant/A/state"]["schemaName"] == schemas.schema_for_topic("/plant/A/state")[0]
         ch = adverts["/plant/A/state"]["id"]
