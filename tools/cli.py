@@ -17,6 +17,7 @@ from base.errors import DualbeaconError  # noqa: E402
 #: subcommand -> (module, one-line help). Modules are imported only when their command runs.
 COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("tools.cmd_sim", "run a scenario in-process on a simulated clock"),
+    "check": ("tools.cmd_check", "check scenario files: every wrong field at once (JSON Schema), then the loader"),
     "sweep": ("tools.sweep", "run a scenario over a grid of changes (local cores or a Dask cluster); one row a run"),
     "sitl": ("tools.cmd_sitl", "multi-process software-in-the-loop run over CAN + Zenoh"),
     "firmware": ("firmware_py.firmware", "one car's firmware process"),
