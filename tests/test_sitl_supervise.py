@@ -121,7 +121,7 @@ def _check_kill_b(out) -> None:
     by = topics_by(out / "run.mcap", topics)
     last_b = max(t for t, _ in by["/robot/B/beacon"] if t < t_restart)
     # the recorder (niced) stamps what it receives: on a loaded machine its receive lags the send
-    assert t_kill - 0.5 <= last_b <= t_kill + LOAD_MARGIN_S, last_b - t_kill
+    assert t_kill - 0.5 <= last_b <= t_kill + 0.3, last_b - t_kill
     bound = 3 * BEACON_PERIOD_S + TELEMETRY_PERIOD_S + LOAD_MARGIN_S
     first_back = min((t for t, _ in by["/robot/B/beacon"] if t > t_restart), default=float("inf"))
     for r in "AC":
