@@ -117,6 +117,13 @@ class Reference:
 
 
 @dataclass(frozen=True)
+class Security:
+    """The scenario's ``security:`` block: ``insecure: true`` runs every process as ``--insecure`` would."""
+
+    insecure: bool = False
+
+
+@dataclass(frozen=True)
 class Scenario:
     """A validated scenario. Build with :func:`load_scenario` or :func:`parse_scenario`."""
 
@@ -139,6 +146,7 @@ class Scenario:
     fleet: str = "fleet0"
     can: dict[str, Any] = field(default_factory=dict)
     zenoh: dict[str, Any] = field(default_factory=dict)
+    security: Security = field(default_factory=Security)
     source: str = "<memory>"
 
     @property
@@ -236,7 +244,7 @@ class _V:
 
 TOP_KEYS = ("name", "duration", "seed", "rates", "observer", "gains", "controller", "limits", "topology",
             "robots", "reference", "noise", "car", "truth", "truth_spread", "fleet", "can", "zenoh", "description",
-            "faults")
+            "faults", "security")
 
 
 def _truth_block(v: _V, doc: object, name: str) -> dict[str, Any]:
@@ -435,11 +443,13 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
     if "lease_ms" in zenoh and (isinstance(zenoh["lease_ms"], bool) or not isinstance(zenoh["lease_ms"], int)
                                 or zenoh["lease_ms"] <= 0):
         raise v.err("zenoh.lease_ms", "a positive number of milliseconds", zenoh["lease_ms"])
+    sec = v.mapping(d.get("security"), "security", ("insecure",))
+    security = Security(insecure=v.boolean(sec, "insecure", "security.insecure", False))
     return Scenario(name=name, duration_s=duration, seed=seed, rates=rates, observer=observer, gains=gains,
                     controller=controller, limits=limits, topology=topology, robots=tuple(robots),
                     reference=reference, noise=noise, car=car, truth=truth,
                     truth_spread={k: float(x) for k, x in spread.items()}, faults=faults, fleet=fleet, can=dict(can),
-                    zenoh=dict(zenoh), source=path)
+                    zenoh=dict(zenoh), security=security, source=path)
 
 
 

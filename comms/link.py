@@ -139,12 +139,11 @@ class BeaconLink:
         self._ref: tuple[Reference, float] | None = None
         self._ref_history: deque[Reference] = deque(maxlen=REF_HISTORY)
         self.reference_rejected: dict[str, int] = {r: 0 for r in msg.REJECT_REASONS}
-        # --- security hook (issue 22): verify before the validator; count auth rejections beside the others
+        # with a guard, a beacon's tag is verified before the validator sees it; its rejections count beside the others
         self.guard = guard
         if guard is not None:
             self.validator = guard.wrap(self.validator)  # type: ignore[assignment]
             self.reference_rejected.update(dict.fromkeys(AUTH_REJECT_REASONS, 0))
-        # --- end security hook
         self._alive: set[str] = set()
         self.received = 0
         self.published = 0
@@ -212,7 +211,7 @@ class BeaconLink:
         """
         try:
             payload = msg.encode_beacon(beacon)
-            if self.guard is not None:  # security hook (issue 22)
+            if self.guard is not None:  # signed with this car's HMAC key
                 payload = self.guard.sign(self._beacon_key, payload)
         except Exception:  # noqa: BLE001 - a bad beacon must not reach the control loop
             self.publish_errors += 1
@@ -330,7 +329,7 @@ class BeaconLink:
         try:
             key = str(sample.key_expr)
             payload = sample.payload.to_bytes()
-            if self.guard is not None:  # security hook (issue 22)
+            if self.guard is not None:  # the remote's Ed25519 tag, checked before decoding
                 payload = self.guard.open(key, payload)
             ref = msg.decode_reference(payload, key)
         except BeaconRejected as exc:

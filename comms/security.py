@@ -40,9 +40,46 @@ class Security:
         return tls.secure(cfg, self.creds, self.access_control)
 
 
+def insecure_reason(args: argparse.Namespace, sc: Any) -> str | None:
+    """Why this process runs unsecured (``--insecure``, the scenario's ``security: {insecure: true}``, no
+    ``--keys``), or None when it has keys.
+
+    Raises
+    ------
+    ConfigError
+        ``--keys DIR`` given while the scenario says ``security: {insecure: true}`` (one of them is a mistake).
+    """
+    from base.errors import ConfigError
+
+    keys, scen = getattr(args, "keys", None), bool(getattr(getattr(sc, "security", None), "insecure", False))
+    if keys and scen:
+        raise ConfigError(getattr(sc, "source", "<scenario>"), "security.insecure",
+                          "false, or no --keys (the scenario turns security off, the command line gives keys)", True)
+    if getattr(args, "insecure", False):
+        return "--insecure"
+    if scen:
+        return f"security.insecure in {sc.source}"
+    return None if keys else "no --keys DIR"
+
+
+def for_process(args: argparse.Namespace, sc: Any, member: str, trusts: Iterable[str], signs: bool = True,
+                fleet: str | None = None, who: str = "dualbeacon") -> Security | None:
+    """:func:`for_member` from a process's ``--keys``/``--insecure`` and its scenario (graph, fleet and
+    ``security`` block); None, with the reason on stderr, when it runs unsecured.
+
+    Raises
+    ------
+    ConfigError
+        As :func:`insecure_reason` and :func:`for_member`.
+    """
+    why = insecure_reason(args, sc)
+    return for_member(None if why else args.keys, member, fleet or sc.fleet, sc.topology.hears(sc.robot_ids),
+                      sc.topology.reference_to, trusts, signs=signs, who=who, why=why or "")
+
+
 def for_member(keys_dir: str | None, member: str, fleet: str, hears: Mapping[str, Iterable[str]],
                reference_to: Iterable[str], trusts: Iterable[str], signs: bool = True,
-               who: str = "dualbeacon") -> Security | None:
+               who: str = "dualbeacon", why: str = "no --keys DIR") -> Security | None:
     """The member's :class:`Security`, or None (and a warning on stderr) without keys.
 
     Parameters
@@ -59,6 +96,8 @@ def for_member(keys_dir: str | None, member: str, fleet: str, hears: Mapping[str
         Whether it signs what it puts (False: a receiver only).
     who : str
         Name for the warning.
+    why : str
+        Why there are no keys, for the warning.
 
     Raises
     ------
@@ -66,7 +105,7 @@ def for_member(keys_dir: str | None, member: str, fleet: str, hears: Mapping[str
         A key file missing, with loose permissions, of another CA, expired, revoked or another member's.
     """
     if keys_dir is None:
-        print(f"{who}: INSECURE: Zenoh links without TLS, ACL or signatures (--keys DIR secures them)",
+        print(f"{who}: INSECURE ({why}): Zenoh links without TLS, ACL or signatures (--keys DIR secures them)",
               file=sys.stderr, flush=True)
         return None
     hears = {r: list(h) for r, h in hears.items()}

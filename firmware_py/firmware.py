@@ -76,8 +76,7 @@ def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace,
     # every key file is checked here, before the car can arm
     hears, ref_to = sc.topology.hears(sc.robot_ids), sc.topology.reference_to
     trusts = [f"car-{h}" for h in hears[robot_id]] + (["remote"] if robot_id in ref_to else [])
-    sec = security.for_member(getattr(args, "keys", None), f"car-{robot_id}", sc.fleet, hears, ref_to, trusts,
-                              who=f"firmware {robot_id}")
+    sec = security.for_process(args, sc, f"car-{robot_id}", trusts, who=f"firmware {robot_id}")
     cfg = sec.apply(cfg) if sec is not None else cfg
     return BeaconLink(cfg, sc.fleet, robot_id, hears[robot_id], robot_id in ref_to,
                       beacon_period_s=1.0 / sc.rates.beacon_hz, clock=clock,

@@ -42,7 +42,7 @@ PLANT_TOKEN = "plant"
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     add_process_arguments(p, lockstep_timeout_s=2.0)
-    from comms import security  # issue 22: --keys DIR | --insecure
+    from comms import security  # --keys DIR | --insecure
 
     security.add_arguments(p)
 
@@ -266,11 +266,10 @@ class TruthPublisher:
         from comms.session import ZenohConfig, wait_for_token
 
         self._m = m
-        from comms import security  # security hook (issue 22): TLS + ACL (the plant's truth is not signed)
+        from comms import security  # TLS + ACL; the plant's truth only feeds the log, so it is not signed
 
         zcfg = ZenohConfig.from_dict(sc.zenoh, listen=args.zenoh_listen, connect=args.zenoh_connect)
-        sec = security.for_member(getattr(args, "keys", None), "plant", sc.fleet, sc.topology.hears(sc.robot_ids),
-                                  sc.topology.reference_to, [], signs=False, who="plant")
+        sec = security.for_process(args, sc, "plant", [], signs=False, who="plant")
         self.pub = QueuedPublisher(sec.apply(zcfg) if sec else zcfg)
         for peer in args.wait_peer or []:
             wait_for_token(self.pub.session, m.alive_key(sc.fleet, peer), args.ready_timeout)

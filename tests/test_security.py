@@ -16,7 +16,7 @@ from comms import auth, keystore, security, tls
 from comms import messages as m
 from comms.link import BeaconLink
 from comms.messages import Beacon, Reference, SafetyMode
-from comms.remote import _Publisher
+from comms.remote import ReferencePublisher
 from comms.session import ZenohConfig, free_port, loopback_mesh, open_session
 from tools import cli, keys
 
@@ -193,7 +193,7 @@ def test_replayed_beacons_and_references_are_rejected_and_counted(keydir: pathli
     b = BeaconLink(secured(keydir, "car-B", cfgs[1], acl={"enabled": False}), FLEET, "B", ["A"], False,
                    beacon_period_s=0.5, guard=_guard(keydir, "car-B", ["car-A"]))
     remote_ep = f"tcp/127.0.0.1:{free_port()}"  # peers do not forward: the spy needs a link to each sender
-    remote = _Publisher(secured(keydir, "remote", ZenohConfig(listen=[remote_ep], connect=cfgs[0].listen),
+    remote = ReferencePublisher(secured(keydir, "remote", ZenohConfig(listen=[remote_ep], connect=cfgs[0].listen),
                                 acl={"enabled": False}), FLEET, guard=_guard(keydir, "remote", []))
     spy = open_session(secured(keydir, "recorder", ZenohConfig(connect=[*cfgs[0].listen, *cfgs[1].listen, remote_ep]),
                                acl={"enabled": False}))
@@ -355,3 +355,94 @@ def test_export_gives_a_car_what_it_needs_and_nothing_more(tmp_path: pathlib.Pat
     assert sec is not None and sorted(sec.guard.verifier.keys) == sorted(trusts)
     assert {x["id"] for x in sec.access_control["subjects"]} == {"car-A", "car-B", "car-C", "remote", "plant",
                                                                  "recorder"}
+
+
+def _cli(*argv: str, timeout_s: float = 120) -> "subprocess.CompletedProcess[str]":
+    import subprocess
+    import sys
+
+    return subprocess.run([sys.executable, "-m", "tools.cli", *argv], capture_output=True, text=True,
+                          timeout=timeout_s, cwd=pathlib.Path(__file__).resolve().parent.parent)
+
+
+def _spoil(root: pathlib.Path, how: str, other_ca: pathlib.Path) -> str:
+    """Spoil car A's credentials one way; returns the file the error must name."""
+    if how == "wrong CA":
+        (root / "car-A" / "cert.pem").write_bytes((other_ca / "car-A" / "cert.pem").read_bytes())
+        return r"car-A/cert\.pem: field 'issuer'"
+    if how == "expired":
+        keys.add_member(root, "car-A", ["127.0.0.1"], days=0)  # valid until the moment it was made
+        time.sleep(1.1)
+        return r"car-A/cert\.pem: field 'validity'"
+    if how == "revoked":
+        keys.revoke(root, "car-A")
+        return r"car-A/cert\.pem: field 'serial'.*revoked"
+    if how == "missing key":
+        (root / "car-A" / "key.pem").unlink()
+        return r"car-A/key\.pem: field 'TLS private key'.*missing"
+    os.chmod(root / "car-A" / "hmac.key", 0o644)
+    return r"car-A/hmac\.key: field 'permissions'.*chmod 600"
+
+
+BAD_KEYS = ["wrong CA", "expired", "revoked", "missing key", "permissions"]
+
+
+@pytest.mark.parametrize("how", BAD_KEYS)
+def test_dualbeacon_firmware_with_bad_keys_stops_before_arming(how: str, tmp_path: pathlib.Path,
+                                                               other_ca: pathlib.Path) -> None:
+    """The real ``dualbeacon firmware --keys DIR --arm``: one error naming the file, exit 2, never armed."""
+    import re
+
+    from tests.sitl_helpers import one_car
+
+    root = tmp_path / "fleet"
+    keys.init(root, FLEET, ["A"], ["127.0.0.1"])
+    want = _spoil(root, how, other_ca)
+    r = _cli("firmware", "--scenario", str(one_car(tmp_path, "bad_keys")), "--robot", "A", "--arm",
+             "--bus", f"virtual:bad_keys_{os.getpid()}", "--keys", str(root), "--duration", "1")
+    assert r.returncode == 2, (r.returncode, r.stderr[-800:])
+    assert re.search(want, r.stderr), r.stderr[-800:]
+    assert "Traceback" not in r.stderr and "BALANCING" not in r.stdout + r.stderr, r.stderr[-800:]
+
+
+@pytest.mark.parametrize("how", ["expired", "permissions"])
+def test_dualbeacon_sitl_with_bad_keys_starts_no_child(how: str, tmp_path: pathlib.Path,
+                                                       other_ca: pathlib.Path) -> None:
+    """``dualbeacon sitl --keys DIR`` checks every member's files in the launcher: no child starts."""
+    import re
+
+    from tests.sitl_helpers import one_car
+
+    root = tmp_path / "fleet"
+    keys.init(root, FLEET, ["A"], ["127.0.0.1"])
+    want = _spoil(root, how, other_ca)
+    out = tmp_path / "run"
+    r = _cli("sitl", str(one_car(tmp_path, "bad_keys", fleet=FLEET)), "--out", str(out), "--keys", str(root),
+             "--duration", "1")
+    assert r.returncode == 2, (r.returncode, r.stdout[-500:], r.stderr[-800:])
+    assert re.search(want, r.stderr), r.stderr[-800:]
+    assert not list((out / "logs").glob("firmware-*.log")) if (out / "logs").exists() else True
+    assert not (out / "run.mcap").exists()
+
+
+def test_scenario_key_turns_security_off(tmp_path: pathlib.Path, capsys: pytest.CaptureFixture[str]) -> None:
+    """``security: {insecure: true}`` is ``--insecure`` (said at start), validated, and clashes with --keys."""
+    import argparse
+
+    from base.config import load_scenario
+    from tests.sitl_helpers import one_car
+
+    sc = load_scenario(one_car(tmp_path, "off", security={"insecure": True}))
+    assert sc.security.insecure and not load_scenario(one_car(tmp_path, "on")).security.insecure
+    with pytest.raises(ConfigError, match=r"field 'security.insecure': expected true or false"):
+        load_scenario(one_car(tmp_path, "bad", security={"insecure": "yes"}))
+    with pytest.raises(ConfigError, match=r"field 'security.tls'"):
+        load_scenario(one_car(tmp_path, "bad2", security={"tls": False}))
+    ns = argparse.Namespace(keys=None, insecure=False)
+    assert security.for_process(ns, sc, "car-A", [], who="firmware A") is None
+    assert "firmware A: INSECURE (security.insecure in" in capsys.readouterr().err
+    assert keys.security_args(ns, sc, tmp_path / "out") == ["--insecure"]
+    assert "dualbeacon sitl: INSECURE (security.insecure in" in capsys.readouterr().out
+    assert not (tmp_path / "out" / "keys").exists()
+    with pytest.raises(ConfigError, match=r"field 'security.insecure'.*no --keys"):
+        security.for_process(argparse.Namespace(keys=str(tmp_path), insecure=False), sc, "car-A", [])

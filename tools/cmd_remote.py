@@ -132,8 +132,7 @@ def main(args: argparse.Namespace) -> int:
     duration = args.duration if args.duration is not None else float(sc.duration_s)
     script = ReferenceScript(sc.reference.velocity, sc.reference.x0_m)
     # TLS and the ACL on the session; references signed with the remote's Ed25519 key
-    sec = security.for_member(getattr(args, "keys", None), "remote", fleet, sc.topology.hears(sc.robot_ids),
-                              sc.topology.reference_to, [], who="remote")
+    sec = security.for_process(args, sc, "remote", [], fleet=fleet, who="remote")
     pub = ReferencePublisher(sec.apply(cfg) if sec else cfg, fleet, guard=sec.guard if sec else None)
     try:
         if args.wait_peer and not args.lockstep:

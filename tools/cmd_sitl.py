@@ -49,7 +49,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--speed", type=float, default=1.0, help="real-time mode: this many times faster than real time")
     p.add_argument("--bus", default="auto", metavar="auto|INTERFACE[:CHANNEL]",
                    help="CAN bus shared by all processes (default auto)")
-    from comms import security  # issue 22: --keys DIR | --insecure (default: throwaway keys in OUT/keys)
+    from comms import security  # --keys DIR | --insecure (neither: throwaway keys in OUT/keys)
 
     security.add_arguments(p)
     p.add_argument("--duration", type=float, default=None, help="override the scenario's duration [s]")
@@ -389,7 +389,7 @@ def build_children(sc: Scenario, scenario_path: str, out: pathlib.Path, args: ar
     logs.mkdir(parents=True, exist_ok=True)
     names = (["recorder"] if not args.no_record else []) + [f"firmware-{r}" for r in sc.robot_ids] + ["remote", "plant"]
     mesh = loopback_mesh(len(names))
-    from tools.keys import security_args  # security hook (issue 22): --keys DIR (throwaway ones by default)
+    from tools.keys import security_args  # every child gets the same --keys DIR or --insecure
 
     sec = security_args(args, sc, out)
     zen = {n: [*(x for ep in m.listen for x in ("--zenoh-listen", ep)),

@@ -280,14 +280,43 @@ def throwaway(root: pathlib.Path, fleet: str, cars: list[str]) -> pathlib.Path:
     return root
 
 
+def check_fleet(root: pathlib.Path, cars: list[str]) -> None:
+    """Every file each SITL process will load from ``root``, checked in the launcher before any child starts
+    (so a bad key directory is one error naming the file, and no car arms).
+
+    Raises
+    ------
+    ConfigError
+        A missing file, loose permissions, another CA, an expired or revoked certificate of any member.
+    """
+    members = [member_id("car", c) for c in cars] + list(ROLES)
+    for m in members:
+        ks.credentials(root, m)
+        if m not in ("plant", "recorder"):  # they sign nothing
+            ks.signer(root, m, lambda: 0)
+    ks.verifier(root, members)
+
+
 def security_args(args: argparse.Namespace, sc: Any, out: pathlib.Path) -> list[str]:
     """The launcher's children's security arguments: ``--insecure``, the given ``--keys``, or throwaway keys
-    made in ``OUT/keys`` (announced on stdout, so a run says how it was secured)."""
-    if getattr(args, "insecure", False):
-        print("dualbeacon sitl: INSECURE (--insecure): Zenoh links without TLS, ACL or signatures", flush=True)
+    made in ``OUT/keys`` (announced on stdout, so a run says how it was secured). The scenario's
+    ``security: {insecure: true}`` is ``--insecure``.
+
+    Raises
+    ------
+    ConfigError
+        ``--keys`` with a scenario that says ``security: {insecure: true}``.
+    """
+    from comms.security import insecure_reason
+
+    why = insecure_reason(args, sc)
+    if why and why != "no --keys DIR":
+        print(f"dualbeacon sitl: INSECURE ({why}): Zenoh links without TLS, ACL or signatures", flush=True)
         return ["--insecure"]
     given = getattr(args, "keys", None)
     root = pathlib.Path(given) if given else throwaway(out / "keys", sc.fleet, list(sc.robot_ids))
+    if given:
+        check_fleet(root, list(sc.robot_ids))
     print(f"dualbeacon sitl: secured: mutual TLS, ACL and signed messages, keys in {root}"
           f"{'' if given else ' (throwaway, made for this run)'}", flush=True)
     return ["--keys", str(root)]

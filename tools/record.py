@@ -87,12 +87,15 @@ def _secure(args: argparse.Namespace, zcfg: Any, scen: Any, fleet: str, rec: Rec
     keys_dir = getattr(args, "keys", None)
     if keys_dir and scen is None:
         raise ConfigError("command line", "--keys", "a --scenario too (the ACL comes from its graph)")
-    sec = None if scen is None else security.for_member(
-        keys_dir, "recorder", fleet, scen.topology.hears(scen.robot_ids), scen.topology.reference_to,
-        [f"car-{r}" for r in scen.robot_ids] + ["remote"], signs=False, who="dualbeacon record")
+    why = "no --scenario" if scen is None else security.insecure_reason(args, scen)
+    sec = None if scen is None else security.for_process(
+        args, scen, "recorder", [f"car-{r}" for r in scen.robot_ids] + ["remote"], signs=False, fleet=fleet,
+        who="dualbeacon record")
     if sec is not None:
         zcfg, rec.guard = sec.apply(zcfg), sec.guard
-    log.metadata("security", {"secured": str(sec is not None).lower(), "keys": keys_dir or ""})
+    # what made the run unsecured, when it was: --insecure, the scenario's security.insecure, or no keys
+    log.metadata("security", {"secured": str(sec is not None).lower(), "keys": keys_dir or "",
+                              "insecure_because": why or ""})
     return zcfg
 
 

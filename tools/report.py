@@ -236,7 +236,7 @@ def what_happened(data: RunData, log: pathlib.Path | None = None) -> list[str]:
 
 
 def security_line(run: str) -> str | None:
-    """Whether the run was secured, and the Zenoh messages its recorder rejected by reason (issue 22);
+    """Whether the run was secured, and the Zenoh messages its recorder rejected by reason;
     None for a log without the recorder's ``security`` metadata (``sim``, older logs)."""
     from mcap.reader import make_reader
 
