@@ -446,3 +446,80 @@ def test_scenario_key_turns_security_off(tmp_path: pathlib.Path, capsys: pytest.
     assert not (tmp_path / "out" / "keys").exists()
     with pytest.raises(ConfigError, match=r"field 'security.insecure'.*no --keys"):
         security.for_process(argparse.Namespace(keys=str(tmp_path), insecure=False), sc, "car-A", [])
+
+
+def test_recorder_logs_rejections_and_tags_that_resim_verifies(keydir: pathlib.Path, tmp_path: pathlib.Path) -> None:
+    """A real MCAP file from the recorder: verified beacons and references carry their trailer, what was refused
+    is on ``/zenoh/rejected`` with reason and claimed sender, ``dualbeacon report``'s security line counts it,
+    and the tag check verifies the log with the keys and catches an edited value."""
+    import json as _json
+
+    from mcap.reader import make_reader
+
+    from tools import schemas
+    from tools.mcaplog import AsyncMcapLog
+    from tools.recorder.recorder import Recorder
+    from tools.report import security_line
+    from tools.resim.tags import check_tags
+
+    path = tmp_path / "run.mcap"
+    log = AsyncMcapLog(path)
+    log.metadata("recording", {"fleet": FLEET})
+    log.metadata("security", {"secured": "true", "keys": str(keydir), "insecure_because": ""})
+    rec = Recorder(log, robots={1: "A", 2: "B"})
+    rec.guard = auth.Guard(None, keystore.verifier(keydir, ["car-A", "car-B", "remote"]))
+    sign_a = keystore.signer(keydir, "car-A", auth.wall_us)
+    sign_b = keystore.signer(keydir, "car-B", auth.wall_us)
+    sign_r = keystore.signer(keydir, "remote", auth.wall_us)
+    ka, kr = m.beacon_key(FLEET, "A"), m.reference_key(FLEET)
+    good = []
+    for i in range(5):
+        p = sign_a.sign(ka, m.encode_beacon(Beacon(time.time(), "A", i, 0.1 * i, 0.5, 0.1 * i, 0.5,
+                                                   SafetyMode.BALANCING)))
+        rec.on_zenoh(ka, p)
+        good.append(p)
+        rec.on_zenoh(kr, sign_r.sign(kr, m.encode_reference(Reference(time.time(), i, 0.0, 0.5))))
+    rec.on_zenoh(ka, good[1])                                                       # replay
+    rec.on_zenoh(ka, sign_b.sign(ka, m.encode_beacon(Beacon(time.time(), "A", 9, 0, 0, 0, 0,
+                                                            SafetyMode.BALANCING))))  # B signing A's beacon
+    rec.on_zenoh(kr, m.encode_reference(Reference(time.time(), 10_000_000, 0.0, 1.5)))  # unsigned
+    rec.finish()
+    log.close()
+
+    with path.open("rb") as f:
+        msgs = [(ch.topic, _json.loads(x.data)) for _s, ch, x in make_reader(f).iter_messages()]
+    rejected = [d for t, d in msgs if t == "/zenoh/rejected"]
+    assert [(d["reason"], d["sender_claimed"]) for d in rejected] == [
+        ("replay", "car-A"), ("key_mismatch", "car-B"), ("unsigned", "")], rejected
+    assert rejected[-1]["rejected_total"] == 3 and rejected[-1]["key"] == kr
+    beacons = [d for t, d in msgs if t == "/robot/A/beacon"]
+    assert len(beacons) == 5 and all(len(base64_decode(d["signed_trailer_b64"])) == 37 for d in beacons)
+    line = security_line(str(path))
+    assert line is not None and line.startswith("security: secured"), line
+    assert "3 {'key_mismatch': 1, 'replay': 1, 'unsigned': 1}" in line and "'car-B': 1" in line, line
+
+    tags = check_tags(str(path), str(keydir))
+    assert (tags.verified, tags.failed, tags.untagged) == (10, {}, 0), tags
+    assert "10 verified" in tags.text()
+    other = tmp_path / "other_keys"
+    keys.init(other, FLEET, ["A", "B"], ["127.0.0.1"])
+    assert check_tags(str(path), str(other)).failed == {"bad_tag": 10}      # another fleet's keys
+    assert check_tags(str(path), "").unchecked == 10
+
+    # a log whose value was edited after the run: its tag no longer verifies
+    edited = tmp_path / "edited.mcap"
+    out = AsyncMcapLog(edited)
+    out.metadata("recording", {"fleet": FLEET})
+    out.add_channel("/robot/A/beacon", *schemas.beacon())
+    for d in beacons:
+        out.write("/robot/A/beacon", int(d["timestamp_s"] * 1e9), {**d, "v_m_s": 1.5} if d["seq"] == 3 else d)
+    out.close()
+    bad = check_tags(str(edited), str(keydir))
+    assert bad.verified == 4 and bad.failed == {"bad_tag": 1}, bad
+    assert not bad.ok() and "FAILED 1" in bad.text() and "/robot/A/beacon" in bad.first_failure
+
+
+def base64_decode(s: str) -> bytes:
+    import base64
+
+    return base64.b64decode(s)

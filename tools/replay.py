@@ -125,7 +125,8 @@ def play(frames: Iterable[tuple[float, Frame]], send: Callable[[Frame], None], s
     return st
 
 
-def resim(log_path: str, robot: str | None = None, as_json: bool = False, out: Any = None) -> int:
+def resim(log_path: str, robot: str | None = None, as_json: bool = False, out: Any = None,
+          keys_dir: str | None = None) -> int:
     """Re-run each car's firmware on the logged sensor frames and compare its motor commands.
 
     The work is in :mod:`tools.resim`; this prints its table (or JSON) and picks the exit code.
@@ -140,12 +141,16 @@ def resim(log_path: str, robot: str | None = None, as_json: bool = False, out: A
         Print one JSON document instead of the table.
     out : file, optional
         Where to print (default stdout).
+    keys_dir : str, optional
+        The run's key directory, to verify the logged tags (default: the one the log names, else
+        ``keys/`` beside it).
 
     Returns
     -------
     int
         0 when every command is identical (lockstep log) or for any real-time log
-        (exact agreement is not expected there); 1 on a mismatch in a lockstep log.
+        (exact agreement is not expected there); 1 on a mismatch in a lockstep log, or a logged tag
+        that does not verify.
 
     Raises
     ------
@@ -157,7 +162,7 @@ def resim(log_path: str, robot: str | None = None, as_json: bool = False, out: A
     from tools.resim import format_report, report_json, resim_log
 
     out = out or sys.stdout
-    rep = resim_log(log_path, robot)
+    rep = resim_log(log_path, robot, keys_dir)
     if as_json:
         print(json.dumps(report_json(rep), indent=2), file=out)
     else:
@@ -177,11 +182,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "commands with the logged ones (exact for a lockstep log)")
     parser.add_argument("--robot", metavar="ID", default=None, help="--resim: only this car")
     parser.add_argument("--json", action="store_true", help="--resim: print a JSON report instead of the table")
+    parser.add_argument("--keys", metavar="DIR", default=None,
+                        help="--resim: the run's key directory, to verify the logged beacons' and references' tags "
+                             "(default: the one the log names, else keys/ beside it)")
 
 
 def main(args: argparse.Namespace) -> int:
     if args.resim:
-        return resim(args.log, robot=args.robot, as_json=args.json)
+        return resim(args.log, robot=args.robot, as_json=args.json, keys_dir=args.keys)
     if not args.bus:
         raise ConfigError("--bus", "bus", "INTERFACE[:CHANNEL] (or --resim)")
     frames = logged_frames(args.log)

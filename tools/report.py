@@ -236,27 +236,43 @@ def what_happened(data: RunData, log: pathlib.Path | None = None) -> list[str]:
 
 
 def security_line(run: str) -> str | None:
-    """Whether the run was secured, and the Zenoh messages its recorder rejected by reason;
-    None for a log without the recorder's ``security`` metadata (``sim``, older logs)."""
+    """Whether the run was secured (or why not), and the Zenoh messages its recorder rejected, by reason and
+    by the sender they claimed (its ``/zenoh/rejected`` topic; the ``loss_summary`` totals when the log has
+    no such topic); None for a log without the recorder's ``security`` metadata (``sim``, older logs)."""
     from mcap.reader import make_reader
 
     p = pathlib.Path(run)
     p = p if p.suffix == ".mcap" else p / "run.mcap"
-    sec = rejected = None
+    sec = summary = None
+    reasons: dict[str, int] = {}
+    claimed: dict[str, int] = {}
     try:
         with p.open("rb") as f:
-            for m in make_reader(f).iter_metadata():
+            reader = make_reader(f)
+            for m in reader.iter_metadata():
                 if m.name == "security":
                     sec = dict(m.metadata)
                 elif m.name == "loss_summary":
-                    rejected = json.loads(m.metadata.get("zenoh_rejected", "{}"))
+                    summary = json.loads(m.metadata.get("zenoh_rejected", "{}"))
+            f.seek(0)
+            for _s, _ch, msg in make_reader(f).iter_messages(topics=["/zenoh/rejected"]):
+                d = json.loads(msg.data)
+                reasons[d["reason"]] = reasons.get(d["reason"], 0) + 1
+                who = d.get("sender_claimed") or "(unsigned)"
+                claimed[who] = claimed.get(who, 0) + 1
     except Exception:  # noqa: BLE001 - the claims above were read from the same file; this line is extra
-        return None
+        if sec is None:
+            return None
     if sec is None:
         return None
-    how = "secured (mutual TLS, ACL, signed beacons and references)" if sec.get("secured") == "true" else "INSECURE"
-    got = {k: v for k, v in (rejected or {}).items() if v}
-    return f"security: {how}; Zenoh messages the recorder rejected: {got or 'none'}"
+    why = sec.get("insecure_because")
+    how = ("secured (mutual TLS, ACL, signed beacons and references)" if sec.get("secured") == "true"
+           else f"INSECURE ({why})" if why else "INSECURE")
+    got = dict(sorted(reasons.items())) or {k: v for k, v in (summary or {}).items() if v}
+    if not got:
+        return f"security: {how}; Zenoh messages the recorder rejected: none"
+    by = f", claiming to be {dict(sorted(claimed.items()))}" if claimed else ""
+    return f"security: {how}; Zenoh messages the recorder rejected: {sum(got.values())} {got}{by}"
 
 
 def main(args: argparse.Namespace) -> int:

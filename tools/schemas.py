@@ -198,6 +198,24 @@ def decode_error() -> tuple[str, dict[str, Any]]:
     )
 
 
+def zenoh_rejected() -> tuple[str, dict[str, Any]]:
+    """``dualbeacon.ZenohRejected``: a Zenoh message the recorder refused (bad tag, replay, ...), and why."""
+    return "dualbeacon.ZenohRejected", _obj(
+        "dualbeacon.ZenohRejected", "A beacon or reference the recorder rejected; timestamp_s is its receive time.",
+        {
+            "key": {"type": "string", "description": "the Zenoh key it arrived on"},
+            "sender_claimed": {"type": "string",
+                               "description": "the member id its trailer names (unchecked; empty when unsigned)"},
+            "reason": {"type": "string", "description": "unsigned, bad_tag, unknown_sender, key_mismatch, replay, "
+                                                        "future, or a decode reason of comms.messages"},
+            "detail": _STR,
+            "payload_bytes": {"type": "integer", "minimum": 0},
+            "rejected_total": {"type": "integer", "description": "Zenoh messages rejected so far in this recording"},
+        },
+        ["key", "sender_claimed", "reason", "rejected_total"],
+    )
+
+
 def decoded_frame_generic() -> tuple[str, dict[str, Any]]:
     """``dualbeacon.DecodedFrame``: DBC-decoded signals when the message is not known in advance."""
     return "dualbeacon.DecodedFrame", _obj(
@@ -425,6 +443,7 @@ _ROUTES: list[tuple[re.Pattern[str], Any]] = [
     (re.compile(r"^/can/decode_errors$"), decode_error),
     (re.compile(r"^/can/[^/]+$"), can_frame),
     (re.compile(r"^/reference$"), reference),
+    (re.compile(r"^/zenoh/rejected$"), zenoh_rejected),
     (re.compile(r"^/formation/gaps$"), formation_gaps),
     (re.compile(r"^/events$"), log),
     (re.compile(r"^/viz/scene$"), scene_update),
@@ -460,5 +479,5 @@ def schema_for_topic(topic: str) -> tuple[str, Schema]:
 
 
 #: Every schema function, for tests and ``dualbeacon log info``.
-ALL_SCHEMAS = (plant_state, telemetry, beacon, reference, can_frame, decode_error, decoded_frame_generic,
+ALL_SCHEMAS = (plant_state, telemetry, beacon, reference, can_frame, decode_error, zenoh_rejected, decoded_frame_generic,
                formation_gaps, log, scene_update, frame_transforms)

@@ -10,23 +10,30 @@ What is written
 ``/robot/<id>/beacon``                  Zenoh beacons
 ``/robot/<id>/telemetry``               firmware telemetry
 ``/reference``                          the remote's reference
+``/zenoh/rejected``                     beacons and references refused (bad tag, replay, ...) and why
 ``/plant/<id>/state``                   plant ground truth (:meth:`Recorder.on_plant_state`)
 ``/viz/scene``, ``/tf``                 fleet 3D view (:meth:`Recorder.tick`)
 ``/formation/gaps``                     ``gap_<A>_<B>_m`` between consecutive cars
 ``/events``                             mode changes, faults, degraded neighbours, gaps
 ======================================  ================================================
 
+In a secured run, each logged beacon and reference carries ``signed_trailer_b64``: the tag and
+signed head its sender appended (:mod:`comms.auth`), so ``dualbeacon replay --resim`` re-encodes the
+logged fields and verifies them with the run's keys (37 bytes a beacon, not the whole payload).
+
 Robot ids: CAN node ids map to robot ids through the scenario's robots
 (``node_id``); an unknown node is named ``node<N>``.
 """
 from __future__ import annotations
 
+import base64
 import json
 import threading
 import time
 from typing import TYPE_CHECKING, Any, Callable, Mapping, Union
 
 from base.errors import BeaconRejected, FrameRejected, ProtocolError
+from comms import auth
 from comms import messages as zm
 from hal import codec
 from hal.frames import Frame
@@ -46,6 +53,8 @@ HEARTBEAT_NODE = schemas.HEARTBEAT_NODE
 _MODE_NAMES = {m: m.name.lower() for m in zm.SafetyMode}  # as written in beacon and telemetry messages
 _MAX_CACHED_KEYS = 4096  # Zenoh keys whose parse is cached (a flood of distinct keys is not cached)
 RecordingLog = Union["AsyncMcapLog", "TeeLog"]
+#: Rejections of one reason that also become an ``/events`` entry (all of them are in ``/zenoh/rejected``).
+REJECTED_EVENTS = 20
 
 
 def publish_ns(timestamp_s: float) -> int:
@@ -234,9 +243,11 @@ class Recorder:
                 return
             if len(self._key_kinds) < _MAX_CACHED_KEYS:
                 self._key_kinds[key] = kind
+        raw, trailer = payload, None
         try:
             if self.guard is not None and kind in ("beacon", "reference"):
                 payload = self.guard.open(key, payload)
+                trailer = base64.b64encode(raw[len(payload):]).decode("ascii")
             if kind == "telemetry":
                 t = zm.decode_telemetry(payload, key)
                 rid = t.robot_id
@@ -257,6 +268,8 @@ class Recorder:
                 d = {"timestamp_s": b.timestamp_s, "sender": rid, "seq": b.seq, "x_m": b.x_m,
                      "v_m_s": b.v_m_s, "obs_x_m": b.obs_x_m, "obs_v_m_s": b.obs_v_m_s,
                      "mode": mode, "version": zm.VERSION}
+                if trailer is not None:
+                    d["signed_trailer_b64"] = trailer
                 self._seq(t_ns, f"beacon/{rid}", b.seq)
                 topic = self._topics.get(("beacon", rid)) or self._zenoh_topic("beacon", rid)
                 self.log.write(topic, t_ns, d, publish_ns(b.timestamp_s))
@@ -266,9 +279,11 @@ class Recorder:
                 r = zm.decode_reference(payload, key)
                 self._seq(t_ns, "reference", r.seq)
                 self._channel("/reference", schemas.reference)
-                self.log.write("/reference", t_ns, {"timestamp_s": r.timestamp_s, "seq": r.seq, "x_m": r.x_m,
-                                                    "v_m_s": r.v_m_s, "a_m_s2": r.a_m_s2, "version": zm.VERSION},
-                               publish_ns(r.timestamp_s))
+                d = {"timestamp_s": r.timestamp_s, "seq": r.seq, "x_m": r.x_m, "v_m_s": r.v_m_s,
+                     "a_m_s2": r.a_m_s2, "version": zm.VERSION}
+                if trailer is not None:
+                    d["signed_trailer_b64"] = trailer
+                self.log.write("/reference", t_ns, d, publish_ns(r.timestamp_s))
             elif kind == "plant":  # the SITL plant's ground truth of every car, a few steps a message
                 batch = zm.decode_plant_truth_batch(payload)
                 for pt, sampled_s in zip(batch.steps, batch.sampled_s):
@@ -282,6 +297,20 @@ class Recorder:
         except BeaconRejected as exc:
             with self._zen_lock:
                 self.loss.zenoh_rejected[exc.reason] = self.loss.zenoh_rejected.get(exc.reason, 0) + 1
+                total = sum(self.loss.zenoh_rejected.values())
+            self._rejected(t_ns, key, raw, exc, total)
+
+    def _rejected(self, t_ns: int, key: str, raw: bytes, exc: BeaconRejected, total: int) -> None:
+        """One ``/zenoh/rejected`` entry, and an event for the first few of each reason (a flood stays one topic)."""
+        try:
+            claimed = auth.split(raw).sender
+        except BeaconRejected:
+            claimed = ""
+        self._channel("/zenoh/rejected", schemas.zenoh_rejected)
+        self.log.write("/zenoh/rejected", t_ns, {
+            "timestamp_s": t_ns / 1e9, "key": key, "sender_claimed": claimed, "reason": exc.reason,
+            "detail": str(exc)[:200], "payload_bytes": len(raw), "rejected_total": total, "version": zm.VERSION})
+        if self.loss.zenoh_rejected.get(exc.reason, 0) <= REJECTED_EVENTS:
             self.event(t_ns, fx.WARNING, f"rejected {key}: {exc}", "recorder")
 
     def _zenoh_topic(self, kind: str, robot: str) -> str:

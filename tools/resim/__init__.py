@@ -14,6 +14,7 @@ references). It is driven by the firmware's own ``start_up`` and ``run_lockstep`
 - :mod:`tools.resim.standins`: the log-backed bus, HAL and link.
 - :mod:`tools.resim.compare`: setting the commands against the logged ones (pure).
 - :mod:`tools.resim.report`: the results, as a table or JSON (pure).
+- :mod:`tools.resim.tags`: the logged beacons' and references' tags, verified with the run's keys.
 """
 from __future__ import annotations
 
@@ -22,7 +23,8 @@ from tools.resim.log import LoggedFrame, ResimLog, detect_lockstep, logged_comma
 from tools.resim.report import ResimReport, RobotResult, format_report, report_json
 from tools.resim.run import resim_log, resim_robot
 from tools.resim.standins import LogBus, LogCarIO, LogLink
+from tools.resim.tags import TagCheck, check_tags, keys_dir_of
 
 __all__ = ["CommandValue", "LogBus", "LogCarIO", "LogLink", "LoggedFrame", "Mismatch", "ResimLog", "ResimReport",
-           "RobotResult", "compare_commands", "detect_lockstep", "format_report", "logged_commands", "read_log",
+           "RobotResult", "TagCheck", "check_tags", "compare_commands", "detect_lockstep", "format_report", "logged_commands", "keys_dir_of", "read_log",
            "report_json", "resim_log", "resim_robot"]

@@ -5,6 +5,7 @@ from dataclasses import asdict, dataclass, field
 from typing import Any
 
 from tools.resim.compare import Mismatch
+from tools.resim.tags import TagCheck
 
 
 @dataclass
@@ -49,9 +50,12 @@ class ResimReport:
     basis: str
     robots: list[RobotResult]
     recorder_can_gaps: int | None = None
+    tags: TagCheck | None = None         #: the logged beacons' and references' tags (None: not checked)
 
     def ok(self) -> bool:
-        """Lockstep: every car exact. Real time: always (exact agreement is not expected)."""
+        """No logged tag failed, and in lockstep every car exact (in real time exact agreement is not expected)."""
+        if self.tags is not None and not self.tags.ok():
+            return False
         return all(r.exact() for r in self.robots) if self.lockstep else True
 
 
@@ -76,6 +80,8 @@ def format_report(rep: ResimReport) -> str:
     if rep.recorder_can_gaps:
         lines.append(f"  the recorder lost {rep.recorder_can_gaps} CAN frame(s) in this log (counter gaps in its "
                      f"loss_summary): the cars' inputs are incomplete, so agreement ends where frames are missing")
+    if rep.tags is not None:
+        lines.append(rep.tags.text())
     head = ("robot", "node", "logged", "resim", "compared", "same bytes", "same values", "max |dT| N·m",
             "first mismatch")
     rows = []
@@ -107,8 +113,11 @@ def format_report(rep: ResimReport) -> str:
         if not rep.lockstep:
             lines.append(f"  {r.robot}: mean |dT| {r.mean_abs_dtorque_nm:.4f} N·m, max |dT| "
                          f"{r.max_abs_dtorque_nm:.4f} N·m, enable differs in {r.enable_differs} of {r.compared}")
+    if rep.tags is not None and not rep.tags.ok():
+        lines.append("resim: TAGS FAILED: logged beacons or references are not what their senders signed")
     if rep.lockstep:
-        lines.append("resim: EXACT: every motor command identical" if rep.ok()
+        exact = all(r.exact() for r in rep.robots)
+        lines.append("resim: EXACT: every motor command identical" if exact
                      else "resim: MISMATCH: the re-simulated commands differ from the log")
     else:
         lines.append("resim: done (real-time log: statistics only)")
@@ -124,4 +133,5 @@ def report_json(rep: ResimReport) -> dict[str, Any]:
         robots.append(d)
     return {"log": rep.path, "scenario": rep.scenario, "lockstep": rep.lockstep, "basis": rep.basis,
             "exact_expected": rep.lockstep, "recorder_can_gaps": rep.recorder_can_gaps, "ok": rep.ok(),
+            "tags": asdict(rep.tags) if rep.tags is not None else None,
             "robots": robots}

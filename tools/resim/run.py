@@ -7,6 +7,7 @@ from tools.resim.compare import compare_commands
 from tools.resim.log import ResimLog, detect_lockstep, logged_commands, read_log
 from tools.resim.report import ResimReport, RobotResult
 from tools.resim.standins import LogCarIO, LogLink
+from tools.resim.tags import check_tags, keys_dir_of
 
 
 def resim_robot(log: ResimLog, robot_id: str, lockstep: bool, timeout_s: float = 1.0) -> RobotResult:
@@ -68,13 +69,24 @@ def resim_robot(log: ResimLog, robot_id: str, lockstep: bool, timeout_s: float =
                        link.missing_beacons)
 
 
-def resim_log(path: str, robot: str | None = None) -> ResimReport:
-    """Re-simulate every car of a log (or one) and compare its motor commands.
+def resim_log(path: str, robot: str | None = None, keys_dir: str | None = None) -> ResimReport:
+    """Re-simulate every car of a log (or one), compare its motor commands, and verify the logged tags.
+
+    Parameters
+    ----------
+    path : str
+        The MCAP file.
+    robot : str or None
+        Only this car.
+    keys_dir : str or None
+        The run's key directory (default: as :func:`tools.resim.tags.keys_dir_of` finds it).
 
     Raises
     ------
     LogError
         See :func:`read_log` and :func:`resim_robot`.
+    ConfigError
+        A bad key directory.
     """
     log = read_log(path)
     ids = log.scenario.robot_ids
@@ -83,4 +95,5 @@ def resim_log(path: str, robot: str | None = None) -> ResimReport:
                        f"(robots: {', '.join(ids)})")
     lockstep, basis = detect_lockstep(log)
     results = [resim_robot(log, r, lockstep) for r in ([robot] if robot else ids)]
-    return ResimReport(path, log.scenario.name, lockstep, basis, results, log.recorder_can_gaps)
+    tags = check_tags(path, keys_dir_of(path, keys_dir))
+    return ResimReport(path, log.scenario.name, lockstep, basis, results, log.recorder_can_gaps, tags)
