@@ -61,7 +61,7 @@ _HEAD_PACK = HEAD_STRUCT.pack
 AUTH_REJECT_REASONS = ("unsigned", "bad_tag", "unknown_sender", "key_mismatch", "replay", "future")
 
 #: Member ids: a role, or ``car-<robot id>``.
-MEMBER_RE = re.compile(r"^(remote|recorder|plant|car-[A-Za-z0-9_]{1,16})$")
+MEMBER_RE = re.compile(r"^(remote|recorder|plant|router|car-[A-Za-z0-9_]{1,16})$")
 
 #: Default window [us] below a sender's newest timestamp in which a not-yet-seen one is still accepted
 #: (two paths to one receiver, e.g. a router and a direct link, may reorder).
@@ -80,7 +80,7 @@ def member_id(role: str, robot: str | None = None) -> str:
     Parameters
     ----------
     role : str
-        ``car``, ``remote``, ``recorder`` or ``plant``.
+        ``car``, ``remote``, ``recorder``, ``plant`` or ``router`` (a ``zenohd``, which signs nothing).
     robot : str or None
         The car's robot id (``car`` only).
 
@@ -91,7 +91,7 @@ def member_id(role: str, robot: str | None = None) -> str:
     """
     mid = f"car-{robot}" if role == "car" else role
     if (role == "car") != (robot is not None) or not MEMBER_RE.match(mid):
-        raise ProtocolError(f"member {role!r} {robot!r}: expected car + a robot id, or remote, recorder, plant")
+        raise ProtocolError(f"member {role!r} {robot!r}: expected car + a robot id, or remote, recorder, plant, router")
     return mid
 
 

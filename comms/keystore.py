@@ -7,7 +7,7 @@
     DIR/crl.pem                the revocation list, signed by the CA
     DIR/<member>/cert.pem      the member's certificate: CN = member id, SAN = its IP addresses
     DIR/<member>/key.pem       its TLS private key, EC P-256 (0600)
-    DIR/<member>/hmac.key      a car's, the recorder's or the plant's HMAC secret, hex (0600)
+    DIR/<member>/hmac.key      a car's, the recorder's or the plant's HMAC secret, hex (0600; a router has none)
     DIR/<member>/ed25519.key   the remote's Ed25519 signing key (0600), and ed25519.pub
 
 Every loader checks, before anything opens: the file exists, a private key is readable by its owner
@@ -98,7 +98,7 @@ def check_certificate(root: str | os.PathLike[str], member: str, now: dt.datetim
     """
     root = pathlib.Path(root)
     if not MEMBER_RE.match(member):
-        raise ConfigError(str(root), "member", "car-<robot id>, remote, recorder or plant", member)
+        raise ConfigError(str(root), "member", "car-<robot id>, remote, recorder, plant or router", member)
     path = root / member / CERT
     ca, cert = _pem_cert(root / CA_CERT, "CA certificate"), _pem_cert(path, "certificate")
     try:

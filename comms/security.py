@@ -109,8 +109,8 @@ def for_member(keys_dir: str | None, member: str, fleet: str, hears: Mapping[str
               file=sys.stderr, flush=True)
         return None
     hears = {r: list(h) for r, h in hears.items()}
-    revoked_ids = [m for m in [*(auth.member_id("car", r) for r in hears), "remote", "plant", "recorder"]
-                   if _revoked(keys_dir, m)]
+    revoked_ids = [m for m in [*(auth.member_id("car", r) for r in hears), "remote", "plant", "recorder", "router"]
+                   if is_revoked(keys_dir, m)]
     access = tls.acl(fleet, tls.rights(fleet, hears, reference_to), revoked_ids)
     signer = keystore.signer(keys_dir, member, auth.wall_us) if signs else None
     creds = keystore.credentials(keys_dir, member)
@@ -118,7 +118,7 @@ def for_member(keys_dir: str | None, member: str, fleet: str, hears: Mapping[str
     return Security(member, creds, access, guard)
 
 
-def _revoked(keys_dir: str, member: str) -> bool:
+def is_revoked(keys_dir: str, member: str) -> bool:
     """True for a member whose certificate is here and revoked or expired. A member whose certificate is not
     here keeps its place in the ACL (its CA-signed certificate is its name); so every machine holds every
     member's public ``cert.pem``, and a revocation reaches the ACL."""

@@ -60,7 +60,8 @@ def rights(fleet: str, hears: Mapping[str, Iterable[str]], reference_to: Iterabl
     A car puts only its own beacon and telemetry and holds only its own token; it subscribes to the
     beacons of the cars it hears, and to the reference and commands when it is in ``reference_to``.
     Only the remote puts the reference and commands; the plant puts its truth; the recorder only
-    subscribes (to everything of the fleet). Everyone may watch the fleet's liveliness tokens.
+    subscribes (to everything of the fleet); a ``zenohd`` router forwards everything of the fleet.
+    Everyone may watch the fleet's liveliness tokens.
 
     Parameters
     ----------
@@ -87,6 +88,10 @@ def rights(fleet: str, hears: Mapping[str, Iterable[str]], reference_to: Iterabl
     out["remote"] = Rights(put=(msg.reference_key(fleet), command_wildcard(fleet)), token=msg.alive_key(fleet, "remote"))
     out["plant"] = Rights(put=(msg.plant_key(fleet),), token=msg.alive_key(fleet, "plant"))
     out["recorder"] = Rights(subscribe=(msg.fleet_wildcard(fleet),), token=msg.alive_key(fleet, "recorder"))
+    # a zenohd forwards every member's traffic, so whoever it links to lets it through on the fleet's keys;
+    # the router's own ACL judges each member at its ingress, and the tags hold end to end beyond it
+    out["router"] = Rights(put=(msg.fleet_wildcard(fleet),), subscribe=(msg.fleet_wildcard(fleet),),
+                           token=msg.alive_wildcard(fleet))
     return out
 
 

@@ -86,6 +86,10 @@ def test_resim_of_lockstep_log_is_exact(lockstep_log):
     code, rep = _resim_json(lockstep_log)
     assert code == 0, _cli("replay", lockstep_log, "--resim").stdout
     assert rep["lockstep"] and rep["ok"]
+    # the run was secured with throwaway keys in OUT/keys: every logged beacon and reference verifies with them
+    tags = rep["tags"]
+    assert tags["keys"] == str(lockstep_log.parent / "keys") and tags["failed"] == {}, tags
+    assert tags["verified"] > 100 and tags["untagged"] == 0, tags
     assert [r["robot"] for r in rep["robots"]] == ["A", "B", "C"]
     for r in rep["robots"]:
         assert r["compared"] > 0

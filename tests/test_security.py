@@ -293,7 +293,7 @@ def test_keys_cli_never_prints_a_secret(tmp_path: pathlib.Path, capsys: pytest.C
     assert "PRIVATE KEY" not in text and not any(s in text for s in secrets)
     assert "refusing to overwrite" in text
     assert sorted(p.name for p in root.iterdir()) == sorted(["ca.key", "ca.pem", "crl.pem", "car-A", "car-B",
-                                                            "car-D", "plant", "recorder", "remote"])
+                                                            "car-D", "plant", "recorder", "remote", "router"])
     assert len(keystore.revoked_serials(root)) == 1
 
 
@@ -310,7 +310,7 @@ def test_process_security_from_the_command_line(tmp_path: pathlib.Path, capsys: 
     sec = security.for_member(str(root), "car-A", FLEET, hears, ["A"], ["car-B", "remote"])
     assert sec is not None and sec.guard.signer.sender == "car-A"
     assert sorted(sec.guard.verifier.keys) == ["remote"]  # B revoked
-    assert {s_["id"] for s_ in sec.access_control["subjects"]} == {"car-A", "remote", "plant", "recorder"}
+    assert {s_["id"] for s_ in sec.access_control["subjects"]} == {"car-A", "remote", "plant", "recorder", "router"}
     cfg = sec.apply(ZenohConfig(listen=["tcp/127.0.0.1:7000"]))
     assert cfg.listen == ["tls/127.0.0.1:7000"] and cfg.extra["access_control"]["default_permission"] == "deny"
     os.chmod(root / "car-A" / "hmac.key", 0o640)
@@ -354,7 +354,7 @@ def test_export_gives_a_car_what_it_needs_and_nothing_more(tmp_path: pathlib.Pat
     sec = security.for_member(str(out), f"car-{car}", s_.fleet, hears, s_.topology.reference_to, trusts)
     assert sec is not None and sorted(sec.guard.verifier.keys) == sorted(trusts)
     assert {x["id"] for x in sec.access_control["subjects"]} == {"car-A", "car-B", "car-C", "remote", "plant",
-                                                                 "recorder"}
+                                                                 "recorder", "router"}
 
 
 def _cli(*argv: str, timeout_s: float = 120) -> "subprocess.CompletedProcess[str]":
@@ -523,3 +523,70 @@ def base64_decode(s: str) -> bytes:
     import base64
 
     return base64.b64decode(s)
+
+
+def test_zenohd_style_router_forwards_members_and_applies_the_acl(keydir: pathlib.Path, sessions: list,
+                                                                  tmp_path: pathlib.Path) -> None:
+    """A session in ``mode: router`` from ``dualbeacon keys zenohd``'s config (mutual TLS, the router's
+    certificate, the generated ACL); cars and the recorder as clients of it, no link between them: car A's
+    signed beacon reaches B and the recorder through it; car B's certificate putting A's beacon or the
+    reference is denied at the router; a client with another CA's certificate gets no session."""
+    import json as _json
+    from tests.sitl_helpers import write_scenario
+
+    from base.config import load_scenario
+
+    sc = load_scenario(write_scenario(tmp_path, "first_order_directed", "routed", fleet=FLEET,
+                                      robots=[{"id": r, "offset": 2.0 * i, "x0": 0.0} for i, r in enumerate(CARS)],
+                                      topology={"directed": True, "edges": [["A", "B"], ["B", "C"], ["A", "C"]],
+                                                "reference_to": ["A"]}))
+    ep = f"tcp/127.0.0.1:{free_port()}"
+    cfg = keys.router_config(keydir, sc, [ep])
+    assert cfg["mode"] == "router" and cfg["listen"]["endpoints"] == [tls.tls_endpoint(ep)]
+    assert cfg["transport"]["link"]["tls"]["enable_mtls"] is True
+    assert {s_["id"] for s_ in cfg["access_control"]["subjects"]} >= {"car-A", "car-B", "remote", "router"}
+    _json.dumps(cfg)  # what `keys zenohd` prints
+    t = "transport/link/tls"
+    extra = {f"{t}/{k}": v for k, v in cfg["transport"]["link"]["tls"].items()}
+    extra["access_control"] = cfg["access_control"]
+    router = open_session(ZenohConfig(mode="router", listen=cfg["listen"]["endpoints"], lease_ms=LEASE_MS, extra=extra))
+    sessions.append(router)
+    hears = sc.topology.hears(sc.robot_ids)
+    assert "A" in hears["B"] and "B" not in hears["A"]
+
+    def client(member: str, root: pathlib.Path = keydir) -> zenoh.Session:
+        s = open_session(tls.secure(ZenohConfig(mode="client", connect=cfg["listen"]["endpoints"], lease_ms=LEASE_MS),
+                                    keystore.credentials(root, member), None))
+        sessions.append(s)
+        return s
+
+    car_a, car_b, rec, remote = client("car-A"), client("car-B"), client("recorder"), client("remote")
+    at_b, at_rec = _collect(car_b, m.beacon_key(FLEET, "A")), _collect(rec, m.fleet_wildcard(FLEET))
+    ref_at_a = _collect(car_a, m.reference_key(FLEET))
+    sign_a = keystore.signer(keydir, "car-A", auth.wall_us)
+    verify_b = auth.Guard(None, keystore.verifier(keydir, ["car-A"]))
+    ka = m.beacon_key(FLEET, "A")
+
+    def beacon_a() -> None:
+        car_a.put(ka, sign_a.sign(ka, m.encode_beacon(Beacon(time.time(), "A", 1, 0, 0, 0, 0, SafetyMode.BALANCING))))
+
+    assert until(lambda: (beacon_a(), remote.put(m.reference_key(FLEET), b"the remote's"),
+                          len(at_b) > 0 and len(at_rec) > 0 and len(ref_at_a) > 0)[2], 8.0), \
+        "nothing came through the router"
+    assert m.decode_beacon(verify_b.open(ka, at_b[-1]), ka).robot_id == "A"   # the tag holds through the router
+    n_rec, n_ref = len(at_rec), len(ref_at_a)
+    forged = m.encode_reference(Reference(time.time(), 10_000_000, 0.0, 1.5))
+    for _ in range(20):
+        car_b.put(ka, b"forged by B")
+        car_b.put(m.reference_key(FLEET), forged)
+        time.sleep(0.01)
+    time.sleep(0.5)
+    # (car B's own subscriber hears its own puts locally: the router's side is what counts)
+    assert b"forged by B" not in at_rec[n_rec:], "the router let car B put A's beacon"
+    assert forged not in at_rec[n_rec:] and forged not in ref_at_a[n_ref:], "the router let car B put the reference"
+    assert until(lambda: (car_b.put(m.beacon_key(FLEET, "B"), b"B's own"), b"B's own" in at_rec)[1]), \
+        "car B's own beacon did not pass the router: the denials above prove nothing"
+    other = tmp_path / "other"
+    keys.init(other, FLEET, ["A"], ["127.0.0.1"])
+    with pytest.raises(Exception):
+        client("car-A", other)  # another CA's certificate: the router refuses the session

@@ -9,6 +9,8 @@
   generated ACL gives it nothing, and its own processes refuse to start.
 - ``keys export DIR MEMBER OUT [--scenario S]``: what one machine needs, and nothing more, in a new
   directory to copy to it (docs/security.md, "Keys").
+- ``keys zenohd DIR --scenario S --listen EP``: a ``zenohd`` config (JSON, which JSON5 reads) for the
+  fleet's router: mutual TLS with the ``router`` certificate and the ACL generated from the graph.
 
 Private keys are written 0600 through ``os.open`` (never readable by others, not even for a moment)
 and never printed.
@@ -34,7 +36,7 @@ from comms import keystore as ks
 from comms.auth import MEMBER_RE, member_id
 
 #: Members every fleet has besides its cars.
-ROLES = ("remote", "recorder", "plant")
+ROLES = ("remote", "recorder", "plant", "router")
 DEFAULT_DAYS = 365
 
 
@@ -111,7 +113,7 @@ def add_member(root: pathlib.Path, member: str, ips: list[str], days: int) -> No
         A member id that is not ``car-<id>``, remote, recorder or plant; an IP that is not one.
     """
     if not MEMBER_RE.match(member):
-        raise ConfigError(str(root), "member", "car-<robot id (1-16 letters, digits, _)>, remote, recorder or plant",
+        raise ConfigError(str(root), "member", "car-<robot id (1-16 letters, digits, _)>, remote, recorder, plant or router",
                           member)
     try:
         addrs = [ipaddress.ip_address(i) for i in ips]
@@ -137,7 +139,7 @@ def add_member(root: pathlib.Path, member: str, ips: list[str], days: int) -> No
         _write(d / ks.ED_KEY, _pem_key(ed), private=True)
         _write(d / ks.ED_PUB, ed.public_key().public_bytes(serialization.Encoding.PEM,
                                                             serialization.PublicFormat.SubjectPublicKeyInfo), False)
-    else:
+    elif member != "router":  # a router forwards and signs nothing
         _write(d / ks.HMAC_KEY, (secrets.token_hex(32) + "\n").encode("ascii"), private=True)
 
 
@@ -184,6 +186,37 @@ def export(root: pathlib.Path, member: str, out: pathlib.Path, hears: list[str])
     return written
 
 
+def router_config(root: pathlib.Path, sc: Any, listen: list[str]) -> dict[str, Any]:
+    """A ``zenohd`` config for the fleet's router: ``mode: router``, ``listen`` on ``tls/``, multicast
+    scouting off, the ``router`` member's TLS files (checked) and the scenario's ACL.
+
+    Raises
+    ------
+    ConfigError
+        The router's files are missing or bad, or an endpoint is not ``tcp/`` or ``tls/``.
+    """
+    from comms import tls
+    from comms.security import is_revoked
+
+    for ep in listen:
+        if not ep.startswith(("tcp/", "tls/")):
+            raise ConfigError("--listen", "endpoint", "tls/HOST:PORT (or tcp/, made tls/)", ep)
+    creds = ks.credentials(root, "router")
+    hears = sc.topology.hears(sc.robot_ids)
+    revoked = [m for m in [*(member_id("car", r) for r in hears), *ROLES] if is_revoked(str(root), m)]
+    cfg: dict[str, Any] = {"mode": "router", "listen": {"endpoints": [tls.tls_endpoint(e) for e in listen]},
+                           "scouting": {"multicast": {"enabled": False}},
+                           "access_control": tls.acl(sc.fleet, tls.rights(sc.fleet, hears, sc.topology.reference_to),
+                                                     revoked)}
+    for path, value in tls.tls_settings(creds).items():
+        node = cfg
+        *parents, leaf = path.split("/")
+        for p in parents:
+            node = node.setdefault(p, {})
+        node[leaf] = value
+    return cfg
+
+
 def init(root: pathlib.Path, fleet: str, cars: list[str], ips: list[str], days: int = DEFAULT_DAYS) -> list[str]:
     """A new key directory for a fleet. Returns the member ids made.
 
@@ -213,7 +246,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--scenario", help="scenario YAML: its fleet name and robot ids")
     g.add_argument("--cars", help="comma-separated robot ids, e.g. A,B,C")
     i.add_argument("--fleet", default="fleet0", help="fleet name for the CA's CN (with --cars)")
-    for p in [i, a := sub.add_parser("add", help="one more member (car-<id>, remote, recorder, plant)")]:
+    for p in [i, a := sub.add_parser("add", help="one more member (car-<id>, remote, recorder, plant, router)")]:
         p.add_argument("--ip", action="append", default=None,
                        help="IP address for the certificates' subjectAltName (repeatable; default 127.0.0.1)")
         p.add_argument("--days", type=int, default=DEFAULT_DAYS, help="validity [days]")
@@ -227,6 +260,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     e.add_argument("member", metavar="MEMBER")
     e.add_argument("out", metavar="OUT")
     e.add_argument("--scenario", help="scenario YAML: whom a car hears (needed for a car)")
+    z = sub.add_parser("zenohd", help="print a zenohd config: mutual TLS with the router's certificate, the ACL")
+    z.add_argument("dir", metavar="DIR")
+    z.add_argument("--scenario", required=True, help="scenario YAML: the fleet and graph the ACL comes from")
+    z.add_argument("--listen", action="append", required=True, metavar="ENDPOINT",
+                   help="where the router listens, e.g. tls/192.168.1.10:7447 (repeatable)")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -246,6 +284,12 @@ def main(args: argparse.Namespace) -> int:
             raise ConfigError(str(root / args.member / ks.CERT), "member", "a member not yet in the fleet", "exists")
         add_member(root, args.member, args.ip or ["127.0.0.1"], args.days)
         print(f"keys: added {args.member} in {root / args.member}")
+    elif args.keys_command == "zenohd":
+        import json
+
+        from base.config import load_scenario
+
+        print(json.dumps(router_config(root, load_scenario(args.scenario), args.listen), indent=2))
     elif args.keys_command == "export":
         hears: list[str] = []
         if args.member.startswith("car-"):
@@ -289,7 +333,7 @@ def check_fleet(root: pathlib.Path, cars: list[str]) -> None:
     ConfigError
         A missing file, loose permissions, another CA, an expired or revoked certificate of any member.
     """
-    members = [member_id("car", c) for c in cars] + list(ROLES)
+    members = [member_id("car", c) for c in cars] + [r for r in ROLES if r != "router"]  # a SITL runs no zenohd
     for m in members:
         ks.credentials(root, m)
         if m not in ("plant", "recorder"):  # they sign nothing

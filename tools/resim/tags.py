@@ -144,7 +144,7 @@ def check_tags(log_path: str, keys_dir: str) -> TagCheck:
     if keys_dir:
         root = pathlib.Path(keys_dir)
         members = [p.name for p in root.iterdir() if p.is_dir() and (p / keystore.CERT).is_file()]
-        verifier = keystore.verifier(root, [m for m in members if m != "plant"])
+        verifier = keystore.verifier(root, [m for m in members if m.startswith("car-") or m == "remote"])  # who signs
     try:
         for topic, t_ns, d in _signed_messages(log_path):
             trailer = d.get("signed_trailer_b64")
