@@ -518,6 +518,19 @@ def test_recorder_logs_rejections_and_tags_that_resim_verifies(keydir: pathlib.P
     assert bad.verified == 4 and bad.failed == {"bad_tag": 1}, bad
     assert not bad.ok() and "FAILED 1" in bad.text() and "/robot/A/beacon" in bad.first_failure
 
+    # an unsecured run: the report says why, and resim finds no tags
+    plain = tmp_path / "insecure.mcap"
+    out = AsyncMcapLog(plain)
+    out.metadata("recording", {"fleet": FLEET})
+    out.metadata("security", {"secured": "false", "keys": "", "insecure_because": "security.insecure in s.yaml"})
+    out.add_channel("/robot/A/beacon", *schemas.beacon())
+    out.write("/robot/A/beacon", 1, {k: v for k, v in beacons[0].items() if k != "signed_trailer_b64"})
+    out.close()
+    assert security_line(str(plain)) == ("security: INSECURE (security.insecure in s.yaml); Zenoh messages the "
+                                         "recorder rejected: none")
+    none = check_tags(str(plain), str(keydir))
+    assert none.ok() and none.untagged == 1 and "none logged" in none.text()
+
 
 def base64_decode(s: str) -> bytes:
     import base64
@@ -526,7 +539,8 @@ def base64_decode(s: str) -> bytes:
 
 
 def test_zenohd_style_router_forwards_members_and_applies_the_acl(keydir: pathlib.Path, sessions: list,
-                                                                  tmp_path: pathlib.Path) -> None:
+                                                                  tmp_path: pathlib.Path,
+                                                                  capsys: pytest.CaptureFixture[str]) -> None:
     """A session in ``mode: router`` from ``dualbeacon keys zenohd``'s config (mutual TLS, the router's
     certificate, the generated ACL); cars and the recorder as clients of it, no link between them: car A's
     signed beacon reaches B and the recorder through it; car B's certificate putting A's beacon or the
@@ -545,7 +559,9 @@ def test_zenohd_style_router_forwards_members_and_applies_the_acl(keydir: pathli
     assert cfg["mode"] == "router" and cfg["listen"]["endpoints"] == [tls.tls_endpoint(ep)]
     assert cfg["transport"]["link"]["tls"]["enable_mtls"] is True
     assert {s_["id"] for s_ in cfg["access_control"]["subjects"]} >= {"car-A", "car-B", "remote", "router"}
-    _json.dumps(cfg)  # what `keys zenohd` prints
+    sc_path = tmp_path / "routed.yaml"
+    assert cli.main(["keys", "zenohd", str(keydir), "--scenario", str(sc_path), "--listen", ep]) == 0
+    assert _json.loads(capsys.readouterr().out) == cfg  # what `keys zenohd` prints
     t = "transport/link/tls"
     extra = {f"{t}/{k}": v for k, v in cfg["transport"]["link"]["tls"].items()}
     extra["access_control"] = cfg["access_control"]

@@ -10,7 +10,8 @@ Once the formation has converged, for a few seconds, on every process's ``tls/``
   certificate replays the recorded references (the ACL lets each put its own keys): rejected as replays.
 
 What must hold: every car follows the remote's +0.5 m/s (not 1.5) and keeps the formation throughout
-(plant truth); the replays are counted by reason in the firmwares' stop lines and telemetry.
+(plant truth); the replays are counted by reason in the firmwares' stop lines and telemetry, and in the
+log's ``/zenoh/rejected`` with the sender each claimed.
 """
 from __future__ import annotations
 
@@ -130,6 +131,11 @@ def test_an_attacker_on_every_endpoint_cannot_take_the_fleet(tmp_path: pathlib.P
 
     line = security_line(str(f.out))  # what `dualbeacon report` prints for the run
     assert line and line.startswith("security: secured") and "'replay'" in line, line
+    # every refusal the recorder saw is on /zenoh/rejected, with the sender it claimed
+    rej = [msg for _tp, _t, msg in mcap_messages(f.out / "run.mcap", ["/zenoh/rejected"])]
+    seen = {(x["reason"], x["sender_claimed"]) for x in rej}
+    assert ("replay", "car-B") in seen and ("replay", "remote") in seen, sorted(seen)
+    assert rej[-1]["rejected_total"] == len(rej), (rej[-1], len(rej))
 
     by: dict[str, list[tuple[float, dict]]] = {}
     topics = [f"/plant/{r}/state" for r in "ABC"] + [f"/robot/{r}/telemetry" for r in "ABC"]
