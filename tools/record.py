@@ -87,7 +87,8 @@ def _secure(args: argparse.Namespace, zcfg: Any, scen: Any, fleet: str, rec: Rec
     keys_dir = getattr(args, "keys", None)
     if keys_dir and scen is None:
         raise ConfigError("command line", "--keys", "a --scenario too (the ACL comes from its graph)")
-    why = "no --scenario" if scen is None else security.insecure_reason(args, scen)
+    why = (("--insecure" if getattr(args, "insecure", False) else "no --scenario") if scen is None
+           else security.insecure_reason(args, scen))
     sec = None if scen is None else security.for_process(
         args, scen, "recorder", [f"car-{r}" for r in scen.robot_ids] + ["remote"], signs=False, fleet=fleet,
         who="dualbeacon record")
