@@ -55,10 +55,10 @@ def insecure_reason(args: argparse.Namespace, sc: Any) -> str | None:
     if keys and scen:
         raise ConfigError(getattr(sc, "source", "<scenario>"), "security.insecure",
                           "false, or no --keys (the scenario turns security off, the command line gives keys)", True)
+    if scen:  # named first: the launcher passes --insecure to its children for it
+        return f"security.insecure in {sc.source}"
     if getattr(args, "insecure", False):
         return "--insecure"
-    if scen:
-        return f"security.insecure in {sc.source}"
     return None if keys else "no --keys DIR"
 
 

@@ -606,3 +606,29 @@ def test_zenohd_style_router_forwards_members_and_applies_the_acl(keydir: pathli
     keys.init(other, FLEET, ["A"], ["127.0.0.1"])
     with pytest.raises(Exception):
         client("car-A", other)  # another CA's certificate: the router refuses the session
+
+
+def test_sitl_of_an_insecure_scenario_says_so_and_logs_it(tmp_path: pathlib.Path) -> None:
+    """The real ``dualbeacon sitl`` (lockstep, one car) of a scenario with ``security: {insecure: true}``: it says
+    so on its first lines, makes no keys, every child runs unsecured, and the log's metadata and report say why."""
+    from tests.sitl_helpers import mcap_metadata, one_car
+    from tools.report import security_line
+
+    sc = one_car(tmp_path, "insecure_run", security={"insecure": True})
+    out = tmp_path / "run"
+    r = _cli("sitl", str(sc), "--out", str(out), "--lockstep", "--duration", "1", "--no-figures", timeout_s=300)
+    assert r.returncode == 0, (r.stdout[-1500:], r.stderr[-1500:])
+    assert f"dualbeacon sitl: INSECURE (security.insecure in {sc})" in r.stdout, r.stdout[:1500]
+    assert not (out / "keys").exists()
+    why = f"security.insecure in {sc}"
+    assert f"INSECURE ({why})" in (out / "logs" / "firmware-A.log").read_text()
+    meta = mcap_metadata(out / "run.mcap", "security")
+    assert meta == {"secured": "false", "keys": "", "insecure_because": why}, meta
+    line = security_line(str(out))
+    assert line is not None and line.startswith(f"security: INSECURE ({why})"), line
+    # --insecure on a scenario that does not say so: the log names the flag
+    plain = tmp_path / "run2"
+    r = _cli("sitl", str(one_car(tmp_path, "flag_run")), "--out", str(plain), "--lockstep", "--duration", "1",
+             "--no-figures", "--insecure", timeout_s=300)
+    assert r.returncode == 0 and "dualbeacon sitl: INSECURE (--insecure)" in r.stdout, r.stdout[-1500:]
+    assert mcap_metadata(plain / "run.mcap", "security")["insecure_because"] == "--insecure"
