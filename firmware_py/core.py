@@ -32,6 +32,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from base.car import CarModel
+from base.errors import ConfigError
 from base.config import Scenario
 from firmware_py import csi, estimator, observers
 from firmware_py.csi import CsiDesign, design_csi
@@ -118,6 +119,54 @@ def make_config(scenario: Scenario, car: CarModel, robot_ids: list[str] | None =
         heading_kp_nm_rad=ctl.heading_kp_nm_rad, heading_kd_nm_s_rad=ctl.heading_kd_nm_s_rad,
         feedforward=ctl.feedforward, fault_pitch_rad=lim.fault_pitch_rad,
         sensor_timeout_periods=lim.sensor_timeout_periods, dt_s=dt)
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """The configuration of a core that runs cars of different models: one :class:`CoreConfig` per car.
+
+    ``params`` is the kernel's view: one :data:`records.CONFIG` row per car (N,), each made by that
+    car's own configuration, so every field of the record is per car; when all the cars are designed
+    alike it is the single row (1,) that a uniform fleet's :class:`CoreConfig` has.
+    ``replace(fleet, dt_s=...)`` makes every car's configuration of another step length.
+    """
+
+    cars: tuple[CoreConfig, ...]
+    dt_s: float = 0.005
+    offsets_m: np.ndarray = field(init=False, repr=False, compare=False)
+    params: np.ndarray = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        if not self.cars:
+            raise ConfigError("<core configuration>", "cars", "one configuration per car, at least one", 0)
+        cars = tuple(c if c.dt_s == self.dt_s else replace(c, dt_s=self.dt_s) for c in self.cars)
+        rows = np.concatenate([c.params for c in cars])
+        uniform = all(r.tobytes() == rows[0].tobytes() for r in rows[1:])
+        object.__setattr__(self, "cars", cars)
+        object.__setattr__(self, "offsets_m", np.concatenate([c.offsets_m for c in cars]))
+        object.__setattr__(self, "params", rows[:1].copy() if uniform else rows)
+
+
+def make_fleet_config(scenario: Scenario, robot_ids: list[str] | None = None) -> FleetConfig:
+    """Build the configuration of a core that runs some of a scenario's cars, each designed on the car
+    its own firmware knows (``scenario.car_of(id)``), as each SITL firmware designs its own.
+
+    Parameters
+    ----------
+    scenario : base.config.Scenario
+    robot_ids : list of str, optional
+        The cars this core runs (default: all, in scenario order).
+    """
+    ids = robot_ids or [r.id for r in scenario.robots]
+    by_id = {r.id: r for r in scenario.robots}
+    designs: dict[CarModel, CoreConfig] = {}    # one design per distinct car model
+    cars = []
+    for i in ids:
+        car = scenario.car_of(i)
+        if car not in designs:
+            designs[car] = make_config(scenario, car, [i])
+        cars.append(replace(designs[car], offsets_m=np.array([by_id[i].offset_m])))
+    return FleetConfig(tuple(cars), dt_s=cars[0].dt_s)
 
 
 def _params(cfg: CoreConfig) -> np.ndarray:
@@ -235,12 +284,13 @@ def new_inputs(n: int) -> np.ndarray:
     return a
 
 
-def step(cfg: CoreConfig, s: CoreState, inp: CoreInputs, dt: float) -> tuple[CoreState, CoreOutputs]:
+def step(cfg: CoreConfig | FleetConfig, s: CoreState, inp: CoreInputs, dt: float) -> tuple[CoreState, CoreOutputs]:
     """Advance N cars' control cores by one control period.
 
     Parameters
     ----------
-    cfg : CoreConfig
+    cfg : CoreConfig or FleetConfig
+        One design for all the cars, or one per car.
     s : CoreState
     inp : CoreInputs
     dt : float
@@ -259,7 +309,7 @@ def step(cfg: CoreConfig, s: CoreState, inp: CoreInputs, dt: float) -> tuple[Cor
                        fl(nb.v_m_s), fl(nb.offset_m), fl(nb.weight), dt)
 
 
-def step_packed(cfg: CoreConfig, s: CoreState, inp: np.ndarray, enc: np.ndarray, nb_x: np.ndarray,
+def step_packed(cfg: CoreConfig | FleetConfig, s: CoreState, inp: np.ndarray, enc: np.ndarray, nb_x: np.ndarray,
                 nb_v: np.ndarray, nb_off: np.ndarray, nb_w: np.ndarray, dt: float) -> tuple[CoreState, CoreOutputs]:
     """:func:`step` on inputs already in the kernel's layout (the firmware fills these arrays in place).
 
@@ -274,10 +324,13 @@ def step_packed(cfg: CoreConfig, s: CoreState, inp: np.ndarray, enc: np.ndarray,
     """
     if dt != cfg.dt_s:
         cfg = replace(cfg, dt_s=float(dt))
+    if len(cfg.params) != 1 and len(cfg.params) != len(s.a):
+        raise ConfigError("<core configuration>", "params", f"1 or {len(s.a)} CONFIG rows (one per car)",
+                          len(cfg.params))
     a, o = step_cars(cfg.params, cfg.offsets_m, s.a, inp, enc, (nb_x, nb_v, nb_off, nb_w))
     return CoreState(a), CoreOutputs(o)
 
 
-__all__ = ["CoreConfig", "CoreState", "CoreInputs", "CoreOutputs", "make_config", "init_state", "new_inputs", "step",
-           "step_packed", "Mode", "FaultCause", "Neighbours", "RefInput", "replace", "CONFIG", "STATE", "INPUT",
+__all__ = ["CoreConfig", "FleetConfig", "make_fleet_config", "CoreState", "CoreInputs", "CoreOutputs", "make_config",
+           "init_state", "new_inputs", "step", "step_packed", "Mode", "FaultCause", "Neighbours", "RefInput", "replace", "CONFIG", "STATE", "INPUT",
            "OUTPUT"]

@@ -95,14 +95,15 @@ def step_cars(cfg: np.ndarray, offsets: np.ndarray, state: np.ndarray, inp: np.n
               nb: tuple) -> tuple:
     """N cars' control period: a new state (``state`` is left as it was) and the outputs.
 
-    ``cfg`` is a (1,) :data:`records.CONFIG` array; ``offsets`` (N,) [m]; ``state``, ``inp`` (N,) STATE and
+    ``cfg`` is a :data:`records.CONFIG` array, one row for all cars (1,) or one per car (N,); ``offsets`` (N,) [m]; ``state``, ``inp`` (N,) STATE and
     INPUT arrays; ``enc`` (N, 2) int64 raw encoder counts; ``nb`` the (N, M) neighbour arrays (x [m],
     v [m/s], offset [m], weight).
     """
-    p = cfg[0]
+    per_car = cfg.shape[0] > 1
     s = state.copy()
     out = np.zeros(s.shape[0], OUTPUT)
     nb_x, nb_v, nb_off, nb_w = nb
     for c in range(s.shape[0]):
+        p = cfg[c] if per_car else cfg[0]
         step_car(p, s[c], inp[c], enc[c], offsets[c], (nb_x[c], nb_v[c], nb_off[c], nb_w[c]), out[c])
     return s, out

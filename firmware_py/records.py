@@ -32,7 +32,8 @@ CONFIG = np.dtype([
     ("integrate_within_m", F8), ("torque_max_nm", F8), ("heading_kp_nm_rad", F8), ("heading_kd_nm_s_rad", F8),
     ("feedforward", B1),
 ], align=True)
-"""Constants of one core (all its cars). ``csi_pi1``/``csi_pi0`` are g P_i1[:, 0] and g P_i0[:, 0] with
+"""Constants of one car's laws: a core holds one row for all its cars, or one row per car
+(:class:`firmware_py.core.FleetConfig`), so a new field is per car with no further change. ``csi_pi1``/``csi_pi0`` are g P_i1[:, 0] and g P_i0[:, 0] with
 g = b2/b1 (G picks the speed); ``csi_rest`` is -D^-1 G[:, 1], the filter's rest state per unit speed."""
 
 STATE = np.dtype([
