@@ -141,7 +141,8 @@ class FleetConfig:
             raise ConfigError("<core configuration>", "cars", "one configuration per car, at least one", 0)
         cars = tuple(c if c.dt_s == self.dt_s else replace(c, dt_s=self.dt_s) for c in self.cars)
         rows = np.concatenate([c.params for c in cars])
-        uniform = all(r.tobytes() == rows[0].tobytes() for r in rows[1:])
+        uniform = all(np.array_equal(rows[n][1:], np.broadcast_to(rows[n][:1], rows[n][1:].shape))
+                      for n in rows.dtype.names)  # field by field: padding bytes are not copied alike
         object.__setattr__(self, "cars", cars)
         object.__setattr__(self, "offsets_m", np.concatenate([c.offsets_m for c in cars]))
         object.__setattr__(self, "params", rows[:1].copy() if uniform else rows)
