@@ -5,6 +5,8 @@ Figures (all measured in this run; see docs/benchmarks.md):
 - ``sim 3 cars 40 s``: ``tools.simulate.run_simulation(sc, record=False)`` of
   ``scenarios/paper/first_order_undirected.yaml`` (noise on), as a multiple of real time;
   best of 3 after a 2 s warm-up run that loads the numba cache.
+- ``sim 3 mixed cars 40 s``: the same with three different cars, each designed on its own (the
+  kernel reads one CONFIG row per car), against the 3-car figure above.
 - ``ours vs solve_ivp``: the same closed loop, noise off (``noise: false``), timed once
   with our plant (fixed-step RK4 at 1 kHz, numba) and once with the plant's ``advance``
   replaced by ``solve_ivp`` over each 5 ms control interval. Everything else is the same
@@ -49,6 +51,16 @@ SCENARIO = ROOT / "scenarios" / "paper" / "first_order_undirected.yaml"
 REF_PLANT_HZ = 64_000.0          # reference: RK4 with 64x finer steps (320 per 5 ms interval)
 CALIB_S = 2.0                    # tolerance calibration window
 LADDER = [("RK45", r) for r in (1e-3, 1e-4, 1e-5, 1e-6, 1e-7, 1e-8)] + [("DOP853", r) for r in (1e-2, 1e-3, 1e-4, 1e-5, 1e-6)]
+
+
+#: first_order_undirected's robots, each with its own car (mass, COM height, wheel radius, torque limit)
+MIXED_ROBOTS = [
+    {"id": "A", "offset": 0.0, "x0": 0.0},
+    {"id": "B", "offset": 4.0, "x0": 0.5, "car": {"body_mass_kg": 1.15, "com_height_m": 0.085,
+                                                   "wheel_radius_m": 0.0345, "motor": {"torque_max_nm": 0.35}}},
+    {"id": "C", "offset": 2.0, "x0": 1.0, "car": {"body_mass_kg": 0.70, "com_height_m": 0.060,
+                                                   "wheel_radius_m": 0.0320, "motor": {"torque_max_nm": 0.50}}},
+]
 
 
 def _doc() -> dict:
@@ -198,6 +210,11 @@ def run() -> list[Figure]:
                        target=">= 50", ok=xrt3 >= 50))
     figs.append(Figure("  same, by process CPU time (what a free core would give)", sc.duration_s / CPU_S[id(sc)],
                        "x real time", "wall-clock figure above", xrt3))
+    # ---- 1b. the same fleet of three different cars: one CONFIG row per car in the kernel
+    msc = _scenario(robots=MIXED_ROBOTS)
+    best_m = min(_timed(msc) for _ in range(3))
+    figs.append(Figure("sim 3 mixed cars 40 s (a CONFIG row per car, best of 3)", msc.duration_s / best_m,
+                       "x real time", "3 alike (above)", xrt3, "ratio >= 0.9", best_m <= best3 / 0.9))
 
     # ---- 2. accuracy calibration on a noise-free closed loop
     sc_nf = _scenario(noise=False)

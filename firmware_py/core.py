@@ -333,5 +333,5 @@ def step_packed(cfg: CoreConfig | FleetConfig, s: CoreState, inp: np.ndarray, en
 
 
 __all__ = ["CoreConfig", "FleetConfig", "make_fleet_config", "CoreState", "CoreInputs", "CoreOutputs", "make_config",
-           "init_state", "new_inputs", "step", "step_packed", "Mode", "FaultCause", "Neighbours", "RefInput", "replace", "CONFIG", "STATE", "INPUT",
-           "OUTPUT"]
+           "init_state", "new_inputs", "step", "step_packed", "Mode", "FaultCause", "Neighbours", "RefInput", "replace",
+           "CONFIG", "STATE", "INPUT", "OUTPUT"]

@@ -125,6 +125,10 @@ def _fmt(f: float) -> str:
     return f"{f:.3g}"
 
 
+def _failure(p: Point | None) -> str:
+    return "none in the grid" if p is None else f"{_fmt(p.factor)}: {', '.join(p.failed) or '?'}"
+
+
 def write_map(rows: list[Row], out: pathlib.Path) -> pathlib.Path:
     """``robustness.csv`` (a row per grid point) and ``robustness.md`` (the map) in ``out``."""
     with (out / "robustness.csv").open("w", newline="") as f:
@@ -141,9 +145,8 @@ def write_map(rows: list[Row], out: pathlib.Path) -> pathlib.Path:
         rng = r.held_range()
         lo, hi = r.first_failures()
         held = "none (not at the model)" if rng is None else f"{_fmt(rng[0])} .. {_fmt(rng[1])}"
-        fail = lambda p: "none in the grid" if p is None else f"{_fmt(p.factor)}: {', '.join(p.failed) or '?'}"  # noqa: E731
         lines.append(f"| `{r.key}` | {r.model:g} | {', '.join(_fmt(p.factor) for p in r.points)} | {held} | "
-                     f"{fail(lo)} | {fail(hi)} |")
+                     f"{_failure(lo)} | {_failure(hi)} |")
     md = out / "robustness.md"
     md.write_text("\n".join(lines) + "\n")
     return md
