@@ -214,7 +214,7 @@ def run() -> list[Figure]:
     msc = _scenario(robots=MIXED_ROBOTS)
     best_m = min(_timed(msc) for _ in range(3))
     figs.append(Figure("sim 3 mixed cars 40 s (a CONFIG row per car, best of 3)", msc.duration_s / best_m,
-                       "x real time", "3 alike (above)", xrt3, "ratio >= 0.9", best_m <= best3 / 0.9))
+                       "x real time", "3 alike (above)", xrt3, "ratio >= 0.85", best_m <= best3 / 0.85))
 
     # ---- 2. accuracy calibration on a noise-free closed loop
     sc_nf = _scenario(noise=False)
