@@ -54,10 +54,10 @@ def test_the_command_writes_the_map_its_table_and_figure(tmp_path):
     assert r.returncode == 0, r.stderr[-2000:]
     with (tmp_path / "out" / "robustness.csv").open(newline="") as f:
         rows = list(csv.DictReader(f))
-    got = {(x["parameter"], float(x["truth_factor"])) for x in rows}
+    got = {(x["parameter"], round(float(x["truth_factor"]), 9)) for x in rows}
     assert got == {("motor.torque_max_nm", 1.0), ("motor.torque_max_nm", 0.05), ("motor.current_lag_s", 1.0),
                    ("motor.current_lag_s", 2.0)}
-    weak = next(x for x in rows if float(x["truth_factor"]) == 0.05)
+    weak = next(x for x in rows if round(float(x["truth_factor"]), 9) == 0.05)
     assert weak["all_claims_hold"] == "False" and "fallen_cars" in weak["failed_claims"].split(), weak
     assert (tmp_path / "out" / "robustness.png").stat().st_size > 10_000
     assert "| `motor.torque_max_nm` | 0.4 |" in (tmp_path / "out" / "robustness.md").read_text()
