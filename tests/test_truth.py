@@ -137,7 +137,7 @@ def test_a_mixed_fleet_holds_the_first_order_formation_in_sim(tmp_path):
 @pytest.mark.slow
 def test_a_mixed_fleet_in_lockstep_sitl_equals_sim(tmp_path):
     """The same mixed fleet, 4 s in lockstep SITL (one firmware process per car, each designing on its
-    own car) and in sim: the same trajectories."""
+    own car) and in sim: the same trajectories, bit for bit."""
     from tests.conftest import NETNS_ERROR, PRIVATE_NETNS
 
     if not PRIVATE_NETNS:
@@ -151,7 +151,6 @@ def test_a_mixed_fleet_in_lockstep_sitl_equals_sim(tmp_path):
     assert r.returncode == 0, r.stderr[-3000:]
     a, s = read_run(tmp_path / "sitl").series, read_run(tmp_path / "sim").series
     assert len(a.t_s) == 800 and np.array_equal(a.t_s, s.t_s), (len(a.t_s), len(s.t_s))
-    dx = float(np.abs(a.x_m - s.x_m).max())
-    print(f"mixed fleet, lockstep SITL vs sim: max |dx| {dx:.3g} m, bit-identical: {np.array_equal(a.x_m, s.x_m)}")
-    assert dx <= 1e-6
+    assert np.array_equal(a.x_m, s.x_m) and np.array_equal(a.pitch_rad, s.pitch_rad), \
+        float(np.abs(a.x_m - s.x_m).max())
     assert float(np.abs(a.x_m[-1] - a.x_m[0]).max()) > 0.5     # the cars did move
