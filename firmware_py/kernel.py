@@ -96,8 +96,8 @@ def step_cars(cfg: np.ndarray, offsets: np.ndarray, state: np.ndarray, inp: np.n
     """N cars' control period: a new state (``state`` is left as it was) and the outputs.
 
     ``cfg`` is a :data:`records.CONFIG` array, one row for all cars (1,) or one per car (N,); ``offsets``
-    (N,) [m]; ``state``, ``inp`` (N,) STATE and INPUT arrays; ``enc`` (N, 2) int64 raw encoder counts; ``nb`` the (N, M) neighbour arrays (x [m],
-    v [m/s], offset [m], weight).
+    (N,) [m]; ``state``, ``inp`` (N,) STATE and INPUT arrays; ``enc`` (N, 2) int64 raw encoder counts;
+    ``nb`` the (N, M) neighbour arrays (x [m], v [m/s], offset [m], weight).
     """
     per_car = cfg.shape[0] > 1
     s = state.copy()
