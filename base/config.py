@@ -20,6 +20,7 @@ import yaml
 from base.car import CarModel, load_car_model
 from base.errors import ConfigError
 from base.faults import Fault, parse_faults, targets_of
+from base.network import Network, Remote, parse_network, parse_remote
 from base.topology import hears
 
 OBSERVERS = ("position_sync", "speed_sync", "first_order", "second_order")
@@ -139,6 +140,8 @@ class Scenario:
     fleet: str = "fleet0"
     can: dict[str, Any] = field(default_factory=dict)
     zenoh: dict[str, Any] = field(default_factory=dict)
+    network: Network = field(default_factory=Network)     # beacon and reference impairment (base.network)
+    remote: Remote = field(default_factory=Remote)         # whom the remote reaches
     source: str = "<memory>"
 
     @property
@@ -236,7 +239,7 @@ class _V:
 
 TOP_KEYS = ("name", "duration", "seed", "rates", "observer", "gains", "controller", "limits", "topology",
             "robots", "reference", "noise", "car", "truth", "truth_spread", "fleet", "can", "zenoh", "description",
-            "faults")
+            "faults", "network", "remote")
 
 
 def _truth_block(v: _V, doc: object, name: str) -> dict[str, Any]:
@@ -435,11 +438,17 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
     if "lease_ms" in zenoh and (isinstance(zenoh["lease_ms"], bool) or not isinstance(zenoh["lease_ms"], int)
                                 or zenoh["lease_ms"] <= 0):
         raise v.err("zenoh.lease_ms", "a positive number of milliseconds", zenoh["lease_ms"])
+    network = parse_network(d.get("network"), path, lambda x, nm: v.robot_id(x, nm, seen), directed,
+                            rates.beacon_hz)
+    remote = parse_remote(d.get("remote"), path)
+    if remote.mode == "one_at_a_time" and not reference_to:
+        raise v.err("remote.mode", "all, or a topology.reference_to naming the cars the remote may reach",
+                    remote.mode)
     return Scenario(name=name, duration_s=duration, seed=seed, rates=rates, observer=observer, gains=gains,
                     controller=controller, limits=limits, topology=topology, robots=tuple(robots),
                     reference=reference, noise=noise, car=car, truth=truth,
                     truth_spread={k: float(x) for k, x in spread.items()}, faults=faults, fleet=fleet, can=dict(can),
-                    zenoh=dict(zenoh), source=path)
+                    zenoh=dict(zenoh), network=network, remote=remote, source=path)
 
 
 

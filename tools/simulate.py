@@ -23,6 +23,7 @@ from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
 from hal import quantise
 from sim_plant.params import truths_for
+from tools.handover import Handover
 from sim_plant.plant import Plant
 from base.config import Scenario
 
@@ -100,6 +101,8 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
     pub_x = state.obs_x_m.copy()
     pub_v = state.obs_v_m_s.copy()
     pub_on = np.ones(n)        # 1 while a car is balancing: cars in STANDBY or FAULT leave the consensus
+    # -- network (tools/handover.py): beacons and the reference through the impairment model
+    net = None if sc.network.ideal and sc.remote.mode == "all" else Handover(sc, idx, mask, pub_x, pub_v, steps)
     false = np.zeros(n, dtype=bool)
     arm = np.ones(n, dtype=bool)
     valid = np.ones(n, dtype=bool)
@@ -113,9 +116,13 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
         gp, gy, ax, az = quantise.quantise_imu(raw.gyro_pitch_rad_s, raw.gyro_yaw_rad_s, raw.accel_x_m_s2,
                                                raw.accel_z_m_s2)
         enc = quantise.wrap_encoder_counts(raw.enc_counts)
-        inp = core.CoreInputs(gp, gy, ax, az, enc, valid,
-                              Neighbours(pub_x[idx], pub_v[idx], nb_offsets, mask * pub_on[idx]),
-                              RefInput(np.full(n, ref_x[k]), np.full(n, ref_v[k]), hears_ref),
+        if net is None:
+            nbrs, ref_w = Neighbours(pub_x[idx], pub_v[idx], nb_offsets, mask * pub_on[idx]), hears_ref
+        else:
+            nx, nv, nw = net.neighbours(k)
+            nbrs, ref_w = Neighbours(nx, nv, nb_offsets, nw), net.reference_weight(hears_ref, k)
+        inp = core.CoreInputs(gp, gy, ax, az, enc, valid, nbrs,
+                              RefInput(np.full(n, ref_x[k]), np.full(n, ref_v[k]), ref_w),
                               false, false, arm if k == 0 else false, false)
         state, out = core.step(cfg, state, inp, dt)
         tl, tr = quantise.quantise_motor_command(out.torque_left_nm, out.torque_right_nm)
@@ -134,9 +141,13 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
         if (k + 1) % beacon_div == 0:
             pub_x, pub_v = out.obs_x_m.copy(), out.obs_v_m_s.copy()
             pub_on = (out.mode == core.Mode.BALANCING).astype(float)
+            if net is not None:
+                net.publish((k + 1) // beacon_div, pub_x, pub_v, pub_on)
         if progress is not None and (k % every == 0 or k == steps - 1):
             progress((k + 1) / steps)
     res = hist.arrays() if record else {"t_s": np.array([])}
     res["fallen"] = plant.fallen.copy()
     res["saturated_fraction"] = sat_count / max(steps, 1)
+    if net is not None:
+        res.update(net.stats(sc.robot_ids))
     return res
