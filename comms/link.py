@@ -42,8 +42,9 @@ from comms.session import ZenohConfig, close_at_exit, open_session
 from comms.threadstate import get_ident, keep_thread_state, kept
 from base.errors import BeaconRejected, CommsError
 
-#: Beacons kept per neighbour for :meth:`BeaconLink.beacons_at` (lockstep).
-HISTORY = 16
+#: Beacons kept per neighbour for :meth:`BeaconLink.beacons_at` (lockstep; a late link's newest usable
+#: beacon trails the newest received by up to its delay, :data:`base.network.MAX_DELAY_S`).
+HISTORY = 128
 #: References kept for :meth:`BeaconLink.reference_at` (lockstep: scheduled updates).
 REF_HISTORY = 64
 #: Minimum silence [s] after which a neighbour's lower sequence number is taken

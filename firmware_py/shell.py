@@ -11,7 +11,9 @@ from typing import Mapping, cast
 
 import numpy as np
 
-from base.errors import DualbeaconError, LockstepTimeout
+from base.errors import ConfigError, DualbeaconError, LockstepTimeout
+from comms.impair import STALE_PERIODS, Impairment, max_lag_seqs
+from comms.link import HISTORY
 from comms.messages import Beacon, Reference, SafetyMode, Telemetry
 from comms.security import rejection_fields
 from firmware_py import core
@@ -64,6 +66,12 @@ class CarShell:
         self.pack = CoreInputPack(self.hears, [offsets[j] for j in self.hears])
         self.nb_seq: int | None = None   # lockstep: the beacon seq the pack holds (see read_neighbours)
         self.hears_ref = robot_id in sc.topology.reference_to
+        # -- network conditions (comms/impair.py): this car decides what it lost, as sim does
+        self.impair = None if sc.network.ideal and sc.remote.mode == "all" else Impairment(sc)
+        self.nb_key: tuple[object, ...] | None = None
+        if self.impair is not None and max_lag_seqs(sc.network, sc.rates.beacon_hz) + STALE_PERIODS >= HISTORY:
+            raise ConfigError(sc.source, "network.latency_s",
+                              f"a delay the lockstep link can hold ({HISTORY} beacons)", sc.network.default.latency_s)
         self.k = 0
         self.k_end = 0            # self.k after the previous cycle (before any skipped cycles)
         self.k_before = 0         # self.k_end before the step just taken (what act() publishes on)
@@ -171,6 +179,8 @@ class CarShell:
             snap = cast(RealTimeLink, self.link).snapshot(cast(RealTimeLink, self.link).now())
             return snap.neighbours, snap.ages_s
         link = cast(LockstepLink, self.link)
+        if self.impair is not None and not self.impair.beacons_ideal:
+            return self.read_impaired(link)
         seq = self.k // self.beacon_div
         if seq == self.nb_seq:
             return None, {}
@@ -181,11 +191,32 @@ class CarShell:
         self.nb_seq = seq
         return link.beacons_at(want), {}
 
+    def read_impaired(self, link: LockstepLink) -> tuple[Mapping[str, Beacon] | None, Mapping[str, float]]:
+        """Lockstep under network conditions: per neighbour, the newest beacon the model says has arrived
+        by step ``k`` (none when lost so far or stale), and its extra age [s]; waits only for those."""
+        k, imp = self.k, cast(Impairment, self.impair)
+        want: dict[str, int] = {}
+        ages: dict[str, float] = {}
+        for j in self.hears:
+            s, fresh = imp.links(j, self.robot_id).at(k)
+            if fresh:
+                want[j], ages[j] = s, imp.extra_age_s(k, s)
+        key = (tuple(want.items()), tuple(ages.values()))
+        if key == self.nb_key:
+            return None, {}
+        if want and not link.wait_for(want, self.timeout_s):
+            raise LockstepTimeout(f"{self.robot_id}: no beacon seq {want} from {self.hears} within "
+                                  f"{self.timeout_s:g} s at step {self.k}")
+        self.nb_key = key
+        return link.beacons_at(want), ages
+
     def read_reference(self, t_s: float) -> tuple[Reference | None, float]:
         """The remote's reference and how long to integrate it [s]: the latest stamped by ``t_s`` in
         lockstep, the last received (unless stale) otherwise; None when there is none."""
         if self.link is None or not self.hears_ref:
             return None, 0.0
+        if self.impair is not None and not self.impair.hears_reference(self.robot_id, int(round(t_s / self.dt))):
+            return None, 0.0     # the remote is on another car, or this period's reference is lost
         if self.lockstep:
             ref = cast(LockstepLink, self.link).reference_at(t_s)
             return (None, 0.0) if ref is None else (ref, t_s - ref.timestamp_s)
