@@ -16,11 +16,13 @@ import math
 import zlib
 from dataclasses import dataclass
 from functools import lru_cache
+from typing import Callable
 
 import numpy as np
 
 from base.config import Scenario
 from base.network import LinkImpairment, Network, Remote
+from comms.messages import Beacon
 
 #: A beacon received longer ago than this many beacon periods is stale (NeighbourTable's default).
 STALE_PERIODS = 3
@@ -128,8 +130,9 @@ def link_model(net: Network, seed: int, sender: str, receiver: str, steps: int, 
     """
     imp = net.link(sender, receiver)
     n = steps // beacon_div + 1 + MARGIN_SEQS
-    rng = rng_for(seed, "beacon", sender, receiver)
-    u_loss, u_delay = rng.random(n), rng.random(n)
+    # one stream each for loss and delay: a longer draw keeps the shorter one as its prefix
+    u_loss = rng_for(seed, "loss", sender, receiver).random(n)
+    u_delay = rng_for(seed, "delay", sender, receiver).random(n)
     lost = lost_beacons(imp, u_loss, control_hz / beacon_div)
     send_t = np.arange(n) * beacon_div / control_hz
     for t0, t1 in net.outages_of(sender, receiver):
@@ -239,3 +242,23 @@ def max_lag_seqs(net: Network, beacon_hz: float) -> int:
     worst = max([net.default.latency_s + net.default.jitter_s]
                 + [i.latency_s + i.jitter_s for _, i in net.links])
     return int(math.ceil(worst * beacon_hz)) + 2
+
+
+def receiver_hook(sc: Scenario, receiver: str) -> Callable[[Beacon], float | None] | None:
+    """The real-time link's impairment of the beacons ``receiver`` gets (:class:`comms.link.BeaconLink`'s
+    ``impair``): None for a lost beacon, else its delay [s]. None when the network is ideal.
+
+    The model is the same as lockstep's; real time impairs the real traffic at the receiving link (the
+    host kernel here has no netem), after the beacon is accepted.
+    """
+    imp = [Impairment(sc)]
+    if imp[0].beacons_ideal:
+        return None
+
+    def hook(b: Beacon) -> float | None:
+        lm = imp[0].links(b.robot_id, receiver)
+        if b.seq >= len(lm.arrival):       # a run longer than drawn for: draw twice as far (same prefix)
+            imp[0] = Impairment(sc, 2 * max(imp[0].steps, b.seq * imp[0].beacon_div))
+            lm = imp[0].links(b.robot_id, receiver)
+        return None if lm.lost(b.seq) else lm.delay_of(b.seq)
+    return hook

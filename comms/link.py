@@ -25,11 +25,12 @@ mistake. The reference is subscribed to only when the car is in
 """
 from __future__ import annotations
 
+import heapq
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import zenoh
 
@@ -118,7 +119,8 @@ class BeaconLink:
                  reference_timeout_s: float = 1.5, queue_len: int = 64,
                  clock: Callable[[], float] = time.monotonic,
                  on_beacon: Callable[[Beacon, float], None] | None = None,
-                 direct_callbacks: bool = True, publisher_thread: bool = True, guard: Guard | None = None) -> None:
+                 direct_callbacks: bool = True, publisher_thread: bool = True, guard: Guard | None = None,
+                 impair: Callable[[Beacon], float | None] | None = None) -> None:
         self.config = session_cfg
         self.fleet, self.robot_id = fleet, robot_id
         self.hears = tuple(hears)
@@ -146,6 +148,12 @@ class BeaconLink:
             self.validator = guard.wrap(self.validator)  # type: ignore[assignment]
             self.reference_rejected.update(dict.fromkeys(AUTH_REJECT_REASONS, 0))
         # --- end security hook
+        # --- network conditions (comms/impair.py): ``impair(beacon)`` is None (lost) or its delay [s]; a
+        # late beacon waits in ``_late`` (a heap by due time) until a snapshot at or after its due time
+        self.impair = impair
+        self._late: list[tuple[float, int, Beacon]] = []
+        self.impaired_lost = 0
+        self.impaired_late = 0
         self._alive: set[str] = set()
         self.received = 0
         self.published = 0
@@ -312,6 +320,8 @@ class BeaconLink:
             b = self.validator.accept(key, payload, now)
             if b is None:
                 return
+            if self.impair is not None and not self._impaired(b, now):
+                return
             self.table.update(b, now)
             self._history[b.robot_id].append(b)
             if self._waiting:
@@ -324,6 +334,34 @@ class BeaconLink:
                     self.validator.counts["internal"] += 1
         if get_ident() not in kept and self.direct_callbacks:
             keep_thread_state()  # this Zenoh thread's next calls reuse its Python thread state
+
+    def _impaired(self, b: Beacon, now: float) -> bool:
+        """Apply the network conditions to an accepted beacon (the lock held): True to take it now."""
+        try:
+            delay = cast(Callable[[Beacon], float | None], self.impair)(b)
+        except Exception:  # noqa: BLE001 - the model must not kill Zenoh's thread
+            self.validator.counts["internal"] += 1
+            return False
+        if delay is None:
+            self.impaired_lost += 1
+            return False
+        if delay <= 0.0:
+            return True
+        self.impaired_late += 1
+        heapq.heappush(self._late, (now + delay, b.seq, b))
+        return False
+
+    def _release_late(self, now_s: float) -> None:
+        """Hand the late beacons due by ``now_s`` to the table, received at their due time (the lock held);
+        one overtaken by a newer beacon of its sender is dropped, as the sequence check would."""
+        while self._late and self._late[0][0] <= now_s:
+            due, _, b = heapq.heappop(self._late)
+            last = self.table.last_seq(b.robot_id)
+            if last is not None and b.seq <= last:
+                self.validator.counts["sequence"] += 1
+                continue
+            self.table.update(b, due)
+            self._history[b.robot_id].append(b)
 
     def _on_reference(self, sample: zenoh.Sample) -> None:
         if get_ident() not in kept and self.direct_callbacks:
@@ -385,6 +423,8 @@ class BeaconLink:
             Current time on the link's clock [s] (:meth:`now`).
         """
         with self._lock:
+            if self._late:
+                self._release_late(now_s)
             ref = None
             if self._ref is not None and now_s - self._ref[1] <= self.reference_timeout_s:
                 ref = self._ref[0]
@@ -483,7 +523,8 @@ class BeaconLink:
             return {"received": self.received, "accepted": self.validator.accepted,
                     "rejected": dict(self.validator.counts), "reference_rejected": dict(self.reference_rejected),
                     "published": self.published, "telemetry_published": self.telemetry_published,
-                    "queue_drops": self.queue_drops, "publish_errors": self.publish_errors}
+                    "queue_drops": self.queue_drops, "publish_errors": self.publish_errors,
+                    "impaired_lost": self.impaired_lost, "impaired_late": self.impaired_late}
 
     # ----------------------------------------------------------------- close
 

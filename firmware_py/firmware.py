@@ -69,6 +69,7 @@ def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace,
     """The car's Zenoh beacon link (None with ``--no-zenoh``); ``clock`` ages its beacons, s."""
     if args.no_zenoh:
         return None
+    from comms.impair import receiver_hook
     from comms.link import BeaconLink
     from comms.session import ZenohConfig
 
@@ -79,9 +80,11 @@ def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace,
     sec = security.for_member(getattr(args, "keys", None), f"car-{robot_id}", sc.fleet, hears, ref_to, trusts,
                               who=f"firmware {robot_id}")
     cfg = sec.apply(cfg) if sec is not None else cfg
+    # real time: the network conditions impair the beacons this link receives (lockstep: the shell decides)
+    impair = None if args.lockstep else receiver_hook(sc, robot_id)
     return BeaconLink(cfg, sc.fleet, robot_id, hears[robot_id], robot_id in ref_to,
                       beacon_period_s=1.0 / sc.rates.beacon_hz, clock=clock,
-                      guard=sec.guard if sec is not None else None)
+                      guard=sec.guard if sec is not None else None, impair=impair)
 
 
 def main(args: argparse.Namespace) -> int:

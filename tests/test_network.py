@@ -152,6 +152,7 @@ def test_lockstep_equals_sim_under_impairment(tmp_path):
     a, b = read_run(ls).series, read_run(sim).series
     assert np.array_equal(a.t_s, b.t_s) and len(a.t_s) == 2000
     dx = float(np.abs(a.x_m - b.x_m).max())
+    print(f"lockstep SITL vs sim under impairment: max |dx| {dx:.3g} m, equal: {np.array_equal(a.x_m, b.x_m)}")
     assert dx <= 1e-6, dx
     # and the conditions mattered: the unimpaired sim differs
     doc = yaml.safe_load(LOSSY.read_text())
