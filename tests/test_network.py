@@ -153,7 +153,7 @@ def test_lockstep_equals_sim_under_impairment(tmp_path):
     assert np.array_equal(a.t_s, b.t_s) and len(a.t_s) == 2000
     dx = float(np.abs(a.x_m - b.x_m).max())
     print(f"lockstep SITL vs sim under impairment: max |dx| {dx:.3g} m, equal: {np.array_equal(a.x_m, b.x_m)}")
-    assert dx <= 1e-6, dx
+    assert np.array_equal(a.x_m, b.x_m) and np.array_equal(a.pitch_rad, b.pitch_rad), dx   # bit for bit
     # and the conditions mattered: the unimpaired sim differs
     doc = yaml.safe_load(LOSSY.read_text())
     ideal = copy.deepcopy(doc)

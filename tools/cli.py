@@ -18,6 +18,7 @@ from base.errors import DualbeaconError  # noqa: E402
 COMMANDS: dict[str, tuple[str, str]] = {
     "sim": ("tools.cmd_sim", "run a scenario in-process on a simulated clock"),
     "sweep": ("tools.sweep", "run a scenario over a grid of changes (local cores or a Dask cluster); one row a run"),
+    "networks": ("tools.networks", "the paper's claims under beacon loss and latency, and each law's degradation"),
     "sitl": ("tools.cmd_sitl", "multi-process software-in-the-loop run over CAN + Zenoh"),
     "firmware": ("firmware_py.firmware", "one car's firmware process"),
     "plant": ("sim_plant.plant_process", "the plant process: physics + emulated CAN nodes"),
