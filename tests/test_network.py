@@ -160,3 +160,18 @@ def test_lockstep_equals_sim_under_impairment(tmp_path):
     del ideal["network"], ideal["remote"]
     ideal.update(duration=10.0, seed=7)
     assert float(np.abs(run_simulation(parse_scenario(ideal, "mem"))["x_m"] - b.x_m).max()) > 1e-3
+
+
+def test_sim_summary_reports_each_link_beside_its_configuration(tmp_path):
+    r = cli("sim", LOSSY, "--out", tmp_path, "--duration", "20", "--no-figures", "--quiet", timeout=150)
+    assert r.returncode in (0, 1), r.stderr[-3000:]
+    import json
+
+    net = json.loads((tmp_path / "summary.json").read_text())["network"]
+    assert len(net) == 6
+    ac = next(x for x in net if (x["from"], x["to"]) == ("A", "C"))
+    ab = next(x for x in net if (x["from"], x["to"]) == ("A", "B"))
+    assert ac["configured_loss"] == 0.2 and 0.7 < ac["delivered_share"] < 0.87, ac
+    # A->B: 5 % loss and 2 s of its 20 s down
+    assert ab["outages"] == [[5.0, 7.0]] and 0.8 < ab["delivered_share"] < 0.9, ab
+    assert all(0.025 <= x["first_use_delay_mean_s"] <= 0.03 + 1e-9 for x in net), net

@@ -85,7 +85,13 @@ def run_to_dir(sc: Scenario, out: pathlib.Path, *, figures: bool = True, quiet: 
         bar.close()
     wall = time.perf_counter() - t0
     series = Series(res["t_s"], res["x_m"], res["v_m_s"], res["pitch_rad"], res["fallen"], res["saturated_fraction"])
-    return write_summary(sc, series, out, wall, figures)
+    summary = write_summary(sc, series, out, wall, figures)
+    if "link_used" in res:   # network conditions: what each link delivered, beside its configuration
+        from tools.handover import network_summary
+
+        summary["network"] = network_summary(sc, res)
+        (out / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
 
 
 def summarise_log(out: pathlib.Path, wall_s: float, figures: bool = True) -> dict[str, object]:

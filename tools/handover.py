@@ -104,3 +104,23 @@ class Handover:
         return {"link_from": np.array(fr), "link_to": np.array(to), "link_sent": np.full(len(fr), sent),
                 "link_used": np.array(used), "link_delay_mean_s": np.array(delay),
                 "link_age_mean_s": np.array(age), "link_age_max_s": np.array(amax)}
+
+
+def network_summary(sc: Scenario, res: dict[str, np.ndarray]) -> list[dict[str, object]]:
+    """Per link, the measured delivery and age beside the configuration (``summary.json``'s ``network``).
+
+    ``delivered_share`` is the share of the beacons sent in the run that the receiver used;
+    ``first_use_delay_mean_s`` how long after its send a beacon was first used (whole control periods);
+    ``age_mean_s`` / ``age_max_s`` the age of the beacon in use over the run (its nominal part included:
+    up to one beacon period unimpaired).
+    """
+    out: list[dict[str, object]] = []
+    for i, (fr, to) in enumerate(zip(res["link_from"], res["link_to"])):
+        imp = sc.network.link(str(fr), str(to))
+        out.append({"from": str(fr), "to": str(to), "configured_loss": imp.beacon_loss,
+                    "configured_delay_mean_s": imp.latency_s + imp.jitter_s / 2,
+                    "outages": sc.network.outages_of(str(fr), str(to)),
+                    "sent": int(res["link_sent"][i]), "delivered_share": float(res["link_used"][i] / res["link_sent"][i]),
+                    "first_use_delay_mean_s": float(res["link_delay_mean_s"][i]),
+                    "age_mean_s": float(res["link_age_mean_s"][i]), "age_max_s": float(res["link_age_max_s"][i])})
+    return out
