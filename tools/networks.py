@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import copy
 import csv
+import json
 import math
 import pathlib
 from concurrent.futures import ProcessPoolExecutor
@@ -31,8 +32,8 @@ SCENARIOS = ("first_order_undirected", "first_order_directed", "second_order_und
 #: One scenario per law for the degradation figures (the undirected graphs, where the paper claims formation).
 LAWS = {"first_order": "first_order_undirected", "second_order": "second_order_undirected",
         "position_sync": "position_sync", "speed_sync": "speed_sync"}
-LOSSES = (0.0, 0.1, 0.2, 0.4, 0.6, 0.8)
-LATENCIES_S = (0.0, 0.05, 0.1, 0.2, 0.4, 0.7)
+LOSSES = (0.0, 0.2, 0.5, 0.8)
+LATENCIES_S = (0.0, 0.05, 0.2, 0.5)
 CLAIM_NETWORK = {"beacon_loss": 0.05, "latency_s": 0.02}
 
 
@@ -192,8 +193,19 @@ def main(args: argparse.Namespace) -> int:
     out.mkdir(parents=True, exist_ok=True)
     jobs = ([] if args.only == "degradation" else claim_jobs()) + ([] if args.only == "claims"
                                                                    else degradation_jobs())
-    with ProcessPoolExecutor(args.workers) as pool:
-        rows = list(pool.map(run_point, jobs))
+    done = out / "rows.jsonl"     # a row a finished run: a killed run resumes where it stopped
+    have = [json.loads(x) for x in done.read_text().splitlines()] if done.exists() else []
+    keyed = {(r["scenario"], r["condition"], json.dumps(r["job_network"], sort_keys=True)): r for r in have}
+    todo = [j for j in jobs if (j[0], j[1], json.dumps(j[2], sort_keys=True)) not in keyed]
+    with ProcessPoolExecutor(args.workers) as pool, done.open("a") as f:
+        for job, row in zip(todo, pool.map(run_point, todo)):
+            row["job_network"] = job[2]
+            keyed[(job[0], job[1], json.dumps(job[2], sort_keys=True))] = row
+            f.write(json.dumps(row) + "\n")
+            f.flush()
+    rows = [keyed[(j[0], j[1], json.dumps(j[2], sort_keys=True))] for j in jobs]
+    for r in rows:
+        r.pop("job_network", None)
     claims = [r for r in rows if r["condition"] not in ("loss", "latency", "latency, uncompensated")]
     deg = [r for r in rows if r not in claims]
     if claims:
