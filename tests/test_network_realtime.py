@@ -88,3 +88,33 @@ def test_realtime_link_delays_beacons_by_the_configured_distribution():
     finally:
         a.close()
         b.close()
+
+
+@pytest.mark.netns
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_realtime_sitl_impairs_each_firmwares_beacons(tmp_path):
+    """A real-time ``dualbeacon sitl`` of the lossy scenario: each firmware's link lost about the configured
+    share of what it accepted (the A-C link 20 %, the others 5 %, A-B also down 2 s of 20; undirected:
+    each entry both ways)."""
+    import re
+
+    from tests.conftest import NETNS_ERROR, PRIVATE_NETNS
+    from tests.sitl_helpers import PAPER, bus_channel, cli
+
+    if not PRIVATE_NETNS:
+        pytest.skip(f"needs a private network namespace: {NETNS_ERROR}")
+    out = tmp_path / "rt"
+    r = cli("sitl", PAPER.parent / "net" / "first_order_lossy.yaml", "--out", out, "--duration", "20",
+            "--bus", bus_channel(), "--no-figures", timeout=240)
+    assert r.returncode in (0, 1), r.stderr[-3000:]
+    # expected loss share of what each car receives: its two links' mean
+    ab = 0.05 + 0.95 * 0.1
+    want = {"A": (ab + 0.2) / 2, "B": (ab + 0.05) / 2, "C": (0.2 + 0.05) / 2}
+    for rid, share in want.items():
+        text = (out / "logs" / f"firmware-{rid}.log").read_text()
+        m = re.search(r"network: (\d+) of (\d+) accepted beacons lost, (\d+) late", text)
+        assert m, text[-2000:]
+        lost, acc, late = (int(x) for x in m.groups())
+        assert acc > 1500 and abs(lost / acc - share) <= 0.03, (rid, lost, acc, share)
+        assert late >= 0.9 * (acc - lost), (rid, late, acc, lost)     # 20-30 ms: every kept beacon is late
