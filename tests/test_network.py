@@ -175,3 +175,15 @@ def test_sim_summary_reports_each_link_beside_its_configuration(tmp_path):
     # A->B: 5 % loss and 2 s of its 20 s down
     assert ab["outages"] == [[5.0, 7.0]] and 0.8 < ab["delivered_share"] < 0.9, ab
     assert all(0.025 <= x["first_use_delay_mean_s"] <= 0.03 + 1e-9 for x in net), net
+
+
+def test_delay_theory_and_the_claims_runs():
+    from tools.networks import claim_jobs, delay_theory
+
+    th = delay_theory("first_order_undirected")          # triangle: L has eigenvalues {0, 3, 3}
+    assert abs(th["lambda_max"] - 3.0) < 1e-9 and abs(th["tau_margin_s"] - math.pi / 6) < 1e-9
+    assert abs(delay_theory("position_sync")["lambda_max"] - 2.0) < 1e-9
+    jobs = claim_jobs()
+    assert len({j[0] for j in jobs}) == 6
+    assert {j[0] for j in jobs if j[3] is not None} == {"first_order_undirected", "second_order_undirected",
+                                                        "position_sync", "speed_sync"}

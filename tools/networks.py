@@ -32,8 +32,10 @@ SCENARIOS = ("first_order_undirected", "first_order_directed", "second_order_und
 #: One scenario per law for the degradation figures (the undirected graphs, where the paper claims formation).
 LAWS = {"first_order": "first_order_undirected", "second_order": "second_order_undirected",
         "position_sync": "position_sync", "speed_sync": "speed_sync"}
-LOSSES = (0.0, 0.2, 0.5, 0.8)
-LATENCIES_S = (0.0, 0.05, 0.2, 0.5)
+LOSSES = (0.0, 0.2, 0.5, 0.8, 0.95)
+LATENCIES_S = (0.0, 0.05, 0.2, 0.5, 0.9)
+#: The remote's dwell ranges [s] for the one-car-at-a-time figure (ideal network).
+DWELLS_S = ((0.2, 0.5), (0.5, 1.0), (2.0, 5.0), (10.0, 20.0))
 CLAIM_NETWORK = {"beacon_loss": 0.05, "latency_s": 0.02}
 
 
@@ -94,6 +96,10 @@ def degradation_jobs() -> list[tuple[str, str, dict[str, Any], dict[str, Any] | 
         jobs += [(name, "latency", {"latency_s": t}, None) for t in LATENCIES_S if t > 0]
         jobs += [(name, "latency, uncompensated", {"latency_s": t, "compensate_latency": False}, None)
                  for t in LATENCIES_S if t > 0]
+        if law in ("first_order", "second_order"):
+            jobs += [(name, f"remote one at a time, dwell {a:g}-{b:g} s", {}, {"mode": "one_at_a_time",
+                                                                               "dwell_s": [a, b]})
+                     for a, b in DWELLS_S]
     return jobs
 
 
@@ -179,7 +185,25 @@ def draw(rows: list[dict[str, Any]], out: pathlib.Path) -> list[pathlib.Path]:
         fig.savefig(p, dpi=90)
         plt.close(fig)
         paths.append(p)
-    return paths
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.5))
+    for law in ("first_order", "second_order"):
+        pts = [r for r in rows if r["scenario"] == LAWS[law] and r["condition"].startswith("remote one at a time")]
+        xs = [sum(d) / 2 for d in DWELLS_S][:len(pts)]
+        for ax, metric in zip(axes, ("formation_error_m", "speed_error_m_s")):
+            ax.plot(xs, [float(r[metric]) for r in pts], "o-", label=law)
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            ax.set_xlabel("the remote's mean dwell on a car [s]")
+            ax.set_ylabel(metric.replace("_", " "))
+    axes[0].axhline(0.05, color="grey", ls=":", lw=1)
+    axes[1].axhline(0.02, color="grey", ls=":", lw=1)
+    axes[0].legend(fontsize=8)
+    axes[0].set_title("remote on one car at a time (ideal network)")
+    fig.tight_layout()
+    p = out / "degradation_remote.png"
+    fig.savefig(p, dpi=90)
+    plt.close(fig)
+    return paths + [p]
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -206,7 +230,8 @@ def main(args: argparse.Namespace) -> int:
     rows = [keyed[(j[0], j[1], json.dumps(j[2], sort_keys=True))] for j in jobs]
     for r in rows:
         r.pop("job_network", None)
-    claims = [r for r in rows if r["condition"] not in ("loss", "latency", "latency, uncompensated")]
+    claims = [r for r in rows if r["condition"] not in ("loss", "latency", "latency, uncompensated")
+              and not r["condition"].startswith("remote one at a time, dwell")]
     deg = [r for r in rows if r not in claims]
     if claims:
         _write(out / "claims.csv", claims)
