@@ -37,6 +37,7 @@ LATENCIES_S = (0.0, 0.05, 0.2, 0.5, 0.9)
 #: The remote's dwell ranges [s] for the one-car-at-a-time figure (ideal network).
 DWELLS_S = ((0.2, 0.5), (0.5, 1.0), (2.0, 5.0), (10.0, 20.0))
 CLAIM_NETWORK = {"beacon_loss": 0.05, "latency_s": 0.02}
+LABELS = {"formation_error_m": "formation error [m]", "speed_error_m_s": "speed error [m/s]"}
 
 
 def _doc(name: str) -> dict[str, Any]:
@@ -165,14 +166,15 @@ def draw(rows: list[dict[str, Any]], out: pathlib.Path) -> list[pathlib.Path]:
                 if not pts:
                     continue
                 xs = [float(r[key]) for r in pts]
-                for row_i, (metric, lim) in enumerate((("formation_error_m", 0.05 if "sync" not in law else 0.01),
+                form_lim = {"position_sync": 0.01, "speed_sync": 0.02}.get(law, 0.05)
+                for row_i, (metric, lim) in enumerate((("formation_error_m", form_lim),
                                                        ("speed_error_m_s", 0.02 if "sync" not in law else 0.01))):
                     ax = axes[row_i][col]
                     ax.plot(xs, [float(r[metric]) for r in pts], style, label=cond)
                     ax.axhline(lim, color="grey", ls=":", lw=1)
                     ax.set_yscale("log")
                     ax.set_xlabel(unit)
-                    ax.set_ylabel(metric.replace("_", " "))
+                    ax.set_ylabel(LABELS[metric])
             if axis == "latency" and law == "first_order":
                 th = delay_theory(name)
                 for ax in axes[:, col]:
@@ -194,7 +196,7 @@ def draw(rows: list[dict[str, Any]], out: pathlib.Path) -> list[pathlib.Path]:
             ax.set_xscale("log")
             ax.set_yscale("log")
             ax.set_xlabel("the remote's mean dwell on a car [s]")
-            ax.set_ylabel(metric.replace("_", " "))
+            ax.set_ylabel(LABELS[metric])
     axes[0].axhline(0.05, color="grey", ls=":", lw=1)
     axes[1].axhline(0.02, color="grey", ls=":", lw=1)
     axes[0].legend(fontsize=8)
