@@ -254,6 +254,8 @@ def receiver_hook(sc: Scenario, receiver: str) -> Callable[[Beacon], float | Non
     imp = [Impairment(sc)]
     if imp[0].beacons_ideal:
         return None
+    for sender in sc.topology.hears(sc.robot_ids)[receiver]:   # drawn now, not on Zenoh's thread
+        imp[0].links(sender, receiver)
 
     def hook(b: Beacon) -> float | None:
         lm = imp[0].links(b.robot_id, receiver)

@@ -72,6 +72,10 @@ class CarShell:
         if self.impair is not None and max_lag_seqs(sc.network, sc.rates.beacon_hz) + STALE_PERIODS >= HISTORY:
             raise ConfigError(sc.source, "network.latency_s",
                               f"a delay the lockstep link can hold ({HISTORY} beacons)", sc.network.default.latency_s)
+        if self.impair is not None:   # draw the model now, not in the first cycle
+            for j in self.hears:
+                self.impair.links(j, robot_id)
+            self.impair.gates(robot_id)
         self.k = 0
         self.k_end = 0            # self.k after the previous cycle (before any skipped cycles)
         self.k_before = 0         # self.k_end before the step just taken (what act() publishes on)
