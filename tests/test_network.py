@@ -187,3 +187,13 @@ def test_delay_theory_and_the_claims_runs():
     assert len({j[0] for j in jobs}) == 6
     assert {j[0] for j in jobs if j[3] is not None} == {"first_order_undirected", "second_order_undirected",
                                                         "position_sync", "speed_sync"}
+
+
+@pytest.mark.parametrize("spec", sorted((PAPER.parent / "sweeps").glob("*.yaml")), ids=lambda p: p.stem)
+def test_the_sweep_specs_make_valid_impaired_scenarios(spec):
+    from tools.sweep import load_spec, runs_of, scenario_of
+
+    s = load_spec(spec)
+    runs = runs_of(s)
+    scs = [scenario_of(s, r) for r in runs]
+    assert len(runs) >= 12 and any(not sc.network.ideal or sc.remote.mode != "all" for sc in scs)
