@@ -154,6 +154,7 @@ class BeaconLink:
         self._late: list[tuple[float, int, Beacon]] = []
         self.impaired_lost = 0
         self.impaired_late = 0
+        self.impaired_by: dict[str, list[int]] = {r: [0, 0] for r in self.hears}   # sender: [seen, lost]
         self._alive: set[str] = set()
         self.received = 0
         self.published = 0
@@ -342,8 +343,11 @@ class BeaconLink:
         except Exception:  # noqa: BLE001 - the model must not kill Zenoh's thread
             self.validator.counts["internal"] += 1
             return False
+        by = self.impaired_by.setdefault(b.robot_id, [0, 0])
+        by[0] += 1
         if delay is None:
             self.impaired_lost += 1
+            by[1] += 1
             return False
         if delay <= 0.0:
             return True
@@ -524,7 +528,8 @@ class BeaconLink:
                     "rejected": dict(self.validator.counts), "reference_rejected": dict(self.reference_rejected),
                     "published": self.published, "telemetry_published": self.telemetry_published,
                     "queue_drops": self.queue_drops, "publish_errors": self.publish_errors,
-                    "impaired_lost": self.impaired_lost, "impaired_late": self.impaired_late}
+                    "impaired_lost": self.impaired_lost, "impaired_late": self.impaired_late,
+                    "impaired_by": {r: tuple(v) for r, v in self.impaired_by.items()}}
 
     # ----------------------------------------------------------------- close
 

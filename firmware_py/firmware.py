@@ -165,7 +165,9 @@ def main(args: argparse.Namespace) -> int:
               f"{ {k: v for k, v in counters.get('rejected', {}).items() if v} or 'none rejected'}; references "
               f"{ {k: v for k, v in counters.get('reference_rejected', {}).items() if v} or 'none rejected'}"
               + (f"; network: {counters['impaired_lost']} of {counters['accepted']} accepted beacons lost, "
-                 f"{counters['impaired_late']} late" if link is not None and getattr(link, "impair", None) else ""),
+                 f"{counters['impaired_late']} late; lost by sender "
+                 f"{ {r: f'{v[1]}/{v[0]}' for r, v in counters['impaired_by'].items()} }"
+                 if link is not None and getattr(link, "impair", None) else ""),
               file=sys.stderr, flush=True)
         if link is not None:
             link.close()

@@ -118,3 +118,14 @@ def test_realtime_sitl_impairs_each_firmwares_beacons(tmp_path):
         lost, acc, late = (int(x) for x in m.groups())
         assert acc > 1500 and abs(lost / acc - share) <= 0.03, (rid, lost, acc, share)
         assert late >= 0.9 * (acc - lost), (rid, late, acc, lost)     # 20-30 ms: every kept beacon is late
+        # and per link: A-C 20 %, A-B 5 % and its outage, B-C 5 % (about 1000 beacons a link in 3-beacon bursts:
+        # +-4 points is about 2 sigma)
+        link_share = {("A", "C"): 0.2, ("C", "A"): 0.2, ("A", "B"): ab, ("B", "A"): ab, ("B", "C"): 0.05,
+                      ("C", "B"): 0.05}
+        seen = [ln for ln in text.splitlines() if "lost by sender" in ln]
+        assert seen, text[-2000:]
+        by = dict(re.findall(r"'(\w)': '(\d+/\d+)'", seen[-1]))
+        assert len(by) == 2, seen[-1]
+        for sender, frac in by.items():
+            n_lost, n_seen = (int(x) for x in frac.split("/"))
+            assert n_seen > 800 and abs(n_lost / n_seen - link_share[(sender, rid)]) <= 0.04, (sender, rid, frac)
