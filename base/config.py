@@ -20,6 +20,7 @@ import yaml
 from base.car import CarModel, load_car_model
 from base.errors import ConfigError
 from base.faults import Fault, parse_faults, targets_of
+from base.network import Network, Remote, parse_network, parse_remote
 from base.topology import hears
 
 OBSERVERS = ("position_sync", "speed_sync", "first_order", "second_order")
@@ -147,6 +148,8 @@ class Scenario:
     can: dict[str, Any] = field(default_factory=dict)
     zenoh: dict[str, Any] = field(default_factory=dict)
     security: Security = field(default_factory=Security)
+    network: Network = field(default_factory=Network)     # beacon and reference impairment (base.network)
+    remote: Remote = field(default_factory=Remote)         # whom the remote reaches
     source: str = "<memory>"
 
     @property
@@ -244,7 +247,7 @@ class _V:
 
 TOP_KEYS = ("name", "duration", "seed", "rates", "observer", "gains", "controller", "limits", "topology",
             "robots", "reference", "noise", "car", "truth", "truth_spread", "fleet", "can", "zenoh", "description",
-            "faults", "security")
+            "faults", "security", "network", "remote")
 
 
 def _truth_block(v: _V, doc: object, name: str) -> dict[str, Any]:
@@ -445,11 +448,18 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
         raise v.err("zenoh.lease_ms", "a positive number of milliseconds", zenoh["lease_ms"])
     sec = v.mapping(d.get("security"), "security", ("insecure",))
     security = Security(insecure=v.boolean(sec, "insecure", "security.insecure", False))
+    network = parse_network(d.get("network"), path, lambda x, nm: v.robot_id(x, nm, seen), directed,
+                            rates.beacon_hz)
+    remote = parse_remote(d.get("remote"), path)
+    if remote.mode == "one_at_a_time" and not reference_to:
+        raise v.err("remote.mode", "all, or a topology.reference_to naming the cars the remote may reach",
+                    remote.mode)
     return Scenario(name=name, duration_s=duration, seed=seed, rates=rates, observer=observer, gains=gains,
                     controller=controller, limits=limits, topology=topology, robots=tuple(robots),
                     reference=reference, noise=noise, car=car, truth=truth,
                     truth_spread={k: float(x) for k, x in spread.items()}, faults=faults, fleet=fleet, can=dict(can),
-                    zenoh=dict(zenoh), security=security, source=path)
+                    zenoh=dict(zenoh), security=security, network=network, remote=remote,
+                    source=path)
 
 
 

@@ -25,11 +25,12 @@ mistake. The reference is subscribed to only when the car is in
 """
 from __future__ import annotations
 
+import heapq
 import threading
 import time
 from collections import deque
 from collections.abc import Callable, Iterable
-from typing import Any, NamedTuple
+from typing import Any, NamedTuple, cast
 
 import zenoh
 
@@ -42,8 +43,9 @@ from comms.session import ZenohConfig, close_at_exit, open_session
 from comms.threadstate import get_ident, keep_thread_state, kept
 from base.errors import BeaconRejected, CommsError
 
-#: Beacons kept per neighbour for :meth:`BeaconLink.beacons_at` (lockstep).
-HISTORY = 16
+#: Beacons kept per neighbour for :meth:`BeaconLink.beacons_at` (lockstep; a late link's newest usable
+#: beacon trails the newest received by up to its delay, :data:`base.network.MAX_DELAY_S`).
+HISTORY = 128
 #: References kept for :meth:`BeaconLink.reference_at` (lockstep: scheduled updates).
 REF_HISTORY = 64
 #: Minimum silence [s] after which a neighbour's lower sequence number is taken
@@ -117,7 +119,8 @@ class BeaconLink:
                  reference_timeout_s: float = 1.5, queue_len: int = 64,
                  clock: Callable[[], float] = time.monotonic,
                  on_beacon: Callable[[Beacon, float], None] | None = None,
-                 direct_callbacks: bool = True, publisher_thread: bool = True, guard: Guard | None = None) -> None:
+                 direct_callbacks: bool = True, publisher_thread: bool = True, guard: Guard | None = None,
+                 impair: Callable[[Beacon], float | None] | None = None) -> None:
         self.config = session_cfg
         self.fleet, self.robot_id = fleet, robot_id
         self.hears = tuple(hears)
@@ -144,6 +147,13 @@ class BeaconLink:
         if guard is not None:
             self.validator = guard.wrap(self.validator)  # type: ignore[assignment]
             self.reference_rejected.update(dict.fromkeys(AUTH_REJECT_REASONS, 0))
+        # network conditions (comms/impair.py): ``impair(beacon)`` is None (lost) or its delay [s]; a
+        # late beacon waits in ``_late`` (a heap by due time) until a snapshot at or after its due time
+        self.impair = impair
+        self._late: list[tuple[float, int, Beacon]] = []
+        self.impaired_lost = 0
+        self.impaired_late = 0
+        self.impaired_by: dict[str, list[int]] = {r: [0, 0] for r in self.hears}   # sender: [seen, lost]
         self._alive: set[str] = set()
         self.received = 0
         self.published = 0
@@ -310,6 +320,8 @@ class BeaconLink:
             b = self.validator.accept(key, payload, now)
             if b is None:
                 return
+            if self.impair is not None and not self._impaired(b, now):
+                return
             self.table.update(b, now)
             self._history[b.robot_id].append(b)
             if self._waiting:
@@ -322,6 +334,37 @@ class BeaconLink:
                     self.validator.counts["internal"] += 1
         if get_ident() not in kept and self.direct_callbacks:
             keep_thread_state()  # this Zenoh thread's next calls reuse its Python thread state
+
+    def _impaired(self, b: Beacon, now: float) -> bool:
+        """Apply the network conditions to an accepted beacon (the lock held): True to take it now."""
+        try:
+            delay = cast(Callable[[Beacon], float | None], self.impair)(b)
+        except Exception:  # noqa: BLE001 - the model must not kill Zenoh's thread
+            self.validator.counts["internal"] += 1
+            return False
+        by = self.impaired_by.setdefault(b.robot_id, [0, 0])
+        by[0] += 1
+        if delay is None:
+            self.impaired_lost += 1
+            by[1] += 1
+            return False
+        if delay <= 0.0:
+            return True
+        self.impaired_late += 1
+        heapq.heappush(self._late, (now + delay, b.seq, b))
+        return False
+
+    def _release_late(self, now_s: float) -> None:
+        """Hand the late beacons due by ``now_s`` to the table, received at their due time (the lock held);
+        one overtaken by a newer beacon of its sender is dropped, as the sequence check would."""
+        while self._late and self._late[0][0] <= now_s:
+            due, _, b = heapq.heappop(self._late)
+            last = self.table.last_seq(b.robot_id)
+            if last is not None and b.seq <= last:
+                self.validator.counts["sequence"] += 1
+                continue
+            self.table.update(b, due)
+            self._history[b.robot_id].append(b)
 
     def _on_reference(self, sample: zenoh.Sample) -> None:
         if get_ident() not in kept and self.direct_callbacks:
@@ -383,6 +426,8 @@ class BeaconLink:
             Current time on the link's clock [s] (:meth:`now`).
         """
         with self._lock:
+            if self._late:
+                self._release_late(now_s)
             ref = None
             if self._ref is not None and now_s - self._ref[1] <= self.reference_timeout_s:
                 ref = self._ref[0]
@@ -481,7 +526,9 @@ class BeaconLink:
             return {"received": self.received, "accepted": self.validator.accepted,
                     "rejected": dict(self.validator.counts), "reference_rejected": dict(self.reference_rejected),
                     "published": self.published, "telemetry_published": self.telemetry_published,
-                    "queue_drops": self.queue_drops, "publish_errors": self.publish_errors}
+                    "queue_drops": self.queue_drops, "publish_errors": self.publish_errors,
+                    "impaired_lost": self.impaired_lost, "impaired_late": self.impaired_late,
+                    "impaired_by": {r: tuple(v) for r, v in self.impaired_by.items()}}
 
     # ----------------------------------------------------------------- close
 

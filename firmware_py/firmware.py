@@ -69,6 +69,7 @@ def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace,
     """The car's Zenoh beacon link (None with ``--no-zenoh``); ``clock`` ages its beacons, s."""
     if args.no_zenoh:
         return None
+    from comms.impair import receiver_hook
     from comms.link import BeaconLink
     from comms.session import ZenohConfig
 
@@ -78,9 +79,11 @@ def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace,
     trusts = [f"car-{h}" for h in hears[robot_id]] + (["remote"] if robot_id in ref_to else [])
     sec = security.for_process(args, sc, f"car-{robot_id}", trusts, who=f"firmware {robot_id}")
     cfg = sec.apply(cfg) if sec is not None else cfg
+    # real time: the network conditions impair the beacons this link receives (lockstep: the shell decides)
+    impair = None if args.lockstep else receiver_hook(sc, robot_id)
     return BeaconLink(cfg, sc.fleet, robot_id, hears[robot_id], robot_id in ref_to,
                       beacon_period_s=1.0 / sc.rates.beacon_hz, clock=clock,
-                      guard=sec.guard if sec is not None else None)
+                      guard=sec.guard if sec is not None else None, impair=impair)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -159,7 +162,11 @@ def main(args: argparse.Namespace) -> int:
               f"unpaired sensor samples "
               f"{io.unpaired_samples}; beacons "
               f"{ {k: v for k, v in counters.get('rejected', {}).items() if v} or 'none rejected'}; references "
-              f"{ {k: v for k, v in counters.get('reference_rejected', {}).items() if v} or 'none rejected'}",
+              f"{ {k: v for k, v in counters.get('reference_rejected', {}).items() if v} or 'none rejected'}"
+              + (f"; network: {counters['impaired_lost']} of {counters['accepted']} accepted beacons lost, "
+                 f"{counters['impaired_late']} late; lost by sender "
+                 f"{ {r: f'{v[1]}/{v[0]}' for r, v in counters['impaired_by'].items()} }"
+                 if link is not None and getattr(link, "impair", None) else ""),
               file=sys.stderr, flush=True)
         if link is not None:
             link.close()

@@ -20,6 +20,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "check": ("tools.cmd_check", "check scenario files: every wrong field at once (JSON Schema), then the loader"),
     "sweep": ("tools.sweep", "run a scenario over a grid of changes (local cores or a Dask cluster); one row a run"),
     "robustness": ("tools.robustness", "the range of plant truth, per car parameter, where the paper's claims hold"),
+    "networks": ("tools.networks", "the paper's claims under beacon loss and latency, and each law's degradation"),
     "sitl": ("tools.cmd_sitl", "multi-process software-in-the-loop run over CAN + Zenoh"),
     "firmware": ("firmware_py.firmware", "one car's firmware process"),
     "plant": ("sim_plant.plant_process", "the plant process: physics + emulated CAN nodes"),
