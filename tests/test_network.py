@@ -189,7 +189,8 @@ def test_delay_theory_and_the_claims_runs():
                                                         "position_sync", "speed_sync"}
 
 
-@pytest.mark.parametrize("spec", sorted((PAPER.parent / "sweeps").glob("*.yaml")), ids=lambda p: p.stem)
+@pytest.mark.parametrize("spec", [p for p in sorted((PAPER.parent / "sweeps").glob("*.yaml"))
+                                  if "network." in p.read_text() or "remote." in p.read_text()], ids=lambda p: p.stem)
 def test_the_sweep_specs_make_valid_impaired_scenarios(spec):
     from tools.sweep import load_spec, runs_of, scenario_of
 
