@@ -33,6 +33,7 @@ import numpy as np
 
 from base.car import CarModel
 from base.config import Scenario
+from base.fleet import Calibration
 from firmware_py import csi, estimator, observers
 from firmware_py.csi import CsiDesign, design_csi
 from firmware_py.estimator import EstimatorParams
@@ -83,7 +84,8 @@ class CoreConfig:
         object.__setattr__(self, "params", _params(self))
 
 
-def make_config(scenario: Scenario, car: CarModel, robot_ids: list[str] | None = None) -> CoreConfig:
+def make_config(scenario: Scenario, car: CarModel, robot_ids: list[str] | None = None,
+                calibration: Calibration | None = None) -> CoreConfig:
     """Build the core's configuration for some of a scenario's cars.
 
     Parameters
@@ -93,6 +95,8 @@ def make_config(scenario: Scenario, car: CarModel, robot_ids: list[str] | None =
         The controller's knowledge of the car: its nominal parameters.
     robot_ids : list of str, optional
         The cars this core runs (default: all, in scenario order).
+    calibration : base.fleet.Calibration, optional
+        The car file's calibration (gyro bias, IMU mounting pitch, per-wheel radius); None is none.
     """
     sc = scenario
     ids = robot_ids or [r.id for r in sc.robots]
@@ -109,7 +113,7 @@ def make_config(scenario: Scenario, car: CarModel, robot_ids: list[str] | None =
     lim = sc.limits
     return CoreConfig(
         model=m, K=K, k_i=k_i, k_u=k_u, integral_limit_m_s=ctl.integral_limit_m_s, csi=design_csi(m.D, m.G, g.csi_poles),
-        est=EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev),
+        est=calibrated(EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev), calibration),
         observer=sc.observer,
         gains=ObserverGains.from_attrs(g, stop_decel_m_s2=0.5 * lim.a_max_m_s2),
         offsets_m=np.array([by_id[i].offset_m for i in ids]),
@@ -118,6 +122,14 @@ def make_config(scenario: Scenario, car: CarModel, robot_ids: list[str] | None =
         heading_kp_nm_rad=ctl.heading_kp_nm_rad, heading_kd_nm_s_rad=ctl.heading_kd_nm_s_rad,
         feedforward=ctl.feedforward, fault_pitch_rad=lim.fault_pitch_rad,
         sensor_timeout_periods=lim.sensor_timeout_periods, dt_s=dt)
+
+
+def calibrated(e: EstimatorParams, cal: Calibration | None) -> EstimatorParams:
+    """The estimator's parameters with a car file's calibration (``dualbeacon car calibrate-*``) applied."""
+    if cal is None:
+        return e
+    return replace(e, gyro_bias_rad_s=cal.gyro_bias_rad_s, pitch_offset_rad=cal.pitch_offset_rad,
+                   wheel_radius_left_m=cal.wheel_radius_left_m, wheel_radius_right_m=cal.wheel_radius_right_m)
 
 
 def _params(cfg: CoreConfig) -> np.ndarray:

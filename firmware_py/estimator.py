@@ -35,6 +35,12 @@ class EstimatorParams:
         Kalman filter process noise densities [rad^2/s, rad^2/s^3] and accelerometer angle variance [rad^2].
         The accelerometer also feels the car's own acceleration, so it is trusted only slowly:
         these values settle to a gain of about 0.007 per 5 ms step (a 0.7 s time constant).
+    gyro_bias_rad_s, pitch_offset_rad : float
+        Calibration: the pitch gyro's bias at rest [rad/s] and the IMU's mounting pitch [rad], both
+        subtracted from the readings (``dualbeacon car calibrate-imu``). Zero by default.
+    wheel_radius_left_m, wheel_radius_right_m : float or None
+        Calibration: each wheel's rolling radius [m] (``dualbeacon car calibrate-odometry``); None
+        takes ``wheel_radius_m``.
     alpha, beta : float
         Alpha-beta filter gains for position and speed.
     yaw_blend : float
@@ -53,6 +59,10 @@ class EstimatorParams:
     beta: float = 0.06
     yaw_blend: float = 0.01
     accel_blend: float = 0.1
+    gyro_bias_rad_s: float = 0.0
+    pitch_offset_rad: float = 0.0
+    wheel_radius_left_m: float | None = None
+    wheel_radius_right_m: float | None = None
 
 
 def write_params(p: Any, e: EstimatorParams) -> None:
@@ -61,6 +71,9 @@ def write_params(p: Any, e: EstimatorParams) -> None:
                                                                    2.0 * np.pi / e.counts_per_rev)
     p["q_angle"], p["q_bias"], p["r_angle"] = e.q_angle, e.q_bias, e.r_angle
     p["alpha"], p["beta"], p["yaw_blend"], p["accel_blend"] = e.alpha, e.beta, e.yaw_blend, e.accel_blend
+    p["cal_gyro_bias_rad_s"], p["cal_pitch_offset_rad"] = e.gyro_bias_rad_s, e.pitch_offset_rad
+    p["wheel_radius_left_m"] = e.wheel_radius_m if e.wheel_radius_left_m is None else e.wheel_radius_left_m
+    p["wheel_radius_right_m"] = e.wheel_radius_m if e.wheel_radius_right_m is None else e.wheel_radius_right_m
 
 
 @numba.njit(cache=True)
@@ -93,13 +106,15 @@ def estimate_car(p: Any, s: Any, m: Any, enc: np.ndarray) -> None:
     the safety state machine refuses to arm it). Invalid sensors only predict.
     """
     valid, dt = m.sensors_valid, p.dt_s
+    # calibration: the gyro's bias and the IMU's mounting pitch come off the readings (x - 0.0 is x)
+    gyro = m.gyro_pitch_rad_s - p.cal_gyro_bias_rad_s
     first = valid and not s.enc_seen
     pitch, bias, a = s.pitch_rad, s.gyro_bias_rad_s, s.a_m_s2
     # --- the first valid sample starts the pitch at the accelerometer's tilt (a car may boot lying down)
     if first:
-        pitch = np.arctan2(-m.accel_x_m_s2, m.accel_z_m_s2)
+        pitch = np.arctan2(-m.accel_x_m_s2, m.accel_z_m_s2) - p.cal_pitch_offset_rad
     # --- pitch Kalman filter: predict
-    ang = pitch + dt * (m.gyro_pitch_rad_s - bias) if valid else pitch
+    ang = pitch + dt * (gyro - bias) if valid else pitch
     P00, P01, P10, P11 = s.P00, s.P01, s.P10, s.P11
     n00 = P00 + dt * (dt * P11 - P01 - P10 + p.q_angle)
     n01 = P01 - dt * P11
@@ -108,7 +123,7 @@ def estimate_car(p: Any, s: Any, m: Any, enc: np.ndarray) -> None:
     # --- update with the accelerometer's gravity direction, own (encoder) acceleration removed
     K0 = K1 = 0.0
     if valid:
-        meas = np.arctan2(a * np.cos(pitch) - m.accel_x_m_s2, m.accel_z_m_s2 - a * np.sin(pitch))
+        meas = np.arctan2(a * np.cos(pitch) - m.accel_x_m_s2, m.accel_z_m_s2 - a * np.sin(pitch)) - p.cal_pitch_offset_rad
         y = meas - ang
         S = n00 + p.r_angle
         K0, K1 = n00 / S, n10 / S
@@ -124,8 +139,8 @@ def estimate_car(p: Any, s: Any, m: Any, enc: np.ndarray) -> None:
         s.counts_left += (enc[0] - s.raw_left + half) % ENCODER_MODULUS - half
         s.counts_right += (enc[1] - s.raw_right + half) % ENCODER_MODULUS - half
         s.raw_left, s.raw_right = enc[0], enc[1]
-    x_left = s.x0_m + p.wheel_radius_m * (s.counts_left * p.rad_per_count + ang)
-    x_right = s.x0_m + p.wheel_radius_m * (s.counts_right * p.rad_per_count + ang)
+    x_left = s.x0_m + p.wheel_radius_left_m * (s.counts_left * p.rad_per_count + ang)
+    x_right = s.x0_m + p.wheel_radius_right_m * (s.counts_right * p.rad_per_count + ang)
     x_meas = 0.5 * (x_left + x_right)
     # --- alpha-beta filter, predicting with the filtered acceleration
     x, v = s.x_m, s.v_m_s

@@ -17,6 +17,9 @@ CONFIG = np.dtype([
     # estimator (firmware_py.estimator.EstimatorParams)
     ("wheel_radius_m", F8), ("track_width_m", F8), ("rad_per_count", F8), ("q_angle", F8), ("q_bias", F8),
     ("r_angle", F8), ("alpha", F8), ("beta", F8), ("yaw_blend", F8), ("accel_blend", F8),
+    # calibration (a car file's calibration section; zero offsets and the nominal radius by default)
+    ("cal_gyro_bias_rad_s", F8), ("cal_pitch_offset_rad", F8), ("wheel_radius_left_m", F8),
+    ("wheel_radius_right_m", F8),
     # safety
     ("fault_pitch_rad", F8), ("sensor_timeout_periods", I8),
     # observer (firmware_py.observers.Observer) and its gains, named as in the paper
