@@ -26,7 +26,10 @@ import numpy as np
 from hal.bus import CanConfig, open_bus
 from hal.car_io import PlantBusIO
 from hal.frames import DriverState, NodeRole, SensorNodeState
-from sim_plant.nodes import MotorDriver, applied_torques, sensor_samples
+from hal.errorframes import CAN_ERR_BUSOFF, CAN_ERR_CNT, error_frame
+from sim_plant.bench import MODES as BENCH_MODES, Bench
+from sim_plant.car_faults import CarFaults, faults_for, parse_fault_args
+from sim_plant.nodes import MotorDriver, applied_torques, faulty_sensors, sensor_samples
 from sim_plant.params import CarTruth, truths_for
 from sim_plant.physics import rk4_advance
 from sim_plant.plant import Plant
@@ -45,12 +48,26 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     from comms import security  # issue 22: --keys DIR | --insecure
 
     security.add_arguments(p)
+    p.add_argument("--fault", action="append", default=[], metavar="ROBOT:KIND[=VALUE]",
+                   help="emulate a real car's fault (sim_plant/car_faults.py): missing_node=imu, "
+                        "reversed_motor=left, reversed_encoder=right, stuck_encoder=left, gyro_bias=0.02, "
+                        "mount_pitch=0.03, radius_left=1.01, ignore_watchdog, bus_off")
+    p.add_argument("--bench", choices=BENCH_MODES, default=None,
+                   help="hold the cars on the bench: stand (wheels off the ground) or push (rolled along "
+                        "the floor on a signal; sim_plant/bench.py)")
+    p.add_argument("--no-wait", action="store_true",
+                   help="step without waiting for the firmwares (bench tools talk to the nodes alone)")
+
+
+#: Error frames the plant sends for an emulated bus-off: every this many seconds.
+BUS_OFF_EVERY_S = 0.5
 
 
 class PlantNodes:
     """The plant and the emulated nodes of every car; one :meth:`step` per control period."""
 
-    def __init__(self, sc: Scenario, io: PlantBusIO, publish: Any = None) -> None:
+    def __init__(self, sc: Scenario, io: PlantBusIO, publish: Any = None,
+                 faults: dict[str, CarFaults] | None = None, bench: str | None = None) -> None:
         self.sc = sc
         self.io = io
         self.publish = publish
@@ -60,7 +77,11 @@ class PlantNodes:
         self.ids = sc.robot_ids
         self.nodes = [r.node_id for r in sc.robots]
         self.node_index = {n: i for i, n in enumerate(self.nodes)}
-        self.drivers = [MotorDriver(n) for n in self.nodes]
+        self.faults = faults_for(sc.robot_ids, faults or {})
+        self.drivers = [MotorDriver(n, ignore_watchdog=f.ignore_watchdog) for n, f in zip(self.nodes, self.faults)]
+        self.bench = None if bench is None else Bench(cars, self.faults, bench, sc.seed, sc.noise)
+        self._stuck: np.ndarray | None = None
+        self._counters: dict[tuple[int, str], int] = {}   # rolling counters of a car with a missing node
         self.dt = 1.0 / sc.rates.control_hz
         self.status_div = max(1, int(round(sc.rates.control_hz / STATUS_HZ)))
         self.hb_div = max(1, int(round(sc.rates.control_hz / HEARTBEAT_HZ)))
@@ -81,10 +102,27 @@ class PlantNodes:
 
     def send_sensors(self) -> None:
         """Sample every car now and send its IMU and encoder frames; publish ground truth."""
-        for node, (imu, enc) in zip(self.nodes, sensor_samples(self.nodes, self.plant.sample())):
-            self.io.send_sensors(node, imu, enc)
+        raw = self.bench.sample() if self.bench is not None else self.plant.sample()
+        if self._stuck is None:
+            self._stuck = raw.enc_counts.copy()
+        raw = faulty_sensors(raw, self.faults, self._stuck)
+        for node, f, (imu, enc) in zip(self.nodes, self.faults, sensor_samples(self.nodes, raw)):
+            if not f.missing:
+                self.io.send_sensors(node, imu, enc)
+            else:
+                self._send_some(node, f, imu, enc)
         if self.publish is not None:
             self.publish(self.t_s, self.plant.truth())
+
+    def _send_some(self, node: int, f: CarFaults, imu: Any, enc: Any) -> None:
+        """A car with a missing node: the frames of the nodes that are there."""
+        from hal import codec
+
+        for role, msg, enc_fn in (("imu", imu, codec.encode_imu), ("encoders", enc, codec.encode_encoders)):
+            if role not in f.missing:
+                c = self._counters.get((node, role), 0)
+                self.io.bus.send(enc_fn(msg, c))
+                self._counters[(node, role)] = (c + 1) & 0xF
 
     def take_commands(self, cmds: list, t_s: float | None = None) -> None:
         """Hand valid commands to their cars' drivers, as received at ``t_s`` (default: this step's time) [s]."""
@@ -100,20 +138,30 @@ class PlantNodes:
         for d in self.drivers:
             d.tick(t)
         if self.k % self.status_div == 0:
-            for d in self.drivers:
-                self.io.send_status(d.status())
+            for d, f in zip(self.drivers, self.faults):
+                if "motor_driver" not in f.missing:
+                    self.io.send_status(d.status())
         if self.k % self.hb_div == 0:
             up = int(t * 1000)
-            for d in self.drivers:
-                self.io.send_heartbeat(d.node_id, NodeRole.MOTOR_DRIVER, int(d.state), up)
-                self.io.send_heartbeat(d.node_id, NodeRole.IMU, int(SensorNodeState.OK), up)
-                self.io.send_heartbeat(d.node_id, NodeRole.ENCODERS, int(SensorNodeState.OK), up)
+            for d, f in zip(self.drivers, self.faults):
+                for role, name, state in ((NodeRole.MOTOR_DRIVER, "motor_driver", int(d.state)),
+                                          (NodeRole.IMU, "imu", int(SensorNodeState.OK)),
+                                          (NodeRole.ENCODERS, "encoders", int(SensorNodeState.OK))):
+                    if name not in f.missing:
+                        self.io.send_heartbeat(d.node_id, role, state, up)
+        every = max(1, int(round(BUS_OFF_EVERY_S / self.dt)))
+        if self.k % every == 0 and any(f.bus_off for f in self.faults):
+            # what a controller's driver reports on every socket of the bus (hal/errorframes.py)
+            self.io.bus.send(error_frame(CAN_ERR_BUSOFF | CAN_ERR_CNT, bytes(6) + bytes([255, 0])))
 
     def advance(self) -> None:
         """Lockstep: integrate one control period with the torques the drivers hold."""
         self.housekeeping()
-        tl, tr = applied_torques(self.drivers)
-        self.plant.advance(tl, tr)
+        tl, tr = applied_torques(self.drivers, self.faults)
+        if self.bench is not None:
+            self.bench.advance(tl, tr, self.dt)
+        else:
+            self.plant.advance(tl, tr)
         self.k += 1
 
     def advance_received(self, t0_s: float, substep_s: float, commands: list[tuple[Any, float]],
@@ -162,7 +210,10 @@ class PlantNodes:
         """Substeps ``start`` up to ``stop`` of this period with the torques the drivers hold now."""
         if stop > start:
             p = self.plant
-            tl, tr = applied_torques(self.drivers)
+            tl, tr = applied_torques(self.drivers, self.faults)
+            if self.bench is not None:
+                self.bench.advance(tl, tr, (stop - start) * p.dt_plant)
+                return
             rk4_advance(p.state, p.fallen, tl, tr, p.pp, p.dt_plant, stop - start)
 
 
@@ -334,14 +385,15 @@ def main(args: argparse.Namespace) -> int:
     try:
         io = PlantBusIO(bus, [r.node_id for r in sc.robots])
         io.filter_own_nodes()
-        nodes = PlantNodes(sc, io, publish)
+        nodes = PlantNodes(sc, io, publish, parse_fault_args(args.fault, sc.robot_ids), args.bench)
         freeze_heap()
         # real-time scheduling only now, for every thread: the start-up must not run under SCHED_FIFO
         # beside other real-time loops (base/realtime.py)
         sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6, args.batch) + pin_cpus(args.cpus)
         print(f"plant: {len(sc.robots)} car(s), bus {bus.interface}:{bus.channel} ({bus.reason}), "
               f"{'lockstep' if args.lockstep else f'real time x{args.speed:g}'}, {sched}", file=sys.stderr, flush=True)
-        wait_for_firmware(io, sc, args.ready_timeout)
+        if not args.no_wait:
+            wait_for_firmware(io, sc, args.ready_timeout)
         if pub is not None:
             # "the plant's clock starts now": a real-time remote waits for this token to start its script
             from comms import messages as m
