@@ -79,7 +79,7 @@ class PlantNodes:
         self.node_index = {n: i for i, n in enumerate(self.nodes)}
         self.faults = faults_for(sc.robot_ids, faults or {})
         self.drivers = [MotorDriver(n, ignore_watchdog=f.ignore_watchdog) for n, f in zip(self.nodes, self.faults)]
-        self.bench = None if bench is None else Bench(cars, self.faults, bench, sc.seed, sc.noise)
+        self.bench = None if bench is None else Bench(cars, bench, sc.seed, sc.noise)
         self._stuck: np.ndarray | None = None
         self._counters: dict[tuple[int, str], int] = {}   # rolling counters of a car with a missing node
         self.dt = 1.0 / sc.rates.control_hz
