@@ -153,7 +153,8 @@ def parse_calibration(doc: Any, source: str, car: CarModel) -> Calibration:
         Naming the file and the field (``calibration.imu.gyro_bias_rad_s``).
     """
     d = _mapping(doc, source, "calibration", ("imu", "odometry"))
-    imu = _mapping(d.get("imu"), source, "calibration.imu", ("gyro_bias_rad_s", "pitch_offset_rad", "date"))
+    imu = _mapping(d.get("imu"), source, "calibration.imu", ("gyro_bias_rad_s", "pitch_offset_rad", "date",
+                                                                    "gyro_std_rad_s", "samples"))
     odo = _mapping(d.get("odometry"), source, "calibration.odometry",
                    ("counts_per_m_left", "counts_per_m_right", "distance_m", "date"))
     pitch = _number(imu, "pitch_offset_rad", source, "calibration.imu") or 0.0

@@ -36,7 +36,7 @@ def write_fleet(tmp: pathlib.Path, car: dict | None = None, ids: tuple[str, ...]
 
 
 @contextlib.contextmanager
-def bench(fleet_path: pathlib.Path, robot: str = "A", faults: tuple[str, ...] = (), mode: str = "stand",
+def bench(fleet_path: pathlib.Path, robot: str = "A", faults: tuple[str, ...] = (), mode: str | None = "stand",
           seed: int = 1) -> Iterator[tuple[PlantNodes, CarLink]]:
     """The fleet's cars on the bench with ``faults`` (``ROBOT:KIND[=VALUE]``), and a link to ``robot``."""
     fleet = load_fleet(fleet_path)

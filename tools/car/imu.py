@@ -72,10 +72,6 @@ def fit_imu(s: Samples, gravity_m_s2: float) -> ImuCalibration:
     """
     if len(s) < 100:
         raise Refused(f"only {len(s)} sensor sets in the hold (at least 100 needed): is the IMU node sending?")
-    moved = np.abs(s.enc - s.enc[0]).max(axis=0)
-    if moved.max() > ENCODER_STILL_COUNTS:
-        raise Refused(f"the wheels turned during the hold (left {moved[0]}, right {moved[1]} counts): "
-                      "hold the car still, wheels too")
     tilt = np.arctan2(-s.accel_x_m_s2, s.accel_z_m_s2)
     g_std, t_std = float(np.std(s.gyro_pitch_rad_s)), float(np.std(tilt))
     if g_std > GYRO_STD_MAX_RAD_S:
@@ -84,6 +80,10 @@ def fit_imu(s: Samples, gravity_m_s2: float) -> ImuCalibration:
     if t_std > TILT_STD_MAX_RAD:
         raise Refused(f"the car moves: its tilt varies by {t_std:.4f} rad (at most {TILT_STD_MAX_RAD}); "
                       "hold it still on a stand")
+    moved = np.abs(s.enc - s.enc[0]).max(axis=0)
+    if moved.max() > ENCODER_STILL_COUNTS:
+        raise Refused(f"the wheels turned during the hold (left {moved[0]}, right {moved[1]} counts): "
+                      "hold the car still, wheels too")
     g = float(np.mean(np.hypot(s.accel_x_m_s2, s.accel_z_m_s2)))
     if abs(g / gravity_m_s2 - 1.0) > GRAVITY_TOLERANCE:
         raise Refused(f"the accelerometer reads |g| = {g:.3f} m/s^2, not {gravity_m_s2:g} within 2 %: "
