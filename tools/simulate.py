@@ -24,6 +24,7 @@ from firmware_py.observers import Neighbours, RefInput
 from hal import quantise
 from sim_plant.params import truths_for
 from sim_plant.plant import Plant
+from base.fleet import Calibration
 from base.config import Scenario
 
 
@@ -63,7 +64,8 @@ StepHook = Callable[[int, float, Plant, core.CoreOutputs], None]
 
 
 def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, record: bool = True,
-                   progress: Callable[[float], None] | None = None) -> dict[str, np.ndarray]:
+                   progress: Callable[[float], None] | None = None,
+                   calibration: Calibration | None = None) -> dict[str, np.ndarray]:
     """Run a scenario in-process.
 
     Parameters
@@ -75,6 +77,8 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
         Keep a per-step history (turn off for very large fleets).
     progress : callable, optional
         Called with the fraction done, about 100 times per run.
+    calibration : base.fleet.Calibration, optional
+        A car file's calibration for every car's estimator (``dualbeacon car calibrate-*``).
 
     Returns
     -------
@@ -89,7 +93,7 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
     dt = 1.0 / sc.rates.control_hz
     steps = int(round(sc.duration_s * sc.rates.control_hz))
     beacon_div = int(round(sc.rates.control_hz / sc.rates.beacon_hz))
-    cfg = core.make_config(sc, sc.car)
+    cfg = core.make_config(sc, sc.car, calibration=calibration)
     state = core.init_state(x0)
     plant = Plant(cars, x0, sc.seed, sc.noise, sc.rates.plant_hz, sc.rates.control_hz)
     idx, mask = neighbour_index(sc)

@@ -1,0 +1,67 @@
+"""Odometry calibration closes the formation claim (issues 23 and 27): with every car's true wheel radius
+2 % larger than its car file says, the paper's first-order formation misses its 5 cm claim; after
+``dualbeacon car calibrate-odometry`` on the same (emulated) cars, the same run holds it."""
+from __future__ import annotations
+
+import time
+
+import pytest
+import yaml
+
+from base.fleet import load_fleet
+from tests.bench_plant import bench
+from tests.sitl_helpers import PAPER
+from tools.claims import Series, evaluate
+from tools.cmd_car import run
+from tools.simulate import run_simulation
+
+pytestmark = [pytest.mark.slow, pytest.mark.timeout(300)]
+R = 0.0335
+
+
+def _deployment(tmp):
+    paper = yaml.safe_load((PAPER / "first_order_undirected.yaml").read_text())
+    cars = []
+    for i, r in enumerate(paper["robots"]):
+        (tmp / f"car_{r['id']}.yaml").write_text(yaml.safe_dump({"wheel_radius_m": R}))
+        cars.append({"id": r["id"], "node_id": i + 1, "offset": r["offset"], "car_file": f"car_{r['id']}.yaml",
+                     "can": {"interface": "virtual", "channel": "unused"}})
+    fleet = {"kind": "fleet", "name": "paper_fo", **{k: paper[k] for k in ("rates", "observer", "gains", "topology")},
+             "cars": cars}
+    (tmp / "fleet.yaml").write_text(yaml.safe_dump(fleet, sort_keys=False))
+    scen = {"fleet_file": "fleet.yaml", "duration": paper["duration"], "seed": paper["seed"],
+            "reference": paper["reference"], "truth": {"wheel_radius_m": R * 1.02},
+            "robots": [{"id": r["id"], "x0": r["x0"]} for r in paper["robots"]]}
+    (tmp / "scenario.yaml").write_text(yaml.safe_dump(scen, sort_keys=False))
+    return tmp / "scenario.yaml"
+
+
+def _formation_claims(sc, cal=None):
+    res = run_simulation(sc, calibration=cal)
+    s = Series(res["t_s"], res["x_m"], res["v_m_s"], res["pitch_rad"], res["fallen"], res["saturated_fraction"])
+    return [c for c in evaluate(sc, s) if c.key.startswith("formation_error")]
+
+
+def test_an_uncalibrated_2_percent_radius_fails_the_claim_and_calibrate_odometry_fixes_it(tmp_path):
+    path = _deployment(tmp_path)
+    sc = load_fleet(path).scenario
+    before = _formation_claims(sc)
+    assert any(c.ok is False for c in before), before
+    for robot in ("A", "B", "C"):
+        with bench(path, robot, mode="push") as (nodes, link):
+            nodes.bench.push_m_s = 0.5
+            i = sc.robot_ids.index(robot)
+
+            def ask(q: str, i: int = i, nodes=nodes) -> None:
+                if "SECOND" in q:
+                    nodes.bench.push(i, 1.5)
+                    time.sleep(3.5)
+            assert run("calibrate-odometry", str(path), robot, link=link, ask=ask, distance_m=1.5, out=print) == 0
+    fleet = load_fleet(path)
+    cals = [fleet.car(r).calibration for r in ("A", "B", "C")]
+    for c in cals:
+        assert abs(c.wheel_radius_left_m / (R * 1.02) - 1) < 0.002
+        assert abs(c.wheel_radius_right_m / (R * 1.02) - 1) < 0.002
+    # the in-process sim runs one core configuration for the fleet: A's calibration (all three agree)
+    after = _formation_claims(fleet.scenario, cals[0])
+    assert all(c.ok is not False for c in after) and any(c.ok for c in after), after
