@@ -27,7 +27,7 @@ CAR_KEYS = ("can", "car_file", "zenoh", "keys")
 FORMATION_KEYS = ("kind", "name", "fleet", "rates", "observer", "gains", "controller", "limits", "topology",
                   "cars", "car", "zenoh", "can")
 #: What a scenario adds to a fleet: what only a simulation has.
-SIM_KEYS = ("duration", "seed", "noise", "reference", "truth", "truth_spread", "faults")
+SIM_KEYS = ("duration", "seed", "noise", "reference", "truth", "truth_spread", "faults", "plant_faults")
 
 
 @dataclass(frozen=True)
@@ -96,12 +96,14 @@ class Fleet:
     """A validated fleet: its cars and the formation (as a scenario, for the firmware and the tools).
 
     ``scenario`` is the formation with a scenario's defaults for what a fleet does not say (or, loaded
-    from a scenario, that scenario itself).
+    from a scenario, that scenario itself). ``plant_faults`` is a scenario's block of emulated car
+    faults as written (:func:`sim_plant.car_faults.parse_fault_block` checks it).
     """
 
     source: str
     cars: tuple[CarEntry, ...]
     scenario: Scenario
+    plant_faults: dict[str, Any] = field(default_factory=dict)
 
     def car(self, robot_id: str) -> CarEntry:
         """The car ``robot_id``; a ConfigError lists the known ones."""
@@ -278,7 +280,7 @@ def parse_fleet(doc: Any, source: str, sim: Mapping[str, Any] | None = None) -> 
     sc_doc.setdefault("name", pathlib.Path(source).stem)
     sc_doc.setdefault("duration", 1.0)
     for k, v in (sim or {}).items():
-        if k not in ("robots", "fleet_file"):
+        if k not in ("robots", "fleet_file", "plant_faults"):
             sc_doc[k] = v
     sc = parse_scenario(sc_doc, source)
     by_id = {r.id: r for r in sc.robots}
@@ -286,7 +288,7 @@ def parse_fleet(doc: Any, source: str, sim: Mapping[str, Any] | None = None) -> 
                  for _nm, rid, can, cf, car, cal, zen, keys in entries)
     # the firmware designs each car on its own file's parameters
     sc = replace(sc, robots=tuple(replace(r, car=c.car) for r, c in zip(sc.robots, cars)))
-    return Fleet(source, cars, sc)
+    return Fleet(source, cars, sc, dict((sim or {}).get("plant_faults") or {}))
 
 
 def fleet_from_scenario(sc: Scenario) -> Fleet:

@@ -28,13 +28,14 @@ from hal.car_io import PlantBusIO
 from hal.frames import DriverState, NodeRole, SensorNodeState
 from hal.errorframes import CAN_ERR_BUSOFF, CAN_ERR_CNT, error_frame
 from sim_plant.bench import MODES as BENCH_MODES, Bench
-from sim_plant.car_faults import CarFaults, faults_for, parse_fault_args
+from sim_plant.car_faults import CarFaults, faults_for, parse_fault_args, parse_fault_block
 from sim_plant.nodes import MotorDriver, applied_torques, faulty_sensors, sensor_samples
 from sim_plant.params import CarTruth, truths_for
 from sim_plant.physics import rk4_advance
 from sim_plant.plant import Plant
 from base.errors import LockstepTimeout
-from base.config import Scenario, load_scenario
+from base.config import Scenario
+from base.fleet import load_fleet
 from base.procargs import add_process_arguments
 
 HEARTBEAT_HZ = 10.0
@@ -369,7 +370,10 @@ def make_truth_publisher(sc: Scenario, args: argparse.Namespace) -> tuple[Any, A
 
 
 def main(args: argparse.Namespace) -> int:
-    sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
+    fleet = load_fleet(args.scenario)       # a scenario, or one naming a fleet file (fleet_file:)
+    sc = fleet.scenario.with_overrides(args.duration, args.seed)
+    faults = parse_fault_block(fleet.plant_faults, args.scenario, sc.robot_ids)
+    faults.update(parse_fault_args(args.fault, sc.robot_ids))
     stop = [False]
 
     def on_signal(signum: int, _frame: Any) -> None:
@@ -385,7 +389,7 @@ def main(args: argparse.Namespace) -> int:
     try:
         io = PlantBusIO(bus, [r.node_id for r in sc.robots])
         io.filter_own_nodes()
-        nodes = PlantNodes(sc, io, publish, parse_fault_args(args.fault, sc.robot_ids), args.bench)
+        nodes = PlantNodes(sc, io, publish, faults, args.bench)
         freeze_heap()
         # real-time scheduling only now, for every thread: the start-up must not run under SCHED_FIFO
         # beside other real-time loops (base/realtime.py)
