@@ -30,7 +30,8 @@ import sys
 import time
 from typing import Any, Callable
 
-from base.config import Scenario, load_scenario
+from base.config import Scenario
+from base.fleet import load_fleet
 from base.errors import BusOffError, ConfigError
 from base.procargs import add_process_arguments
 from base.realtime import freeze_heap, normal_scheduling, pin_cpus, set_realtime_priority
@@ -85,7 +86,8 @@ def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace,
 
 
 def main(args: argparse.Namespace) -> int:
-    sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
+    fleet = load_fleet(args.scenario)       # a scenario, a fleet file, or a scenario naming one
+    sc = fleet.scenario.with_overrides(args.duration, args.seed)
     if args.robot not in sc.robot_ids:
         raise ConfigError(sc.source, "robots", f"a robot with id {args.robot!r}", sc.robot_ids)
     period_ms = 1e3 / sc.rates.control_hz
@@ -95,7 +97,7 @@ def main(args: argparse.Namespace) -> int:
     if not 0.0 <= args.spin_us <= 1000.0:
         raise ConfigError("command line", "--spin-us", "0 to 1000 us", args.spin_us)
     stop = [False]
-    bus = open_bus(CanConfig.resolve(sc.can or None, sc.source, args.bus))
+    bus = open_bus(CanConfig.resolve(fleet.car(args.robot).can or None, sc.source, args.bus))
     t_ref = time.monotonic()
     shell: CarShell | None = None
     # lockstep: staleness on the simulated clock; timer mode: on the (scaled) wall clock
@@ -106,7 +108,8 @@ def main(args: argparse.Namespace) -> int:
     io = CarIO(bus, next(r.node_id for r in sc.robots if r.id == args.robot),
                sample_period_s=None if args.lockstep else 1.0 / (sc.rates.control_hz * args.speed))
     io.filter_own_node()  # on socketcan in the kernel: other cars' frames never wake this process
-    shell = CarShell(sc, args.robot, io, link, args.lockstep, args.lockstep_timeout)
+    shell = CarShell(sc, args.robot, io, link, args.lockstep, args.lockstep_timeout,
+                     fleet.car(args.robot).calibration)
     shell.arm_request = bool(args.arm)
 
     def on_stop(signum: int, _frame: Any) -> None:

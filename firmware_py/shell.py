@@ -24,6 +24,7 @@ from hal.bus import PreparedFrame
 from hal.car_io import FirmwareIO, SensorSet
 from hal.frames import DriverState, FirmwareState, MotorCommand
 from base.config import Scenario
+from base.fleet import Calibration
 
 HEARTBEAT_HZ = 10.0
 #: Driver states that make a BALANCING car fault.
@@ -47,12 +48,12 @@ class CarShell:
     """
 
     def __init__(self, sc: Scenario, robot_id: str, io: FirmwareIO, link: LockstepLink | RealTimeLink | None,
-                 lockstep: bool, lockstep_timeout_s: float = 5.0) -> None:
+                 lockstep: bool, lockstep_timeout_s: float = 5.0, calibration: Calibration | None = None) -> None:
         self.sc, self.robot_id, self.io, self.link = sc, robot_id, io, link
         self.lockstep, self.timeout_s = lockstep, lockstep_timeout_s
         robot = next(r for r in sc.robots if r.id == robot_id)
         self.node_id = robot.node_id
-        self.cfg = core.make_config(sc, sc.car_of(robot_id), [robot_id])
+        self.cfg = core.make_config(sc, sc.car_of(robot_id), [robot_id], calibration)   # the car file's
         self.state = core.init_state(np.array([robot.x0_m]))
         self.dt = 1.0 / sc.rates.control_hz
         self.beacon_div = int(round(sc.rates.control_hz / sc.rates.beacon_hz))
