@@ -263,6 +263,10 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
     ConfigError
         On the first wrong field, naming the file, the field and what was expected.
     """
+    if isinstance(doc, dict) and (doc.get("kind") == "fleet" or "fleet_file" in doc):
+        from base.fleet import parse_document   # a fleet file, or a scenario naming one (docs/real-cars.md)
+
+        return parse_document(doc, path).scenario
     v = _V(path)
     if not isinstance(doc, dict):
         raise v.err("(top level)", "a mapping of scenario fields", type(doc).__name__)

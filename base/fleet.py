@@ -17,7 +17,7 @@ from typing import Any, Mapping
 import yaml
 
 from base.car import CarModel, load_car_model
-from base.config import Scenario, load_scenario, parse_scenario
+from base.config import Scenario, parse_scenario
 from base.errors import ConfigError
 
 KIND = "fleet"
@@ -297,6 +297,29 @@ def fleet_from_scenario(sc: Scenario) -> Fleet:
     return Fleet(sc.source, cars, sc)
 
 
+def parse_document(doc: Any, source: str) -> Fleet:
+    """A parsed fleet file, scenario naming one (``fleet_file:``, relative to ``source``'s directory), or
+    plain scenario, as a fleet. A scenario naming a fleet keeps ``source`` as its scenario's source.
+
+    Raises
+    ------
+    ConfigError
+        Naming the file and the field of the first wrong value.
+    """
+    if isinstance(doc, Mapping) and doc.get("kind") == KIND:
+        return parse_fleet(doc, source)
+    if isinstance(doc, Mapping) and "fleet_file" in doc:
+        fp = _resolve(pathlib.Path(source).parent, doc["fleet_file"], source, "fleet_file")
+        if not fp.exists():
+            raise ConfigError(source, "fleet_file", "an existing fleet file", str(fp))
+        for k in doc:
+            if k not in SIM_KEYS + ("fleet_file", "robots", "name"):
+                raise ConfigError(source, k, "a simulation key (" + ", ".join(SIM_KEYS) + ") beside fleet_file", k)
+        fleet = parse_fleet(_read_yaml(fp, "fleet file"), str(fp), doc)
+        return replace(fleet, scenario=replace(fleet.scenario, source=source))
+    return fleet_from_scenario(parse_scenario(doc, source))
+
+
 def load_fleet(path: str | pathlib.Path) -> Fleet:
     """A fleet file, a scenario that names one (``fleet_file:``), or a plain scenario, as a fleet.
 
@@ -306,15 +329,4 @@ def load_fleet(path: str | pathlib.Path) -> Fleet:
         Naming the file and the field of the first wrong value.
     """
     p = pathlib.Path(path)
-    doc = _read_yaml(p, "fleet or scenario file")
-    if isinstance(doc, Mapping) and doc.get("kind") == KIND:
-        return parse_fleet(doc, str(p))
-    if isinstance(doc, Mapping) and "fleet_file" in doc:
-        fp = _resolve(p.parent, doc["fleet_file"], str(p), "fleet_file")
-        if not fp.exists():
-            raise ConfigError(str(p), "fleet_file", "an existing fleet file", str(fp))
-        for k in doc:
-            if k not in SIM_KEYS + ("fleet_file", "robots", "name"):
-                raise ConfigError(str(p), k, "a simulation key (" + ", ".join(SIM_KEYS) + ") beside fleet_file", k)
-        return parse_fleet(_read_yaml(fp, "fleet file"), str(fp), doc)
-    return fleet_from_scenario(load_scenario(p))
+    return parse_document(_read_yaml(p, "fleet or scenario file"), str(p))

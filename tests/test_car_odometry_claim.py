@@ -65,3 +65,36 @@ def test_an_uncalibrated_2_percent_radius_fails_the_claim_and_calibrate_odometry
     # the in-process sim runs one core configuration for the fleet: A's calibration (all three agree)
     after = _formation_claims(fleet.scenario, cals[0])
     assert all(c.ok is not False for c in after) and any(c.ok for c in after), after
+
+
+def _calibrate_all(path, sc):
+    for robot in sc.robot_ids:
+        with bench(path, robot, mode="push") as (nodes, link):
+            nodes.bench.push_m_s = 0.5
+            i = sc.robot_ids.index(robot)
+
+            def ask(q: str, i: int = i, nodes=nodes) -> None:
+                if "SECOND" in q:
+                    nodes.bench.push(i, 1.5)
+                    time.sleep(3.5)
+            assert run("calibrate-odometry", str(path), robot, link=link, ask=ask, distance_m=1.5,
+                       out=lambda _s: None) == 0
+
+
+@pytest.mark.usefixtures("private_netns")
+def test_the_firmwares_use_their_car_files_calibration_in_sitl(tmp_path):
+    """The same, in a lockstep SITL: each firmware reads its own car file through the fleet file."""
+    from tests.sitl_helpers import bus_channel, cli
+
+    path = _deployment(tmp_path)
+    runs = {}
+    for label in ("uncalibrated", "calibrated"):
+        if label == "calibrated":
+            _calibrate_all(path, load_fleet(path).scenario)
+        runs[label] = cli("sitl", path, "--out", tmp_path / label, "--lockstep", "--bus", bus_channel(),
+                          "--no-figures", timeout=280)
+    bad, good = runs["uncalibrated"], runs["calibrated"]
+    assert bad.returncode == 1 and "claims that do not hold: formation_error" in bad.stderr, bad.stderr[-2000:]
+    assert good.returncode == 0, good.stderr[-2000:]
+    rep = cli("report", tmp_path / "calibrated")
+    assert rep.returncode == 0 and "formation" in rep.stdout, rep.stdout

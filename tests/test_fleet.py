@@ -76,7 +76,7 @@ def test_a_scenario_names_a_fleet_and_adds_the_simulation(tmp_path):
                                   "reference": {"velocity": [[0.0, 0.2]]}}))
     f = load_fleet(sp)
     sc = f.scenario
-    assert f.source == str(fp) and sc.duration_s == 3.0 and sc.reference.velocity == ((0.0, 0.2),)
+    assert f.source == str(fp) and sc.source == str(sp) and sc.duration_s == 3.0 and sc.reference.velocity == ((0.0, 0.2),)
     assert [r.x0_m for r in sc.robots] == [0.0, 1.5] and sc.robots[1].truth == {"body_mass_kg": 1.0}
     sp.write_text(yaml.safe_dump({"fleet_file": "fleet.yaml", "observer": "second_order"}))
     with pytest.raises(ConfigError, match=r"sim.yaml.*observer"):
