@@ -55,3 +55,22 @@ def test_bad_fault_and_bad_fleet_name_the_field(tmp_path):
     r = cli("car", "check", fleet, "--robot", "A")
     assert r.returncode == 2 and str(fleet) in r.stderr and "cars[1].can.bitrate" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
+
+
+@pytest.mark.usefixtures("private_netns")
+def test_test_motors_finds_a_reversed_motor_of_the_plant_process(tmp_path):
+    fleet = write_fleet(tmp_path)
+    bus = bus_channel()
+    plant = _plant(fleet, bus, "--fault", "A:reversed_motor=right")
+    try:
+        started = plant.stderr.readline()
+        assert started.startswith("plant:"), started + plant.stderr.read()
+        r = cli("car", "test-motors", fleet, "--robot", "A", "--bus", bus, "--yes", "--no-hand", timeout=120)
+    finally:
+        plant.terminate()
+        plant.communicate(timeout=20)
+    assert r.returncode == 1, r.stdout + r.stderr
+    lines = r.stdout.splitlines()
+    assert any(ln.startswith("FAIL") and "motor right" in ln and "BACKWARDS" in ln for ln in lines), r.stdout
+    assert any(ln.startswith("PASS") and "motor left" in ln for ln in lines), r.stdout
+    assert any(ln.startswith("PASS") and "watchdog" in ln for ln in lines), r.stdout
