@@ -22,7 +22,12 @@ def _check(fp, faults=(), robot="A"):
     lines: list[str] = []
     with bench(fp, robot, faults) as (_nodes, link):
         rc = run("check", str(fp), robot, link=link, out=lines.append)
-    return rc, {ln[6:23].strip(): ln for ln in lines if ln[:4] in ("PASS", "WARN", "FAIL")}
+    named: dict[str, str] = {}
+    for ln in lines:
+        if ln[:4] in ("PASS", "WARN", "FAIL"):
+            name = ln[6:23].strip()
+            named[name if name not in named else f"{name} #{len(named)}"] = ln
+    return rc, named
 
 
 def test_check_passes_on_a_healthy_car(tmp_path):
@@ -137,3 +142,33 @@ def test_calibrate_odometry_refuses_mismatched_wheels(tmp_path):
                 time.sleep(2.5)
         with pytest.raises(Refused, match="mismatched wheels"):
             run("calibrate-odometry", str(fp), "A", link=link, ask=ask, distance_m=1.0)
+
+
+def test_check_sees_zenoh_peers_and_certificates(tmp_path):
+    import socket
+
+    from tests.sitl_helpers import cli
+
+    fp = write_fleet(tmp_path)
+    assert cli("keys", "init", tmp_path / "keys", "--cars", "A,B", "--fleet", "bench").returncode == 0
+    up = socket.socket()
+    up.bind(("127.0.0.1", 0))
+    up.listen()
+    down = socket.socket()
+    down.bind(("127.0.0.1", 0))         # bound, never listening: refused
+    import yaml
+
+    doc = yaml.safe_load(fp.read_text())
+    doc["cars"][0].update(keys="keys", zenoh={"connect": [f"tcp/127.0.0.1:{up.getsockname()[1]}"]})
+    doc["cars"][1].update(zenoh={"listen": [f"tcp/127.0.0.1:{down.getsockname()[1]}"]})
+    fp.write_text(yaml.safe_dump(doc))
+    try:
+        rc, lines = _check(fp)
+    finally:
+        up.close()
+        down.close()
+    assert lines["certificates"].startswith("PASS"), lines["certificates"]
+    peers = [ln for k, ln in lines.items() if k.startswith("zenoh peer")]
+    assert rc == 1 and len(peers) == 2, peers
+    assert any(ln.startswith("PASS") and "reachable" in ln for ln in peers), peers
+    assert any(ln.startswith("FAIL") and "unreachable" in ln for ln in peers), peers

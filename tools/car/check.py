@@ -204,8 +204,9 @@ def check_keys(entry: CarEntry) -> Check:
     from comms import keystore
 
     try:
-        cert = keystore.check_certificate(entry.keys, entry.id)
-        keystore.credentials(entry.keys, entry.id)
+        member = f"car-{entry.id}"      # the firmware's member name (comms.security)
+        cert = keystore.check_certificate(entry.keys, member)
+        keystore.credentials(entry.keys, member)
     except DualbeaconError as exc:
         return Check("FAIL", "certificates", str(exc))
     left = cert.not_valid_after_utc - dt.datetime.now(dt.timezone.utc)
