@@ -90,6 +90,9 @@ def main(args: argparse.Namespace) -> int:
     sc = fleet.scenario.with_overrides(args.duration, args.seed)
     if args.robot not in sc.robot_ids:
         raise ConfigError(sc.source, "robots", f"a robot with id {args.robot!r}", sc.robot_ids)
+    own = fleet.car(args.robot).zenoh          # a fleet file's real addresses; the command line wins
+    args.zenoh_listen = args.zenoh_listen or own.get("listen") or None
+    args.zenoh_connect = args.zenoh_connect or own.get("connect") or None
     period_ms = 1e3 / sc.rates.control_hz
     if not 0.0 <= args.sensor_phase_ms <= 0.8 * period_ms:
         raise ConfigError("command line", "--sensor-phase-ms", f"0 to {0.8 * period_ms:g} ms (80 % of the "
