@@ -155,8 +155,8 @@ def check_encoders(s: Samples) -> Check:
                "lines, or a wheel turns")
 
 
-def check_clock(s: Samples | None) -> Check:
-    """The kernel's NTP state (adjtimex) and the interface's receive clock against the wall clock."""
+def check_clock() -> Check:
+    """The kernel's NTP state (adjtimex: TIME_ERROR is an unsynchronised clock)."""
     class Timex(ctypes.Structure):
         _fields_ = [("modes", ctypes.c_int), ("offset", ctypes.c_long), ("freq", ctypes.c_long),
                     ("maxerror", ctypes.c_long), ("esterror", ctypes.c_long), ("status", ctypes.c_int),
@@ -268,7 +268,7 @@ def run_checks(fleet: Fleet, link: CarLink, seconds: float = 1.0, latency_s: flo
     out.append(Check("PASS" if entry.calibration.odometry_date else "WARN", "odometry",
                      "calibrated " + entry.calibration.odometry_date if entry.calibration.odometry_date else
                      "no calibration.odometry in the car file: run calibrate-odometry"))
-    out.append(check_clock(s))
+    out.append(check_clock())
     out += check_peers(fleet, entry)
     out.append(check_keys(entry))
     out.append(check_latency(latency_s))
