@@ -27,6 +27,7 @@ neither.
 """
 from __future__ import annotations
 
+from typing import Mapping
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -34,6 +35,7 @@ import numpy as np
 from base.car import CarModel
 from base.errors import ConfigError
 from base.config import Scenario
+from base.fleet import Calibration
 from firmware_py import csi, estimator, observers
 from firmware_py.csi import CsiDesign, design_csi
 from firmware_py.estimator import EstimatorParams
@@ -84,7 +86,8 @@ class CoreConfig:
         object.__setattr__(self, "params", _params(self))
 
 
-def make_config(scenario: Scenario, car: CarModel, robot_ids: list[str] | None = None) -> CoreConfig:
+def make_config(scenario: Scenario, car: CarModel, robot_ids: list[str] | None = None,
+                calibration: Calibration | None = None) -> CoreConfig:
     """Build the core's configuration for some of a scenario's cars.
 
     Parameters
@@ -94,6 +97,8 @@ def make_config(scenario: Scenario, car: CarModel, robot_ids: list[str] | None =
         The controller's knowledge of the car: its nominal parameters.
     robot_ids : list of str, optional
         The cars this core runs (default: all, in scenario order).
+    calibration : base.fleet.Calibration, optional
+        The car file's calibration (gyro bias, IMU mounting pitch, per-wheel radius); None is none.
     """
     sc = scenario
     ids = robot_ids or [r.id for r in sc.robots]
@@ -110,7 +115,7 @@ def make_config(scenario: Scenario, car: CarModel, robot_ids: list[str] | None =
     lim = sc.limits
     return CoreConfig(
         model=m, K=K, k_i=k_i, k_u=k_u, integral_limit_m_s=ctl.integral_limit_m_s, csi=design_csi(m.D, m.G, g.csi_poles),
-        est=EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev),
+        est=calibrated(EstimatorParams(car.wheel_radius_m, car.track_width_m, car.counts_per_rev), calibration),
         observer=sc.observer,
         gains=ObserverGains.from_attrs(g, stop_decel_m_s2=0.5 * lim.a_max_m_s2),
         offsets_m=np.array([by_id[i].offset_m for i in ids]),
@@ -148,7 +153,8 @@ class FleetConfig:
         object.__setattr__(self, "params", rows[:1].copy() if uniform else rows)
 
 
-def make_fleet_config(scenario: Scenario, robot_ids: list[str] | None = None) -> FleetConfig:
+def make_fleet_config(scenario: Scenario, robot_ids: list[str] | None = None,
+                      calibrations: Mapping[str, Calibration] | None = None) -> FleetConfig:
     """Build the configuration of a core that runs some of a scenario's cars, each designed on the car
     its own firmware knows (``scenario.car_of(id)``), as each SITL firmware designs its own.
 
@@ -157,17 +163,27 @@ def make_fleet_config(scenario: Scenario, robot_ids: list[str] | None = None) ->
     scenario : base.config.Scenario
     robot_ids : list of str, optional
         The cars this core runs (default: all, in scenario order).
+    calibrations : mapping of str to Calibration, optional
+        Each car's car-file calibration, by robot id (none: uncalibrated).
     """
     ids = robot_ids or [r.id for r in scenario.robots]
     by_id = {r.id: r for r in scenario.robots}
-    designs: dict[CarModel, CoreConfig] = {}    # one design per distinct car model
+    designs: dict[tuple[CarModel, Calibration | None], CoreConfig] = {}    # one per distinct car and calibration
     cars = []
     for i in ids:
-        car = scenario.car_of(i)
-        if car not in designs:
-            designs[car] = make_config(scenario, car, [i])
-        cars.append(replace(designs[car], offsets_m=np.array([by_id[i].offset_m])))
+        key = (scenario.car_of(i), (calibrations or {}).get(i))
+        if key not in designs:
+            designs[key] = make_config(scenario, key[0], [i], key[1])
+        cars.append(replace(designs[key], offsets_m=np.array([by_id[i].offset_m])))
     return FleetConfig(tuple(cars), dt_s=cars[0].dt_s)
+
+
+def calibrated(e: EstimatorParams, cal: Calibration | None) -> EstimatorParams:
+    """The estimator's parameters with a car file's calibration (``dualbeacon car calibrate-*``) applied."""
+    if cal is None:
+        return e
+    return replace(e, gyro_bias_rad_s=cal.gyro_bias_rad_s, pitch_offset_rad=cal.pitch_offset_rad,
+                   wheel_radius_left_m=cal.wheel_radius_left_m, wheel_radius_right_m=cal.wheel_radius_right_m)
 
 
 def _params(cfg: CoreConfig) -> np.ndarray:

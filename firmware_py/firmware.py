@@ -30,7 +30,8 @@ import sys
 import time
 from typing import Any, Callable
 
-from base.config import Scenario, load_scenario
+from base.config import Scenario
+from base.fleet import load_fleet
 from base.errors import BusOffError, ConfigError
 from base.procargs import add_process_arguments
 from base.realtime import freeze_heap, normal_scheduling, pin_cpus, set_realtime_priority
@@ -87,9 +88,13 @@ def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace,
 
 
 def main(args: argparse.Namespace) -> int:
-    sc = load_scenario(args.scenario).with_overrides(args.duration, args.seed)
+    fleet = load_fleet(args.scenario)       # a scenario, a fleet file, or a scenario naming one
+    sc = fleet.scenario.with_overrides(args.duration, args.seed)
     if args.robot not in sc.robot_ids:
         raise ConfigError(sc.source, "robots", f"a robot with id {args.robot!r}", sc.robot_ids)
+    own = fleet.car(args.robot).zenoh          # a fleet file's real addresses; the command line wins
+    args.zenoh_listen = args.zenoh_listen or own.get("listen") or None
+    args.zenoh_connect = args.zenoh_connect or own.get("connect") or None
     period_ms = 1e3 / sc.rates.control_hz
     if not 0.0 <= args.sensor_phase_ms <= 0.8 * period_ms:
         raise ConfigError("command line", "--sensor-phase-ms", f"0 to {0.8 * period_ms:g} ms (80 % of the "
@@ -97,7 +102,7 @@ def main(args: argparse.Namespace) -> int:
     if not 0.0 <= args.spin_us <= 1000.0:
         raise ConfigError("command line", "--spin-us", "0 to 1000 us", args.spin_us)
     stop = [False]
-    bus = open_bus(CanConfig.resolve(sc.can or None, sc.source, args.bus))
+    bus = open_bus(CanConfig.resolve(fleet.car(args.robot).can or None, sc.source, args.bus))
     t_ref = time.monotonic()
     shell: CarShell | None = None
     # lockstep: staleness on the simulated clock; timer mode: on the (scaled) wall clock
@@ -108,7 +113,8 @@ def main(args: argparse.Namespace) -> int:
     io = CarIO(bus, next(r.node_id for r in sc.robots if r.id == args.robot),
                sample_period_s=None if args.lockstep else 1.0 / (sc.rates.control_hz * args.speed))
     io.filter_own_node()  # on socketcan in the kernel: other cars' frames never wake this process
-    shell = CarShell(sc, args.robot, io, link, args.lockstep, args.lockstep_timeout)
+    shell = CarShell(sc, args.robot, io, link, args.lockstep, args.lockstep_timeout,
+                     fleet.car(args.robot).calibration)
     shell.arm_request = bool(args.arm)
 
     def on_stop(signum: int, _frame: Any) -> None:

@@ -14,7 +14,7 @@ This is the same order the lockstep SITL follows, so the two agree.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Mapping
 
 import numpy as np
 
@@ -25,6 +25,7 @@ from hal import quantise
 from sim_plant.params import truths_for
 from tools.handover import Handover
 from sim_plant.plant import Plant
+from base.fleet import Calibration
 from base.config import Scenario
 
 
@@ -64,7 +65,8 @@ StepHook = Callable[[int, float, Plant, core.CoreOutputs], None]
 
 
 def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, record: bool = True,
-                   progress: Callable[[float], None] | None = None) -> dict[str, np.ndarray]:
+                   progress: Callable[[float], None] | None = None,
+                   calibrations: Mapping[str, Calibration] | None = None) -> dict[str, np.ndarray]:
     """Run a scenario in-process.
 
     Parameters
@@ -76,6 +78,8 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
         Keep a per-step history (turn off for very large fleets).
     progress : callable, optional
         Called with the fraction done, about 100 times per run.
+    calibrations : mapping of str to base.fleet.Calibration, optional
+        Each car's car-file calibration by robot id, for its estimator (``dualbeacon car calibrate-*``).
 
     Returns
     -------
@@ -90,7 +94,7 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
     dt = 1.0 / sc.rates.control_hz
     steps = int(round(sc.duration_s * sc.rates.control_hz))
     beacon_div = int(round(sc.rates.control_hz / sc.rates.beacon_hz))
-    cfg = core.make_fleet_config(sc)      # each car designed on the car its firmware knows
+    cfg = core.make_fleet_config(sc, calibrations=calibrations)   # each car designed on the car its firmware knows
     state = core.init_state(x0)
     plant = Plant(cars, x0, sc.seed, sc.noise, sc.rates.plant_hz, sc.rates.control_hz)
     idx, mask = neighbour_index(sc)
