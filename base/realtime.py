@@ -248,3 +248,13 @@ def sleep_until(t: float, spin_s: float = 0.0) -> None:
         time.sleep(wait - spin_s)
     while time.monotonic() < t:
         pass
+
+
+def lock_memory() -> str:
+    """``mlockall(MCL_CURRENT | MCL_FUTURE)``: no page of this process is ever swapped out or faulted in
+    from disk in the control loop. Returns what was done (a refusal, e.g. a low ``RLIMIT_MEMLOCK``, is
+    said, not raised: the car still runs)."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.mlockall(1 | 2) != 0:   # MCL_CURRENT | MCL_FUTURE
+        return f"memory not locked ({os.strerror(ctypes.get_errno())})"
+    return "memory locked"

@@ -33,12 +33,13 @@ from typing import Any, Callable
 from base.config import Scenario, load_scenario
 from base.errors import BusOffError, ConfigError
 from base.procargs import add_process_arguments
-from base.realtime import freeze_heap, normal_scheduling, pin_cpus, set_realtime_priority
+from base.realtime import freeze_heap, lock_memory, normal_scheduling, pin_cpus, set_realtime_priority
 from comms import security
 from firmware_py.deadline import SPIN_S
 from firmware_py.link_port import LockstepLink, RealTimeLink
 from firmware_py.loops import SENSOR_PHASE_S, run_lockstep, run_timer, start_up
 from firmware_py.safety import Mode, describe_causes
+from firmware_py.sdnotify import Notifier
 from firmware_py.shell import CarShell
 from hal.bus import CanConfig, open_bus
 from hal.car_io import CarIO
@@ -52,6 +53,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     add_process_arguments(p, lockstep_timeout_s=5.0)
     security.add_arguments(p)   # --keys DIR | --insecure
     p.add_argument("--robot", required=True, help="this car's id in the scenario")
+    p.add_argument("--mlock", action="store_true", help="lock the process's memory (mlockall) before the loop")
     p.add_argument("--arm", action="store_true", help="arm (BALANCING) at the first cycle; SIGUSR1 re-arms later")
     p.add_argument("--sensor-phase-ms", type=float, default=1e3 * SENSOR_PHASE_S, metavar="MS",
                    help="real time: start each cycle this long after its sensor set is due [ms of scenario time], "
@@ -123,6 +125,8 @@ def main(args: argparse.Namespace) -> int:
     # real-time scheduling only now, for every thread: the start-up above (CarShell's warm-up, the
     # collection) must not run under SCHED_FIFO beside other real-time loops (base/realtime.py)
     sched = set_realtime_priority(args.rt_priority, args.nice, args.slice_us * 1e-6, args.batch) + pin_cpus(args.cpus)
+    if args.mlock:
+        sched += f", {lock_memory()}"
     print(f"firmware {args.robot}: node {shell.node_id}, bus {bus.interface}:{bus.channel} ({bus.reason}; node filter "
           f"{'in the kernel' if bus.kernel_filtered else 'in the HAL'}), hears "
           f"{shell.hears or 'no one'}{' + reference' if shell.hears_ref else ''}, "
@@ -131,8 +135,10 @@ def main(args: argparse.Namespace) -> int:
           file=sys.stderr, flush=True)
     code = 0
     plant_ended = False
+    notifier = shell.notifier = Notifier()   # systemd's Type=notify (does nothing without NOTIFY_SOCKET)
     try:
         first = start_up(shell, link, args.ready_timeout, set(args.wait_peer or []), stop)
+        notifier.ready(f"{args.robot}: control loop running")
         if args.lockstep:
             run_lockstep(shell, steps, args.lockstep_timeout, stop, first)
         else:
@@ -148,6 +154,7 @@ def main(args: argparse.Namespace) -> int:
         code = 1
     finally:
         shell.stop_motors()
+        notifier.stopping(f"{args.robot}: stopping")
         normal_scheduling()   # the teardown from here on must not hold a CPU from other real-time loops
         mode = Mode(int(shell.state.mode[0])).name
         if mode == "FAULT" and shell.out is not None:

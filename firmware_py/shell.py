@@ -19,6 +19,7 @@ from firmware_py.inputs import CoreInputPack, CycleInputs
 from firmware_py.link_port import LockstepLink, RealTimeLink
 from firmware_py.observers import Neighbours, RefInput
 from firmware_py.safety import Mode
+from firmware_py.sdnotify import Notifier
 from firmware_py.sensor_stream import MAX_STEP_PERIODS
 from hal.bus import PreparedFrame
 from hal.car_io import FirmwareIO, SensorSet
@@ -81,6 +82,7 @@ class CarShell:
         self.seq = 0
         self.telemetry_seq = 0
         self.out: core.CoreOutputs | None = None
+        self.notifier: Notifier | None = None
         self.warm_up()
 
     @property
@@ -211,6 +213,8 @@ class CarShell:
             self.publish_telemetry(t_s)
         if (k - 1) // self.hb_div > (k_before - 1) // self.hb_div and self.out is not None:
             self.io.send_heartbeat(FirmwareState(int(self.out.mode[0])))
+            if self.notifier is not None:   # the supervisor's watchdog: only a running loop pings it
+                self.notifier.ping()
 
     def beacon_mode(self) -> SafetyMode:
         mode = int(self.state.mode[0])

@@ -27,6 +27,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "report": ("tools.report", "print the paper's claims beside a run's measured figures"),
     "log": ("tools.cmd_log", "log utilities: recover, export, info"),
     "vcan": ("tools.vcan", "bring up vcan0, or run the SocketCAN suite in a QEMU guest"),
+    "car-install": ("tools.car_install", "systemd units that run one car's firmware as a service"),
     "keys": ("tools.keys", "fleet credentials: CA, certificates, signing keys, revocation"),
 }
 
