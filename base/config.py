@@ -77,6 +77,27 @@ class Limits:
     shaper_wn_rad_s: float = 2.0
     fault_pitch_rad: float = 0.6
     sensor_timeout_periods: int = 3
+    # pre-arm checks (firmware_py.prearm) and the remote's dead-man
+    arm_pitch_rad: float = 0.1            # upright within this [rad]
+    arm_rate_rad_s: float = 0.3           # still: |pitch rate| below this [rad/s]
+    arm_speed_m_s: float = 0.05           # still: |wheel speed| below this [m/s]
+    arm_sensor_age_s: float = 0.05        # sensors fresh: the last set at most this old [s]
+    remote_timeout_s: float = 0.0         # remote silent longer than this [s]: each car STOPs (0: no dead-man)
+
+
+#: Commands a scenario's ``remote.commands`` may script (comms.messages.CommandKind, lower case).
+REMOTE_COMMANDS = ("arm", "stop", "kill")
+#: Keys of the ``remote:`` block.
+REMOTE_KEYS = ("commands",)
+
+
+@dataclass(frozen=True)
+class RemoteCommand:
+    """A scripted fleet command: at ``t_s`` [s], ``command`` (arm, stop, kill) to ``target`` (a robot id or all)."""
+
+    t_s: float
+    command: str
+    target: str
 
 
 @dataclass(frozen=True)
@@ -136,6 +157,7 @@ class Scenario:
     truth: dict[str, Any] = field(default_factory=dict)
     truth_spread: dict[str, float] = field(default_factory=dict)
     faults: tuple[Fault, ...] = ()
+    remote_commands: tuple[RemoteCommand, ...] = ()
     fleet: str = "fleet0"
     can: dict[str, Any] = field(default_factory=dict)
     zenoh: dict[str, Any] = field(default_factory=dict)
@@ -236,7 +258,7 @@ class _V:
 
 TOP_KEYS = ("name", "duration", "seed", "rates", "observer", "gains", "controller", "limits", "topology",
             "robots", "reference", "noise", "car", "truth", "truth_spread", "fleet", "can", "zenoh", "description",
-            "faults")
+            "faults", "remote")
 
 
 def _truth_block(v: _V, doc: object, name: str) -> dict[str, Any]:
@@ -338,6 +360,14 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
                                  lo_open=True, hi=1.5),
         sensor_timeout_periods=v.integer(lm, "sensor_timeout_periods", "limits.sensor_timeout_periods",
                                          ld.sensor_timeout_periods, lo=1),
+        arm_pitch_rad=v.number(lm, "arm_pitch_rad", "limits.arm_pitch_rad", ld.arm_pitch_rad, lo=0.0, lo_open=True,
+                               hi=1.5),
+        arm_rate_rad_s=v.number(lm, "arm_rate_rad_s", "limits.arm_rate_rad_s", ld.arm_rate_rad_s, lo=0.0,
+                                lo_open=True),
+        arm_speed_m_s=v.number(lm, "arm_speed_m_s", "limits.arm_speed_m_s", ld.arm_speed_m_s, lo=0.0, lo_open=True),
+        arm_sensor_age_s=v.number(lm, "arm_sensor_age_s", "limits.arm_sensor_age_s", ld.arm_sensor_age_s, lo=0.0,
+                                  lo_open=True),
+        remote_timeout_s=v.number(lm, "remote_timeout_s", "limits.remote_timeout_s", ld.remote_timeout_s, lo=0.0),
     )
 
     car = load_car_model(d.get("car"), path)
@@ -357,6 +387,8 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
         rid = v.robot_id(rd.get("id"), f"{nm}.id")
         if rid in seen:
             raise v.err(f"{nm}.id", "a unique robot id", rid)
+        if rid == "all":
+            raise v.err(f"{nm}.id", "a robot id other than all (a command to all goes to every car)", rid)
         seen.add(rid)
         node_id = v.integer(rd, "node_id", f"{nm}.node_id", i + 1 if len(robots_doc) <= 63 else 0, lo=0)
         if len(robots_doc) <= 63 and not 1 <= node_id <= 63:
@@ -412,6 +444,7 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
 
     noise = v.boolean(d, "noise", "noise", True)
     faults = parse_faults(d.get("faults"), path, targets_of([r.id for r in robots]))
+    remote_commands = _remote_commands(v, d.get("remote"), seen)
     fleet = d.get("fleet", "fleet0")
     if not isinstance(fleet, str) or not ID_RE.match(fleet):
         raise v.err("fleet", "a fleet name: 1-16 letters, digits or _", fleet)
@@ -438,9 +471,31 @@ def parse_scenario(doc: object, path: str = "<memory>") -> Scenario:
     return Scenario(name=name, duration_s=duration, seed=seed, rates=rates, observer=observer, gains=gains,
                     controller=controller, limits=limits, topology=topology, robots=tuple(robots),
                     reference=reference, noise=noise, car=car, truth=truth,
-                    truth_spread={k: float(x) for k, x in spread.items()}, faults=faults, fleet=fleet, can=dict(can),
+                    truth_spread={k: float(x) for k, x in spread.items()}, faults=faults,
+                    remote_commands=remote_commands, fleet=fleet, can=dict(can),
                     zenoh=dict(zenoh), source=path)
 
+
+def _remote_commands(v: _V, doc: object, robots: set[str]) -> tuple[RemoteCommand, ...]:
+    """``remote.commands``: ``[[t_s, command, target], ...]``, checked and sorted by time (stable)."""
+    remote = v.mapping(doc, "remote", REMOTE_KEYS)
+    cmds = remote.get("commands", [])
+    if not isinstance(cmds, list):
+        raise v.err("remote.commands", "a list of [t_s, command, target]", cmds)
+    out: list[RemoteCommand] = []
+    for i, c in enumerate(cmds):
+        nm = f"remote.commands[{i}]"
+        if not isinstance(c, (list, tuple)) or len(c) != 3:
+            raise v.err(nm, "a triple [t_s, command, target]", c)
+        t, what, target = c
+        if isinstance(t, bool) or not isinstance(t, (int, float)) or not math.isfinite(t) or t < 0:
+            raise v.err(f"{nm}[0]", "a time >= 0 s", t)
+        if what not in REMOTE_COMMANDS:
+            raise v.err(f"{nm}[1]", f"one of {', '.join(REMOTE_COMMANDS)}", what)
+        if target != "all" and target not in robots:
+            raise v.err(f"{nm}[2]", f"a robot id ({', '.join(sorted(robots))}) or all", target)
+        out.append(RemoteCommand(float(t), str(what), str(target)))
+    return tuple(sorted(out, key=lambda rc: rc.t_s))
 
 
 def load_scenario(path: str | pathlib.Path) -> Scenario:

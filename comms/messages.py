@@ -22,6 +22,8 @@ Key expressions::
     dualbeacon/<fleet>/telemetry/<robot>   Telemetry, for logging only
     dualbeacon/<fleet>/plant               PlantTruthBatch, the SITL plant's ground truth of every car
     dualbeacon/<fleet>/alive/<robot>       liveliness token of a car's session
+    dualbeacon/<fleet>/command/<robot|all> Command, from the remote (arm, stop, kill, heartbeat)
+    dualbeacon/<fleet>/ack/<robot>         CommandAck, a car's answer to a command
 
 Decoders are pure and raise :class:`base.errors.BeaconRejected` with a
 ``reason`` from :data:`REJECT_REASONS`; the sequence check is stateful and
@@ -86,6 +88,8 @@ class MsgType(enum.IntEnum):
     TELEMETRY = 3
     PLANT_TRUTH = 4
     PLANT_TRUTH_BATCH = 5
+    COMMAND = 6
+    COMMAND_ACK = 7
 
 
 class SafetyMode(enum.IntEnum):
@@ -102,6 +106,8 @@ class SafetyMode(enum.IntEnum):
     DEGRADED = 2
     FAULT = 3
     STOPPING = 4
+    HOLD = 5
+    KILLED = 6
 
 
 # --------------------------------------------------------------------------- keys
@@ -153,6 +159,21 @@ def alive_wildcard(fleet: str) -> str:
     return f"{ROOT}/{_check_id(fleet, 'fleet')}/alive/*"
 
 
+def command_key(fleet: str, target: str) -> str:
+    """``dualbeacon/<fleet>/command/<target>``: a command to car ``target``, or to every car (``all``)."""
+    return f"{ROOT}/{_check_id(fleet, 'fleet')}/command/{_check_id(target, 'command target')}"
+
+
+def ack_key(fleet: str, robot: str) -> str:
+    """``dualbeacon/<fleet>/ack/<robot>``: the car's answers to commands."""
+    return f"{ROOT}/{_check_id(fleet, 'fleet')}/ack/{_check_id(robot, 'robot id')}"
+
+
+def ack_wildcard(fleet: str) -> str:
+    """``dualbeacon/<fleet>/ack/*``: every car's answers."""
+    return f"{ROOT}/{_check_id(fleet, 'fleet')}/ack/*"
+
+
 def parse_key(key: str) -> tuple[str, str, str | None]:
     """Split a key into ``(fleet, kind, robot)``.
 
@@ -164,7 +185,7 @@ def parse_key(key: str) -> tuple[str, str, str | None]:
     Returns
     -------
     tuple of (str, str, str or None)
-        fleet, kind (``beacon``, ``reference``, ``telemetry``, ``alive``, ``plant``) and
+        fleet, kind (``beacon``, ``reference``, ``telemetry``, ``alive``, ``plant``, ``command``, ``ack``) and
         robot id (None for ``reference`` and ``plant``).
 
     Raises
@@ -175,7 +196,7 @@ def parse_key(key: str) -> tuple[str, str, str | None]:
     parts = str(key).split("/")
     if len(parts) == 3 and parts[0] == ROOT and parts[2] in ("reference", "plant") and ID_RE.match(parts[1]):
         return parts[1], parts[2], None
-    if (len(parts) == 4 and parts[0] == ROOT and parts[2] in ("beacon", "telemetry", "alive")
+    if (len(parts) == 4 and parts[0] == ROOT and parts[2] in ("beacon", "telemetry", "alive", "command", "ack")
             and ID_RE.match(parts[1]) and ID_RE.match(parts[3])):
         return parts[1], parts[2], parts[3]
     raise ProtocolError(f"not a dualbeacon key: {key!r}")
@@ -744,3 +765,158 @@ def decode_plant_truth_batch(payload: bytes) -> PlantTruthBatch:
     if at != len(raw):
         raise BeaconRejected("decode", f"{len(raw) - at} byte(s) after the last of {n} step(s)")
     return PlantTruthBatch(ts, tuple(steps), tuple(sampled))
+
+
+# --------------------------------------------------------------------------- fleet commands
+
+#: The target of a command to every car (a robot may not be named so: its key would be everyone's).
+ALL = "all"
+#: Command: header, timestamp_s f64, seq u32, command u8 (:class:`CommandKind`), target 16s (robot id or
+#: ``all``). 33 bytes.
+COMMAND_STRUCT = struct.Struct("<2sBBdIB16s")
+#: CommandAck: header, timestamp_s f64, seq u32 (the car's), command_seq u32 (the command answered),
+#: robot_id 16s, command u8, accepted u8, reason 24s (UTF-8, NUL padded: ``ok`` or the failed check).
+#: 62 bytes.
+COMMAND_ACK_STRUCT = struct.Struct("<2sBBdII16sBB24s")
+
+
+class CommandKind(enum.IntEnum):
+    """What a :class:`Command` asks. HEARTBEAT asks nothing: the remote is alive (the cars' dead-man)."""
+
+    HEARTBEAT = 0
+    ARM = 1
+    STOP = 2
+    KILL = 3
+
+
+@dataclass(frozen=True)
+class Command:
+    """A fleet command from the remote (signed with its Ed25519 key).
+
+    Parameters
+    ----------
+    timestamp_s : float
+        Sender's clock [s] (lockstep: the simulated time at which it applies).
+    seq : int
+        Sequence number, increasing per remote (u32).
+    command : CommandKind
+    target : str
+        A robot id, or :data:`ALL`; must equal the last chunk of its key.
+    """
+
+    timestamp_s: float
+    seq: int
+    command: CommandKind
+    target: str = ALL
+
+
+@dataclass(frozen=True)
+class CommandAck:
+    """A car's answer to a command: accepted, or refused with the pre-arm check that failed.
+
+    Parameters
+    ----------
+    timestamp_s : float
+        The car's clock [s].
+    seq : int
+        The car's ack sequence number (u32).
+    command_seq : int
+        The :class:`Command`'s seq it answers.
+    robot_id : str
+    command : CommandKind
+    accepted : bool
+    reason : str
+        ``ok``, or why not (e.g. ``not_upright``), at most 24 ASCII characters.
+    """
+
+    timestamp_s: float
+    seq: int
+    command_seq: int
+    robot_id: str
+    command: CommandKind
+    accepted: bool
+    reason: str = "ok"
+
+
+def encode_command(c: Command) -> bytes:
+    """Encode a :class:`Command` (33 bytes).
+
+    Raises
+    ------
+    ProtocolError
+        Bad target, sequence or command.
+    """
+    try:
+        return COMMAND_STRUCT.pack(MAGIC, VERSION, MsgType.COMMAND, float(c.timestamp_s), _check_seq(c.seq),
+                                   int(CommandKind(c.command)), _check_id(c.target, "command target").encode())
+    except (struct.error, ValueError, TypeError) as exc:
+        raise ProtocolError(f"cannot encode command: {exc}") from exc
+
+
+def decode_command(payload: bytes, key: str | None = None) -> Command:
+    """Decode and check a :class:`Command` (pure).
+
+    Parameters
+    ----------
+    payload : bytes
+    key : str or None
+        The key it arrived on; when given its last chunk must be the command's target.
+
+    Raises
+    ------
+    BeaconRejected
+        ``decode`` (length, magic, type, command, target), ``version``, ``non_finite`` or ``sender_mismatch``.
+    """
+    _header(payload, MsgType.COMMAND, COMMAND_STRUCT.size)
+    _, _, _, ts, seq, kind, raw = COMMAND_STRUCT.unpack(payload)
+    _finite(timestamp_s=ts)
+    try:
+        command = CommandKind(kind)
+    except ValueError as exc:
+        raise BeaconRejected("decode", f"unknown command {kind}") from exc
+    target = _robot_id(raw)
+    if key is not None and _key_robot(key, "command") != target:
+        raise BeaconRejected("sender_mismatch", f"command to {target!r} on key {key!r}")
+    return Command(ts, seq, command, target)
+
+
+def encode_command_ack(a: CommandAck) -> bytes:
+    """Encode a :class:`CommandAck` (62 bytes).
+
+    Raises
+    ------
+    ProtocolError
+        Bad robot id, sequence, command, or a reason that is not 1-24 ASCII characters.
+    """
+    try:
+        reason = str(a.reason).encode("ascii")
+        if not 1 <= len(reason) <= 24 or b"\0" in reason:
+            raise ValueError(f"reason {a.reason!r} is not 1-24 ASCII characters")
+        return COMMAND_ACK_STRUCT.pack(MAGIC, VERSION, MsgType.COMMAND_ACK, float(a.timestamp_s), _check_seq(a.seq),
+                                       _check_seq(a.command_seq), _id_bytes(a.robot_id), int(CommandKind(a.command)),
+                                       bool(a.accepted), reason)
+    except (struct.error, ValueError, TypeError, UnicodeEncodeError) as exc:
+        raise ProtocolError(f"cannot encode command ack: {exc}") from exc
+
+
+def decode_command_ack(payload: bytes, key: str | None = None) -> CommandAck:
+    """Decode a :class:`CommandAck`.
+
+    Raises
+    ------
+    BeaconRejected
+        ``decode``, ``version``, ``non_finite`` or ``sender_mismatch`` (its key names another car).
+    """
+    _header(payload, MsgType.COMMAND_ACK, COMMAND_ACK_STRUCT.size)
+    _, _, _, ts, seq, cseq, rid, kind, accepted, reason = COMMAND_ACK_STRUCT.unpack(payload)
+    _finite(timestamp_s=ts)
+    robot = _robot_id(rid)
+    try:
+        command, why = CommandKind(kind), reason.rstrip(b"\0").decode("ascii")
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise BeaconRejected("decode", f"command ack: {exc}") from exc
+    if accepted > 1 or not why:
+        raise BeaconRejected("decode", f"command ack flag {accepted}, reason {why!r}")
+    if key is not None and _key_robot(key, "ack") != robot:
+        raise BeaconRejected("sender_mismatch", f"ack from {robot!r} on key {key!r}")
+    return CommandAck(ts, seq, cseq, robot, command, bool(accepted), why)

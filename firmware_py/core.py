@@ -199,6 +199,8 @@ class CoreInputs:
         (N,) bool events.
     sensor_age_s : ndarray or None
         (N,) how long before the step's time the sensors were sampled [s]; None: 0 (lockstep, sim).
+    stop, kill : ndarray or None
+        (N,) bool: the remote's STOP and KILL this period (:mod:`firmware_py.safety`); None: none.
     """
 
     gyro_pitch_rad_s: np.ndarray
@@ -214,6 +216,8 @@ class CoreInputs:
     arm: np.ndarray
     disarm: np.ndarray
     sensor_age_s: np.ndarray | None = None
+    stop: np.ndarray | None = None
+    kill: np.ndarray | None = None
 
     def packed(self) -> np.ndarray:
         """The (N,) :data:`records.INPUT` array the kernel reads."""
@@ -222,6 +226,8 @@ class CoreInputs:
         a["accel_x_m_s2"], a["accel_z_m_s2"] = self.accel_x_m_s2, self.accel_z_m_s2
         a["sensors_valid"], a["bus_off"], a["driver_fault"] = self.sensors_valid, self.bus_off, self.driver_fault
         a["arm"], a["disarm"] = self.arm, self.disarm
+        a["stop"] = False if self.stop is None else self.stop
+        a["kill"] = False if self.kill is None else self.kill
         r = self.reference
         a["ref_x_m"], a["ref_v_m_s"], a["ref_weight"] = r.x_m, r.v_m_s, r.weight
         a["sensor_age_s"] = 0.0 if self.sensor_age_s is None else self.sensor_age_s

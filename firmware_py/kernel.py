@@ -17,7 +17,7 @@ from firmware_py.csi import csi_car, csi_rest, desired_state
 from firmware_py.estimator import estimate_car
 from firmware_py.observers import observer_car
 from firmware_py.records import OUTPUT
-from firmware_py.safety import Mode, safety_car
+from firmware_py.safety import Mode, hold_car, is_driving, safety_car
 from firmware_py.shaping import shape_car
 from firmware_py.tracking import feedforward_torque, heading_hold, integrate_error, split_and_saturate, tracking_law
 
@@ -67,10 +67,15 @@ def step_car(p: Any, s: Any, m: Any, enc: np.ndarray, offset_m: float, nb: tuple
     estimate_car(p, s, m, enc)                                    # 1. estimate from the raw sensors
     was = s.mode
     safety_car(p, s, m)                                           # 2. safety state machine
-    balancing = s.mode == Mode.BALANCING
-    if balancing and was != Mode.BALANCING:                       # 3. just armed
+    balancing = is_driving(s.mode)                                #    BALANCING or HOLD: the motors on
+    if balancing and not is_driving(was):                         # 3. just armed
         start_at_estimate(p, s)
-    isolated = observer_car(p, s, m, offset_m, nb)                # 4. distributed observer, eq. 11-14
+    if s.mode == Mode.HOLD:                                       # 4. the remote's STOP: out of the consensus;
+        if was != Mode.HOLD:                                      #    the desired signal stops where the car
+            hold_car(p, s)                                        #    can brake to, and stays there
+        isolated = False
+    else:                                                         #    distributed observer, eq. 11-14
+        isolated = observer_car(p, s, m, offset_m, nb)
     shape_car(p, s)                                               # 5. speed, acceleration, jerk limits
     csi_car(p, s)                                                 # 6. causal steady-state inverse, eq. 5-7
     X_d = desired_state(p, s)                                     #    full desired state, eq. 3
@@ -79,7 +84,7 @@ def step_car(p: Any, s: Any, m: Any, enc: np.ndarray, offset_m: float, nb: tuple
     tl, tr, sat = split_and_saturate(p, u, heading_hold(p, s, m))  #   heading hold, per wheel, clipped
     if balancing and not sat and abs(e_x) < p.integrate_within_m:  # conditional integration: trims friction
         integrate_error(p, s, e_x)
-    if not balancing:                                             # torque zero unless BALANCING
+    if not balancing:                                             # torque zero unless BALANCING or HOLD
         tl = tr = 0.0
         s.obs_x_m, s.obs_v_m_s = s.x_m, 0.0                       # arming starts from where the car is
     s.u_prev_nm = tl + tr

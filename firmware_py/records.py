@@ -52,7 +52,8 @@ position-error integral; ``u_prev_nm`` the command of the last step (it acts dur
 
 INPUT = np.dtype([
     ("gyro_pitch_rad_s", F8), ("gyro_yaw_rad_s", F8), ("accel_x_m_s2", F8), ("accel_z_m_s2", F8),
-    ("sensors_valid", B1), ("bus_off", B1), ("driver_fault", B1), ("arm", B1), ("disarm", B1),
+    ("sensors_valid", B1), ("bus_off", B1), ("driver_fault", B1), ("arm", B1), ("disarm", B1), ("stop", B1),
+    ("kill", B1),
     ("ref_x_m", F8), ("ref_v_m_s", F8), ("ref_weight", F8), ("sensor_age_s", F8),
 ], align=True)
 """One car's inputs of one period (encoder counts and neighbours' beacons come as arrays beside them)."""

@@ -21,6 +21,7 @@ import numpy as np
 from comms.remote import ReferenceScript
 from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
+from firmware_py.prearm import ArmState, calibrated, refusal
 from hal import quantise
 from sim_plant.params import truths_for
 from sim_plant.plant import Plant
@@ -57,6 +58,46 @@ def neighbour_index(scenario: Scenario) -> tuple[np.ndarray, np.ndarray]:
         for j, nbr in enumerate(hears[r]):
             idx[i, j], mask[i, j] = pos[nbr], 1.0
     return idx, mask
+
+
+def command_steps(sc: Scenario, steps: int) -> dict[int, list[tuple[str, str]]]:
+    """The scenario's ``remote.commands`` by the control step they apply at (round(t_s * control_hz)).
+
+    Returns
+    -------
+    dict of int to list of (str, str)
+        Step -> [(command, target), ...] in script order; commands past the run are left out.
+    """
+    out: dict[int, list[tuple[str, str]]] = {}
+    for c in sc.remote_commands:
+        k = int(round(c.t_s * sc.rates.control_hz))
+        if k < steps:
+            out.setdefault(k, []).append((c.command, c.target))
+    return out
+
+
+def command_events(sc: Scenario, cmds: list[tuple[str, str]], state: core.CoreState, gyro_pitch: np.ndarray,
+                   refused: list[tuple[int, str, str]], k: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(arm, stop, kill) (N,) bool for one step's commands; an ARM that fails a pre-arm check is refused
+    (appended to ``refused`` as (step, robot, reason)), as the firmware refuses it."""
+    n = len(sc.robots)
+    arm, stop, kill = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n, bool)
+    for what, target in cmds:
+        for i, r in enumerate(sc.robots):
+            if target != "all" and target != r.id:
+                continue
+            if what == "arm":
+                why = refusal(sc.limits, ArmState(float(state.pitch_rad[i]), float(gyro_pitch[i]),
+                                                  float(state.v_m_s[i]), calibrated(r.car), 0.0))
+                if why is None:
+                    arm[i] = True
+                else:
+                    refused.append((k, r.id, why))
+            elif what == "stop":
+                stop[i] = True
+            else:
+                kill[i] = True
+    return arm, stop, kill
 
 
 StepHook = Callable[[int, float, Plant, core.CoreOutputs], None]
@@ -106,6 +147,8 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
     sat_count = np.zeros(n)
     applied_l, applied_r = np.zeros(n), np.zeros(n)
     hist = History()
+    scripted = command_steps(sc, steps)
+    refused: list[tuple[int, str, str]] = []
     every = max(1, steps // 100)
     for k in range(steps):
         t = k * dt
@@ -113,10 +156,12 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
         gp, gy, ax, az = quantise.quantise_imu(raw.gyro_pitch_rad_s, raw.gyro_yaw_rad_s, raw.accel_x_m_s2,
                                                raw.accel_z_m_s2)
         enc = quantise.wrap_encoder_counts(raw.enc_counts)
+        c_arm, c_stop, c_kill = (command_events(sc, scripted[k], state, gp, refused, k) if k in scripted
+                                 else (false, false, false))
         inp = core.CoreInputs(gp, gy, ax, az, enc, valid,
                               Neighbours(pub_x[idx], pub_v[idx], nb_offsets, mask * pub_on[idx]),
                               RefInput(np.full(n, ref_x[k]), np.full(n, ref_v[k]), hears_ref),
-                              false, false, arm if k == 0 else false, false)
+                              false, false, (arm if k == 0 else false) | c_arm, false, stop=c_stop, kill=c_kill)
         state, out = core.step(cfg, state, inp, dt)
         tl, tr = quantise.quantise_motor_command(out.torque_left_nm, out.torque_right_nm)
         sat_count += out.saturated
@@ -139,4 +184,8 @@ def run_simulation(scenario: Scenario, *, on_step: StepHook | None = None, recor
     res = hist.arrays() if record else {"t_s": np.array([])}
     res["fallen"] = plant.fallen.copy()
     res["saturated_fraction"] = sat_count / max(steps, 1)
+    # refused ARMs: (step, robot index, reason index into firmware_py.prearm.REASONS), (R, 3)
+    from firmware_py.prearm import REASONS
+    res["arm_refused"] = np.array([(k, sc.robot_ids.index(r), REASONS.index(w)) for k, r, w in refused],
+                                  dtype=np.int64).reshape(-1, 3)
     return res
