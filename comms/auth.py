@@ -96,7 +96,7 @@ def member_id(role: str, robot: str | None = None) -> str:
 
 
 def expected_signer(key_expr: str) -> str | None:
-    """Who alone may sign a message on ``key_expr``: ``car-<id>`` for its beacon and telemetry,
+    """Who alone may sign a message on ``key_expr``: ``car-<id>`` for its beacon, telemetry and acks,
     ``remote`` for the reference and commands, ``plant`` for the plant's truth; None for another key.
 
     Parameters
@@ -105,7 +105,7 @@ def expected_signer(key_expr: str) -> str | None:
         e.g. ``dualbeacon/fleet0/beacon/A``.
     """
     parts = key_expr.split("/")
-    if len(parts) == 4 and parts[2] in ("beacon", "telemetry"):
+    if len(parts) == 4 and parts[2] in ("beacon", "telemetry", "ack"):
         return f"car-{parts[3]}"
     if len(parts) == 3 and parts[2] == "reference" or len(parts) >= 4 and parts[2] == "command":
         return "remote"

@@ -35,7 +35,7 @@ import zenoh
 
 from comms import messages as msg
 from comms.auth import AUTH_REJECT_REASONS, Guard
-from comms.messages import Beacon, Reference, Telemetry
+from comms.messages import Beacon, Command, CommandAck, Reference, Telemetry
 from comms.neighbours import BeaconValidator, NeighbourTable
 from comms.pubthread import Doorbell
 from comms.session import ZenohConfig, close_at_exit, open_session
@@ -46,6 +46,8 @@ from base.errors import BeaconRejected, CommsError
 HISTORY = 16
 #: References kept for :meth:`BeaconLink.reference_at` (lockstep: scheduled updates).
 REF_HISTORY = 64
+#: Commands kept (lockstep: the remote's whole schedule, applied by their sender time).
+COMMAND_HISTORY = 256
 #: Minimum silence [s] after which a neighbour's lower sequence number is taken
 #: as a restart rather than rejected (its liveliness DELETE also resets it).
 RESTART_AFTER_S = 1.0
@@ -145,6 +147,16 @@ class BeaconLink:
             self.validator = guard.wrap(self.validator)  # type: ignore[assignment]
             self.reference_rejected.update(dict.fromkeys(AUTH_REJECT_REASONS, 0))
         # --- end security hook
+        # --- fleet commands (to this car or to all), always heard: any car can be armed, stopped, killed
+        self.command_rejected: dict[str, int] = {r: 0 for r in msg.REJECT_REASONS}
+        if guard is not None:
+            self.command_rejected.update(dict.fromkeys(AUTH_REJECT_REASONS, 0))
+        self.commands_accepted = 0
+        self._cmd_pending: deque[Command] = deque(maxlen=COMMAND_HISTORY)
+        self._cmd_history: deque[Command] = deque(maxlen=COMMAND_HISTORY)
+        self._cmd_last_seq: int | None = None
+        self._remote_rx: float | None = None   # receive time of the remote's last verified message [s]
+        self._out_acks: deque[bytes] = deque(maxlen=queue_len)
         self._alive: set[str] = set()
         self.received = 0
         self.published = 0
@@ -180,6 +192,11 @@ class BeaconLink:
             if self.hears_reference:
                 self._subs.append(self.session.declare_subscriber(msg.reference_key(fleet),
                                                                   self._handler(self._on_reference)))
+            for target in (robot_id, msg.ALL):
+                self._subs.append(self.session.declare_subscriber(msg.command_key(fleet, target),
+                                                                  self._handler(self._on_command)))
+            self._ack_key = msg.ack_key(fleet, robot_id)
+            self._apub = self.session.declare_publisher(self._ack_key, congestion_control=zenoh.CongestionControl.DROP)
             # Presence too: zenoh-python's indirect callback thread is no daemon and lives until its
             # subscriber is undeclared, so a process that never closed its link could not exit (zenoh-python#434).
             self._alive_sub = self.session.liveliness().declare_subscriber(
@@ -249,14 +266,17 @@ class BeaconLink:
         # One item per turn, beacons first (a beacon queued while telemetry is being sent
         # goes next), and as little Python as possible between the wake-up and the put:
         # on the beacon path every step runs cold, at ~1-10 us each.
-        beacons, tele, bell = self._out_beacons, self._out_telemetry, self._bell
+        beacons, tele, acks, bell = self._out_beacons, self._out_telemetry, self._out_acks, self._bell
         lock = bell.lock
         while True:
             bell.wait()
-            while True:  # until both queues are empty, then sleep again
+            while True:  # until the queues are empty, then sleep again
                 with lock:
                     if beacons:
                         payload, t = beacons.popleft(), None
+                    elif acks:
+                        self._put_ack(acks.popleft())
+                        continue
                     elif tele:
                         payload, t = None, tele.popleft()
                     else:
@@ -279,12 +299,34 @@ class BeaconLink:
                     except Exception:  # noqa: BLE001
                         self.publish_errors += 1
 
+    def _put_ack(self, payload: bytes) -> None:
+        try:
+            self._apub.put(payload)
+        except Exception:  # noqa: BLE001 - a closing session must not kill the thread
+            self.publish_errors += 1
+
+    def publish_ack(self, ack: CommandAck) -> None:
+        """Encode, sign and queue a command's answer (non-blocking; never raises: counted on failure)."""
+        try:
+            payload = msg.encode_command_ack(ack)
+            if self.guard is not None:
+                payload = self.guard.sign(self._ack_key, payload)
+        except Exception:  # noqa: BLE001 - a bad ack must not reach the control loop
+            self.publish_errors += 1
+            return
+        bell = self._bell
+        with bell.lock:
+            self._out_acks.append(payload)
+            wake, bell.armed = bell.armed, False
+        if wake:
+            bell.ring()
+
     def flush(self, timeout_s: float = 1.0) -> bool:
         """Wait until the outgoing queues are empty (tests, shutdown). Returns False on timeout."""
         end = time.monotonic() + timeout_s
         while time.monotonic() < end:
             with self._bell.lock:
-                if not (self._out_beacons or self._out_telemetry or self._sending):
+                if not (self._out_beacons or self._out_telemetry or self._out_acks or self._sending):
                     return True
             time.sleep(0.001)
         return False
@@ -355,6 +397,62 @@ class BeaconLink:
                 self._ref_history.append(ref)
             if self._waiting:
                 self._arrived.notify_all()
+
+    def _on_command(self, sample: zenoh.Sample) -> None:
+        # verified (the remote's Ed25519 key) and checked, then queued for the control loop; a lockstep
+        # remote re-sends its schedule (same sender time and seq): kept once
+        if get_ident() not in kept and self.direct_callbacks:
+            keep_thread_state()
+        try:
+            key = str(sample.key_expr)
+            payload = sample.payload.to_bytes()
+            if self.guard is not None:
+                payload = self.guard.open(key, payload)
+            cmd = msg.decode_command(payload, key)
+        except BeaconRejected as exc:
+            with self._lock:
+                self.command_rejected[exc.reason] = self.command_rejected.get(exc.reason, 0) + 1
+            return
+        except Exception:  # noqa: BLE001
+            with self._lock:
+                self.command_rejected["internal"] = self.command_rejected.get("internal", 0) + 1
+            return
+        with self._lock:
+            self._remote_rx = self._clock()
+            if cmd.command == msg.CommandKind.HEARTBEAT:
+                return
+            if any(c.seq == cmd.seq and c.timestamp_s == cmd.timestamp_s for c in self._cmd_history):
+                return
+            if self._cmd_last_seq is not None and cmd.seq <= self._cmd_last_seq and not self._cmd_history_has_time(cmd):
+                self.command_rejected["sequence"] += 1
+                return
+            self._cmd_last_seq = cmd.seq if self._cmd_last_seq is None else max(self._cmd_last_seq, cmd.seq)
+            self.commands_accepted += 1
+            self._cmd_pending.append(cmd)
+            self._cmd_history.append(cmd)
+
+    def _cmd_history_has_time(self, cmd: Command) -> bool:
+        # a remote restarted on a simulated clock begins at seq 0 again: its commands are new by their time
+        return bool(self._cmd_history) and cmd.timestamp_s > self._cmd_history[-1].timestamp_s
+
+    def take_commands(self) -> list[Command]:
+        """The commands accepted since the last call, oldest first (real time: they apply on receipt)."""
+        with self._lock:
+            out = list(self._cmd_pending)
+            self._cmd_pending.clear()
+            return out
+
+    def commands_stamped(self, t_from_s: float, t_to_s: float) -> list[Command]:
+        """The accepted commands stamped in ``(t_from_s, t_to_s]`` of sender time (lockstep), oldest first."""
+        with self._lock:
+            return sorted((c for c in self._cmd_history if t_from_s < c.timestamp_s <= t_to_s),
+                          key=lambda c: (c.timestamp_s, c.seq))
+
+    def remote_heard_s(self) -> float | None:
+        """Receive time [s] (the link's clock) of the remote's last verified command or reference."""
+        with self._lock:
+            ref = self._ref[1] if self._ref is not None else None
+            return max((t for t in (self._remote_rx, ref) if t is not None), default=None)
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         try:
@@ -481,6 +579,7 @@ class BeaconLink:
         with self._lock:
             return {"received": self.received, "accepted": self.validator.accepted,
                     "rejected": dict(self.validator.counts), "reference_rejected": dict(self.reference_rejected),
+                    "command_rejected": dict(self.command_rejected), "commands_accepted": self.commands_accepted,
                     "published": self.published, "telemetry_published": self.telemetry_published,
                     "queue_drops": self.queue_drops, "publish_errors": self.publish_errors}
 
@@ -493,7 +592,7 @@ class BeaconLink:
         self._closed = True
         self._bell.stop()  # publishes after this never ring (the thread is ending)
         self._thread.join(timeout=2.0)
-        for ent in [self._token, self._alive_sub, *self._subs, self._pub, self._tpub]:
+        for ent in [self._token, self._alive_sub, *self._subs, self._pub, self._tpub, self._apub]:
             try:
                 ent.undeclare()
             except Exception:  # noqa: BLE001 - already gone with the session

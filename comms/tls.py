@@ -58,7 +58,8 @@ def rights(fleet: str, hears: Mapping[str, Iterable[str]], reference_to: Iterabl
     """Every member's rights, from the scenario's graph.
 
     A car puts only its own beacon and telemetry and holds only its own token; it subscribes to the
-    beacons of the cars it hears, and to the reference and commands when it is in ``reference_to``.
+    beacons of the cars it hears, to the reference when it is in ``reference_to``, and to the commands to
+    it and to all (it answers on its ``ack`` key, which the remote subscribes to).
     Only the remote puts the reference and commands; the plant puts its truth; the recorder only
     subscribes (to everything of the fleet). Everyone may watch the fleet's liveliness tokens.
 
@@ -81,10 +82,14 @@ def rights(fleet: str, hears: Mapping[str, Iterable[str]], reference_to: Iterabl
     for robot, heard in hears.items():
         sub = [msg.beacon_key(fleet, h) for h in heard]
         if robot in ref_to:
-            sub += [msg.reference_key(fleet), command_wildcard(fleet)]
-        out[member_id("car", robot)] = Rights(put=(msg.beacon_key(fleet, robot), msg.telemetry_key(fleet, robot)),
+            sub += [msg.reference_key(fleet)]
+        # every car hears the commands to it and to all, and answers on its own ack key
+        sub += [msg.command_key(fleet, robot), msg.command_key(fleet, msg.ALL)]
+        out[member_id("car", robot)] = Rights(put=(msg.beacon_key(fleet, robot), msg.telemetry_key(fleet, robot),
+                                                   msg.ack_key(fleet, robot)),
                                               subscribe=tuple(sub), token=msg.alive_key(fleet, robot))
-    out["remote"] = Rights(put=(msg.reference_key(fleet), command_wildcard(fleet)), token=msg.alive_key(fleet, "remote"))
+    out["remote"] = Rights(put=(msg.reference_key(fleet), command_wildcard(fleet)), subscribe=(msg.ack_wildcard(fleet),),
+                           token=msg.alive_key(fleet, "remote"))
     out["plant"] = Rights(put=(msg.plant_key(fleet),), token=msg.alive_key(fleet, "plant"))
     out["recorder"] = Rights(subscribe=(msg.fleet_wildcard(fleet),), token=msg.alive_key(fleet, "recorder"))
     return out

@@ -77,7 +77,7 @@ def open_link(sc: Scenario, robot_id: str, args: argparse.Namespace,
     cfg = ZenohConfig.from_dict(sc.zenoh, listen=args.zenoh_listen, connect=args.zenoh_connect)
     # every key file is checked here, before the car can arm
     hears, ref_to = sc.topology.hears(sc.robot_ids), sc.topology.reference_to
-    trusts = [f"car-{h}" for h in hears[robot_id]] + (["remote"] if robot_id in ref_to else [])
+    trusts = [f"car-{h}" for h in hears[robot_id]] + ["remote"]   # the remote's commands reach every car
     sec = security.for_member(getattr(args, "keys", None), f"car-{robot_id}", sc.fleet, hears, ref_to, trusts,
                               who=f"firmware {robot_id}")
     cfg = sec.apply(cfg) if sec is not None else cfg

@@ -18,8 +18,9 @@ from firmware_py import core
 from firmware_py.safety import Mode
 from hal.car_io import SensorSet
 
-#: A neighbour in these modes is not steering (torque off): it leaves the consensus, as a stale one does.
-NOT_CONTROLLING = (SafetyMode.STANDBY, SafetyMode.FAULT)
+#: A neighbour in these modes is not steering (torque off, or held by the remote's STOP): it leaves the
+#: consensus, as a stale one does.
+NOT_CONTROLLING = (SafetyMode.STANDBY, SafetyMode.FAULT, SafetyMode.HOLD, SafetyMode.KILLED)
 #: Longest a neighbour's beacon is carried forward at its own speed, s (older: a clock step or a stale
 #: beacon the staleness table drops anyway).
 MAX_BEACON_AGE_S = 0.2
@@ -58,6 +59,8 @@ class CycleInputs:
         The remote's reference (None: none, or stale).
     reference_age_s : float
         How long to integrate it forward, s.
+    stop, kill : bool
+        The remote's STOP (or the dead-man's) and KILL, accepted this cycle.
     """
 
     sensors: SensorSet | None
@@ -69,6 +72,8 @@ class CycleInputs:
     beacon_ages_s: Mapping[str, float]
     reference: Reference | None
     reference_age_s: float = 0.0
+    stop: bool = False
+    kill: bool = False
 
 
 class CoreInputPack:
@@ -120,8 +125,9 @@ class CoreInputPack:
         inp["sensors_valid"] = s is not None
         inp["sensor_age_s"] = got.sensor_age_s
         inp["bus_off"] = got.bus_off
-        inp["driver_fault"] = got.driver_fault and mode == Mode.BALANCING
+        inp["driver_fault"] = got.driver_fault and (mode == Mode.BALANCING or mode == Mode.HOLD)
         inp["arm"] = got.arm
+        inp["stop"], inp["kill"] = got.stop, got.kill
         if got.beacons is not None:
             self.neighbours(got.beacons, got.beacon_ages_s)
         inp["ref_x_m"], inp["ref_v_m_s"], inp["ref_weight"] = self.reference(got)

@@ -15,6 +15,8 @@ from base.errors import DualbeaconError, LockstepTimeout
 from comms.messages import Beacon, Reference, SafetyMode, Telemetry
 from comms.security import rejection_fields
 from firmware_py import core
+from firmware_py.commands import CommandHandler
+from firmware_py.prearm import ArmState
 from firmware_py.inputs import CoreInputPack, CycleInputs
 from firmware_py.link_port import LockstepLink, RealTimeLink
 from firmware_py.observers import Neighbours, RefInput
@@ -27,6 +29,10 @@ from hal.frames import DriverState, FirmwareState, MotorCommand
 from base.config import Scenario
 
 HEARTBEAT_HZ = 10.0
+#: The CAN heartbeat's state of each core mode: HOLD drives (balancing), KILLED is off.
+HEARTBEAT_STATE = {Mode.STANDBY: FirmwareState.STANDBY, Mode.BALANCING: FirmwareState.BALANCING,
+                   Mode.FAULT: FirmwareState.FAULT, Mode.HOLD: FirmwareState.BALANCING,
+                   Mode.KILLED: FirmwareState.STANDBY}
 #: Driver states that make a BALANCING car fault.
 DRIVER_FAULTS = (DriverState.FAULT, DriverState.WATCHDOG_TRIPPED)
 
@@ -83,6 +89,7 @@ class CarShell:
         self.telemetry_seq = 0
         self.out: core.CoreOutputs | None = None
         self.notifier: Notifier | None = None
+        self.commands = CommandHandler(sc, robot_id, self.hears, lockstep)
         self.warm_up()
 
     @property
@@ -154,11 +161,20 @@ class CarShell:
         """
         status = self.io.last_status
         bus_off = bool(self.io.health().bus_off)
+        driver_fault = status is not None and status.state in DRIVER_FAULTS
         arm, self.arm_request = self.arm_request, False
         beacons, ages = self.read_neighbours()
         ref, ref_age = self.read_reference(self.k * self.dt)
-        return CycleInputs(sensors, sensor_age_s, bus_off, status is not None and status.state in DRIVER_FAULTS,
-                           arm, beacons, ages, ref, ref_age)
+        self.commands.heard(beacons)
+        st = self.state
+        rate = (sensors.imu.gyro_pitch_rad_s - float(st.gyro_bias_rad_s[0])) if sensors is not None else 0.0
+        fault = bus_off or driver_fault or int(st.missed[0]) >= self.sc.limits.sensor_timeout_periods
+        r_arm, stop, kill = self.commands.events(
+            self.link, self.k, ArmState(float(st.pitch_rad[0]), rate, float(st.v_m_s[0]), True,
+                                        sensor_age_s if sensors is not None else None, (), fault),
+            int(st.mode[0]) == Mode.BALANCING)
+        return CycleInputs(sensors, sensor_age_s, bus_off, driver_fault, arm or r_arm, beacons, ages, ref, ref_age,
+                           stop, kill)
 
     def read_neighbours(self) -> tuple[Mapping[str, Beacon] | None, Mapping[str, float]]:
         """The neighbours' beacons for step ``k`` and their ages [s]: exact step k-1 beacons in lockstep,
@@ -212,7 +228,7 @@ class CarShell:
         if (k - 1) // self.telemetry_div > (k_before - 1) // self.telemetry_div or k == self.last_step:
             self.publish_telemetry(t_s)
         if (k - 1) // self.hb_div > (k_before - 1) // self.hb_div and self.out is not None:
-            self.io.send_heartbeat(FirmwareState(int(self.out.mode[0])))
+            self.io.send_heartbeat(HEARTBEAT_STATE[int(self.out.mode[0])])
             if self.notifier is not None:   # the supervisor's watchdog: only a running loop pings it
                 self.notifier.ping()
 
@@ -222,6 +238,10 @@ class CarShell:
             return SafetyMode.FAULT
         if mode == Mode.STANDBY:
             return SafetyMode.STANDBY
+        if mode == Mode.HOLD:
+            return SafetyMode.HOLD
+        if mode == Mode.KILLED:
+            return SafetyMode.KILLED
         if self.out is not None and bool(self.out.isolated[0]):
             return SafetyMode.STOPPING
         return SafetyMode.DEGRADED if self.missing else SafetyMode.BALANCING
@@ -252,6 +272,7 @@ class CarShell:
                   "overruns": float(self.overruns), "degraded": float(bool(self.missing)),
                   "sensor_age_s": self.sensor_age_s}
         fields.update(rejection_fields(self.link))   # what the link refused, by reason
+        fields.update(self.commands.fields())        # the remote's commands: refusals, dead-man stops
         self.link.publish_telemetry(Telemetry(t_s, self.robot_id, self.telemetry_seq, self.beacon_mode(),
                                               tuple(self.missing), fields))
         self.telemetry_seq += 1
