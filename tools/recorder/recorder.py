@@ -235,7 +235,7 @@ class Recorder:
             if len(self._key_kinds) < _MAX_CACHED_KEYS:
                 self._key_kinds[key] = kind
         try:
-            if self.guard is not None and kind in ("beacon", "reference"):
+            if self.guard is not None and kind in ("beacon", "reference", "command"):
                 payload = self.guard.open(key, payload)
             if kind == "telemetry":
                 t = zm.decode_telemetry(payload, key)
@@ -277,7 +277,11 @@ class Recorder:
                     step_ns = min(int(sampled_s * 1e9), t_ns)
                     for car in pt.cars:
                         self.on_plant_state(car.robot_id, {"timestamp_s": pt.timestamp_s, **car.fields()}, step_ns)
-            else:  # alive tokens are liveliness, not data
+            elif kind == "command":  # the remote's fleet commands, as events (heartbeats are not logged)
+                c = zm.decode_command(payload[:zm.COMMAND_STRUCT.size] if self.guard is None else payload, key)
+                if c.command != zm.CommandKind.HEARTBEAT:
+                    self.event(t_ns, fx.WARNING, f"command {c.command.name} to {c.target} (seq {c.seq})", "remote")
+            else:  # alive tokens and acks are not logged as data
                 return
         except BeaconRejected as exc:
             with self._zen_lock:
