@@ -154,7 +154,6 @@ class BeaconLink:
         self.commands_accepted = 0
         self._cmd_pending: deque[Command] = deque(maxlen=COMMAND_HISTORY)
         self._cmd_history: deque[Command] = deque(maxlen=COMMAND_HISTORY)
-        self._cmd_last_seq: int | None = None
         self._remote_rx: float | None = None   # receive time of the remote's last verified message [s]
         self._out_acks: deque[bytes] = deque(maxlen=queue_len)
         self._alive: set[str] = set()
@@ -421,19 +420,13 @@ class BeaconLink:
             self._remote_rx = self._clock()
             if cmd.command == msg.CommandKind.HEARTBEAT:
                 return
+            # no order check: commands to the car and to all come by two publishers, which Zenoh may
+            # reorder; a replay is the signature's to refuse (its timestamp), a repeat is dropped here
             if any(c.seq == cmd.seq and c.timestamp_s == cmd.timestamp_s for c in self._cmd_history):
                 return
-            if self._cmd_last_seq is not None and cmd.seq <= self._cmd_last_seq and not self._cmd_history_has_time(cmd):
-                self.command_rejected["sequence"] += 1
-                return
-            self._cmd_last_seq = cmd.seq if self._cmd_last_seq is None else max(self._cmd_last_seq, cmd.seq)
             self.commands_accepted += 1
             self._cmd_pending.append(cmd)
             self._cmd_history.append(cmd)
-
-    def _cmd_history_has_time(self, cmd: Command) -> bool:
-        # a remote restarted on a simulated clock begins at seq 0 again: its commands are new by their time
-        return bool(self._cmd_history) and cmd.timestamp_s > self._cmd_history[-1].timestamp_s
 
     def take_commands(self) -> list[Command]:
         """The commands accepted since the last call, oldest first (real time: they apply on receipt)."""

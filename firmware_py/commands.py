@@ -56,7 +56,8 @@ class CommandHandler:
         take = getattr(link, "take_commands", None)
         return [] if take is None else take()
 
-    def events(self, link: Any, k: int, arm_state: ArmState, driving: bool) -> tuple[bool, bool, bool]:
+    def events(self, link: Any, k: int, arm_state: ArmState, driving: bool,
+               motors_on: bool = False) -> tuple[bool, bool, bool]:
         """This cycle's (arm, stop, kill) from the remote and the dead-man; acks sent, refusals logged.
 
         Parameters
@@ -68,6 +69,8 @@ class CommandHandler:
             The car as the pre-arm checks see it now (its ``missing`` is filled here).
         driving : bool
             The car is BALANCING (the dead-man stops only a balancing car).
+        motors_on : bool
+            BALANCING or HOLD: an ARM then needs no pre-arm check (it resumes a held car).
         """
         arm = stop = kill = False
         if link is None:
@@ -77,7 +80,8 @@ class CommandHandler:
         for c in self.received(link, k):
             why = None
             if c.command == CommandKind.ARM:
-                why = refusal(self.limits, st)
+                # the checks guard turning the motors on; a car that drives (BALANCING, HOLD) resumes
+                why = None if motors_on else refusal(self.limits, st)
                 arm = arm or why is None
             elif c.command == CommandKind.STOP:
                 stop = True

@@ -172,7 +172,7 @@ class CarShell:
         r_arm, stop, kill = self.commands.events(
             self.link, self.k, ArmState(float(st.pitch_rad[0]), rate, float(st.v_m_s[0]), True,
                                         sensor_age_s if sensors is not None else None, (), fault),
-            int(st.mode[0]) == Mode.BALANCING)
+            int(st.mode[0]) == Mode.BALANCING, int(st.mode[0]) in (Mode.BALANCING, Mode.HOLD))
         return CycleInputs(sensors, sensor_age_s, bus_off, driver_fault, arm or r_arm, beacons, ages, ref, ref_age,
                            stop, kill)
 

@@ -80,3 +80,27 @@ def test_kill_refused_arm_and_the_dead_man_in_a_real_sitl(tmp_path) -> None:
         v, pitch = np.array(rest).T
         assert v.max() < 0.05 and pitch.max() < 0.2, (car, v.max(), pitch.max())
         assert not any(m.get("fallen") for t, m in state)
+
+
+def test_scripted_commands_in_lockstep_apply_at_the_step_sim_applies_them(tmp_path) -> None:
+    """Lockstep: the remote sends the commands ahead, stamped in simulated time; each car applies them at
+    round(t_s * control_hz), as ``sim`` does, so the two runs' modes agree step by step."""
+    from base.config import load_scenario
+    from firmware_py.safety import Mode
+    from tools.simulate import run_simulation
+
+    stop_s, arm_s = 1.5, 2.5
+    sc = write_scenario(tmp_path, "first_order_undirected", "lockcmd", duration=3.5,
+                        remote={"commands": [[stop_s, "stop", "B"], [arm_s, "arm", "all"], [3.0, "kill", "C"]]})
+    out = tmp_path / "out"
+    r = cli("sitl", sc, "--out", out, "--bus", bus_channel(), "--no-figures", "--lockstep", timeout=240)
+    assert "Traceback" not in r.stderr and (out / "run.mcap").exists(), r.stderr[-3000:]   # claims fail: C is killed
+    sim = run_simulation(load_scenario(sc))
+    for i, car in enumerate(("A", "B", "C")):
+        tele = [m for _, _, m in mcap_messages(out / "run.mcap", [f"/robot/{car}/telemetry"])]
+        steps = np.array([int(m["steps"]) for m in tele])
+        codes = np.array([int(m["mode_code"]) for m in tele])
+        # telemetry of step k carries the mode after step k - 1 ... k: compare with sim's mode of that step
+        want = sim["mode"][steps - 1, i]
+        assert np.array_equal(codes, want), (car, [(s, c, w) for s, c, w in zip(steps, codes, want) if c != w][:5])
+    assert Mode.HOLD in sim["mode"][:, 1] and sim["mode"][-1, 2] == Mode.KILLED

@@ -22,6 +22,7 @@ from comms.remote import ReferenceScript
 from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
 from firmware_py.prearm import ArmState, calibrated, refusal
+from firmware_py.safety import Mode
 from hal import quantise
 from sim_plant.params import truths_for
 from sim_plant.plant import Plant
@@ -87,7 +88,7 @@ def command_events(sc: Scenario, cmds: list[tuple[str, str]], state: core.CoreSt
             if target != "all" and target != r.id:
                 continue
             if what == "arm":
-                why = refusal(sc.limits, ArmState(float(state.pitch_rad[i]), float(gyro_pitch[i]),
+                why = None if int(state.mode[i]) in (Mode.BALANCING, Mode.HOLD) else refusal(sc.limits, ArmState(float(state.pitch_rad[i]), float(gyro_pitch[i]),
                                                   float(state.v_m_s[i]), calibrated(r.car), 0.0))
                 if why is None:
                     arm[i] = True
