@@ -4,7 +4,7 @@ The test is the supervisor: it listens on a ``NOTIFY_SOCKET`` (a datagram socket
 credentials, as systemd reads them), starts the firmware beside a real plant with ``WATCHDOG_USEC``,
 sees READY=1 and the control loop's WATCHDOG=1 pings, hangs the loop with SIGSTOP, and when the pings
 stop for longer than the watchdog period does what systemd does: SIGABRT (with SIGCONT), then a restart.
-The restarted firmware says READY=1 and pings again.
+The restarted firmware says READY=1 and pings again, and STOPPING=1 when it is stopped.
 """
 from __future__ import annotations
 
@@ -122,6 +122,9 @@ def test_a_hung_control_loop_stops_the_pings_and_the_supervisor_restarts_it(tmp_
         ready2 = sup.wait(pid2, "READY=1", 90.0)
         assert ready2 is not None, fleet.by_name["firmware-A"].tail(30)
         assert sup.wait(pid2, "WATCHDOG=1", 5.0, after=ready2) is not None
+        os.kill(pid2, signal.SIGTERM)         # systemctl stop: it says so, then exits cleanly
+        assert sup.wait(pid2, "STOPPING=1", 30.0, after=ready2) is not None
+        assert fleet.wait_exit("firmware-A", 30.0) == 0
     finally:
         fleet.kill_all()
         sup.close()
