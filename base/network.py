@@ -210,7 +210,7 @@ def parse_remote(doc: object, path: str) -> Remote:
     ConfigError
         Naming the file, the field and what was expected.
     """
-    d = _mapping(path, doc, "remote", ("mode", "dwell_s"))
+    d = _mapping(path, doc, "remote", ("mode", "dwell_s", "commands"))   # commands: base.config
     mode = d.get("mode", "all")
     if mode not in REMOTE_MODES:
         raise ConfigError(path, "remote.mode", f"one of {', '.join(REMOTE_MODES)}", mode)

@@ -9,6 +9,7 @@ The car's firmware must be stopped: these commands talk to its nodes themselves.
 - ``test-motors``: wheels off the ground; each encoder's sign and resolution, each motor's sign,
   the driver's watchdog; says what to swap.
 - ``calibrate-odometry``: the car rolled a measured distance; writes ``calibration.odometry``.
+- ``install``: the systemd units that run the car's firmware as a service (:mod:`tools.car_install`).
 """
 from __future__ import annotations
 
@@ -23,8 +24,19 @@ from tools.car.link import CarLink, Refused, open_car
 ACTIONS = ("check", "calibrate-imu", "test-motors", "calibrate-odometry")
 
 
-def add_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("action", choices=ACTIONS)
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    sub = parser.add_subparsers(dest="action", required=True, metavar="ACTION")
+    for action, what in zip(ACTIONS, ("one line per check of the car's bus, nodes, sensors, network and machine",
+                                      "the gyro bias and the IMU's mounting pitch, the car held still and upright",
+                                      "each motor's and encoder's sign and the driver's watchdog, wheels off the ground",
+                                      "each wheel's counts per metre, the car rolled between two marks")):
+        _add_action_arguments(sub.add_parser(action, help=what))
+    from tools import car_install
+
+    car_install.add_arguments(sub.add_parser("install", help="systemd units that run this car's firmware as a service"))
+
+
+def _add_action_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("fleet", help="a fleet file, or a scenario (with or without fleet_file:)")
     p.add_argument("--robot", required=True, help="the car's id in the fleet")
     p.add_argument("--bus", default=None, metavar="INTERFACE[:CHANNEL]", help="override the car's can: block")
@@ -119,6 +131,10 @@ def run(action: str, fleet_path: str, robot: str, link: CarLink | None = None, a
 
 
 def main(args: argparse.Namespace) -> int:
+    if args.action == "install":
+        from tools import car_install
+
+        return car_install.main(args)
     try:
         return run(args.action, args.fleet, args.robot, ask=_prompt(args.yes), seconds=args.seconds,
                    distance_m=args.distance, hand=not args.no_hand, dry_run=args.dry_run, bus_arg=args.bus)

@@ -245,7 +245,7 @@ class Recorder:
                 self._key_kinds[key] = kind
         raw, trailer = payload, None
         try:
-            if self.guard is not None and kind in ("beacon", "reference"):
+            if self.guard is not None and kind in ("beacon", "reference", "command"):
                 payload = self.guard.open(key, payload)
                 trailer = base64.b64encode(raw[len(payload):]).decode("ascii")
             if kind == "telemetry":
@@ -292,7 +292,11 @@ class Recorder:
                     step_ns = min(int(sampled_s * 1e9), t_ns)
                     for car in pt.cars:
                         self.on_plant_state(car.robot_id, {"timestamp_s": pt.timestamp_s, **car.fields()}, step_ns)
-            else:  # alive tokens are liveliness, not data
+            elif kind == "command":  # the remote's fleet commands, as events (heartbeats are not logged)
+                c = zm.decode_command(payload[:zm.COMMAND_STRUCT.size] if self.guard is None else payload, key)
+                if c.command != zm.CommandKind.HEARTBEAT:
+                    self.event(t_ns, fx.WARNING, f"command {c.command.name} to {c.target} (seq {c.seq})", "remote")
+            else:  # alive tokens and acks are not logged as data
                 return
         except BeaconRejected as exc:
             with self._zen_lock:
