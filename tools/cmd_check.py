@@ -71,7 +71,9 @@ def check_file(path: str) -> list[ConfigError]:
         doc = yaml.safe_load(pathlib.Path(path).read_text())
     except (OSError, yaml.YAMLError):
         doc = None
-    problems = schema_problems(doc, path) if doc is not None else []
+    # a fleet file, or a scenario built on one, is checked by its own loader (base.fleet)
+    fleet_kind = isinstance(doc, dict) and (doc.get("kind") == "fleet" or "fleet_file" in doc)
+    problems = schema_problems(doc, path) if doc is not None and not fleet_kind else []
     if problems:
         return problems
     try:
