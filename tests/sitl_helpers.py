@@ -200,6 +200,16 @@ def wait_for(pred, timeout_s: float, poll_s: float = 0.02) -> float | None:
     return None
 
 
+def until(pred, timeout_s: float = 6.0) -> bool:
+    """Whether ``pred()`` became true within ``timeout_s`` [s] (polled every 10 ms; checked once more at the end)."""
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.01)
+    return bool(pred())
+
+
 def file_has(path: pathlib.Path, text: str) -> bool:
     try:
         return text in path.read_text(errors="replace")

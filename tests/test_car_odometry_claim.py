@@ -47,16 +47,7 @@ def test_an_uncalibrated_2_percent_radius_fails_the_claim_and_calibrate_odometry
     sc = load_fleet(path).scenario
     before = _formation_claims(sc)
     assert any(c.ok is False for c in before), before
-    for robot in ("A", "B", "C"):
-        with bench(path, robot, mode="push") as (nodes, link):
-            nodes.bench.push_m_s = 0.5
-            i = sc.robot_ids.index(robot)
-
-            def ask(q: str, i: int = i, nodes=nodes) -> None:
-                if "SECOND" in q:
-                    nodes.bench.push(i, 1.5)
-                    time.sleep(3.5)
-            assert run("calibrate-odometry", str(path), robot, link=link, ask=ask, distance_m=1.5, out=print) == 0
+    _calibrate_all(path, sc)
     fleet = load_fleet(path)
     cals = {r: fleet.car(r).calibration for r in ("A", "B", "C")}
     for c in cals.values():

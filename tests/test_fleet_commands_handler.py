@@ -17,19 +17,12 @@ from comms.session import loopback_mesh, open_session
 from firmware_py.commands import CommandHandler
 from firmware_py.prearm import REASONS, ArmState
 from tests.sitl_helpers import PAPER
+from tests.sitl_helpers import until
 
 pytestmark = pytest.mark.timeout(60)
 
 OK = ArmState(0.0, 0.0, 0.0, True, 0.0)
 
-
-def until(pred, timeout_s: float = 5.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
 
 
 @pytest.fixture

@@ -13,6 +13,7 @@ from comms.command_pub import CommandPublisher
 from comms.link import BeaconLink
 from comms.session import ZenohConfig, free_port, loopback_mesh, open_session
 from tools import keys
+from tests.sitl_helpers import until
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -21,14 +22,6 @@ CARS = ["A", "B"]
 HEARS = {"A": ["B"], "B": ["A"]}
 REF_TO = ["A"]   # B hears no reference, and still hears its commands
 
-
-def until(pred: Callable[[], bool], timeout_s: float = 6.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
 
 
 @pytest.fixture(scope="module")

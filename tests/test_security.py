@@ -19,6 +19,7 @@ from comms.messages import Beacon, Reference, SafetyMode
 from comms.remote import ReferencePublisher
 from comms.session import ZenohConfig, free_port, loopback_mesh, open_session
 from tools import cli, keys
+from tests.sitl_helpers import until
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -28,14 +29,6 @@ HEARS = {"A": ["B"], "B": ["A", "C"], "C": ["A"]}
 REF_TO = ["A"]
 LEASE_MS = 1000
 
-
-def until(pred: Callable[[], bool], timeout_s: float = 4.0) -> bool:
-    end = time.monotonic() + timeout_s
-    while time.monotonic() < end:
-        if pred():
-            return True
-        time.sleep(0.01)
-    return pred()
 
 
 @pytest.fixture(scope="module")
