@@ -147,6 +147,7 @@ class Signer:
                                 f"Ed25519 private key, got {type(key).__name__}")
         self._clock_us = clock_us
         self._last_us = 0
+        self._stamp = threading.Lock()   # threads that sign with one key share its timestamp sequence
         self._kx: dict[str, bytes] = {}
 
     def sign(self, key_expr: str, payload: bytes) -> bytes:
@@ -159,8 +160,9 @@ class Signer:
         payload : bytes
             An encoded message.
         """
-        ts = max(int(self._clock_us()), self._last_us + 1)
-        self._last_us = ts
+        with self._stamp:
+            ts = max(int(self._clock_us()), self._last_us + 1)
+            self._last_us = ts
         head = _HEAD_PACK(self._sender_raw, ts, self.scheme)
         if self.scheme == HMAC:
             kx = self._kx.get(key_expr)

@@ -188,3 +188,26 @@ def test_zero_reordering_window_takes_only_newer() -> None:
     v.verify(KA, second, T0)
     assert _reason(v, KA, first, T0) == "replay" and _reason(v, KA, second, T0) == "replay"
     assert v.verify(KA, s.sign(KA, b"3"), T0)[1] == b"3"
+
+
+def test_threads_signing_with_one_key_never_share_a_timestamp():
+    """The remote signs references and commands from two threads with one key: every timestamp differs."""
+    import threading
+
+    from comms.auth import Signer
+
+    s = Signer("remote", b"k" * 32, lambda: 1_000_000)   # a clock that stands still: only the sequence moves
+    heads: list[bytes] = []
+    lock = threading.Lock()
+
+    def work() -> None:
+        mine = [s.sign("dualbeacon/f/reference", b"x")[-37:] for _ in range(2000)]
+        with lock:
+            heads.extend(mine)
+
+    ts = [threading.Thread(target=work) for _ in range(4)]
+    for t in ts:
+        t.start()
+    for t in ts:
+        t.join()
+    assert len(set(heads)) == len(heads) == 8000
