@@ -92,21 +92,22 @@ def _timed(sc) -> float:
 
 # ---------------------------------------------------------------- solve_ivp plant
 def _rhs_factory(pp: np.ndarray, n: int):
+    """The plant's derivative of every car for solve_ivp; ``pp`` holds a parameter row per car."""
     deriv = physics._deriv
 
     def rhs(_t: float, y: np.ndarray, tl: np.ndarray, tr: np.ndarray) -> np.ndarray:
         s = y.reshape(n, physics.NSTATE)
         out = np.empty_like(s)
         for i in range(n):
-            deriv(s[i], tl[i], tr[i], pp, out[i])
+            deriv(s[i], tl[i], tr[i], pp[i], out[i])
         return out.reshape(-1)
 
     return rhs
 
 
 def _targets(pp: np.ndarray, cmd_l: np.ndarray, cmd_r: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    tmax = pp[physics.P_TMAX]   # as rk4_advance: gain mismatch, then the torque limit
-    return (np.clip(cmd_l * pp[physics.P_GL], -tmax, tmax), np.clip(cmd_r * pp[physics.P_GR], -tmax, tmax))
+    tmax = pp[:, physics.P_TMAX]   # as rk4_advance, per car: gain mismatch, then the torque limit
+    return (np.clip(cmd_l * pp[:, physics.P_GL], -tmax, tmax), np.clip(cmd_r * pp[:, physics.P_GR], -tmax, tmax))
 
 
 def _ivp_interval(rhs, state: np.ndarray, tl: np.ndarray, tr: np.ndarray, T: float, method: str,
@@ -134,7 +135,7 @@ class IvpPlant(Plant):
         new, nfev = _ivp_interval(self._rhs, self.state, tl, tr, T, self.method, self.rtol)
         self.nfev += nfev
         self.state[:] = new
-        if (np.abs(self.state[:, 2]) > self.pp[physics.P_FALL]).any():
+        if (np.abs(self.state[:, 2]) > self.pp[:, physics.P_FALL]).any():
             raise RuntimeError("a car fell in the solve_ivp run (not modelled here)")
         self.steps += 1
 
