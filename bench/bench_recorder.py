@@ -218,7 +218,7 @@ def _grow_receive_buffer(fd: int) -> None:
     """Give a socket (by its descriptor) the receive buffer the HAL asks for its own."""
     import socket
 
-    from hal.bus import RCVBUF_BYTES
+    from hal.backends.rcvbuf import RCVBUF_BYTES
 
     sock = socket.socket(fileno=os.dup(fd))
     try:

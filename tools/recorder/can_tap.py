@@ -34,7 +34,7 @@ class CanTap(threading.Thread):
     poll_s : float, optional
         Batch the receive (default :data:`CAN_POLL_S`, 20 ms): take every frame
         the socket holds, then sleep ``poll_s``. The socket's receive buffer
-        (:data:`hal.bus.RCVBUF_BYTES`) keeps what arrives meanwhile, so nothing
+        (:data:`hal.backends.rcvbuf.RCVBUF_BYTES`) keeps what arrives meanwhile, so nothing
         is lost, and the thread wakes once a poll rather than once a frame (a
         wake-up costs more CPU than the frame). Batching does not move a frame
         in time: its log time and ``timestamp_s`` are both the interface's
