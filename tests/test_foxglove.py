@@ -229,6 +229,22 @@ def _advertised(port: int, n: int, timeout_s: float = 5.0) -> tuple:
                 adverts.update({c["topic"]: c for c in m["channels"]})
     return s, adverts
 
+def _first_message_data(s, send, timeout_s: float = 5.0):
+    """Call ``send()`` every 0.2 s until the websocket ``s`` gets a binary MessageData; that payload, or None."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        send()
+        s.settimeout(0.2)
+        try:
+            while True:
+                op, payload = _ws_recv(s)
+                if op == 2 and payload[0] == 0x01:  # binary MessageData
+                    return payload
+        except OSError:
+            pass
+    return None
+
+
 
 
 def _ws_send_text(s, text):
@@ -256,19 +272,7 @@ def test_live_view_serves_the_same_messages():
         assert json.loads(scene["schema"]) == json.loads(schemas.foxglove_schema("foxglove.SceneUpdate"))
         _ws_send_text(s, json.dumps({"op": "subscribe", "subscriptions": [{"id": 7, "channelId": scene["id"]}]}))
         msg = encode_json(fx.scene_update(5, CARS))
-        got = None
-        deadline = time.monotonic() + 5
-        while got is None and time.monotonic() < deadline:
-            live.publish("/viz/scene", 5, msg)
-            s.settimeout(0.2)
-            try:
-                while True:
-                    op, payload = _ws_recv(s)
-                    if op == 2 and payload[0] == 0x01:  # binary MessageData
-                        got = payload
-                        break
-            except OSError:
-                pass
+        got = _first_message_data(s, lambda: live.publish("/viz/scene", 5, msg))
         assert got is not None
         assert int.from_bytes(got[1:5], "little") == 7 and int.from_bytes(got[5:13], "little") == 5
         assert got[13:] == msg
@@ -308,21 +312,9 @@ def test_tee_log_serves_live_the_bytes_it_writes(tmp_path):
         assert adverts["/plant/A/state"]["schemaName"] == schemas.schema_for_topic("/plant/A/state")[0]
         ch = adverts["/plant/A/state"]["id"]
         _ws_send_text(s, json.dumps({"op": "subscribe", "subscriptions": [{"id": 3, "channelId": ch}]}))
-        got = None
-        deadline = time.monotonic() + 5
-        k = 8
-        while got is None and time.monotonic() < deadline:
-            tee.write("/plant/A/state", k, state)
-            k += 1
-            s.settimeout(0.2)
-            try:
-                while True:
-                    op, payload = _ws_recv(s)
-                    if op == 2 and payload[0] == 0x01:  # binary MessageData
-                        got = payload
-                        break
-            except OSError:
-                pass
+        stamps = iter(range(8, 10**6))
+        got = _first_message_data(s, lambda: tee.write("/plant/A/state", next(stamps), state))
+        k = next(stamps)   # one past the last stamp written
         assert got is not None and int.from_bytes(got[1:5], "little") == 3
         assert got[13:] == encode_json(state)
         s.close()

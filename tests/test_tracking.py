@@ -15,6 +15,7 @@ from firmware_py.tracking import (closed_loop_eigenvalues, delayed_closed_loop_e
 from sim_plant.params import load_car_params
 from sim_plant.physics import _accels, pack_params, NSTATE
 from base.config import load_scenario
+from tests.core_helpers import one_car_inputs
 
 ROOT = pathlib.Path(__file__).resolve().parent.parent
 PAPER = sorted((ROOT / "scenarios" / "paper").glob("*.yaml"))
@@ -236,13 +237,7 @@ def test_core_n_cars_bit_identical_to_single_cars():
                               np.zeros(n, bool), np.zeros(n, bool), np.full(n, k == 0), np.zeros(n, bool))
         st, out = core.step(cfg, st, inp, 0.005)
         for i in range(n):
-            sl = slice(i, i + 1)
-            one = core.CoreInputs(inp.gyro_pitch_rad_s[sl], inp.gyro_yaw_rad_s[sl], inp.accel_x_m_s2[sl],
-                                  inp.accel_z_m_s2[sl], inp.enc_counts[sl], inp.sensors_valid[sl],
-                                  Neighbours(inp.neighbours.x_m[sl], inp.neighbours.v_m_s[sl],
-                                             inp.neighbours.offset_m[sl], inp.neighbours.weight[sl]),
-                                  RefInput(inp.reference.x_m[sl], inp.reference.v_m_s[sl], inp.reference.weight[sl]),
-                                  inp.bus_off[sl], inp.driver_fault[sl], inp.arm[sl], inp.disarm[sl])
+            one = one_car_inputs(inp, i)
             sts[i], o1 = core.step(cfgs[i], sts[i], one, 0.005)
             assert o1.torque_left_nm[0] == out.torque_left_nm[i] and o1.torque_right_nm[0] == out.torque_right_nm[i]
             np.testing.assert_array_equal(o1.desired[0], out.desired[i])

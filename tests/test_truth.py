@@ -13,6 +13,7 @@ from firmware_py import core
 from firmware_py.observers import Neighbours, RefInput
 from tests.sitl_helpers import PAPER, bus_channel, cli, write_scenario
 from tools.runlog import read_run
+from tests.core_helpers import one_car_inputs
 
 
 
@@ -75,13 +76,7 @@ def _steps_alike(cfg_all, cfgs_one, n: int = 3, steps: int = 300) -> None:
                               np.zeros(n, bool), np.zeros(n, bool), np.full(n, k == 0), np.zeros(n, bool))
         st, out = core.step(cfg_all, st, inp, 0.005)
         for i in range(n):
-            sl = slice(i, i + 1)
-            one = core.CoreInputs(inp.gyro_pitch_rad_s[sl], inp.gyro_yaw_rad_s[sl], inp.accel_x_m_s2[sl],
-                                  inp.accel_z_m_s2[sl], inp.enc_counts[sl], inp.sensors_valid[sl],
-                                  Neighbours(inp.neighbours.x_m[sl], inp.neighbours.v_m_s[sl],
-                                             inp.neighbours.offset_m[sl], inp.neighbours.weight[sl]),
-                                  RefInput(inp.reference.x_m[sl], inp.reference.v_m_s[sl], inp.reference.weight[sl]),
-                                  inp.bus_off[sl], inp.driver_fault[sl], inp.arm[sl], inp.disarm[sl])
+            one = one_car_inputs(inp, i)
             sts[i], o1 = core.step(cfgs_one[i], sts[i], one, 0.005)
             assert _rows_equal(o1.a[:1], out.a[i:i + 1]), (k, i)
     assert np.any(out.torque_left_nm != 0)
